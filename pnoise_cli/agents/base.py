@@ -1,0 +1,86 @@
+"""What every agent offers the training loop and the explorers.
+
+Parameter noise needs only two things from an agent (thesis 4.3): which module is the policy, and
+a distance between that policy and a perturbed copy on a batch of states. An agent that provides
+``policy``, ``act_with`` and ``policy_distance`` gets adaptive parameter noise for free.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+
+class Agent(ABC):
+    """An off-policy learner with a deterministic policy."""
+
+    #: "kl" (eq. 4.9, policies defined by Q-values) or "rms" (eq. 4.12, continuous actions).
+    distance_kind: str
+
+    def __init__(self, observation_space: gym.Space, action_space: gym.Space) -> None:
+        self.observation_space = observation_space
+        self.action_space = action_space
+
+    @property
+    @abstractmethod
+    def policy(self) -> nn.Module:
+        """The module parameter noise perturbs: Q-network for DQN, actor for DDPG."""
+
+    @abstractmethod
+    def act_with(self, policy: nn.Module, obs: np.ndarray) -> Any:
+        """The deterministic action ``policy`` (this agent's or a perturbed copy) picks in ``obs``."""
+
+    @abstractmethod
+    def policy_distance(self, perturbed: nn.Module, states: torch.Tensor) -> float:
+        """d(pi, pi~) between this agent's policy and ``perturbed``, averaged over ``states``."""
+
+    def behaviour_action(self, obs: np.ndarray) -> Any:
+        """The agent's own training-time action before any explorer noise."""
+        return self.act_with(self.policy, obs)
+
+    def eval_action(self, obs: np.ndarray) -> Any:
+        """The noise-free action used in evaluation."""
+        return self.act_with(self.policy, obs)
+
+    def action_values(self, obs: np.ndarray) -> np.ndarray:
+        """Q(obs, a) for every action; only discrete-action agents have them."""
+        raise NotImplementedError(f"{type(self).__name__} has no action values")
+
+    def on_episode_start(self) -> None:
+        """Called before each training episode (Bootstrapped DQN picks its head here)."""
+
+    @abstractmethod
+    def observe(
+        self,
+        obs: np.ndarray,
+        action: Any,
+        reward: float,
+        next_obs: np.ndarray,
+        terminated: bool,
+        truncated: bool,
+    ) -> None:
+        """Store one transition."""
+
+    @abstractmethod
+    def learn(self, global_step: int, completed_episodes: int) -> dict[str, float] | None:
+        """Called after each env step; does whatever training is due. Returns losses when it trained."""
+
+    @abstractmethod
+    def sample_states(self, batch_size: int) -> torch.Tensor | None:
+        """A batch of replay states for distance estimates, or None while the buffer is too small."""
+
+    def explorer_state(self) -> dict[str, float | int]:
+        """Agent-side exploration state worth logging (e.g. the active bootstrap head)."""
+        return {}
+
+    @abstractmethod
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to act again: network weights (and optimizer state)."""
+
+    @abstractmethod
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...

@@ -1,0 +1,117 @@
+"""Networks: MLPs with layer normalization before each non-linearity (thesis eq. 4.5), and the
+multi-head version Bootstrapped DQN uses.
+
+Layer normalization is what lets one perturbation scale serve every layer (thesis 4.2), so every
+hidden layer of a network that may be perturbed has it. Its gain and bias are never perturbed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def hidden_block(in_dim: int, out_dim: int, layer_norm: bool) -> list[nn.Module]:
+    """Linear -> LayerNorm -> ReLU: eq. 4.5 with f = ReLU."""
+    layers: list[nn.Module] = [nn.Linear(in_dim, out_dim)]
+    if layer_norm:
+        layers.append(nn.LayerNorm(out_dim))
+    layers.append(nn.ReLU())
+    return layers
+
+
+class MLP(nn.Module):
+    """Fully connected network: hidden blocks of eq. 4.5, then a linear output layer."""
+
+    def __init__(
+        self, in_dim: int, hidden_sizes: Sequence[int], out_dim: int, layer_norm: bool = True
+    ) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = in_dim
+        for size in hidden_sizes:
+            layers += hidden_block(width, size, layer_norm)
+            width = size
+        layers.append(nn.Linear(width, out_dim))
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.layers(x)
+
+
+class MultiHeadLinear(nn.Module):
+    """K independent linear layers evaluated as one batched matmul: (K, B, in) -> (K, B, out).
+
+    Each head is initialized like ``nn.Linear`` (uniform in +-1/sqrt(in)).
+    """
+
+    perturbable = True  # weights and biases, like nn.Linear
+
+    def __init__(self, heads: int, in_dim: int, out_dim: int) -> None:
+        super().__init__()
+        bound = 1.0 / in_dim**0.5
+        self.weight = nn.Parameter(torch.empty(heads, in_dim, out_dim).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(heads, 1, out_dim).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class MultiHeadLayerNorm(nn.Module):
+    """Layer normalization over the last dimension with a separate gain and bias per head."""
+
+    def __init__(self, heads: int, dim: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(heads, 1, dim))
+        self.bias = nn.Parameter(torch.zeros(heads, 1, dim))
+        self.dim = dim
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.layer_norm(x, (self.dim,)) * self.weight + self.bias
+
+
+class MultiHeadMLP(nn.Module):
+    """Bootstrapped DQN's network: a shared torso of ``shared_layers`` hidden blocks, then K heads
+    with the remaining hidden blocks and their own output layer (thesis 2.3.2, footnote 4).
+
+    forward(x: (B, in)) -> (K, B, out). During training the torso's gradient is divided by K, as
+    in Osband et al. (2016), so the shared layers learn at the rate of a single head.
+    """
+
+    def __init__(
+        self,
+        in_dim: int,
+        hidden_sizes: Sequence[int],
+        out_dim: int,
+        heads: int,
+        shared_layers: int,
+        layer_norm: bool = True,
+    ) -> None:
+        super().__init__()
+        if not 0 <= shared_layers <= len(hidden_sizes):
+            raise ValueError(f"shared_layers must be in 0..{len(hidden_sizes)}, got {shared_layers}")
+        self.heads = heads
+        torso: list[nn.Module] = []
+        width = in_dim
+        for size in hidden_sizes[:shared_layers]:
+            torso += hidden_block(width, size, layer_norm)
+            width = size
+        self.torso = nn.Sequential(*torso)
+        head_layers: list[nn.Module] = []
+        for size in hidden_sizes[shared_layers:]:
+            head_layers.append(MultiHeadLinear(heads, width, size))
+            if layer_norm:
+                head_layers.append(MultiHeadLayerNorm(heads, size))
+            head_layers.append(nn.ReLU())
+            width = size
+        head_layers.append(MultiHeadLinear(heads, width, out_dim))
+        self.head_layers = nn.Sequential(*head_layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        features = self.torso(x)
+        if features.requires_grad and len(self.torso) > 0:
+            features.register_hook(lambda grad: grad / self.heads)
+        return self.head_layers(features.unsqueeze(0).expand(self.heads, -1, -1))

@@ -1,0 +1,221 @@
+"""The `pnoise` command line. Each command parses and checks its input, then calls one function
+elsewhere. Bad input is one line on stderr and exit code 2, before anything is stored."""
+
+from __future__ import annotations
+
+import signal
+import sys
+from collections.abc import Callable
+from functools import wraps
+from typing import Annotated, Any, TypeVar
+
+import typer
+from rich.console import Console
+
+from pnoise_cli.errors import UsageError
+from storage.db import DatabaseError
+
+app = typer.Typer(
+    name="pnoise",
+    help="A benchmark for exploration in deep RL built around adaptive parameter space noise.",
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    no_args_is_help=True,
+)
+stdout = Console()
+stderr = Console(stderr=True)
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+DbOption = Annotated[
+    str | None,
+    typer.Option(
+        "--db",
+        envvar="PNOISE_DB",
+        help="Database: an SQLite file path or an SQLAlchemy URL (default ./pnoise.db; env PNOISE_DB).",
+    ),
+]
+
+
+def user_errors(command: F) -> F:
+    """Turn the errors a user can fix into one line on stderr and exit code 2."""
+
+    @wraps(command)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return command(*args, **kwargs)
+        except (UsageError, DatabaseError) as exc:
+            stderr.print(f"[bold red]error:[/bold red] {exc}", highlight=False, soft_wrap=True)
+            raise typer.Exit(2) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def sigterm_as_interrupt() -> None:
+    """Let `kill` end a run the way Ctrl-C does: marked interrupted, with what it wrote kept."""
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+
+
+@app.command()
+@user_errors
+def train(
+    agent: Annotated[str, typer.Option(help="Agent (see `pnoise list`).")] = "dqn",
+    explore: Annotated[str, typer.Option(help="Explorer (see `pnoise list`).")] = "param",
+    env: Annotated[str, typer.Option(help="Environment id.")] = "Chain-v0",
+    env_kwarg: Annotated[
+        list[str] | None, typer.Option(help="Env keyword argument key=value; repeatable.")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Run seed: everything random derives from it.")] = 0,
+    episodes: Annotated[int | None, typer.Option(help="Cap on training episodes (chain: 2000).")] = None,
+    steps: Annotated[int | None, typer.Option(help="Cap on training env steps.")] = None,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="Override a setting: section.key=value or key=value.")
+    ] = None,
+    tag: Annotated[str | None, typer.Option(help="A label to group and filter runs by.")] = None,
+    name: Annotated[str | None, typer.Option(help="A name for the run.")] = None,
+    db: DbOption = None,
+    record: Annotated[
+        str | None,
+        typer.Option(help="Episodes to record as MCAP: none, all, every:N, first-last; prefix train:."),
+    ] = None,
+    quiet: Annotated[
+        bool, typer.Option("--quiet", "-q", help="No progress bar; print only the run id.")
+    ] = False,
+) -> None:
+    """Train one agent with one explorer on one environment and store everything.
+
+    With no options: DQN with adaptive parameter noise on the chain of length 10 (about a minute).
+    """
+    from pnoise_cli.commands import run_train
+
+    run_train(
+        agent=agent,
+        explore=explore,
+        env=env,
+        env_kwargs=env_kwarg or [],
+        seed=seed,
+        episodes=episodes,
+        steps=steps,
+        overrides=set_ or [],
+        tag=tag,
+        name=name,
+        db=db,
+        record=record,
+        quiet=quiet,
+    )
+
+
+@app.command()
+@user_errors
+def sweep(
+    agent: Annotated[str, typer.Option(help="Comma-separated agents.")] = "dqn",
+    explore: Annotated[str, typer.Option(help="Comma-separated explorers.")] = "param",
+    env: Annotated[str, typer.Option(help="Comma-separated environment ids.")] = "Chain-v0",
+    env_kwarg: Annotated[
+        list[str] | None, typer.Option(help="key=v1,v2,...: one grid axis per kwarg; repeatable.")
+    ] = None,
+    seeds: Annotated[int, typer.Option(help="Seeds 0..K-1 per cell.")] = 3,
+    first_seed: Annotated[int, typer.Option(help="Start the seeds here.")] = 0,
+    episodes: Annotated[int | None, typer.Option(help="Cap on training episodes.")] = None,
+    steps: Annotated[int | None, typer.Option(help="Cap on training env steps.")] = None,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="Override a setting for every cell.")
+    ] = None,
+    tag: Annotated[str | None, typer.Option(help="A label for every run of the sweep.")] = None,
+    jobs: Annotated[int, typer.Option(help="Runs in parallel (processes).")] = 1,
+    db: DbOption = None,
+    dry_run: Annotated[
+        bool, typer.Option(help="List the cells and what would be skipped; run nothing.")
+    ] = False,
+) -> None:
+    """Run a grid of agents x explorers x env kwargs x seeds; cells already finished are skipped,
+    so running the same sweep again fills in only what is missing."""
+    from pnoise_cli.commands import run_sweep
+
+    run_sweep(
+        agents=agent,
+        explorers=explore,
+        envs=env,
+        env_kwargs=env_kwarg or [],
+        seeds=seeds,
+        first_seed=first_seed,
+        episodes=episodes,
+        steps=steps,
+        overrides=set_ or [],
+        tag=tag,
+        jobs=jobs,
+        db=db,
+        dry_run=dry_run,
+    )
+
+
+@app.command(name="eval")
+@user_errors
+def eval_(
+    run_id: Annotated[int, typer.Argument(help="The run to evaluate (its final checkpoint).")],
+    episodes: Annotated[int, typer.Option(help="Evaluation episodes.")] = 10,
+    explore: Annotated[str, typer.Option(help="Explorer during evaluation; 'none' = noise off.")] = "none",
+    record: Annotated[
+        bool, typer.Option("--record", help="Record every evaluation episode as MCAP.")
+    ] = False,
+    seed: Annotated[
+        int | None, typer.Option(help="Evaluation seed (default: derived from the run's).")
+    ] = None,
+    db: DbOption = None,
+) -> None:
+    """Evaluate a run's final policy, exploration off by default, and store the evaluation."""
+    from pnoise_cli.commands import run_eval
+
+    run_eval(run_id=run_id, episodes=episodes, explore=explore, record=record, seed=seed, db=db)
+
+
+@app.command()
+@user_errors
+def compare(
+    env: Annotated[
+        list[str] | None, typer.Option(help="Env id or env key (e.g. 'Chain-v0(n=20)'); repeatable.")
+    ] = None,
+    agent: Annotated[list[str] | None, typer.Option(help="Agent; repeatable.")] = None,
+    explore: Annotated[list[str] | None, typer.Option(help="Explorer; repeatable.")] = None,
+    tag: Annotated[list[str] | None, typer.Option(help="Tag; repeatable.")] = None,
+    status: Annotated[
+        list[str] | None, typer.Option(help="Run status to include (default finished).")
+    ] = None,
+    format_: Annotated[str, typer.Option("--format", help="table, csv, json or markdown.")] = "table",
+    db: DbOption = None,
+) -> None:
+    """Median final evaluation return [IQR], solved k/n, episodes to solve, per (env, agent, explorer)."""
+    from pnoise_cli.commands import run_compare
+
+    run_compare(env=env, agent=agent, explore=explore, tag=tag, status=status, fmt=format_, db=db)
+
+
+@app.command()
+@user_errors
+def report(db: DbOption = None) -> None:
+    """What the database holds: runs by status, and per env family."""
+    from pnoise_cli.commands import run_report
+
+    run_report(db=db)
+
+
+@app.command(name="list")
+@user_errors
+def list_() -> None:
+    """The registry: agents, explorers, environments, and which combinations work."""
+    from pnoise_cli.commands import run_list
+
+    run_list()
+
+
+def main() -> None:
+    sigterm_as_interrupt()
+    try:
+        app()
+    except KeyboardInterrupt:
+        stderr.print("interrupted")
+        sys.exit(130)

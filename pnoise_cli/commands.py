@@ -1,0 +1,301 @@
+"""What each CLI command does, once its options are parsed. Input is checked completely before
+the database is opened, so bad input never touches what is stored."""
+
+from __future__ import annotations
+
+import itertools
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from pnoise_cli.config import RunConfig, parse_assignments, parse_literal
+from pnoise_cli.errors import UsageError
+from pnoise_cli.record_policy import RecordPolicy
+
+stdout = Console()
+stderr = Console(stderr=True)
+
+
+def split_list(text: str, what: str) -> list[str]:
+    items = [item.strip() for item in text.split(",") if item.strip()]
+    if not items:
+        raise UsageError(f"--{what} needs at least one value")
+    return items
+
+
+def run_train(
+    *,
+    agent: str,
+    explore: str,
+    env: str,
+    env_kwargs: list[str],
+    seed: int,
+    episodes: int | None,
+    steps: int | None,
+    overrides: list[str],
+    tag: str | None,
+    name: str | None,
+    db: str | None,
+    record: str | None,
+    quiet: bool,
+) -> None:
+    from pnoise_cli.registry import resolve_config
+    from pnoise_cli.training import train
+    from storage.db import open_database
+
+    config = resolve_config(
+        agent,
+        explore,
+        env,
+        parse_assignments(env_kwargs, "--env-kwarg"),
+        seed,
+        parse_assignments(overrides, "--set"),
+        episodes,
+        steps,
+    )
+    policy = RecordPolicy.parse(record)
+    with open_database(db) as database:
+        result = train(config, database, name=name, tag=tag, record=policy, show_progress=not quiet)
+    if quiet:
+        print(result.run_id)
+        return
+    outcome = (
+        f"solved after {result.episodes_to_solve} episodes"
+        if result.solved
+        else f"not solved in {result.train_episodes} episodes"
+    )
+    final = "n/a" if result.final_eval_return is None else f"{result.final_eval_return:.4g}"
+    stdout.print(
+        f"run {result.run_id} {result.status}: {outcome}, {result.total_steps} steps, "
+        f"final eval return {final}"
+    )
+    stdout.print(f"run id: {result.run_id}")
+
+
+@dataclass(frozen=True)
+class SweepCell:
+    agent: str
+    explorer: str
+    env: str
+    env_kwargs: dict[str, Any]
+    seed: int
+
+
+def sweep_axes(env_kwargs: list[str]) -> list[dict[str, Any]]:
+    """`--env-kwarg n=10,20 --env-kwarg m=1,2` -> the 4 kwargs dicts of the grid."""
+    axes: dict[str, list[Any]] = {}
+    for item in env_kwargs:
+        key, sep, values = item.partition("=")
+        if not sep or not key.strip() or not values.strip():
+            raise UsageError(f"malformed --env-kwarg {item!r}: expected key=v1,v2,..., e.g. n=10,20,50")
+        axes[key.strip()] = [parse_literal(v) for v in split_list(values, "env-kwarg")]
+    keys = list(axes)
+    return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*axes.values())]
+
+
+def run_one_cell(config: RunConfig, db: str | None, tag: str | None) -> tuple[int, str, bool, int | None]:
+    """Worker entry point: train one cell quietly in this process."""
+    from pnoise_cli.cli import sigterm_as_interrupt
+    from pnoise_cli.training import train
+    from storage.db import open_database
+
+    sigterm_as_interrupt()
+    with open_database(db) as database:
+        result = train(config, database, tag=tag, show_progress=False)
+    return result.run_id, result.status, result.solved, result.episodes_to_solve
+
+
+def run_sweep(
+    *,
+    agents: str,
+    explorers: str,
+    envs: str,
+    env_kwargs: list[str],
+    seeds: int,
+    first_seed: int,
+    episodes: int | None,
+    steps: int | None,
+    overrides: list[str],
+    tag: str | None,
+    jobs: int,
+    db: str | None,
+    dry_run: bool,
+) -> None:
+    import multiprocessing
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from pnoise_cli.registry import AGENTS, ENVS, EXPLORERS, combination_problem, env_key, resolve_config
+    from storage.db import open_database
+    from storage.run_store import find_finished
+
+    if seeds < 1:
+        raise UsageError(f"--seeds must be >= 1, got {seeds}")
+    if jobs < 1:
+        raise UsageError(f"--jobs must be >= 1, got {jobs}")
+    set_values = parse_assignments(overrides, "--set")
+    agent_names, explorer_names, env_ids = (
+        split_list(agents, "agent"),
+        split_list(explorers, "explore"),
+        split_list(envs, "env"),
+    )
+    for names, table, what in (
+        (agent_names, AGENTS, "agent"),
+        (explorer_names, EXPLORERS, "explorer"),
+        (env_ids, ENVS, "env"),
+    ):
+        for item in names:
+            if item not in table:
+                raise UsageError(f"unknown {what} {item!r}; choose one of: {', '.join(table)}")
+    configs: list[RunConfig] = []
+    skipped_invalid: list[str] = []
+    for agent, explorer, env in itertools.product(agent_names, explorer_names, env_ids):
+        problem = combination_problem(agent, explorer, env)
+        if problem:
+            skipped_invalid.append(f"{agent} + {explorer} on {env}: {problem}")
+            continue
+        for kwargs, seed in itertools.product(sweep_axes(env_kwargs), range(first_seed, first_seed + seeds)):
+            configs.append(resolve_config(agent, explorer, env, kwargs, seed, set_values, episodes, steps))
+    for line in skipped_invalid:
+        stderr.print(f"skipping {line}", highlight=False)
+    if not configs:
+        raise UsageError("the sweep has no valid cells")
+
+    with open_database(db) as database:
+        todo = [c for c in configs if find_finished(database, c.config_hash()) is None]
+    stdout.print(
+        f"sweep: {len(configs)} cells, {len(configs) - len(todo)} already finished, {len(todo)} to run"
+    )
+    if dry_run or not todo:
+        for c in todo:
+            stdout.print(
+                f"  {c.agent_name} + {c.explorer_name} {env_key(c.env.id, c.env.kwargs)} seed {c.seed}"
+            )
+        return
+
+    failures = 0
+    progress = Progress(
+        TextColumn("sweep"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[last]}"),
+        console=stderr,
+    )
+    context = multiprocessing.get_context("spawn")
+    with progress, ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
+        task = progress.add_task("sweep", total=len(todo), last="")
+        futures = {pool.submit(run_one_cell, c, db, tag): c for c in todo}
+        for future in as_completed(futures):
+            c = futures[future]
+            label = f"{c.agent_name}+{c.explorer_name} {env_key(c.env.id, c.env.kwargs)} seed {c.seed}"
+            try:
+                run_id, status, solved, to_solve = future.result()
+                outcome = f"solved at {to_solve}" if solved else "unsolved"
+                progress.console.print(f"run {run_id} {status}: {label} {outcome}", highlight=False)
+            except Exception as exc:
+                failures += 1
+                progress.console.print(
+                    f"[red]failed[/red]: {label}: {type(exc).__name__}: {exc}", highlight=False
+                )
+            progress.update(task, advance=1, last=label)
+    if failures:
+        raise UsageError(f"{failures} of {len(todo)} sweep cells failed (marked failed in the database)")
+
+
+def run_eval(
+    *, run_id: int, episodes: int, explore: str, record: bool, seed: int | None, db: str | None
+) -> None:
+    from pnoise_cli.evaluation import evaluate_run
+    from storage.db import open_database
+
+    if episodes < 1:
+        raise UsageError(f"--episodes must be >= 1, got {episodes}")
+    with open_database(db, create=False) as database:
+        result = evaluate_run(database, run_id, episodes=episodes, explore=explore, record=record, seed=seed)
+    table = Table(title=f"evaluation {result.evaluation_id} of run {run_id} (explore {explore})")
+    for column in ("Episode", "Return", "Length", "Solved"):
+        table.add_column(column, justify="right")
+    for i, (ret, length, solved) in enumerate(result.episodes):
+        table.add_row(str(i), f"{ret:.4g}", str(length), "yes" if solved else "no")
+    stdout.print(table)
+    stdout.print(
+        f"mean return {result.mean_return:.4g}, median {result.median_return:.4g}, "
+        f"solved {result.solved}/{len(result.episodes)}"
+    )
+
+
+def run_compare(
+    *,
+    env: list[str] | None,
+    agent: list[str] | None,
+    explore: list[str] | None,
+    tag: list[str] | None,
+    status: list[str] | None,
+    fmt: str,
+    db: str | None,
+) -> None:
+    from pnoise_cli.report.compare import FORMATS, CompareFilters, compare_rows, empty_message, render
+    from storage.db import open_database
+    from storage.models import RUN_STATUSES
+
+    if fmt not in FORMATS:
+        raise UsageError(f"unknown --format {fmt!r}; choose one of: {', '.join(FORMATS)}")
+    for s in status or []:
+        if s not in RUN_STATUSES:
+            raise UsageError(f"unknown --status {s!r}; choose one of: {', '.join(RUN_STATUSES)}")
+    filters = CompareFilters(env=env, agent=agent, explorer=explore, tag=tag, status=status or ["finished"])
+    with open_database(db, create=False) as database, database.session() as session:
+        rows = compare_rows(session, filters)
+    output = render(rows, fmt, empty=empty_message(filters))
+    if isinstance(output, str):
+        print(output)
+    else:
+        stdout.print(output)
+
+
+def run_report(*, db: str | None) -> None:
+    from pnoise_cli.report.summary import database_summary, render_summary
+    from storage.db import open_database
+
+    with open_database(db, create=False) as database, database.session() as session:
+        summary = database_summary(session)
+    stdout.print(render_summary(summary))
+
+
+def run_list() -> None:
+    from pnoise_cli.registry import AGENTS, ENVS, EXPLORERS, combination_problem
+
+    agents = Table(title="agents")
+    agents.add_column("name")
+    agents.add_column("actions")
+    agents.add_column("description")
+    for spec in AGENTS.values():
+        agents.add_row(spec.name, spec.action_kind, spec.summary)
+    explorers = Table(title="explorers")
+    explorers.add_column("name")
+    explorers.add_column("actions")
+    explorers.add_column("description")
+    for e in EXPLORERS.values():
+        explorers.add_row(e.name, ", ".join(e.action_kinds), e.summary)
+    environments = Table(title="environments")
+    for column in ("id", "family", "actions", "kwargs", "description"):
+        environments.add_column(column)
+    for env in ENVS.values():
+        kwargs = ", ".join(
+            f"{k}={v.default} (>= {v.minimum:g})" if v.minimum is not None else f"{k}={v.default}"
+            for k, v in env.kwargs.items()
+        )
+        environments.add_row(env.id, env.family, env.action_kind, kwargs, env.summary)
+    combos = Table(title="valid combinations (agent x explorer, per action kind)")
+    combos.add_column("agent")
+    for e in EXPLORERS:
+        combos.add_column(e, justify="center")
+    for a in AGENTS:
+        env_id = next(i for i, s in ENVS.items() if s.action_kind == AGENTS[a].action_kind)
+        combos.add_row(a, *("yes" if combination_problem(a, e, env_id) is None else "-" for e in EXPLORERS))
+    for table in (agents, explorers, environments, combos):
+        stdout.print(table)

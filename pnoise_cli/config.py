@@ -1,0 +1,218 @@
+"""Run configuration: dataclasses holding every hyperparameter, with the thesis defaults.
+
+A run's config has four sections (agent, explorer, protocol, env) plus the seed. Defaults depend
+on the env family (thesis 5.1.1 for the chain); `--set section.key=value` (or a bare `key=value`
+when the key names one field in one section) overrides any of them. The resolved config is
+stored with the run, so a stored run says exactly what it ran with.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from pnoise_cli.errors import UsageError
+
+
+@dataclass
+class DQNConfig:
+    """DQN (thesis 2.3.1) with the chain hyperparameters of thesis 5.1.1 as defaults."""
+
+    hidden_sizes: list[int] = field(default_factory=lambda: [16, 16])
+    layer_norm: bool = True  # before each non-linearity (eq. 4.5); on for every explorer, for fairness
+    gamma: float = 0.999
+    learning_rate: float = 1e-3  # Adam
+    batch_size: int = 32
+    buffer_size: int = 100_000
+    target_update_interval: int = 100  # env steps between hard target-network copies
+    learning_starts_episodes: int = 5  # "training starts after the first five episodes"
+    learning_starts_steps: int = 0  # and/or after this many env steps (Atari: 50 000)
+    train_frequency: int = 1  # env steps per gradient step
+    loss: str = "mse"  # "mse": the squared TD error of eq. 2.10; "huber" as in baselines
+    # The reference code marks the horizon as terminal in the TD target; False bootstraps through
+    # time-limit truncation instead (the gymnasium reading of `truncated`).
+    truncation_is_terminal: bool = True
+    # Bootstrapped DQN (Osband et al. 2016); ignored by plain DQN.
+    heads: int = 20
+    mask_probability: float = 0.5
+    shared_layers: int = 1  # hidden blocks in the shared torso; the rest belong to each head
+
+
+@dataclass
+class EpsGreedyConfig:
+    """eps-greedy (eq. 4.1) with eps annealed linearly from eps_start to eps_end."""
+
+    eps_start: float = 1.0
+    eps_end: float = 0.1
+    anneal_length: int = 100  # in units of anneal_unit
+    anneal_unit: str = "episodes"  # chain: over the first 100 episodes; Atari: 1M "steps"
+
+
+@dataclass
+class BoltzmannConfig:
+    """Boltzmann / softmax exploration (eq. 4.2) with a temperature (eq. 4.2 is temperature 1)."""
+
+    temperature: float = 1.0
+
+
+@dataclass
+class ParamNoiseConfig:
+    """Adaptive parameter space noise (thesis ch. 4, Algorithm 5)."""
+
+    sigma_init: float = 0.01  # initial perturbation scale (DQN reference); DDPG uses 0.1
+    adapt_interval: int = 50  # T_adapt: env steps between distance measurements
+    alpha: float = 1.01  # eq. 4.7 adaptation factor
+    # delta: the distance threshold. None derives it: KL distances from eq. 4.11 with
+    # eps = delta_eps, RMS distances take delta = action_sigma (thesis 4.3.2).
+    delta: float | None = None
+    delta_eps: float = 0.1  # eq. 4.11: |A| = 2 gives delta = 0.0513 (thesis 5.1.1: "delta ~ 0.05")
+    action_sigma: float = 0.2  # the Gaussian action noise this is matched with (DDPG)
+    distance_batch_size: int = 32  # replay states per distance estimate (eq. 4.8)
+    eps: float = 0.0  # eps-greedy kept alongside the perturbed policy (Atari: 0.01)
+
+
+@dataclass
+class NoExplorerConfig:
+    """No exploration noise: the agent acts with its own behaviour policy."""
+
+
+@dataclass
+class ProtocolConfig:
+    """How training and evaluation alternate, and when a run counts as solved (thesis 5.1.1)."""
+
+    episodes: int = 2000  # cap on training episodes
+    steps: int | None = None  # optional cap on training env steps
+    eval_every_episodes: int = 1  # one noise-free evaluation rollout after each training episode
+    eval_episodes: int = 1
+    solve_window: int = 100  # solved = this many consecutive optimal evaluation returns
+    stop_when_solved: bool = True
+    checkpoint_every_episodes: int = 0  # 0: only the final checkpoint
+    metrics_every_steps: int = 1000  # how often losses and steps/s are stored
+    threads: int = 1  # torch CPU threads; 1 is fastest for small networks and keeps runs reproducible
+
+
+@dataclass
+class EnvConfig:
+    id: str
+    kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class RunConfig:
+    agent_name: str
+    explorer_name: str
+    env: EnvConfig
+    seed: int
+    agent: Any
+    explorer: Any
+    protocol: ProtocolConfig
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "agent_name": self.agent_name,
+            "explorer_name": self.explorer_name,
+            "env": dataclasses.asdict(self.env),
+            "seed": self.seed,
+            "agent": dataclasses.asdict(self.agent),
+            "explorer": dataclasses.asdict(self.explorer),
+            "protocol": dataclasses.asdict(self.protocol),
+        }
+
+    def config_hash(self) -> str:
+        """sha256 of the canonical JSON of the resolved config: equal configs, equal hashes."""
+        canonical = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+SECTIONS = ("agent", "explorer", "protocol")
+
+
+def parse_literal(text: str) -> Any:
+    """Parse a command-line value: JSON where it parses (numbers, true/false, null, lists),
+    Python-style True/False/None, else the plain string."""
+    lowered = text.strip().lower()
+    if lowered in ("true", "false"):
+        return lowered == "true"
+    if lowered in ("none", "null"):
+        return None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def parse_assignments(items: list[str], what: str) -> dict[str, Any]:
+    """Parse ``key=value`` strings; a malformed one is a UsageError naming the option."""
+    parsed: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key or not value.strip():
+            raise UsageError(f"malformed {what} {item!r}: expected key=value, e.g. {what} n=20")
+        parsed[key] = parse_literal(value)
+    return parsed
+
+
+def _coerce(value: Any, annotation: Any, key: str) -> Any:
+    """Convert a parsed value to the field's declared type, or raise a UsageError."""
+    hint = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if hint in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(value, inner[0], key)
+    if annotation is bool:
+        if isinstance(value, bool):
+            return value
+        raise UsageError(f"--set {key}: expected true or false, got {value!r}")
+    if annotation is int:
+        if isinstance(value, bool) or not isinstance(value, int | float) or int(value) != value:
+            raise UsageError(f"--set {key}: expected an integer, got {value!r}")
+        return int(value)
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise UsageError(f"--set {key}: expected a number, got {value!r}")
+        return float(value)
+    if annotation is str:
+        return str(value)
+    if hint is list:
+        items = value if isinstance(value, list) else [parse_literal(v) for v in str(value).split(",")]
+        return [_coerce(v, args[0], key) for v in items]
+    return value
+
+
+def _field_types(obj: Any) -> dict[str, Any]:
+    hints = typing.get_type_hints(type(obj))
+    return {f.name: hints[f.name] for f in dataclasses.fields(obj)}
+
+
+def apply_overrides(config: RunConfig, overrides: dict[str, Any]) -> None:
+    """Apply ``--set`` overrides in place. ``section.key`` or a bare key that is unambiguous."""
+    sections = {name: getattr(config, name) for name in SECTIONS}
+    for key, value in overrides.items():
+        if "." in key:
+            section_name, _, field_name = key.partition(".")
+            if section_name not in sections:
+                raise UsageError(
+                    f"--set {key}: unknown section {section_name!r}; use one of {', '.join(SECTIONS)}"
+                )
+            owners = [section_name] if field_name in _field_types(sections[section_name]) else []
+        else:
+            field_name = key
+            owners = [name for name, obj in sections.items() if field_name in _field_types(obj)]
+        if not owners:
+            known = sorted(f"{n}.{f}" for n, obj in sections.items() for f in _field_types(obj))
+            raise UsageError(f"--set {key}: no such setting for this run; settings are: {', '.join(known)}")
+        if len(owners) > 1:
+            raise UsageError(
+                f"--set {key} is ambiguous: write one of {', '.join(f'{o}.{key}' for o in owners)}"
+            )
+        target = sections[owners[0]]
+        setattr(target, field_name, _coerce(value, _field_types(target)[field_name], key))

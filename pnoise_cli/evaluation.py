@@ -1,0 +1,126 @@
+"""`pnoise eval`: rebuild a stored run's agent from its final checkpoint and evaluate it.
+
+Exploration is off by default (``agent.eval_action``); ``--explore X`` evaluates the behaviour
+policy of explorer X instead (parameter noise re-perturbs at each episode start, as in training).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+from sqlalchemy import select
+
+from pnoise_cli.config import RunConfig
+from pnoise_cli.errors import UsageError
+from pnoise_cli.record_policy import RecordPolicy
+from pnoise_cli.registry import (
+    ENVS,
+    EXPLORERS,
+    Seeds,
+    build_agent,
+    build_explorer,
+    combination_problem,
+    config_from_dict,
+    explorer_config,
+    make_env,
+    solve_rule,
+)
+from pnoise_cli.training import EpisodeTrace, Recorder, run_episode
+from storage.db import Database
+from storage.models import Episode
+from storage.run_store import RunStore, add_evaluation, get_run, latest_checkpoint
+
+EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes use a stream apart from training's
+
+
+@dataclass
+class EvaluationResult:
+    evaluation_id: int
+    episodes: list[tuple[float, int, bool]]  # (return, length, solved)
+    mean_return: float
+    median_return: float
+    solved: int
+
+
+def evaluate_run(
+    db: Database, run_id: int, *, episodes: int, explore: str, record: bool, seed: int | None
+) -> EvaluationResult:
+    run = get_run(db, run_id)
+    if run is None:
+        raise UsageError(f"no run with id {run_id} in {db.url}")
+    checkpoint = latest_checkpoint(db, run_id)
+    if checkpoint is None:
+        raise UsageError(f"run {run_id} has no checkpoint to evaluate (status {run.status})")
+    path = db.data_dir / checkpoint.path
+    if not path.is_file():
+        raise UsageError(f"run {run_id}'s checkpoint file {path} is missing")
+    if explore not in EXPLORERS:
+        raise UsageError(f"unknown explorer {explore!r}; choose one of: {', '.join(EXPLORERS)}")
+    config = config_from_dict(run.config)
+    problem = combination_problem(config.agent_name, explore, config.env.id)
+    if problem:
+        raise UsageError(f"cannot evaluate run {run_id} with --explore {explore}: {problem}")
+
+    state = torch.load(path, map_location="cpu", weights_only=False)
+    eval_seed = config.seed + EVAL_SEED_OFFSET if seed is None else seed
+    seeds = Seeds.from_seed(eval_seed)
+    env = make_env(config)
+    agent = build_agent(config, env, seeds)
+    agent.load_state_dict(state["agent"])
+    explorer = None
+    if explore != "none":
+        if explore == config.explorer_name:
+            explorer = build_explorer(config, agent, seeds)
+            explorer.load_state_dict(state["explorer"])  # e.g. the adapted sigma
+        else:
+            other = explorer_config(explore, ENVS[config.env.id].family)
+            explorer = build_explorer(replace(config, explorer_name=explore, explorer=other), agent, seeds)
+    rule = solve_rule(config)
+    traces: list[EpisodeTrace] = []
+    rows = []
+    for i in range(episodes):
+        trace = EpisodeTrace("eval", i) if record else None
+        if explorer is not None:
+            agent.on_episode_start()
+            explorer.on_episode_start(i)
+            choose, state_fn = explorer.select_action, explorer.state
+        else:
+            choose, state_fn = agent.eval_action, (lambda: {"exploration_on": 0})
+        result = run_episode(
+            env, choose, seed=seeds.env if i == 0 else None, trace=trace, explorer_state=state_fn
+        )
+        solved = rule is not None and rule.episode_solved(result.episode_return)
+        rows.append({"return_": result.episode_return, "length": result.length, "solved": solved})
+        if trace is not None:
+            traces.append(trace)
+    env.close()
+    evaluation_id = add_evaluation(db, run_id, checkpoint.id, explore, rows)
+    if traces:
+        write_recordings(db, run_id, evaluation_id, config, traces)
+    returns = [r["return_"] for r in rows]
+    return EvaluationResult(
+        evaluation_id=evaluation_id,
+        episodes=[(r["return_"], r["length"], r["solved"]) for r in rows],
+        mean_return=float(np.mean(returns)),
+        median_return=float(np.median(returns)),
+        solved=sum(r["solved"] for r in rows),
+    )
+
+
+def write_recordings(
+    db: Database, run_id: int, evaluation_id: int, config: RunConfig, traces: list[EpisodeTrace]
+) -> None:
+    with db.session() as session:
+        ids = dict(
+            session.execute(
+                select(Episode.index, Episode.id).where(Episode.evaluation_id == evaluation_id)
+            ).all()
+        )
+    store = RunStore(db, run_id)
+    recorder = Recorder(
+        store, db, config, RecordPolicy("eval", "all"), file_prefix=f"evaluation-{evaluation_id}"
+    )
+    for trace in traces:
+        recorder.write(trace, ids.get(trace.index))

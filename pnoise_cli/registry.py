@@ -1,0 +1,333 @@
+"""The registry: agents, explorers and environments, which combinations work, and how to build
+a run from its config. Every refusal says why and what would work instead."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+import envs  # noqa: F401  (registers the pnoise gymnasium ids)
+from envs.chain import MIN_LENGTH, optimal_return
+from pnoise_cli.agents.base import Agent
+from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
+from pnoise_cli.agents.dqn import DQNAgent
+from pnoise_cli.config import (
+    BoltzmannConfig,
+    DQNConfig,
+    EnvConfig,
+    EpsGreedyConfig,
+    NoExplorerConfig,
+    ParamNoiseConfig,
+    ProtocolConfig,
+    RunConfig,
+    apply_overrides,
+)
+from pnoise_cli.errors import UsageError
+from pnoise_cli.explorers.action_noise import Boltzmann, EpsGreedy, NoExplorer
+from pnoise_cli.explorers.base import Explorer
+from pnoise_cli.explorers.param_noise import AdaptiveParamNoise
+from pnoise_cli.solve import OptimalReturnRule
+
+
+@dataclass(frozen=True)
+class KwargSpec:
+    """One env keyword argument: its type, default and smallest allowed value."""
+
+    type: type
+    default: Any
+    minimum: float | None = None
+    help: str = ""
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    id: str
+    family: str  # chain | dense | sparse | fetch | atari
+    action_kind: str  # discrete | continuous
+    summary: str
+    kwargs: dict[str, KwargSpec] = field(default_factory=dict)
+    solve_rule: Callable[[dict[str, Any], ProtocolConfig], OptimalReturnRule] | None = None
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    name: str
+    summary: str
+    action_kind: str
+    config_type: type
+    factory: Callable[..., Agent]
+
+
+@dataclass(frozen=True)
+class ExplorerSpec:
+    name: str
+    summary: str
+    action_kinds: tuple[str, ...]
+    config_type: type
+    #: agent name -> why this explorer does not combine with it
+    refuses: dict[str, str] = field(default_factory=dict)
+
+
+def chain_solve_rule(kwargs: dict[str, Any], protocol: ProtocolConfig) -> OptimalReturnRule:
+    return OptimalReturnRule(optimal_return(int(kwargs["n"])), protocol.solve_window)
+
+
+ENVS: dict[str, EnvSpec] = {
+    "Chain-v0": EnvSpec(
+        id="Chain-v0",
+        family="chain",
+        action_kind="discrete",
+        summary="Chain of thesis 5.1: start in s2, 0.001 at s1, 1 at sN, horizon N+9",
+        kwargs={"n": KwargSpec(int, 10, MIN_LENGTH, "chain length N")},
+        solve_rule=chain_solve_rule,
+    ),
+}
+
+AGENTS: dict[str, AgentSpec] = {
+    "dqn": AgentSpec(
+        "dqn",
+        "DQN with an MLP Q-network and LayerNorm (thesis 2.3.1, 5.1.1)",
+        "discrete",
+        DQNConfig,
+        DQNAgent,
+    ),
+    "bootstrapped-dqn": AgentSpec(
+        "bootstrapped-dqn",
+        "Bootstrapped DQN: K heads, Bernoulli masks, one head per episode, majority vote at eval",
+        "discrete",
+        DQNConfig,
+        BootstrappedDQNAgent,
+    ),
+}
+
+_ONE_POLICY_ONLY = (
+    "parameter noise perturbs one policy network, while Bootstrapped DQN acts with one of K heads "
+    "that already explore; use --agent bootstrapped-dqn --explore none, or --agent dqn --explore param"
+)
+
+EXPLORERS: dict[str, ExplorerSpec] = {
+    "none": ExplorerSpec(
+        "none", "no noise: the agent's own behaviour policy", ("discrete", "continuous"), NoExplorerConfig
+    ),
+    "eps-greedy": ExplorerSpec(
+        "eps-greedy", "eps-greedy, eps annealed linearly (eq. 4.1)", ("discrete",), EpsGreedyConfig
+    ),
+    "boltzmann": ExplorerSpec("boltzmann", "softmax over Q-values (eq. 4.2)", ("discrete",), BoltzmannConfig),
+    "param": ExplorerSpec(
+        "param",
+        "adaptive parameter space noise (thesis ch. 4, Algorithm 5)",
+        ("discrete", "continuous"),
+        ParamNoiseConfig,
+        refuses={"bootstrapped-dqn": _ONE_POLICY_ONLY},
+    ),
+    "param-eps": ExplorerSpec(
+        "param-eps",
+        "adaptive parameter noise plus a small eps-greedy (eps = 0.01)",
+        ("discrete",),
+        ParamNoiseConfig,
+        refuses={"bootstrapped-dqn": _ONE_POLICY_ONLY},
+    ),
+}
+
+
+def combination_problem(agent: str, explorer: str, env_id: str) -> str | None:
+    """Why (agent, explorer, env) cannot work, or None when it can. Names must be known."""
+    agent_spec, explorer_spec, env_spec = AGENTS[agent], EXPLORERS[explorer], ENVS[env_id]
+    if agent_spec.action_kind != env_spec.action_kind:
+        return (
+            f"{agent} needs a {agent_spec.action_kind} action space but {env_id} has "
+            f"{env_spec.action_kind} actions"
+        )
+    if env_spec.action_kind not in explorer_spec.action_kinds:
+        kinds = " or ".join(explorer_spec.action_kinds)
+        return f"{explorer} works on {kinds} actions, {env_id} has {env_spec.action_kind} actions"
+    return explorer_spec.refuses.get(agent)
+
+
+def _lookup(table: dict[str, Any], name: str, what: str) -> Any:
+    if name not in table:
+        raise UsageError(f"unknown {what} {name!r}; choose one of: {', '.join(table)}")
+    return table[name]
+
+
+def env_key(env_id: str, kwargs: dict[str, Any]) -> str:
+    """Canonical name of an env with its kwargs, e.g. 'Chain-v0(n=20)'."""
+    if not kwargs:
+        return env_id
+    return f"{env_id}({','.join(f'{k}={kwargs[k]}' for k in sorted(kwargs))})"
+
+
+def resolve_env_kwargs(spec: EnvSpec, given: dict[str, Any]) -> dict[str, Any]:
+    """Fill defaults, check names, types and ranges."""
+    unknown = sorted(set(given) - set(spec.kwargs))
+    if unknown:
+        known = ", ".join(spec.kwargs) or "none"
+        raise UsageError(f"{spec.id} has no env kwarg {unknown[0]!r}; its kwargs are: {known}")
+    resolved: dict[str, Any] = {}
+    for name, kwarg in spec.kwargs.items():
+        value = given.get(name, kwarg.default)
+        if kwarg.type is int and (isinstance(value, bool) or not isinstance(value, int)):
+            raise UsageError(f"--env-kwarg {name}: expected an integer, got {value!r}")
+        if kwarg.type is float and (isinstance(value, bool) or not isinstance(value, int | float)):
+            raise UsageError(f"--env-kwarg {name}: expected a number, got {value!r}")
+        if kwarg.minimum is not None and value < kwarg.minimum:
+            raise UsageError(
+                f"--env-kwarg {name}={value} is out of range: {spec.id} needs {name} >= {kwarg.minimum:g}"
+            )
+        resolved[name] = value
+    return resolved
+
+
+def explorer_config(explorer: str, family: str) -> Any:
+    """The explorer's defaults for an env family."""
+    config = EXPLORERS[explorer].config_type()
+    if explorer == "param-eps":
+        config.eps = 0.01  # thesis 5.2.2: "to avoid getting stuck"
+    return config
+
+
+def validate_protocol(protocol: ProtocolConfig) -> None:
+    if protocol.episodes < 1:
+        raise UsageError(f"--episodes must be >= 1, got {protocol.episodes}")
+    if protocol.steps is not None and protocol.steps < 1:
+        raise UsageError(f"--steps must be >= 1, got {protocol.steps}")
+    if protocol.solve_window < 1 or protocol.eval_episodes < 0 or protocol.eval_every_episodes < 0:
+        raise UsageError("protocol.solve_window must be >= 1 and eval settings >= 0")
+    if protocol.threads < 1:
+        raise UsageError(f"protocol.threads must be >= 1, got {protocol.threads}")
+
+
+def validate_agent(agent: Any) -> None:
+    if isinstance(agent, DQNConfig):
+        checks = {
+            "gamma": 0 <= agent.gamma <= 1,
+            "learning_rate": agent.learning_rate > 0,
+            "batch_size": agent.batch_size >= 1,
+            "buffer_size": agent.buffer_size >= agent.batch_size,
+            "target_update_interval": agent.target_update_interval >= 1,
+            "train_frequency": agent.train_frequency >= 1,
+            "heads": agent.heads >= 1,
+            "mask_probability": 0 < agent.mask_probability <= 1,
+            "hidden_sizes": all(size >= 1 for size in agent.hidden_sizes),
+            "loss": agent.loss in ("mse", "huber"),
+        }
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            raise UsageError(f"--set agent.{bad[0]}={getattr(agent, bad[0])!r} is out of range")
+
+
+def resolve_config(
+    agent: str,
+    explorer: str,
+    env_id: str,
+    env_kwargs: dict[str, Any],
+    seed: int,
+    overrides: dict[str, Any] | None = None,
+    episodes: int | None = None,
+    steps: int | None = None,
+) -> RunConfig:
+    """Names, combination, env kwargs, family defaults, then ``--set`` overrides, all checked."""
+    agent_spec: AgentSpec = _lookup(AGENTS, agent, "agent")
+    _lookup(EXPLORERS, explorer, "explorer")
+    env_spec: EnvSpec = _lookup(ENVS, env_id, "env")
+    problem = combination_problem(agent, explorer, env_id)
+    if problem:
+        raise UsageError(f"{agent} + {explorer} on {env_id} cannot work: {problem}")
+    if seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {seed}")
+    config = RunConfig(
+        agent_name=agent,
+        explorer_name=explorer,
+        env=EnvConfig(env_id, resolve_env_kwargs(env_spec, env_kwargs)),
+        seed=seed,
+        agent=agent_spec.config_type(),
+        explorer=explorer_config(explorer, env_spec.family),
+        protocol=ProtocolConfig(),
+    )
+    if episodes is not None:
+        config.protocol.episodes = episodes
+    if steps is not None:
+        config.protocol.steps = steps
+    apply_overrides(config, overrides or {})
+    validate_protocol(config.protocol)
+    validate_agent(config.agent)
+    return config
+
+
+def config_from_dict(data: dict[str, Any]) -> RunConfig:
+    """Rebuild a stored config (``RunConfig.to_dict``) for eval."""
+    agent_spec = AGENTS[data["agent_name"]]
+    explorer_spec = EXPLORERS[data["explorer_name"]]
+
+    def build(cls: type, values: dict[str, Any]) -> Any:
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in values.items() if k in names})
+
+    return RunConfig(
+        agent_name=data["agent_name"],
+        explorer_name=data["explorer_name"],
+        env=EnvConfig(**data["env"]),
+        seed=int(data["seed"]),
+        agent=build(agent_spec.config_type, data["agent"]),
+        explorer=build(explorer_spec.config_type, data["explorer"]),
+        protocol=build(ProtocolConfig, data["protocol"]),
+    )
+
+
+@dataclass
+class Seeds:
+    """Independent streams from one run seed (numpy SeedSequence), so adding randomness in one
+    place never shifts another."""
+
+    env: int
+    torch_init: int
+    agent: np.random.Generator
+    explorer: np.random.Generator
+    noise: torch.Generator
+
+    @classmethod
+    def from_seed(cls, seed: int) -> Seeds:
+        env_seq, torch_seq, agent_seq, explorer_seq, noise_seq = np.random.SeedSequence(seed).spawn(5)
+        noise = torch.Generator().manual_seed(int(noise_seq.generate_state(1)[0]))
+        return cls(
+            env=int(env_seq.generate_state(1)[0]),
+            torch_init=int(torch_seq.generate_state(1)[0]),
+            agent=np.random.default_rng(agent_seq),
+            explorer=np.random.default_rng(explorer_seq),
+            noise=noise,
+        )
+
+
+def make_env(config: RunConfig) -> gym.Env:
+    return gym.make(config.env.id, **config.env.kwargs)
+
+
+def build_agent(config: RunConfig, env: gym.Env, seeds: Seeds) -> Agent:
+    torch.manual_seed(seeds.torch_init)
+    return AGENTS[config.agent_name].factory(
+        env.observation_space, env.action_space, config.agent, seeds.agent
+    )
+
+
+def build_explorer(config: RunConfig, agent: Agent, seeds: Seeds) -> Explorer:
+    name = config.explorer_name
+    if name == "none":
+        return NoExplorer(agent, seeds.explorer)
+    if name == "eps-greedy":
+        return EpsGreedy(agent, seeds.explorer, config.explorer)
+    if name == "boltzmann":
+        return Boltzmann(agent, seeds.explorer, config.explorer)
+    if name in ("param", "param-eps"):
+        return AdaptiveParamNoise(agent, seeds.explorer, config.explorer, seeds.noise)
+    raise UsageError(f"unknown explorer {name!r}")
+
+
+def solve_rule(config: RunConfig) -> OptimalReturnRule | None:
+    spec = ENVS[config.env.id]
+    return spec.solve_rule(config.env.kwargs, config.protocol) if spec.solve_rule else None

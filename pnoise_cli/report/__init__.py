@@ -1,0 +1,1 @@
+"""Read-only views of a pnoise database: ``compare`` tables across runs and the database summary."""

@@ -1,0 +1,429 @@
+"""The training loop: act, step, store, learn, adapt, evaluate, checkpoint, log.
+
+The chain protocol of thesis 5.1.1: after every training episode, one evaluation rollout with all
+exploration off; the run is solved after ``solve_window`` consecutive optimal evaluation returns,
+and stops there unless ``protocol.stop_when_solved`` is false.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from pnoise_cli import provenance
+from pnoise_cli.agents.base import Agent
+from pnoise_cli.config import RunConfig
+from pnoise_cli.explorers.base import Explorer
+from pnoise_cli.progress import TrainingProgress
+from pnoise_cli.record_policy import RecordPolicy
+from pnoise_cli.registry import ENVS, Seeds, build_agent, build_explorer, env_key, make_env, solve_rule
+from pnoise_cli.solve import OptimalReturnRule, SolveTracker
+from storage.db import Database
+from storage.recording import EpisodeRecorder
+from storage.run_store import RunStore
+
+HEARTBEAT_SECONDS = 5.0
+
+
+@dataclass
+class EpisodeTrace:
+    """The steps of one episode, kept in memory until it is known whether to record it."""
+
+    phase: str
+    index: int
+    steps: list[tuple[np.ndarray, Any, float, bool, bool]] = field(default_factory=list)
+    explorer_states: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
+
+    def log_state(self, t: int, state: dict[str, Any]) -> None:
+        if not self.explorer_states or self.explorer_states[-1][1] != state:
+            self.explorer_states.append((t, dict(state)))
+
+
+@dataclass
+class EpisodeResult:
+    episode_return: float
+    length: int
+    trace: EpisodeTrace | None
+
+
+@dataclass
+class TrainResult:
+    run_id: int
+    status: str
+    train_episodes: int
+    total_steps: int
+    solved: bool
+    episodes_to_solve: int | None
+    final_eval_return: float | None
+
+
+def run_episode(
+    env: gym.Env,
+    choose_action: Any,
+    *,
+    seed: int | None,
+    trace: EpisodeTrace | None,
+    on_step: Any = None,
+    explorer_state: Any = None,
+) -> EpisodeResult:
+    """Roll out one episode with ``choose_action(obs)``; ``on_step(obs, a, r, next_obs, term, trunc)``
+    is called after each step (the training loop learns there)."""
+    obs, _ = env.reset(seed=seed)
+    episode_return, length, done = 0.0, 0, False
+    while not done:
+        action = choose_action(obs)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        reward = float(reward)
+        if trace is not None:
+            if explorer_state is not None:
+                trace.log_state(length, explorer_state())
+            trace.steps.append((obs, action, reward, terminated, truncated))
+        if on_step is not None:
+            on_step(obs, action, reward, next_obs, terminated, truncated)
+        episode_return += reward
+        length += 1
+        obs = next_obs
+        done = terminated or truncated
+    return EpisodeResult(episode_return, length, trace)
+
+
+class Recorder:
+    """Writes chosen episode traces as MCAP files and registers them with the run."""
+
+    def __init__(
+        self, store: RunStore, db: Database, config: RunConfig, policy: RecordPolicy, file_prefix: str = ""
+    ) -> None:
+        self.store, self.db, self.config, self.policy = store, db, config, policy
+        self.file_prefix = file_prefix
+        self.last_unwritten: tuple[EpisodeTrace, int] | None = None
+
+    def wants_trace(self, phase: str) -> bool:
+        return self.policy.records(phase)
+
+    def finish_episode(self, trace: EpisodeTrace | None, episode_id_factory: Any) -> None:
+        """Record ``trace`` now if the policy wants it, else keep it as the possible 'last'."""
+        if trace is None:
+            return
+        if self.policy.wants(trace.phase, trace.index):
+            self.write(trace, episode_id_factory())
+            self.last_unwritten = None
+        elif self.policy.wants_last:
+            self.last_unwritten = (trace, -1)
+
+    def flush_last(self, episode_id: int | None) -> None:
+        if self.last_unwritten is not None:
+            self.write(self.last_unwritten[0], episode_id)
+            self.last_unwritten = None
+
+    def write(self, trace: EpisodeTrace, episode_id: int | None) -> None:
+        folder = self.db.ensure_data_dir() / "runs" / str(self.store.run_id)
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / f"{self.file_prefix or trace.phase}-{trace.index:06d}.mcap"
+        metadata = {
+            "run_id": str(self.store.run_id),
+            "agent": self.config.agent_name,
+            "explorer": self.config.explorer_name,
+            "env": env_key(self.config.env.id, self.config.env.kwargs),
+            "seed": str(self.config.seed),
+            "phase": trace.phase,
+            "episode_index": str(trace.index),
+            "config": json.dumps(self.config.to_dict(), sort_keys=True),
+        }
+        recorder = EpisodeRecorder(path, metadata)
+        states = iter(trace.explorer_states)
+        next_state = next(states, None)
+        for t, (obs, action, reward, terminated, truncated) in enumerate(trace.steps):
+            while next_state is not None and next_state[0] <= t:
+                recorder.log_explorer_state(next_state[0], next_state[1])
+                next_state = next(states, None)
+            recorder.log_step(t, obs, action, reward, terminated, truncated)
+        info = recorder.close()
+        self.store.add_recording(
+            episode_id=episode_id, phase=trace.phase, episode_index=trace.index, info=info
+        )
+
+
+def save_checkpoint(
+    db: Database,
+    store: RunStore,
+    agent: Agent,
+    explorer: Explorer,
+    config: RunConfig,
+    step: int,
+    episode: int,
+) -> None:
+    folder = db.ensure_data_dir() / "runs" / str(store.run_id)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"checkpoint-{step:09d}.pt"
+    torch.save(
+        {
+            "agent": agent.state_dict(),
+            "explorer": explorer.state_dict(),
+            "global_step": step,
+            "episode": episode,
+            "config": config.to_dict(),
+        },
+        path,
+    )
+    store.add_checkpoint(step=step, episode=episode, path=path)
+
+
+class Trainer:
+    """One run of the protocol; ``run()`` returns when the budget is spent or the run is solved."""
+
+    def __init__(
+        self,
+        config: RunConfig,
+        db: Database,
+        *,
+        name: str | None = None,
+        tag: str | None = None,
+        record: RecordPolicy | None = None,
+        show_progress: bool = True,
+    ) -> None:
+        self.config = config
+        self.db = db
+        torch.set_num_threads(config.protocol.threads)
+        self.seeds = Seeds.from_seed(config.seed)
+        self.env = make_env(config)
+        self.eval_env = make_env(config)
+        self.agent = build_agent(config, self.env, self.seeds)
+        self.explorer = build_explorer(config, self.agent, self.seeds)
+        self.rule: OptimalReturnRule | None = solve_rule(config)
+        self.tracker = SolveTracker(config.protocol.solve_window)
+        self.record = record or RecordPolicy()
+        self.show_progress = show_progress
+        spec = ENVS[config.env.id]
+        self.store = RunStore.create(
+            db,
+            name=name,
+            tag=tag,
+            agent=config.agent_name,
+            explorer=config.explorer_name,
+            env_id=config.env.id,
+            env_family=spec.family,
+            env_kwargs=config.env.kwargs,
+            env_key=env_key(config.env.id, config.env.kwargs),
+            seed=config.seed,
+            config=config.to_dict(),
+            config_hash=config.config_hash(),
+            code_version=provenance.code_version(),
+            package_versions=provenance.package_versions(),
+            host=provenance.host(),
+        )
+        self.recorder = Recorder(self.store, db, config, self.record)
+        self.global_step = 0
+        self.train_episodes = 0
+        self.eval_episodes = 0
+        self.final_eval_return: float | None = None
+        self.last_eval_episode_id: int | None = None
+
+    @property
+    def run_id(self) -> int:
+        return self.store.run_id
+
+    def solved_by_rule(self, episode_return: float) -> bool:
+        return self.rule is not None and self.rule.episode_solved(episode_return)
+
+    def budget_left(self) -> bool:
+        p = self.config.protocol
+        if self.train_episodes >= p.episodes:
+            return False
+        if p.steps is not None and self.global_step >= p.steps:
+            return False
+        return not (p.stop_when_solved and self.tracker.solved)
+
+    def on_train_step(
+        self,
+        obs: np.ndarray,
+        action: Any,
+        reward: float,
+        next_obs: np.ndarray,
+        terminated: bool,
+        truncated: bool,
+    ) -> None:
+        self.agent.observe(obs, action, reward, next_obs, terminated, truncated)
+        self.global_step += 1
+        losses = self.agent.learn(self.global_step, self.train_episodes)
+        self.explorer.after_step(self.global_step)
+        if self.global_step % self.config.protocol.metrics_every_steps == 0:
+            self.log_metrics(losses)
+
+    def log_metrics(self, losses: dict[str, float] | None) -> None:
+        now = time.perf_counter()
+        steps_per_second = (self.global_step - self._metric_step) / max(now - self._metric_time, 1e-9)
+        self._metric_time, self._metric_step = now, self.global_step
+        self.store.add_metric(self.global_step, "steps_per_second", steps_per_second)
+        for key, value in {**(losses or {}), **self.explorer_numbers()}.items():
+            self.store.add_metric(self.global_step, key, value)
+
+    def explorer_numbers(self) -> dict[str, float]:
+        state = {**self.explorer.state(), **self.agent.explorer_state()}
+        return {k: float(v) for k, v in state.items() if v is not None}
+
+    def train_episode(self) -> EpisodeResult:
+        index = self.train_episodes
+        self.agent.on_episode_start()
+        self.explorer.on_episode_start(index)
+        trace = EpisodeTrace("train", index) if self.recorder.wants_trace("train") else None
+        state_at_start = self.explorer.state()
+        result = run_episode(
+            self.env,
+            self.explorer.select_action,
+            seed=self.seeds.env if index == 0 else None,
+            trace=trace,
+            on_step=self.on_train_step,
+            explorer_state=self.explorer_numbers,
+        )
+        self.train_episodes += 1
+        fields = self.episode_fields("train", index, result, state_at_start)
+        self.store_episode(fields, trace)
+        return result
+
+    def evaluate(self) -> list[EpisodeResult]:
+        """Evaluation rollouts: ``agent.eval_action``, never the explorer, so noise is off."""
+        results = []
+        for _ in range(self.config.protocol.eval_episodes):
+            index = self.eval_episodes
+            trace = EpisodeTrace("eval", index) if self.recorder.wants_trace("eval") else None
+            result = run_episode(
+                self.eval_env,
+                self.agent.eval_action,
+                seed=self.seeds.env + 1 if index == 0 else None,
+                trace=trace,
+                explorer_state=lambda: {"exploration_on": 0},
+            )
+            self.eval_episodes += 1
+            solved = self.solved_by_rule(result.episode_return)
+            self.tracker.record(solved, self.train_episodes)
+            fields = self.episode_fields("eval", index, result, self.explorer.state())
+            self.store_episode(fields, trace)
+            results.append(result)
+        if results:
+            self.final_eval_return = float(np.mean([r.episode_return for r in results]))
+        return results
+
+    def episode_fields(
+        self, phase: str, index: int, result: EpisodeResult, state: dict[str, float | None]
+    ) -> dict[str, Any]:
+        return {
+            "phase": phase,
+            "index": index,
+            "global_step": self.global_step,
+            "return_": result.episode_return,
+            "length": result.length,
+            "solved": self.solved_by_rule(result.episode_return),
+            "epsilon": state.get("epsilon"),
+            "sigma": state.get("sigma"),
+            "distance": state.get("distance"),
+        }
+
+    def store_episode(self, fields: dict[str, Any], trace: EpisodeTrace | None) -> None:
+        """Buffered insert, unless a recording must point at the row: then insert it now."""
+        needs_id = trace is not None and (
+            self.record.wants(trace.phase, trace.index) or self.record.wants_last
+        )
+        if needs_id:
+            episode_id = self.store.add_episode_now(**fields)
+            if trace.phase == "eval":
+                self.last_eval_episode_id = episode_id
+            self._last_traced_id = episode_id
+            self.recorder.finish_episode(trace, lambda: episode_id)
+        else:
+            self.store.add_episode(**fields)
+
+    def heartbeat(self) -> None:
+        self.store.heartbeat(
+            total_steps=self.global_step,
+            train_episodes=self.train_episodes,
+            solved=self.tracker.solved,
+            episodes_to_solve=self.tracker.episodes_to_solve,
+            final_eval_return=self.final_eval_return,
+        )
+
+    def run(self) -> TrainResult:
+        p = self.config.protocol
+        status, error = "finished", None
+        self._metric_time, self._metric_step = time.perf_counter(), 0
+        self._last_traced_id: int | None = None
+        last_beat = time.monotonic()
+        progress = TrainingProgress(self.config, enabled=self.show_progress, run_id=self.run_id)
+        try:
+            with progress:
+                while self.budget_left():
+                    result = self.train_episode()
+                    if p.eval_every_episodes and self.train_episodes % p.eval_every_episodes == 0:
+                        self.evaluate()
+                    progress.update(
+                        episodes=self.train_episodes,
+                        steps=self.global_step,
+                        last_return=result.episode_return,
+                        eval_return=self.final_eval_return,
+                        explorer=self.explorer_numbers(),
+                        solved=self.tracker.solved,
+                    )
+                    if p.checkpoint_every_episodes and self.train_episodes % p.checkpoint_every_episodes == 0:
+                        self.checkpoint()
+                    if time.monotonic() - last_beat > HEARTBEAT_SECONDS:
+                        self.heartbeat()
+                        last_beat = time.monotonic()
+        except KeyboardInterrupt:
+            status, error = "interrupted", "interrupted by the user (Ctrl-C or SIGTERM)"
+            raise
+        except Exception as exc:
+            status, error = "failed", f"{type(exc).__name__}: {exc}"
+            raise
+        finally:
+            self.close(status, error)
+        return self.result(status)
+
+    def checkpoint(self) -> None:
+        save_checkpoint(
+            self.db, self.store, self.agent, self.explorer, self.config, self.global_step, self.train_episodes
+        )
+
+    def close(self, status: str, error: str | None) -> None:
+        """Store what the run has, whatever the way it ended: pending rows, the final checkpoint,
+        the 'last' recording, the outcome."""
+        try:
+            if self.train_episodes:
+                self.checkpoint()
+            self.recorder.flush_last(self._last_traced_id)
+        finally:
+            self.store.finish(
+                status,
+                error,
+                total_steps=self.global_step,
+                train_episodes=self.train_episodes,
+                solved=self.tracker.solved,
+                episodes_to_solve=self.tracker.episodes_to_solve,
+                final_eval_return=self.final_eval_return,
+            )
+            self.env.close()
+            self.eval_env.close()
+
+    def result(self, status: str) -> TrainResult:
+        return TrainResult(
+            run_id=self.run_id,
+            status=status,
+            train_episodes=self.train_episodes,
+            total_steps=self.global_step,
+            solved=self.tracker.solved,
+            episodes_to_solve=self.tracker.episodes_to_solve,
+            final_eval_return=self.final_eval_return,
+        )
+
+
+def train(config: RunConfig, db: Database, **kwargs: Any) -> TrainResult:
+    return Trainer(config, db, **kwargs).run()
+
+
+def checkpoint_path(db: Database, relative: str) -> Path:
+    return db.data_dir / relative

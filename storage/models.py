@@ -1,0 +1,172 @@
+"""The pnoise data model: runs, their episodes (train and eval), metrics, recordings, checkpoints.
+
+Every schema change goes through an Alembic migration in ``storage/migrations`` so that an old
+database keeps opening. Column names say what is stored; units are in the comments.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    String,
+    Text,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+RUN_STATUSES = ("running", "finished", "failed", "interrupted")
+PHASES = ("train", "eval")
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC).replace(tzinfo=None)
+
+
+class Base(DeclarativeBase):
+    type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON}  # noqa: RUF012 (read by SQLAlchemy, never mutated)
+
+
+class Run(Base):
+    """One training run: an (agent, explorer, env, seed, config) cell."""
+
+    __tablename__ = "runs"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    name: Mapped[str | None] = mapped_column(String(200))
+    tag: Mapped[str | None] = mapped_column(String(200), index=True)
+    agent: Mapped[str] = mapped_column(String(64), index=True)
+    explorer: Mapped[str] = mapped_column(String(64), index=True)
+    env_id: Mapped[str] = mapped_column(String(128), index=True)
+    env_family: Mapped[str] = mapped_column(String(32), index=True)
+    env_kwargs: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    # Canonical "Chain-v0(n=20)": the env with its kwargs, one string to group by.
+    env_key: Mapped[str] = mapped_column(String(256), index=True)
+    seed: Mapped[int] = mapped_column(Integer)
+    config: Mapped[dict[str, Any]] = mapped_column(JSON)
+    # sha256 of the canonical resolved config: a sweep skips cells whose hash already finished.
+    config_hash: Mapped[str] = mapped_column(String(64), index=True)
+    status: Mapped[str] = mapped_column(String(16), index=True, default="running")
+    error: Mapped[str | None] = mapped_column(Text)
+    started: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    heartbeat: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    ended: Mapped[datetime | None] = mapped_column(DateTime)
+    code_version: Mapped[str] = mapped_column(String(64))
+    package_versions: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    host: Mapped[str] = mapped_column(String(256))
+    # Progress and outcome, kept up to date as the run goes so a crashed run still shows them.
+    total_steps: Mapped[int] = mapped_column(Integer, default=0)  # environment steps (training)
+    train_episodes: Mapped[int] = mapped_column(Integer, default=0)
+    solved: Mapped[bool] = mapped_column(Boolean, default=False)
+    # Training episodes until the solve rule held (chain: the episode whose eval completed the
+    # window of 100 optimal returns); None while unsolved.
+    episodes_to_solve: Mapped[int | None] = mapped_column(Integer)
+    # Mean return of the last evaluation block (chain: the last single eval rollout).
+    final_eval_return: Mapped[float | None] = mapped_column(Float)
+
+    episodes: Mapped[list[Episode]] = relationship(back_populates="run", cascade="all, delete-orphan")
+    metrics: Mapped[list[Metric]] = relationship(back_populates="run", cascade="all, delete-orphan")
+    recordings: Mapped[list[Recording]] = relationship(back_populates="run", cascade="all, delete-orphan")
+    checkpoints: Mapped[list[Checkpoint]] = relationship(back_populates="run", cascade="all, delete-orphan")
+    evaluations: Mapped[list[Evaluation]] = relationship(back_populates="run", cascade="all, delete-orphan")
+
+
+class Evaluation(Base):
+    """A `pnoise eval` of a stored checkpoint: its episodes are rows with phase 'eval'."""
+
+    __tablename__ = "evaluations"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
+    checkpoint_id: Mapped[int | None] = mapped_column(ForeignKey("checkpoints.id"))
+    explorer: Mapped[str] = mapped_column(String(64))  # "none" = exploration off
+    episodes: Mapped[int] = mapped_column(Integer)
+    mean_return: Mapped[float] = mapped_column(Float)
+    median_return: Mapped[float] = mapped_column(Float)
+    solved_episodes: Mapped[int] = mapped_column(Integer, default=0)
+    created: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+    run: Mapped[Run] = relationship(back_populates="evaluations")
+
+
+class Episode(Base):
+    """One episode of either phase. Training episodes act with exploration on; evaluation
+    episodes act noise-free (unless an `eval --explore` says otherwise)."""
+
+    __tablename__ = "episodes"
+    __table_args__ = (Index("ix_episodes_run_phase_index", "run_id", "phase", "index"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
+    evaluation_id: Mapped[int | None] = mapped_column(
+        ForeignKey("evaluations.id", ondelete="CASCADE"), index=True
+    )  # None: an evaluation done during training
+    phase: Mapped[str] = mapped_column(String(8))
+    index: Mapped[int] = mapped_column(Integer)  # 0-based within (run, phase[, evaluation])
+    global_step: Mapped[int] = mapped_column(Integer)  # training env steps when it ended
+    return_: Mapped[float] = mapped_column("return", Float)
+    length: Mapped[int] = mapped_column(Integer)
+    solved: Mapped[bool] = mapped_column(Boolean, default=False)  # met the env's solve rule
+    epsilon: Mapped[float | None] = mapped_column(Float)
+    sigma: Mapped[float | None] = mapped_column(Float)
+    distance: Mapped[float | None] = mapped_column(Float)
+    created: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+    run: Mapped[Run] = relationship(back_populates="episodes")
+
+
+class Metric(Base):
+    """A scalar time series point: losses, sigma, measured distance, steps/s."""
+
+    __tablename__ = "metrics"
+    __table_args__ = (Index("ix_metrics_run_key_step", "run_id", "key", "step"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
+    step: Mapped[int] = mapped_column(Integer)
+    key: Mapped[str] = mapped_column(String(64))
+    value: Mapped[float] = mapped_column(Float)
+
+    run: Mapped[Run] = relationship(back_populates="metrics")
+
+
+class Recording(Base):
+    """An MCAP file of one recorded episode."""
+
+    __tablename__ = "recordings"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
+    episode_id: Mapped[int | None] = mapped_column(ForeignKey("episodes.id", ondelete="SET NULL"))
+    phase: Mapped[str] = mapped_column(String(8))
+    episode_index: Mapped[int] = mapped_column(Integer)
+    path: Mapped[str] = mapped_column(Text)  # relative to the database's data folder
+    sha256: Mapped[str] = mapped_column(String(64))
+    size_bytes: Mapped[int] = mapped_column(Integer)
+    message_counts: Mapped[dict[str, Any]] = mapped_column(JSON)  # topic -> number of messages
+    created: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+    run: Mapped[Run] = relationship(back_populates="recordings")
+
+
+class Checkpoint(Base):
+    """Saved agent state (torch file) at a training step; the last one is the final policy."""
+
+    __tablename__ = "checkpoints"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
+    step: Mapped[int] = mapped_column(Integer)
+    episode: Mapped[int] = mapped_column(Integer)
+    path: Mapped[str] = mapped_column(Text)  # relative to the database's data folder
+    sha256: Mapped[str] = mapped_column(String(64))
+    created: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+    run: Mapped[Run] = relationship(back_populates="checkpoints")

@@ -1,0 +1,382 @@
+"""What a training loop writes: one run's row, its episodes and metrics, recordings, checkpoints.
+
+Episode and metric rows are buffered and written in batches, one transaction per flush, because
+a run produces hundreds of episodes per second and a transaction per row would dominate the
+loop (on SQLite every commit takes the file's write lock).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import statistics
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from types import TracebackType
+from typing import Any, TypeVar
+
+from sqlalchemy import insert, select, update
+from sqlalchemy.orm import Session
+
+from storage.db import Database
+from storage.models import Checkpoint, Episode, Evaluation, Metric, Recording, Run, utcnow
+from storage.recording import RecordingInfo
+
+T = TypeVar("T")
+
+FLUSH_INTERVAL_S = 2.0  # flush buffered rows when this much time passed since the last flush
+FLUSH_ROWS = 500  # ... or when this many rows are pending
+
+FINAL_STATUSES = ("finished", "failed", "interrupted")
+# Run columns a heartbeat or finish may set: progress and outcome, nothing that identifies the run.
+PROGRESS_COLUMNS = frozenset(
+    {"total_steps", "train_episodes", "solved", "episodes_to_solve", "final_eval_return"}
+)
+# Episode attributes a caller may give (run_id is the store's); "return" is accepted for "return_".
+EPISODE_FIELDS = frozenset(c.key for c in Episode.__mapper__.column_attrs) - {"id", "run_id"}
+
+
+def _episode_row(fields: Mapping[str, Any]) -> dict[str, Any]:
+    row = dict(fields)
+    if "return" in row:
+        row["return_"] = row.pop("return")
+    unknown = set(row) - EPISODE_FIELDS
+    if unknown:
+        raise TypeError(f"unknown episode fields: {sorted(unknown)}")
+    return row
+
+
+def _check_progress(fields: Mapping[str, Any]) -> None:
+    unknown = set(fields) - PROGRESS_COLUMNS
+    if unknown:
+        raise TypeError(f"not progress columns of a run: {sorted(unknown)}")
+
+
+def _relative_to_data_dir(db: Database, path: Path) -> str:
+    """``path`` as stored in rows: relative to the data folder when inside it (so the database and
+    its folder can be moved together), else absolute."""
+    path = Path(path).absolute()
+    try:
+        return path.relative_to(db.data_dir.absolute()).as_posix()
+    except ValueError:
+        return str(path)
+
+
+def file_sha256(path: Path) -> str:
+    """Hex sha256 of a file, read in 1 MiB blocks (checkpoints can be large)."""
+    digest = hashlib.sha256()
+    with Path(path).open("rb") as f:
+        while block := f.read(1 << 20):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+class RunStore:
+    """The database side of one run. Not thread-safe: one store per training loop.
+
+    As a context manager it finishes the run on the way out if nobody did: ``failed`` after an
+    exception, ``interrupted`` after Ctrl-C, ``finished`` otherwise.
+    """
+
+    def __init__(
+        self,
+        db: Database,
+        run_id: int,
+        *,
+        flush_interval_s: float = FLUSH_INTERVAL_S,
+        flush_rows: int = FLUSH_ROWS,
+    ) -> None:
+        self.db = db
+        self._run_id = run_id
+        self.flush_interval_s = flush_interval_s
+        self.flush_rows = flush_rows
+        self._episodes: list[dict[str, Any]] = []
+        self._metrics: list[dict[str, Any]] = []
+        self._last_flush = time.monotonic()
+        self._finished = False
+
+    @classmethod
+    def create(
+        cls,
+        db: Database,
+        *,
+        name: str | None,
+        tag: str | None,
+        agent: str,
+        explorer: str,
+        env_id: str,
+        env_family: str,
+        env_kwargs: dict[str, Any],
+        env_key: str,
+        seed: int,
+        config: dict[str, Any],
+        config_hash: str,
+        code_version: str,
+        package_versions: dict[str, Any],
+        host: str,
+        flush_interval_s: float = FLUSH_INTERVAL_S,
+        flush_rows: int = FLUSH_ROWS,
+    ) -> RunStore:
+        """Insert a run with status "running" and return its store."""
+        run = Run(
+            name=name,
+            tag=tag,
+            agent=agent,
+            explorer=explorer,
+            env_id=env_id,
+            env_family=env_family,
+            env_kwargs=env_kwargs,
+            env_key=env_key,
+            seed=seed,
+            config=config,
+            config_hash=config_hash,
+            status="running",
+            code_version=code_version,
+            package_versions=package_versions,
+            host=host,
+        )
+
+        def work(session: Session) -> int:
+            session.add(run)
+            session.flush()
+            return run.id
+
+        run_id = db.write(work)
+        return cls(db, run_id, flush_interval_s=flush_interval_s, flush_rows=flush_rows)
+
+    @property
+    def run_id(self) -> int:
+        return self._run_id
+
+    @property
+    def pending(self) -> int:
+        """Buffered rows not yet in the database."""
+        return len(self._episodes) + len(self._metrics)
+
+    # --- buffered rows ----------------------------------------------------------------------------
+
+    def add_episode(self, **fields: Any) -> None:
+        """Buffer one episode row (``models.Episode`` fields except ``run_id``)."""
+        row = _episode_row(fields)
+        row["run_id"] = self._run_id
+        # Set here, not at flush: "created" is when the episode ended.
+        row.setdefault("created", utcnow())
+        self._episodes.append(row)
+        self._maybe_flush()
+
+    def add_metric(self, step: int, key: str, value: float) -> None:
+        """Buffer one metric point (``step``: training env steps)."""
+        self._metrics.append({"run_id": self._run_id, "step": int(step), "key": key, "value": float(value)})
+        self._maybe_flush()
+
+    def _maybe_flush(self) -> None:
+        if self.pending >= self.flush_rows or time.monotonic() - self._last_flush >= self.flush_interval_s:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write all buffered rows in one transaction."""
+        if self.pending:
+            self._write(lambda session: None)
+        self._last_flush = time.monotonic()
+
+    def _write(self, work: Callable[[Session], T]) -> T:
+        """Run ``work(session)`` in one transaction together with the buffered rows."""
+
+        def combined(session: Session) -> T:
+            if self._episodes:
+                session.execute(insert(Episode), self._episodes)
+            if self._metrics:
+                session.execute(insert(Metric), self._metrics)
+            return work(session)
+
+        result = self.db.write(combined)
+        # Cleared only once committed: a failed or interrupted transaction (rolled back) keeps its
+        # rows for the next flush, so finish() after a crash still writes them.
+        self._episodes.clear()
+        self._metrics.clear()
+        self._last_flush = time.monotonic()
+        return result
+
+    # --- immediate writes -------------------------------------------------------------------------
+
+    def heartbeat(self, **progress: Any) -> None:
+        """Mark the run alive now, update the given progress columns, and flush buffered rows."""
+        _check_progress(progress)
+        values = {"heartbeat": utcnow(), **progress}
+        self._write(lambda session: session.execute(update(Run).where(Run.id == self._run_id).values(values)))
+
+    def add_episode_now(self, **fields: Any) -> int:
+        """Insert one episode at once (with anything buffered) and return its id, e.g. for a recording."""
+        row = _episode_row(fields)
+
+        def work(session: Session) -> int:
+            episode = Episode(run_id=self._run_id, **row)
+            session.add(episode)
+            session.flush()
+            return episode.id
+
+        return int(self._write(work))
+
+    def add_recording(
+        self, *, episode_id: int | None, phase: str, episode_index: int, info: RecordingInfo
+    ) -> int:
+        """Store a finished recording (path relative to the data folder) and return its id."""
+        recording = Recording(
+            run_id=self._run_id,
+            episode_id=episode_id,
+            phase=phase,
+            episode_index=episode_index,
+            path=_relative_to_data_dir(self.db, info.path),
+            sha256=info.sha256,
+            size_bytes=info.size_bytes,
+            message_counts=dict(info.message_counts),
+        )
+        return int(self._write(lambda session: _insert(session, recording)))
+
+    def add_checkpoint(self, *, step: int, episode: int, path: Path) -> int:
+        """Store a saved checkpoint file (its sha256 and its path relative to the data folder)."""
+        checkpoint = Checkpoint(
+            run_id=self._run_id,
+            step=step,
+            episode=episode,
+            path=_relative_to_data_dir(self.db, path),
+            sha256=file_sha256(path),
+        )
+        return int(self._write(lambda session: _insert(session, checkpoint)))
+
+    def finish(self, status: str, error: str | None = None, **outcome: Any) -> None:
+        """Flush, then record how the run ended: ``status`` (finished | failed | interrupted), the
+        end time, an error text and the outcome columns (as for ``heartbeat``)."""
+        if status not in FINAL_STATUSES:
+            raise ValueError(f"status must be one of {FINAL_STATUSES}, got {status!r}")
+        _check_progress(outcome)
+        now = utcnow()
+        values = {"status": status, "error": error, "ended": now, "heartbeat": now, **outcome}
+        self._write(lambda session: session.execute(update(Run).where(Run.id == self._run_id).values(values)))
+        self._finished = True
+
+    def __enter__(self) -> RunStore:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if self._finished:
+            return
+        if exc is None:
+            self.finish("finished")
+        elif isinstance(exc, KeyboardInterrupt):
+            self.finish("interrupted", error="interrupted by the user")
+        else:
+            self.finish("failed", error=f"{type(exc).__name__}: {exc}")
+
+    # --- queries (no store needed) ----------------------------------------------------------------
+
+    @staticmethod
+    def find_finished(db: Database, config_hash: str) -> int | None:
+        return find_finished(db, config_hash)
+
+    @staticmethod
+    def get_run(db: Database, run_id: int) -> Run | None:
+        return get_run(db, run_id)
+
+    @staticmethod
+    def latest_checkpoint(db: Database, run_id: int) -> Checkpoint | None:
+        return latest_checkpoint(db, run_id)
+
+    @staticmethod
+    def add_evaluation(
+        db: Database, run_id: int, checkpoint_id: int | None, explorer: str, episodes: list[dict[str, Any]]
+    ) -> int:
+        return add_evaluation(db, run_id, checkpoint_id, explorer, episodes)
+
+
+def _insert(session: Session, row: Any) -> int:
+    session.add(row)
+    session.flush()
+    return int(row.id)
+
+
+def find_finished(db: Database, config_hash: str) -> int | None:
+    """The id of the newest finished run with this config hash (a sweep skips such cells), if any."""
+    query = (
+        select(Run.id)
+        .where(Run.config_hash == config_hash, Run.status == "finished")
+        .order_by(Run.id.desc())
+        .limit(1)
+    )
+    with db.session() as session:
+        return session.scalar(query)
+
+
+def get_run(db: Database, run_id: int) -> Run | None:
+    """The run row, detached: its columns are loaded, its relationships are not."""
+    with db.session() as session:
+        return session.get(Run, run_id)
+
+
+def latest_checkpoint(db: Database, run_id: int) -> Checkpoint | None:
+    """The checkpoint of the run with the highest step (the newest among equal steps)."""
+    query = (
+        select(Checkpoint)
+        .where(Checkpoint.run_id == run_id)
+        .order_by(Checkpoint.step.desc(), Checkpoint.id.desc())
+        .limit(1)
+    )
+    with db.session() as session:
+        return session.scalar(query)
+
+
+def add_evaluation(
+    db: Database, run_id: int, checkpoint_id: int | None, explorer: str, episodes: list[dict[str, Any]]
+) -> int:
+    """Store an evaluation and its episodes (phase "eval", ``index`` defaulting to their order,
+    ``global_step`` to the checkpoint's step) in one transaction; return the evaluation id.
+
+    Each episode needs ``return_`` (or "return") and ``length``; mean/median return and the
+    number of solved episodes are computed from them.
+    """
+    if not episodes:
+        raise ValueError("an evaluation needs at least one episode")
+    rows = [_episode_row(e) for e in episodes]
+    missing = [i for i, row in enumerate(rows) if "return_" not in row or "length" not in row]
+    if missing:
+        raise ValueError(f"evaluation episodes {missing} lack 'return_' or 'length'")
+    returns = [float(row["return_"]) for row in rows]
+
+    def work(session: Session) -> int:
+        default_step = 0
+        if checkpoint_id is not None:
+            checkpoint = session.get(Checkpoint, checkpoint_id)
+            if checkpoint is None or checkpoint.run_id != run_id:
+                raise ValueError(f"checkpoint {checkpoint_id} is not a checkpoint of run {run_id}")
+            default_step = checkpoint.step
+        evaluation = Evaluation(
+            run_id=run_id,
+            checkpoint_id=checkpoint_id,
+            explorer=explorer,
+            episodes=len(rows),
+            mean_return=statistics.fmean(returns),
+            median_return=statistics.median(returns),
+            solved_episodes=sum(bool(row.get("solved", False)) for row in rows),
+        )
+        evaluation_id = _insert(session, evaluation)
+        now = utcnow()
+        session.execute(
+            insert(Episode),
+            [
+                {
+                    "index": i,
+                    "global_step": default_step,
+                    "created": now,
+                    **row,
+                    "run_id": run_id,
+                    "evaluation_id": evaluation_id,
+                    "phase": "eval",
+                }
+                for i, row in enumerate(rows)
+            ],
+        )
+        return evaluation_id
+
+    return db.write(work)
