@@ -243,8 +243,8 @@ def read_summary(path: Path) -> RecordingSummary:
     recorder was never closed).
     """
     with Path(path).open("rb") as f:
-        reader = make_reader(f)
         try:
+            reader = make_reader(f)
             header = reader.get_header()
             summary = reader.get_summary()
         except McapError as exc:

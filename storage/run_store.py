@@ -8,6 +8,7 @@ loop (on SQLite every commit takes the file's write lock).
 from __future__ import annotations
 
 import hashlib
+import math
 import statistics
 import time
 from collections.abc import Callable, Mapping
@@ -19,7 +20,7 @@ from sqlalchemy import insert, select, update
 from sqlalchemy.orm import Session
 
 from storage.db import Database
-from storage.models import Checkpoint, Episode, Evaluation, Metric, Recording, Run, utcnow
+from storage.models import PHASES, Checkpoint, Episode, Evaluation, Metric, Recording, Run, utcnow
 from storage.recording import RecordingInfo
 
 T = TypeVar("T")
@@ -28,28 +29,65 @@ FLUSH_INTERVAL_S = 2.0  # flush buffered rows when this much time passed since t
 FLUSH_ROWS = 500  # ... or when this many rows are pending
 
 FINAL_STATUSES = ("finished", "failed", "interrupted")
+
+# Columns a caller may set, with the Python type each value is converted to. Converting at add
+# time matters: training loops pass numpy scalars, which sqlite3 cannot bind, and a row that fails
+# at flush time would stay in the buffer and fail every later flush, finish() included.
+EPISODE_TYPES: dict[str, type] = {
+    "evaluation_id": int,
+    "phase": str,
+    "index": int,
+    "global_step": int,
+    "return_": float,
+    "length": int,
+    "solved": bool,
+    "epsilon": float,
+    "sigma": float,
+    "distance": float,
+}
+# Episode fields without which the row cannot be stored (evaluations fill index and global_step).
+REQUIRED_EPISODE_FIELDS = frozenset({"phase", "index", "global_step", "return_", "length"})
 # Run columns a heartbeat or finish may set: progress and outcome, nothing that identifies the run.
-PROGRESS_COLUMNS = frozenset(
-    {"total_steps", "train_episodes", "solved", "episodes_to_solve", "final_eval_return"}
-)
-# Episode attributes a caller may give (run_id is the store's); "return" is accepted for "return_".
-EPISODE_FIELDS = frozenset(c.key for c in Episode.__mapper__.column_attrs) - {"id", "run_id"}
+PROGRESS_TYPES: dict[str, type] = {
+    "total_steps": int,
+    "train_episodes": int,
+    "solved": bool,
+    "episodes_to_solve": int,
+    "final_eval_return": float,
+}
 
 
-def _episode_row(fields: Mapping[str, Any]) -> dict[str, Any]:
-    row = dict(fields)
-    if "return" in row:
-        row["return_"] = row.pop("return")
-    unknown = set(row) - EPISODE_FIELDS
+def _convert(fields: Mapping[str, Any], types: Mapping[str, type], what: str) -> dict[str, Any]:
+    unknown = set(fields) - set(types)
     if unknown:
-        raise TypeError(f"unknown episode fields: {sorted(unknown)}")
+        raise TypeError(f"unknown {what}: {sorted(unknown)}")
+    return {key: None if value is None else types[key](value) for key, value in fields.items()}
+
+
+def _episode_row(
+    fields: Mapping[str, Any], *, required: frozenset[str] = REQUIRED_EPISODE_FIELDS
+) -> dict[str, Any]:
+    """A checked and converted episode row; "return" is accepted for "return_" (a keyword)."""
+    given = dict(fields)
+    created = given.pop("created", None)
+    if "return" in given:
+        given["return_"] = given.pop("return")
+    row = _convert(given, EPISODE_TYPES, "episode fields")
+    missing = required - {key for key, value in row.items() if value is not None}
+    if missing:
+        raise TypeError(f"missing episode fields: {sorted(missing)}")
+    if "phase" in row and row["phase"] not in PHASES:
+        raise ValueError(f"phase must be one of {PHASES}, got {row['phase']!r}")
+    if "return_" in row and not math.isfinite(row["return_"]):
+        # SQLite would store NaN as NULL and refuse it (the column is NOT NULL).
+        raise ValueError(f"episode return must be finite, got {row['return_']}")
+    if created is not None:
+        row["created"] = created
     return row
 
 
-def _check_progress(fields: Mapping[str, Any]) -> None:
-    unknown = set(fields) - PROGRESS_COLUMNS
-    if unknown:
-        raise TypeError(f"not progress columns of a run: {sorted(unknown)}")
+def _progress(fields: Mapping[str, Any]) -> dict[str, Any]:
+    return _convert(fields, PROGRESS_TYPES, "progress columns of a run")
 
 
 def _relative_to_data_dir(db: Database, path: Path) -> str:
@@ -201,8 +239,7 @@ class RunStore:
 
     def heartbeat(self, **progress: Any) -> None:
         """Mark the run alive now, update the given progress columns, and flush buffered rows."""
-        _check_progress(progress)
-        values = {"heartbeat": utcnow(), **progress}
+        values = {"heartbeat": utcnow(), **_progress(progress)}
         self._write(lambda session: session.execute(update(Run).where(Run.id == self._run_id).values(values)))
 
     def add_episode_now(self, **fields: Any) -> int:
@@ -225,7 +262,7 @@ class RunStore:
             run_id=self._run_id,
             episode_id=episode_id,
             phase=phase,
-            episode_index=episode_index,
+            episode_index=int(episode_index),
             path=_relative_to_data_dir(self.db, info.path),
             sha256=info.sha256,
             size_bytes=info.size_bytes,
@@ -237,8 +274,8 @@ class RunStore:
         """Store a saved checkpoint file (its sha256 and its path relative to the data folder)."""
         checkpoint = Checkpoint(
             run_id=self._run_id,
-            step=step,
-            episode=episode,
+            step=int(step),
+            episode=int(episode),
             path=_relative_to_data_dir(self.db, path),
             sha256=file_sha256(path),
         )
@@ -249,9 +286,8 @@ class RunStore:
         end time, an error text and the outcome columns (as for ``heartbeat``)."""
         if status not in FINAL_STATUSES:
             raise ValueError(f"status must be one of {FINAL_STATUSES}, got {status!r}")
-        _check_progress(outcome)
         now = utcnow()
-        values = {"status": status, "error": error, "ended": now, "heartbeat": now, **outcome}
+        values = {"status": status, "error": error, "ended": now, "heartbeat": now, **_progress(outcome)}
         self._write(lambda session: session.execute(update(Run).where(Run.id == self._run_id).values(values)))
         self._finished = True
 
@@ -338,10 +374,7 @@ def add_evaluation(
     """
     if not episodes:
         raise ValueError("an evaluation needs at least one episode")
-    rows = [_episode_row(e) for e in episodes]
-    missing = [i for i, row in enumerate(rows) if "return_" not in row or "length" not in row]
-    if missing:
-        raise ValueError(f"evaluation episodes {missing} lack 'return_' or 'length'")
+    rows = [_episode_row(e, required=frozenset({"return_", "length"})) for e in episodes]
     returns = [float(row["return_"]) for row in rows]
 
     def work(session: Session) -> int:

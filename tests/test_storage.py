@@ -15,13 +15,14 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from sqlalchemy import create_engine, func, select, text
 from sqlalchemy.engine import make_url
 
 from storage import migrate
 from storage.db import Database, DatabaseError, open_database, resolve_url
-from storage.models import Checkpoint, Episode, Evaluation, Metric, Recording, Run
+from storage.models import Base, Checkpoint, Episode, Evaluation, Metric, Recording, Run
 from storage.recording import EpisodeRecorder
 from storage.run_store import RunStore
 
@@ -203,7 +204,7 @@ def test_newer_schema_is_refused(tmp_path: Path) -> None:
     conn.execute("UPDATE alembic_version SET version_num = 'pnoise_9999'")
     conn.commit()
     conn.close()
-    with pytest.raises(DatabaseError, match="newer pnoise.*upgrade pnoise"):
+    with pytest.raises(DatabaseError, match=r"newer pnoise.*upgrade pnoise"):
         open_database(str(path))
 
 
@@ -271,7 +272,11 @@ def test_run_store_roundtrip(db: Database) -> None:
         store.run_id,
         final,
         "none",
-        [{"return_": 1.0, "length": 3, "solved": True}, {"return_": 2.0, "length": 4}, {"return": 6.0, "length": 5}],
+        [
+            {"return_": 1.0, "length": 3, "solved": True},
+            {"return_": 2.0, "length": 4},
+            {"return": 6.0, "length": 5},
+        ],
     )
     with db.session() as session:
         evaluation = session.get(Evaluation, evaluation_id)
@@ -300,10 +305,54 @@ def test_unknown_fields_are_refused(db: Database) -> None:
     store = RunStore.create(db, **run_fields())
     with pytest.raises(TypeError, match="unknown episode fields"):
         store.add_episode(**episode(0), reward=1.0)
-    with pytest.raises(TypeError, match="not progress columns"):
+    with pytest.raises(TypeError, match="unknown progress columns"):
         store.heartbeat(status="finished")
     with pytest.raises(ValueError, match="status must be"):
         store.finish("done")
+    with pytest.raises(TypeError, match="missing episode fields"):
+        store.add_episode(phase="train", index=0, global_step=0, length=1)
+    with pytest.raises(ValueError, match="phase must be"):
+        store.add_episode(**episode(0, phase="test"))
+    with pytest.raises(ValueError, match="must be finite"):
+        store.add_episode(**episode(0, return_=float("nan")))
+    assert store.pending == 0  # nothing bad was buffered: later flushes cannot fail on it
+
+
+def test_numpy_values_are_stored(db: Database) -> None:
+    # What a training loop hands over: numpy scalars, which sqlite3 cannot bind as they are.
+    store = RunStore.create(db, **run_fields())
+    store.add_episode(
+        phase="train",
+        index=np.int64(3),
+        global_step=np.int32(40),
+        return_=np.float32(1.5),
+        length=np.int64(10),
+        solved=np.bool_(True),
+        sigma=np.float32(0.25),
+    )
+    store.add_metric(np.int64(40), "sigma", np.float32(0.25))
+    store.finish("finished", total_steps=np.int64(40), final_eval_return=np.float64(1.5))
+    with db.session() as session:
+        row = session.scalars(select(Episode).where(Episode.run_id == store.run_id)).one()
+        assert (row.index, row.global_step, row.return_, row.length, row.solved, row.sigma) == (
+            3,
+            40,
+            1.5,
+            10,
+            True,
+            0.25,
+        )
+    run = RunStore.get_run(db, store.run_id)
+    assert run is not None and (run.total_steps, run.final_eval_return) == (40, 1.5)
+
+
+def test_schema_made_by_create_all_is_adopted(tmp_path: Path) -> None:
+    path = tmp_path / "made-by-script.db"
+    engine = create_engine(f"sqlite:///{path}")
+    Base.metadata.create_all(engine)
+    engine.dispose()
+    with open_database(str(path)) as database, database.engine.connect() as conn:
+        assert migrate.current_revisions(conn) == ["pnoise_0001"]
 
 
 def test_finish_after_exception_keeps_episodes(db: Database) -> None:
@@ -382,14 +431,18 @@ def postgres_url() -> Any:
     """A fresh schema on the server named by PNOISE_TEST_POSTGRES_URL, dropped afterwards."""
     url = os.environ.get(POSTGRES_URL_ENV)
     if not url:
-        pytest.skip(f"set {POSTGRES_URL_ENV} (e.g. postgresql+psycopg://postgres@127.0.0.1:54329/pnoise_test)")
+        pytest.skip(
+            f"set {POSTGRES_URL_ENV} (e.g. postgresql+psycopg://postgres@127.0.0.1:54329/pnoise_test)"
+        )
     schema = f"pnoise_test_{uuid.uuid4().hex[:12]}"
     admin = create_engine(url)
     with admin.begin() as conn:
         conn.execute(text(f'CREATE SCHEMA "{schema}"'))
     # Every connection of the database under test works in the new schema only.
-    yield make_url(url).update_query_dict({"options": f"-csearch_path={schema}"}).render_as_string(
-        hide_password=False
+    yield (
+        make_url(url)
+        .update_query_dict({"options": f"-csearch_path={schema}"})
+        .render_as_string(hide_password=False)
     )
     with admin.begin() as conn:
         conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))

@@ -1,0 +1,169 @@
+"""DQN and Bootstrapped DQN mechanics, and the action-noise explorers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
+from pnoise_cli.agents.networks import MultiHeadMLP
+from pnoise_cli.explorers.action_noise import Boltzmann, EpsGreedy, linear_schedule
+from pnoise_cli.registry import Seeds, build_agent, build_explorer, make_env
+from tests.conftest import chain_config
+
+
+def build(agent: str = "dqn", explorer: str = "eps-greedy", **overrides: object):
+    config = chain_config(explorer, agent=agent, **overrides)
+    seeds = Seeds.from_seed(0)
+    env = make_env(config)
+    a = build_agent(config, env, seeds)
+    return config, env, a, build_explorer(config, a, seeds)
+
+
+def test_chain_defaults_are_thesis_5_1_1() -> None:
+    config = chain_config("eps-greedy")
+    a = config.agent
+    assert (a.hidden_sizes, a.layer_norm, a.gamma, a.buffer_size) == ([16, 16], True, 0.999, 100_000)
+    assert (a.target_update_interval, a.learning_rate, a.batch_size, a.learning_starts_episodes) == (
+        100, 1e-3, 32, 5)
+    e = config.explorer
+    assert (e.eps_start, e.eps_end, e.anneal_length, e.anneal_unit) == (1.0, 0.1, 100, "episodes")
+    b = chain_config("none", agent="bootstrapped-dqn").agent
+    assert (b.heads, b.mask_probability) == (20, 0.5)
+
+
+def test_q_network_has_layer_norm_before_each_relu() -> None:
+    _, _, agent, _ = build()
+    kinds = [type(m).__name__ for m in agent.q_net.layers]
+    assert kinds == ["Linear", "LayerNorm", "ReLU", "Linear", "LayerNorm", "ReLU", "Linear"]
+
+
+def test_eps_greedy_anneals_linearly_over_100_episodes() -> None:
+    assert linear_schedule(1.0, 0.1, 100, 0) == 1.0
+    assert linear_schedule(1.0, 0.1, 100, 50) == pytest.approx(0.55)
+    assert linear_schedule(1.0, 0.1, 100, 100) == pytest.approx(0.1)
+    assert linear_schedule(1.0, 0.1, 100, 1000) == pytest.approx(0.1)
+    _, env, agent, explorer = build()
+    assert isinstance(explorer, EpsGreedy)
+    explorer.on_episode_start(25)
+    assert explorer.epsilon == pytest.approx(0.775)
+    # In steps, when asked (the Atari schedule).
+    _, _, _, by_steps = build(**{"explorer.anneal_unit": "steps", "explorer.anneal_length": 1000})
+    by_steps.after_step(500)
+    assert by_steps.epsilon == pytest.approx(0.55)
+
+
+def test_eps_greedy_random_fraction() -> None:
+    _, env, agent, explorer = build()
+    explorer.on_episode_start(1000)  # eps = 0.1
+    obs, _ = env.reset(seed=0)
+    greedy = agent.behaviour_action(obs)
+    actions = np.array([explorer.select_action(obs) for _ in range(4000)])
+    # A random action equals the greedy one half the time: P(other) = eps / 2.
+    assert np.mean(actions != greedy) == pytest.approx(0.05, abs=0.015)
+
+
+def test_boltzmann_samples_the_softmax() -> None:
+    _, env, agent, _ = build()
+    explorer = Boltzmann(agent, np.random.default_rng(0), chain_config("boltzmann").explorer)
+    obs, _ = env.reset(seed=0)
+    q = agent.action_values(obs)
+    p_right = np.exp(q[1]) / np.exp(q).sum()
+    actions = np.array([explorer.select_action(obs) for _ in range(4000)])
+    assert actions.mean() == pytest.approx(p_right, abs=0.03)
+
+
+def test_dqn_learns_a_fixed_target() -> None:
+    _, env, agent, _ = build()
+    obs, _ = env.reset(seed=0)
+    for _ in range(64):
+        agent.observe(obs, 1, 1.0, obs, True, False)  # terminal: target is exactly r = 1
+    for _ in range(300):
+        agent.update(agent.replay.sample(32))
+    assert agent.action_values(obs)[1] == pytest.approx(1.0, abs=0.05)
+
+
+def test_training_starts_after_five_episodes_and_target_updates_every_100_steps() -> None:
+    _, env, agent, _ = build()
+    obs, _ = env.reset(seed=0)
+    for _ in range(100):
+        agent.observe(obs, 0, 0.0, obs, False, False)
+    assert agent.learn(100, completed_episodes=4) is None and agent.gradient_steps == 0
+    for step in range(101, 200):
+        agent.learn(step, completed_episodes=5)
+    assert agent.gradient_steps == 99
+    assert any(not torch.equal(a, b) for a, b in zip(agent.q_net.parameters(), agent.target_net.parameters(),
+                                                       strict=True))
+    agent.learn(200, completed_episodes=5)
+    for a, b in zip(agent.q_net.parameters(), agent.target_net.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_truncation_is_terminal_by_default_and_can_bootstrap() -> None:
+    _, env, agent, _ = build()
+    obs, _ = env.reset(seed=0)
+    agent.observe(obs, 0, 0.0, obs, False, True)
+    assert agent.replay.dones[0] == 1.0
+    _, _, bootstrapping, _ = build(**{"agent.truncation_is_terminal": False})
+    bootstrapping.observe(obs, 0, 0.0, obs, False, True)
+    assert bootstrapping.replay.dones[0] == 0.0
+
+
+def test_multi_head_network_shapes_and_independent_heads() -> None:
+    net = MultiHeadMLP(10, [16, 16], 2, heads=20, shared_layers=1)
+    out = net(torch.rand(7, 10))
+    assert out.shape == (20, 7, 2)
+    assert not torch.allclose(out[0], out[1])  # heads are initialized independently
+
+
+def test_bootstrap_masks_are_bernoulli_half() -> None:
+    _, env, agent, _ = build("bootstrapped-dqn", "none")
+    assert isinstance(agent, BootstrappedDQNAgent)
+    obs, _ = env.reset(seed=0)
+    for _ in range(500):
+        agent.observe(obs, 0, 0.0, obs, False, False)
+    masks = agent.replay.masks[:500]
+    assert masks.shape == (500, 20)
+    assert masks.mean() == pytest.approx(0.5, abs=0.03)
+    assert set(np.unique(masks)) <= {0.0, 1.0}
+
+
+def test_bootstrapped_head_is_fixed_within_an_episode_and_drawn_per_episode() -> None:
+    _, env, agent, explorer = build("bootstrapped-dqn", "none")
+    heads = set()
+    for episode in range(60):
+        agent.on_episode_start()
+        head = agent.active_head
+        obs, _ = env.reset(seed=0)
+        expected = int(agent.q_net(torch.as_tensor(obs).unsqueeze(0))[head, 0].argmax())
+        assert explorer.select_action(obs) == expected
+        assert agent.active_head == head
+        heads.add(head)
+    assert len(heads) > 10
+
+
+def test_bootstrapped_update_only_trains_masked_heads() -> None:
+    _, env, agent, _ = build("bootstrapped-dqn", "none", **{"agent.shared_layers": 0})
+    obs, _ = env.reset(seed=0)
+    mask = np.zeros(20, dtype=np.float32)
+    mask[3] = 1.0
+    for _ in range(64):
+        agent.replay.add(obs, 1, 1.0, obs, True, mask)
+    before = [p.detach().clone() for p in agent.q_net.parameters()]
+    agent.update(agent.replay.sample(32))
+    for old, new in zip(before, agent.q_net.parameters(), strict=True):
+        changed = (old != new.detach()).flatten(1).any(dim=1)  # per head
+        assert changed.tolist() == [k == 3 for k in range(20)]
+
+
+def test_majority_vote_at_evaluation() -> None:
+    _, env, agent, _ = build("bootstrapped-dqn", "none", **{"agent.shared_layers": 0})
+    obs, _ = env.reset(seed=0)
+    out_layer = agent.q_net.head_layers[-1]
+    with torch.no_grad():
+        out_layer.weight.zero_()
+        out_layer.bias.zero_()
+        out_layer.bias[:12, 0, 1] = 1.0  # 12 heads prefer right ...
+        out_layer.bias[12:, 0, 0] = 5.0  # ... 8 heads prefer left, strongly
+    assert agent.eval_action(obs) == 1  # the vote, not the mean Q-value, decides
