@@ -169,7 +169,7 @@ def sb3_dqn_chain(n: int) -> Callable[[int, int], tuple[int, float]]:
 
         def __init__(self, observation_space: gym.Space, hidden: list[int]) -> None:
             super().__init__(observation_space, features_dim=hidden[-1])
-            layers: list[nn.Module] = [nn.Flatten()]
+            layers: list[nn.Module] = []
             width = int(observation_space.shape[0])
             for size in hidden:
                 layers += [nn.Linear(width, size), nn.LayerNorm(size), nn.ReLU()]

@@ -20,9 +20,10 @@ stderr = Console(stderr=True)
 
 
 def split_list(text: str, what: str) -> list[str]:
-    items = [item.strip() for item in text.split(",") if item.strip()]
-    if not items:
-        raise UsageError(f"--{what} needs at least one value")
+    """'a,b,c' -> ['a', 'b', 'c']; an empty item is a mistake, not something to skip."""
+    items = [item.strip() for item in text.split(",")]
+    if not all(items):
+        raise UsageError(f"malformed --{what} {text!r}: expected comma-separated values without empty ones")
     return items
 
 
@@ -91,7 +92,7 @@ def sweep_axes(env_kwargs: list[str]) -> list[dict[str, Any]]:
         key, sep, values = item.partition("=")
         if not sep or not key.strip() or not values.strip():
             raise UsageError(f"malformed --env-kwarg {item!r}: expected key=v1,v2,..., e.g. n=10,20,50")
-        axes[key.strip()] = [parse_literal(v) for v in split_list(values, "env-kwarg")]
+        axes[key.strip()] = [parse_literal(v) for v in split_list(values, f"env-kwarg {key.strip()}=")]
     keys = list(axes)
     return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*axes.values())]
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -107,19 +106,17 @@ class Recorder:
     def wants_trace(self, phase: str) -> bool:
         return self.policy.records(phase)
 
-    def finish_episode(self, trace: EpisodeTrace | None, episode_id_factory: Any) -> None:
+    def finish_episode(self, trace: EpisodeTrace, episode_id: int) -> None:
         """Record ``trace`` now if the policy wants it, else keep it as the possible 'last'."""
-        if trace is None:
-            return
         if self.policy.wants(trace.phase, trace.index):
-            self.write(trace, episode_id_factory())
+            self.write(trace, episode_id)
             self.last_unwritten = None
         elif self.policy.wants_last:
-            self.last_unwritten = (trace, -1)
+            self.last_unwritten = (trace, episode_id)
 
-    def flush_last(self, episode_id: int | None) -> None:
+    def flush_last(self) -> None:
         if self.last_unwritten is not None:
-            self.write(self.last_unwritten[0], episode_id)
+            self.write(*self.last_unwritten)
             self.last_unwritten = None
 
     def write(self, trace: EpisodeTrace, episode_id: int | None) -> None:
@@ -223,7 +220,7 @@ class Trainer:
         self.train_episodes = 0
         self.eval_episodes = 0
         self.final_eval_return: float | None = None
-        self.last_eval_episode_id: int | None = None
+        self._metric_time, self._metric_step = time.perf_counter(), 0
 
     @property
     def run_id(self) -> int:
@@ -331,11 +328,8 @@ class Trainer:
             self.record.wants(trace.phase, trace.index) or self.record.wants_last
         )
         if needs_id:
-            episode_id = self.store.add_episode_now(**fields)
-            if trace.phase == "eval":
-                self.last_eval_episode_id = episode_id
-            self._last_traced_id = episode_id
-            self.recorder.finish_episode(trace, lambda: episode_id)
+            assert trace is not None
+            self.recorder.finish_episode(trace, self.store.add_episode_now(**fields))
         else:
             self.store.add_episode(**fields)
 
@@ -352,7 +346,6 @@ class Trainer:
         p = self.config.protocol
         status, error = "finished", None
         self._metric_time, self._metric_step = time.perf_counter(), 0
-        self._last_traced_id: int | None = None
         last_beat = time.monotonic()
         progress = TrainingProgress(self.config, enabled=self.show_progress, run_id=self.run_id)
         try:
@@ -395,7 +388,7 @@ class Trainer:
         try:
             if self.train_episodes:
                 self.checkpoint()
-            self.recorder.flush_last(self._last_traced_id)
+            self.recorder.flush_last()
         finally:
             self.store.finish(
                 status,
@@ -424,6 +417,3 @@ class Trainer:
 def train(config: RunConfig, db: Database, **kwargs: Any) -> TrainResult:
     return Trainer(config, db, **kwargs).run()
 
-
-def checkpoint_path(db: Database, relative: str) -> Path:
-    return db.data_dir / relative

@@ -29,7 +29,6 @@ DATA_DIR_ENV = "PNOISE_DATA_DIR"
 DEFAULT_DB_NAME = "pnoise.db"
 DEFAULT_DATA_DIR_NAME = "pnoise-data"
 
-SQLITE_HEADER = b"SQLite format 3\x00"
 # How long a SQLite writer waits for another process's write lock before "database is locked" (ms).
 SQLITE_BUSY_TIMEOUT_MS = 30_000
 # Seconds a PostgreSQL connection attempt may take before we call the server unreachable.
@@ -228,17 +227,12 @@ def _check_sqlite_file(path: Path, *, create: bool) -> None:
         if not os.access(parent, os.W_OK | os.X_OK):
             raise DatabaseError(f"cannot create {path}: the folder {parent} is not writable")
         return
-    try:
-        with path.open("rb") as f:
-            header = f.read(len(SQLITE_HEADER))
-    except OSError as exc:
-        raise DatabaseError(f"cannot read {path}: {exc.strerror}") from exc
+    # The file is read through SQLite only, never with open()/close(): closing any descriptor of
+    # the file drops every POSIX lock this process holds on it, including those of live SQLite
+    # connections elsewhere in the process, and that can corrupt a database in WAL mode.
     # A zero-byte file is an empty SQLite database to SQLite itself (e.g. made with `touch`).
-    if header and header != SQLITE_HEADER:
-        raise DatabaseError(f"{path} is not a pnoise database (not an SQLite file); choose another path")
-    if header:
-        tables, revisions = _sqlite_inventory(path)
-        _check_inventory(str(path), tables, revisions)
+    tables, revisions = _sqlite_inventory(path)
+    _check_inventory(str(path), tables, revisions)
     # SQLite in WAL mode writes the -wal and -shm files next to the database.
     if not os.access(path, os.W_OK) or not os.access(parent, os.W_OK | os.X_OK):
         raise DatabaseError(f"cannot write {path} (or its folder {parent})")

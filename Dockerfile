@@ -1,0 +1,29 @@
+# pnoise in a container: `docker build -t pnoise .` then
+#   docker run --rm -v "$PWD/pnoise-data:/data" pnoise train --env-kwarg n=20
+# The database (pnoise.db) and its recordings/checkpoints (pnoise-data/) live in the /data volume.
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PNOISE_DB=/data/pnoise.db
+
+WORKDIR /opt/pnoise
+COPY pyproject.toml README.md ./
+COPY pnoise_cli ./pnoise_cli
+COPY envs ./envs
+COPY storage ./storage
+
+# The CPU build of torch first, from PyTorch's CPU index, so the project does not pull a CUDA build.
+# DL3013 asks to pin what pip installs: "." is this checkout, whose pyproject pins its ranges.
+# hadolint ignore=DL3013
+RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu torch==2.13.0 \
+    && pip install --no-cache-dir ".[postgres]"
+
+RUN useradd --create-home --uid 1000 pnoise && mkdir /data && chown pnoise /data
+USER 1000
+VOLUME ["/data"]
+WORKDIR /data
+
+ENTRYPOINT ["pnoise"]
+CMD ["--help"]

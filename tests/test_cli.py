@@ -1,0 +1,205 @@
+"""The command line: each bad input is one clear line and exit code 2, with no traceback and
+the existing database untouched; the commands work end to end on a real SQLite file."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from pnoise_cli.cli import app
+
+runner = CliRunner()
+
+
+def invoke(*args: str):
+    return runner.invoke(app, list(args), catch_exceptions=False)
+
+
+def query(db: str | Path, sql: str) -> list[tuple]:
+    conn = sqlite3.connect(db)
+    try:
+        return conn.execute(sql).fetchall()
+    finally:
+        conn.close()
+
+
+def snapshot(folder: Path) -> dict[str, str]:
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def stored(tmp_path_factory) -> Path:
+    """A database holding one finished run (id 1) and one run without a checkpoint (id 2)."""
+    folder = tmp_path_factory.mktemp("stored")
+    db = folder / "pnoise.db"
+    result = invoke("train", "--env-kwarg", "n=5", "--episodes", "5", "--db", str(db), "--quiet")
+    assert result.exit_code == 0, result.output
+    assert result.stdout.strip() == "1"
+    conn = sqlite3.connect(db)  # a run that crashed before its first episode
+    with conn:
+        conn.execute(
+            "INSERT INTO runs (name, agent, explorer, env_id, env_family, env_kwargs, env_key, seed, config, "
+            "config_hash, status, started, heartbeat, code_version, package_versions, host, total_steps, "
+            "train_episodes, solved) SELECT name, agent, explorer, env_id, env_family, env_kwargs, env_key, seed, "
+            "config, 'x', 'failed', started, heartbeat, code_version, package_versions, host, 0, 0, 0 FROM runs"
+        )
+    conn.close()
+    return db
+
+
+BAD_INPUTS = [
+    (["train", "--agent", "ppo"], "unknown agent 'ppo'; choose one of: dqn, bootstrapped-dqn"),
+    (["train", "--explore", "curiosity"], "unknown explorer 'curiosity'; choose one of: none, eps-greedy"),
+    (["train", "--env", "Pong"], "unknown env 'Pong'; choose one of: Chain-v0"),
+    (["train", "--agent", "bootstrapped-dqn", "--explore", "param"], "cannot work: parameter noise perturbs one"),
+    (["train", "--env-kwarg", "n20"], "malformed --env-kwarg 'n20'"),
+    (["train", "--env-kwarg", "m=3"], "Chain-v0 has no env kwarg 'm'"),
+    (["train", "--env-kwarg", "n=twenty"], "--env-kwarg n: expected an integer"),
+    (["train", "--set", "lr"], "malformed --set 'lr'"),
+    (["train", "--set", "agent.nope=1"], "--set agent.nope: no such setting"),
+    (["train", "--set", "gamma=high"], "--set gamma: expected a number"),
+    (["train", "--set", "gamma=2"], "--set agent.gamma=2.0 is out of range"),
+    (["train", "--env-kwarg", "n=3"], "out of range: Chain-v0 needs n >= 4"),
+    (["train", "--episodes", "-5"], "--episodes must be >= 1, got -5"),
+    (["train", "--steps", "0"], "--steps must be >= 1"),
+    (["train", "--seed", "-1"], "--seed must be >= 0"),
+    (["train", "--record", "sometimes"], "malformed --record 'sometimes'"),
+    (["sweep", "--agent", "dqn,ppo"], "unknown agent 'ppo'"),
+    (["sweep", "--env-kwarg", "n=10,,"], "malformed --env-kwarg n= '10,,'"),
+    (["sweep", "--seeds", "0"], "--seeds must be >= 1"),
+    (["eval", "999"], "no run with id 999"),
+    (["eval", "2"], "run 2 has no checkpoint"),
+    (["eval", "1", "--episodes", "0"], "--episodes must be >= 1"),
+    (["eval", "1", "--explore", "wild"], "unknown explorer 'wild'"),
+    (["compare", "--format", "xml"], "unknown --format 'xml'"),
+    (["compare", "--status", "done"], "unknown --status 'done'"),
+]
+
+
+@pytest.mark.parametrize(("args", "message"), BAD_INPUTS, ids=[" ".join(a) for a, _ in BAD_INPUTS])
+def test_bad_input_is_one_line_exit_2_and_leaves_the_database_untouched(stored: Path, args, message) -> None:
+    before = snapshot(stored.parent)
+    result = invoke(*args, "--db", str(stored))
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert message in lines[0]
+    assert lines[0].startswith("error:")
+    assert "Traceback" not in result.output
+    assert snapshot(stored.parent) == before
+
+
+def test_sweep_with_only_invalid_cells_is_refused(stored: Path) -> None:
+    result = invoke("sweep", "--agent", "bootstrapped-dqn", "--explore", "param", "--db", str(stored))
+    assert result.exit_code == 2
+    assert "the sweep has no valid cells" in result.stderr
+
+
+def test_a_file_that_is_not_a_pnoise_database(tmp_path: Path) -> None:
+    text = tmp_path / "notes.txt"
+    text.write_text("my notes\n")
+    foreign = tmp_path / "other.db"
+    conn = sqlite3.connect(foreign)
+    with conn:
+        conn.execute("CREATE TABLE customers (id INTEGER PRIMARY KEY, name TEXT)")
+        conn.execute("INSERT INTO customers VALUES (1, 'ada')")
+    conn.close()
+    before = snapshot(tmp_path)
+    for target in (text, foreign):
+        for command in (["train", "--episodes", "1"], ["compare"], ["report"]):
+            result = invoke(*command, "--db", str(target))
+            assert result.exit_code == 2, result.output
+            assert "is not a pnoise database" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert snapshot(tmp_path) == before
+
+
+def test_a_directory_that_cannot_hold_the_database(tmp_path: Path) -> None:
+    blocker = tmp_path / "file.txt"
+    blocker.write_text("x")
+    for target in (tmp_path, blocker / "pnoise.db", tmp_path / "missing" / "pnoise.db"):
+        result = invoke("train", "--episodes", "1", "--db", str(target))
+        assert result.exit_code == 2, result.output
+        assert len(result.stderr.strip().splitlines()) == 1
+        assert "Traceback" not in result.output
+    assert not (tmp_path / "missing").exists()
+
+
+def test_train_eval_compare_report_end_to_end(tmp_path: Path) -> None:
+    db = str(tmp_path / "runs.db")
+    result = invoke("train", "--env-kwarg", "n=6", "--episodes", "8", "--db", db, "--tag", "smoke",
+                    "--record", "first-last")
+    assert result.exit_code == 0, result.output
+    assert "run id: 1" in result.stdout
+    result = invoke("eval", "1", "--episodes", "3", "--record", "--db", db)
+    assert result.exit_code == 0, result.output
+    assert "evaluation 1 of run 1" in result.stdout
+    assert query(db, "SELECT episodes, explorer FROM evaluations") == [(3, "none")]
+    assert query(db, "SELECT count(*) FROM episodes WHERE evaluation_id = 1") == [(3,)]
+    assert query(db, "SELECT count(*) FROM recordings") == [(2 + 3,)]
+    result = invoke("eval", "1", "--episodes", "2", "--explore", "param", "--db", db)
+    assert result.exit_code == 0, result.output
+    result = invoke("compare", "--format", "json", "--db", db)
+    assert result.exit_code == 0, result.output
+    rows = json.loads(result.stdout)
+    assert [(r["env_key"], r["agent"], r["explorer"], r["runs"]) for r in rows] == [
+        ("Chain-v0(n=6)", "dqn", "param", 1)]
+    for fmt in ("table", "csv", "markdown"):
+        result = invoke("compare", "--format", fmt, "--tag", "smoke", "--db", db)
+        assert result.exit_code == 0 and "Chain-v0(n=6)" in result.stdout
+    result = invoke("report", "--db", db)
+    assert result.exit_code == 0 and "chain" in result.stdout
+
+
+def test_list_shows_the_registry() -> None:
+    result = invoke("list")
+    assert result.exit_code == 0
+    for name in ("dqn", "bootstrapped-dqn", "eps-greedy", "boltzmann", "param", "Chain-v0"):
+        assert name in result.stdout
+
+
+def test_sweep_skips_finished_cells(tmp_path: Path) -> None:
+    db = str(tmp_path / "sweep.db")
+    args = ["sweep", "--agent", "dqn", "--explore", "param,eps-greedy", "--env-kwarg", "n=4,5", "--seeds", "2",
+            "--episodes", "3", "--db", db]
+    first = invoke(*args, "--jobs", "2")
+    assert first.exit_code == 0, first.output
+    assert "8 cells, 0 already finished, 8 to run" in first.stdout
+    assert query(db, "SELECT count(*) FROM runs WHERE status = 'finished'") == [(8,)]
+    again = invoke(*args[:-6], "--seeds", "3", "--episodes", "3", "--db", db)
+    assert "12 cells, 8 already finished, 4 to run" in again.stdout
+    assert query(db, "SELECT count(*) FROM runs") == [(12,)]
+    assert query(db, "SELECT count(DISTINCT config_hash) FROM runs") == [(12,)]
+    assert query(db, "PRAGMA integrity_check") == [("ok",)]
+
+
+def test_two_sweeps_writing_one_file_at_once_lose_nothing(tmp_path: Path) -> None:
+    db = str(tmp_path / "shared.db")
+    common = ["-m", "pnoise_cli", "sweep", "--agent", "dqn", "--env-kwarg", "n=4", "--episodes", "40",
+              "--db", db, "--set", "protocol.stop_when_solved=false"]
+    procs = [
+        subprocess.Popen([sys.executable, *common, "--explore", explorer, "--seeds", "2", "--jobs", "1"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for explorer in ("param", "eps-greedy")
+    ]
+    for proc in procs:
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err
+    assert query(db, "SELECT count(*), sum(train_episodes) FROM runs WHERE status='finished'") == [(4, 160)]
+    per_run = query(db, "SELECT run_id, phase, count(*) FROM episodes GROUP BY run_id, phase")
+    assert sorted(c for _, _, c in per_run) == [40] * 8
+
+
+def test_console_script_exits_2_without_traceback(tmp_path: Path) -> None:
+    proc = subprocess.run([sys.executable, "-m", "pnoise_cli", "train", "--agent", "nope", "--db",
+                           str(tmp_path / "x.db")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        "error: unknown agent 'nope'; choose one of: dqn, bootstrapped-dqn"]
+    assert not (tmp_path / "x.db").exists()
