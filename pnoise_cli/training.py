@@ -416,4 +416,3 @@ class Trainer:
 
 def train(config: RunConfig, db: Database, **kwargs: Any) -> TrainResult:
     return Trainer(config, db, **kwargs).run()
-

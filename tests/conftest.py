@@ -23,6 +23,11 @@ def db(tmp_path: Path) -> Database:
 
 
 def chain_config(
-    explorer: str = "param", agent: str = "dqn", n: int = 10, seed: int = 0, episodes: int = 30, **overrides: object
+    explorer: str = "param",
+    agent: str = "dqn",
+    n: int = 10,
+    seed: int = 0,
+    episodes: int = 30,
+    **overrides: object,
 ) -> RunConfig:
     return resolve_config(agent, explorer, "Chain-v0", {"n": n}, seed, dict(overrides), episodes)

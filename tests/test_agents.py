@@ -26,7 +26,11 @@ def test_chain_defaults_are_thesis_5_1_1() -> None:
     a = config.agent
     assert (a.hidden_sizes, a.layer_norm, a.gamma, a.buffer_size) == ([16, 16], True, 0.999, 100_000)
     assert (a.target_update_interval, a.learning_rate, a.batch_size, a.learning_starts_episodes) == (
-        100, 1e-3, 32, 5)
+        100,
+        1e-3,
+        32,
+        5,
+    )
     e = config.explorer
     assert (e.eps_start, e.eps_end, e.anneal_length, e.anneal_unit) == (1.0, 0.1, 100, "episodes")
     b = chain_config("none", agent="bootstrapped-dqn").agent
@@ -44,7 +48,7 @@ def test_eps_greedy_anneals_linearly_over_100_episodes() -> None:
     assert linear_schedule(1.0, 0.1, 100, 50) == pytest.approx(0.55)
     assert linear_schedule(1.0, 0.1, 100, 100) == pytest.approx(0.1)
     assert linear_schedule(1.0, 0.1, 100, 1000) == pytest.approx(0.1)
-    _, env, agent, explorer = build()
+    _, _env, _agent, explorer = build()
     assert isinstance(explorer, EpsGreedy)
     explorer.on_episode_start(25)
     assert explorer.epsilon == pytest.approx(0.775)
@@ -93,8 +97,10 @@ def test_training_starts_after_five_episodes_and_target_updates_every_100_steps(
     for step in range(101, 200):
         agent.learn(step, completed_episodes=5)
     assert agent.gradient_steps == 99
-    assert any(not torch.equal(a, b) for a, b in zip(agent.q_net.parameters(), agent.target_net.parameters(),
-                                                       strict=True))
+    assert any(
+        not torch.equal(a, b)
+        for a, b in zip(agent.q_net.parameters(), agent.target_net.parameters(), strict=True)
+    )
     agent.learn(200, completed_episodes=5)
     for a, b in zip(agent.q_net.parameters(), agent.target_net.parameters(), strict=True):
         assert torch.equal(a, b)
@@ -132,7 +138,7 @@ def test_bootstrap_masks_are_bernoulli_half() -> None:
 def test_bootstrapped_head_is_fixed_within_an_episode_and_drawn_per_episode() -> None:
     _, env, agent, explorer = build("bootstrapped-dqn", "none")
     heads = set()
-    for episode in range(60):
+    for _episode in range(60):
         agent.on_episode_start()
         head = agent.active_head
         obs, _ = env.reset(seed=0)

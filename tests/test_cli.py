@@ -14,6 +14,9 @@ import pytest
 from typer.testing import CliRunner
 
 from pnoise_cli.cli import app
+from storage.db import open_database
+from storage.run_store import RunStore
+from tests.conftest import chain_config
 
 runner = CliRunner()
 
@@ -31,7 +34,9 @@ def query(db: str | Path, sql: str) -> list[tuple]:
 
 
 def snapshot(folder: Path) -> dict[str, str]:
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -42,15 +47,26 @@ def stored(tmp_path_factory) -> Path:
     result = invoke("train", "--env-kwarg", "n=5", "--episodes", "5", "--db", str(db), "--quiet")
     assert result.exit_code == 0, result.output
     assert result.stdout.strip() == "1"
-    conn = sqlite3.connect(db)  # a run that crashed before its first episode
-    with conn:
-        conn.execute(
-            "INSERT INTO runs (name, agent, explorer, env_id, env_family, env_kwargs, env_key, seed, config, "
-            "config_hash, status, started, heartbeat, code_version, package_versions, host, total_steps, "
-            "train_episodes, solved) SELECT name, agent, explorer, env_id, env_family, env_kwargs, env_key, seed, "
-            "config, 'x', 'failed', started, heartbeat, code_version, package_versions, host, 0, 0, 0 FROM runs"
+    config = chain_config("param", n=5)
+    with open_database(str(db)) as database:  # a run that crashed before its first episode
+        store = RunStore.create(
+            database,
+            name=None,
+            tag=None,
+            agent="dqn",
+            explorer="param",
+            env_id="Chain-v0",
+            env_family="chain",
+            env_kwargs={"n": 5},
+            env_key="Chain-v0(n=5)",
+            seed=0,
+            config=config.to_dict(),
+            config_hash="x",
+            code_version="test",
+            package_versions={},
+            host="test",
         )
-    conn.close()
+        store.finish("failed", "crashed before its first episode")
     return db
 
 
@@ -58,7 +74,10 @@ BAD_INPUTS = [
     (["train", "--agent", "ppo"], "unknown agent 'ppo'; choose one of: dqn, bootstrapped-dqn"),
     (["train", "--explore", "curiosity"], "unknown explorer 'curiosity'; choose one of: none, eps-greedy"),
     (["train", "--env", "Pong"], "unknown env 'Pong'; choose one of: Chain-v0"),
-    (["train", "--agent", "bootstrapped-dqn", "--explore", "param"], "cannot work: parameter noise perturbs one"),
+    (
+        ["train", "--agent", "bootstrapped-dqn", "--explore", "param"],
+        "cannot work: parameter noise perturbs one",
+    ),
     (["train", "--env-kwarg", "n20"], "malformed --env-kwarg 'n20'"),
     (["train", "--env-kwarg", "m=3"], "Chain-v0 has no env kwarg 'm'"),
     (["train", "--env-kwarg", "n=twenty"], "--env-kwarg n: expected an integer"),
@@ -116,7 +135,9 @@ def test_a_file_that_is_not_a_pnoise_database(tmp_path: Path) -> None:
         for command in (["train", "--episodes", "1"], ["compare"], ["report"]):
             result = invoke(*command, "--db", str(target))
             assert result.exit_code == 2, result.output
-            assert "is not a pnoise database" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+            assert (
+                "is not a pnoise database" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+            )
     assert snapshot(tmp_path) == before
 
 
@@ -133,8 +154,19 @@ def test_a_directory_that_cannot_hold_the_database(tmp_path: Path) -> None:
 
 def test_train_eval_compare_report_end_to_end(tmp_path: Path) -> None:
     db = str(tmp_path / "runs.db")
-    result = invoke("train", "--env-kwarg", "n=6", "--episodes", "8", "--db", db, "--tag", "smoke",
-                    "--record", "first-last")
+    result = invoke(
+        "train",
+        "--env-kwarg",
+        "n=6",
+        "--episodes",
+        "8",
+        "--db",
+        db,
+        "--tag",
+        "smoke",
+        "--record",
+        "first-last",
+    )
     assert result.exit_code == 0, result.output
     assert "run id: 1" in result.stdout
     result = invoke("eval", "1", "--episodes", "3", "--record", "--db", db)
@@ -149,7 +181,8 @@ def test_train_eval_compare_report_end_to_end(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     rows = json.loads(result.stdout)
     assert [(r["env_key"], r["agent"], r["explorer"], r["runs"]) for r in rows] == [
-        ("Chain-v0(n=6)", "dqn", "param", 1)]
+        ("Chain-v0(n=6)", "dqn", "param", 1)
+    ]
     for fmt in ("table", "csv", "markdown"):
         result = invoke("compare", "--format", fmt, "--tag", "smoke", "--db", db)
         assert result.exit_code == 0 and "Chain-v0(n=6)" in result.stdout
@@ -166,8 +199,21 @@ def test_list_shows_the_registry() -> None:
 
 def test_sweep_skips_finished_cells(tmp_path: Path) -> None:
     db = str(tmp_path / "sweep.db")
-    args = ["sweep", "--agent", "dqn", "--explore", "param,eps-greedy", "--env-kwarg", "n=4,5", "--seeds", "2",
-            "--episodes", "3", "--db", db]
+    args = [
+        "sweep",
+        "--agent",
+        "dqn",
+        "--explore",
+        "param,eps-greedy",
+        "--env-kwarg",
+        "n=4,5",
+        "--seeds",
+        "2",
+        "--episodes",
+        "3",
+        "--db",
+        db,
+    ]
     first = invoke(*args, "--jobs", "2")
     assert first.exit_code == 0, first.output
     assert "8 cells, 0 already finished, 8 to run" in first.stdout
@@ -181,11 +227,28 @@ def test_sweep_skips_finished_cells(tmp_path: Path) -> None:
 
 def test_two_sweeps_writing_one_file_at_once_lose_nothing(tmp_path: Path) -> None:
     db = str(tmp_path / "shared.db")
-    common = ["-m", "pnoise_cli", "sweep", "--agent", "dqn", "--env-kwarg", "n=4", "--episodes", "40",
-              "--db", db, "--set", "protocol.stop_when_solved=false"]
+    common = [
+        "-m",
+        "pnoise_cli",
+        "sweep",
+        "--agent",
+        "dqn",
+        "--env-kwarg",
+        "n=4",
+        "--episodes",
+        "40",
+        "--db",
+        db,
+        "--set",
+        "protocol.stop_when_solved=false",
+    ]
     procs = [
-        subprocess.Popen([sys.executable, *common, "--explore", explorer, "--seeds", "2", "--jobs", "1"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        subprocess.Popen(
+            [sys.executable, *common, "--explore", explorer, "--seeds", "2", "--jobs", "1"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         for explorer in ("param", "eps-greedy")
     ]
     for proc in procs:
@@ -197,9 +260,14 @@ def test_two_sweeps_writing_one_file_at_once_lose_nothing(tmp_path: Path) -> Non
 
 
 def test_console_script_exits_2_without_traceback(tmp_path: Path) -> None:
-    proc = subprocess.run([sys.executable, "-m", "pnoise_cli", "train", "--agent", "nope", "--db",
-                           str(tmp_path / "x.db")], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "pnoise_cli", "train", "--agent", "nope", "--db", str(tmp_path / "x.db")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
-        "error: unknown agent 'nope'; choose one of: dqn, bootstrapped-dqn"]
+        "error: unknown agent 'nope'; choose one of: dqn, bootstrapped-dqn"
+    ]
     assert not (tmp_path / "x.db").exists()

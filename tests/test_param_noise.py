@@ -86,12 +86,15 @@ def test_perturbation_scale_is_sigma() -> None:
     _, agent, explorer = build()
     explorer.sigma = 0.3
     explorer.perturb(explorer.perturbed_policy)
-    diffs = torch.cat([
-        (p_tilde - p).detach().flatten()
-        for p, p_tilde, m in zip(agent.policy.parameters(), explorer.perturbed_policy.parameters(), explorer.mask,
-                                 strict=True)
-        if m
-    ])
+    diffs = torch.cat(
+        [
+            (p_tilde - p).detach().flatten()
+            for p, p_tilde, m in zip(
+                agent.policy.parameters(), explorer.perturbed_policy.parameters(), explorer.mask, strict=True
+            )
+            if m
+        ]
+    )
     assert float(diffs.std()) == pytest.approx(0.3, rel=0.15)
     assert float(diffs.mean()) == pytest.approx(0.0, abs=0.05)
 
@@ -124,7 +127,7 @@ def test_measuring_never_changes_the_behaviour_policy_mid_episode() -> None:
 
 
 def test_perturbed_once_per_episode_so_actions_are_consistent() -> None:
-    env, agent, explorer = build()
+    env, _agent, explorer = build()
     explorer.sigma = 1.0
     explorer.on_episode_start(0)
     obs, _ = env.reset(seed=0)
@@ -132,7 +135,9 @@ def test_perturbed_once_per_episode_so_actions_are_consistent() -> None:
     assert len(set(first)) == 1  # same state, same action, throughout the episode
     weights = [p.clone() for p in explorer.perturbed_policy.parameters()]
     explorer.on_episode_start(1)
-    assert any(not torch.equal(a, b) for a, b in zip(weights, explorer.perturbed_policy.parameters(), strict=True))
+    assert any(
+        not torch.equal(a, b) for a, b in zip(weights, explorer.perturbed_policy.parameters(), strict=True)
+    )
 
 
 def test_sigma_adapts_every_50_steps_only() -> None:

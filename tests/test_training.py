@@ -17,16 +17,24 @@ from tests.conftest import chain_config
 
 def episode_returns(db, run_id: int, phase: str) -> list[float]:
     with db.session() as s:
-        return list(s.scalars(
-            select(Episode.return_).where(Episode.run_id == run_id, Episode.phase == phase).order_by(Episode.index)
-        ))
+        return list(
+            s.scalars(
+                select(Episode.return_)
+                .where(Episode.run_id == run_id, Episode.phase == phase)
+                .order_by(Episode.index)
+            )
+        )
 
 
-@pytest.mark.parametrize(("agent", "explorer"), [("dqn", "param"), ("dqn", "eps-greedy"),
-                                                 ("bootstrapped-dqn", "none"), ("dqn", "boltzmann")])
+@pytest.mark.parametrize(
+    ("agent", "explorer"),
+    [("dqn", "param"), ("dqn", "eps-greedy"), ("bootstrapped-dqn", "none"), ("dqn", "boltzmann")],
+)
 def test_same_seed_same_returns(db, agent: str, explorer: str) -> None:
-    runs = [train(chain_config(explorer, agent=agent, n=8, seed=3, episodes=25), db, show_progress=False)
-            for _ in range(2)]
+    runs = [
+        train(chain_config(explorer, agent=agent, n=8, seed=3, episodes=25), db, show_progress=False)
+        for _ in range(2)
+    ]
     for phase in ("train", "eval"):
         first, second = (episode_returns(db, r.run_id, phase) for r in runs)
         assert len(first) == 25
@@ -42,8 +50,11 @@ def test_different_seeds_differ(db) -> None:
 def test_one_eval_rollout_after_each_training_episode(db) -> None:
     result = train(chain_config("param", n=6, episodes=12), db, show_progress=False)
     with db.session() as s:
-        rows = s.execute(select(Episode.phase, Episode.index, Episode.global_step)
-                         .where(Episode.run_id == result.run_id).order_by(Episode.id)).all()
+        rows = s.execute(
+            select(Episode.phase, Episode.index, Episode.global_step)
+            .where(Episode.run_id == result.run_id)
+            .order_by(Episode.id)
+        ).all()
     phases = [r.phase for r in rows]
     assert phases == ["train", "eval"] * 12
     # Each eval happens at the global step its training episode ended (horizon n + 9 = 15).
@@ -73,8 +84,11 @@ def test_evaluation_acts_with_the_unperturbed_greedy_policy(db) -> None:
 
 
 def test_stored_actions_are_the_perturbed_policys(db) -> None:
-    trainer = Trainer(chain_config("param", n=10, episodes=1, **{"protocol.eval_every_episodes": 0}), db,
-                      show_progress=False)
+    trainer = Trainer(
+        chain_config("param", n=10, episodes=1, **{"protocol.eval_every_episodes": 0}),
+        db,
+        show_progress=False,
+    )
     trainer.explorer.sigma = 3.0
     trainer.run_id  # noqa: B018
     trainer.explorer.on_episode_start(0)
@@ -112,8 +126,9 @@ def test_stops_when_solved_and_records_episodes_to_solve(db) -> None:
 
 
 def test_keep_going_after_solved(db) -> None:
-    config = chain_config("param", n=4, episodes=60, **{"protocol.solve_window": 5,
-                                                         "protocol.stop_when_solved": False})
+    config = chain_config(
+        "param", n=4, episodes=60, **{"protocol.solve_window": 5, "protocol.stop_when_solved": False}
+    )
     result = train(config, db, show_progress=False)
     assert result.train_episodes == 60
 
@@ -147,7 +162,9 @@ def test_interrupted_run_is_marked_and_keeps_its_episodes(db) -> None:
         run = s.get(Run, trainer.run_id)
         assert run.status == "interrupted" and run.ended is not None
         assert run.train_episodes == 10
-        count = s.scalar(select(func.count()).where(Episode.run_id == trainer.run_id, Episode.phase == "train"))
+        count = s.scalar(
+            select(func.count()).where(Episode.run_id == trainer.run_id, Episode.phase == "train")
+        )
         assert count == 10
         assert s.scalar(select(func.count()).where(Checkpoint.run_id == trainer.run_id)) == 1
 
@@ -175,8 +192,9 @@ def test_recordings_match_the_stored_episodes(db, policy: str) -> None:
     record = RecordPolicy.parse(policy)
     result = train(chain_config("param", n=7, episodes=10), db, show_progress=False, record=record)
     with db.session() as s:
-        recordings = s.scalars(select(Recording).where(Recording.run_id == result.run_id)
-                               .order_by(Recording.id)).all()
+        recordings = s.scalars(
+            select(Recording).where(Recording.run_id == result.run_id).order_by(Recording.id)
+        ).all()
         episodes = {e.id: e for e in s.scalars(select(Episode).where(Episode.run_id == result.run_id))}
     expected = {"all": 10, "every:3": 4, "first-last": 2, "train:every:4": 3}[policy]
     assert len(recordings) == expected
@@ -184,7 +202,9 @@ def test_recordings_match_the_stored_episodes(db, policy: str) -> None:
         episode = episodes[rec.episode_id]
         assert (episode.phase, episode.index) == (rec.phase, rec.episode_index)
         summary = read_summary(db.data_dir / rec.path)
-        assert summary.message_counts["/episode/step"] == episode.length == rec.message_counts["/episode/step"]
+        assert (
+            summary.message_counts["/episode/step"] == episode.length == rec.message_counts["/episode/step"]
+        )
         steps = list(iter_steps(db.data_dir / rec.path))
         assert sum(step["reward"] for step in steps) == pytest.approx(episode.return_)
         assert steps[-1]["truncated"] and not any(step["truncated"] for step in steps[:-1])
@@ -196,9 +216,13 @@ def test_recordings_match_the_stored_episodes(db, policy: str) -> None:
 def test_param_noise_sigma_and_distance_are_stored(db) -> None:
     result = train(chain_config("param", n=10, episodes=40), db, show_progress=False)
     with db.session() as s:
-        sigmas = list(s.scalars(select(Episode.sigma).where(Episode.run_id == result.run_id,
-                                                            Episode.phase == "train")))
-        distances = [d for d in s.scalars(select(Episode.distance).where(Episode.run_id == result.run_id))
-                     if d is not None]
+        sigmas = list(
+            s.scalars(select(Episode.sigma).where(Episode.run_id == result.run_id, Episode.phase == "train"))
+        )
+        distances = [
+            d
+            for d in s.scalars(select(Episode.distance).where(Episode.run_id == result.run_id))
+            if d is not None
+        ]
     assert sigmas[0] == pytest.approx(0.01) and len(set(sigmas)) > 1
     assert distances and np.all(np.array(distances) >= 0)

@@ -287,7 +287,9 @@ def render_table(rows: Sequence[CompareRow]) -> Table:
     # Text, not str: rich would read "[q25, q75]" (or brackets in an env key) as console markup.
     # The group's names never wrap: a cell is found by them. Numbers may wrap in narrow terminals.
     for index, name in enumerate(COLUMNS):
-        table.add_column(Text(name), justify="right" if name in NUMERIC_COLUMNS else "left", no_wrap=index < 3)
+        table.add_column(
+            Text(name), justify="right" if name in NUMERIC_COLUMNS else "left", no_wrap=index < 3
+        )
     for row in rows:
         table.add_row(*(Text(cell) for cell in _display_cells(row)))
     return table
