@@ -42,16 +42,24 @@ class Variant:
     run: Callable[[int, int], tuple[int, float]]
     role: str  # "pnoise" or "sb3" (the ratio), or "info"
     rates: list[float] = field(default_factory=list)
+    max_repeats: int | None = None  # info variants may run in fewer rounds than the ratio pair
 
     @property
     def median(self) -> float:
         return statistics.median(self.rates)
 
 
-def run_case(title: str, variants: list[Variant], steps: int, repeats: int) -> float:
-    """Interleave the variants ``repeats`` times, print a table, return pnoise/sb3 of medians."""
+def run_case(title: str, variants: list[Variant], steps: int, repeats: int, warmup: int = 0) -> float:
+    """Interleave the variants ``repeats`` times, print a table, return pnoise/sb3 of medians.
+
+    ``warmup`` env steps of each variant run first, untimed (first-call costs, lazy imports)."""
+    if warmup:
+        for v in variants:
+            v.run(warmup, SEED)
     for r in range(repeats):
         for v in variants:
+            if v.max_repeats is not None and r >= v.max_repeats:
+                continue
             gc.collect()
             done, seconds = v.run(steps, SEED + r)
             v.rates.append(done / seconds)
@@ -70,7 +78,13 @@ def run_case(title: str, variants: list[Variant], steps: int, repeats: int) -> f
 def print_table(title: str, variants: list[Variant], repeats: int, sb3_median: float) -> None:
     headers = ["variant", *[f"rep {i + 1}" for i in range(repeats)], "median", "vs sb3"]
     rows = [
-        [v.name, *[f"{x:,.0f}" for x in v.rates], f"{v.median:,.0f}", f"{v.median / sb3_median:.2f}"]
+        [
+            v.name,
+            *[f"{x:,.0f}" for x in v.rates],
+            *["-"] * (repeats - len(v.rates)),
+            f"{v.median:,.0f}",
+            f"{v.median / sb3_median:.2f}",
+        ]
         for v in variants
     ]
     try:
@@ -108,8 +122,17 @@ def eps_anneal_steps(n: int, steps: int) -> int:
     return min(EPS_ANNEAL_EPISODES * (n + 9), steps)
 
 
-def pnoise_dqn_chain(n: int, explorer: str, eval_rollouts: bool, db_dir: Path) -> Callable[[int, int], tuple[int, float]]:
-    """pnoise's own path: resolve_config -> Trainer(...).run() against a throwaway SQLite file."""
+def pnoise_dqn_chain(
+    n: int,
+    explorer: str,
+    eval_rollouts: bool,
+    db_dir: Path,
+    patch: Callable[[Any], None] | None = None,
+) -> Callable[[int, int], tuple[int, float]]:
+    """pnoise's own path: resolve_config -> Trainer(...).run() against a throwaway SQLite file.
+
+    ``patch(trainer)``, if given, runs after construction and before timing (used by
+    benchmarks/dqn_speedups.py to try speedups without touching pnoise_cli)."""
     from pnoise_cli.registry import resolve_config
     from pnoise_cli.training import Trainer
     from storage.db import open_database
@@ -144,6 +167,8 @@ def pnoise_dqn_chain(n: int, explorer: str, eval_rollouts: bool, db_dir: Path) -
         db = open_database(str(db_dir / "bench.db"))
         try:
             trainer = Trainer(config, db, show_progress=False)
+            if patch is not None:
+                patch(trainer)
             start = time.perf_counter()
             trainer.run()  # includes the final checkpoint and the last database writes
             seconds = time.perf_counter() - start
@@ -218,13 +243,25 @@ def case_dqn_chain(args: argparse.Namespace) -> float:
     torch.set_num_threads(1)
     n = args.n
     with tempfile.TemporaryDirectory(prefix="pnoise-bench-") as tmp:
+        info = args.info_repeats
         variants = [
             Variant("pnoise dqn eps-greedy", pnoise_dqn_chain(n, "eps-greedy", False, Path(tmp)), "pnoise"),
             Variant("sb3 dqn eps-greedy", sb3_dqn_chain(n), "sb3"),
-            Variant("pnoise dqn eps-greedy +eval rollouts", pnoise_dqn_chain(n, "eps-greedy", True, Path(tmp)), "info"),
-            Variant("pnoise dqn parameter noise", pnoise_dqn_chain(n, "param", False, Path(tmp)), "info"),
+            Variant(
+                "pnoise dqn eps-greedy +eval rollouts",
+                pnoise_dqn_chain(n, "eps-greedy", True, Path(tmp)),
+                "info",
+                max_repeats=info,
+            ),
+            Variant(
+                "pnoise dqn parameter noise",
+                pnoise_dqn_chain(n, "param", False, Path(tmp)),
+                "info",
+                max_repeats=info,
+            ),
         ]
-        return run_case(f"dqn-chain n={n}, {args.steps} steps", variants, args.steps, args.repeats)
+        title = f"dqn-chain n={n}, {args.steps} steps"
+        return run_case(title, variants, args.steps, args.repeats, args.warmup)
 
 
 CASES: dict[str, Callable[[argparse.Namespace], float]] = {
@@ -238,6 +275,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=20_000, help="env steps per measurement")
     parser.add_argument("--repeats", type=int, default=3, help="interleaved repeats; medians are compared")
     parser.add_argument("--n", type=int, default=50, help="chain length")
+    parser.add_argument("--warmup", type=int, default=1500, help="untimed env steps per variant first")
+    parser.add_argument(
+        "--info-repeats",
+        type=int,
+        default=1,
+        help="rounds the informational variants run in (default 1, to keep the run short)",
+    )
     args = parser.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # envs/, storage/ from a checkout
     for name in CASES if args.case == "all" else [args.case]:

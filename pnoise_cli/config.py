@@ -86,11 +86,12 @@ class NoExplorerConfig:
 class ProtocolConfig:
     """How training and evaluation alternate, and when a run counts as solved (thesis 5.1.1)."""
 
-    episodes: int = 2000  # cap on training episodes
+    episodes: int | None = 2000  # cap on training episodes (None: no cap)
     steps: int | None = None  # optional cap on training env steps
     eval_every_episodes: int = 1  # one noise-free evaluation rollout after each training episode
-    eval_episodes: int = 1
-    solve_window: int = 100  # solved = this many consecutive optimal evaluation returns
+    eval_every_steps: int = 0  # or: an evaluation block every this many env steps (continuous control)
+    eval_episodes: int = 1  # episodes per evaluation block
+    solve_window: int = 100  # chain: solved = this many consecutive optimal evaluation returns
     stop_when_solved: bool = True
     checkpoint_every_episodes: int = 0  # 0: only the final checkpoint
     metrics_every_steps: int = 1000  # how often losses and steps/s are stored
@@ -216,3 +217,43 @@ def apply_overrides(config: RunConfig, overrides: dict[str, Any]) -> None:
             )
         target = sections[owners[0]]
         setattr(target, field_name, _coerce(value, _field_types(target)[field_name], key))
+
+
+@dataclass
+class DDPGConfig:
+    """DDPG (Lillicrap et al. 2015) as thesis 5.3.2 / Table 5.3 sets it up."""
+
+    actor_hidden_sizes: list[int] = field(default_factory=lambda: [64, 64])
+    critic_hidden_sizes: list[int] = field(default_factory=lambda: [64, 64])
+    layer_norm: bool = True  # between all layers, for every explorer (thesis 5.3.2)
+    # 1-based hidden layer whose input gets the action concatenated: 2 = "not until the second
+    # layer" (thesis 5.3.2, Lillicrap et al.); 1 = at the critic's input (the Fetch setup, 5.4).
+    critic_action_layer: int = 2
+    gamma: float = 0.99
+    tau: float = 0.001  # soft target updates; the baselines default is 0.01
+    actor_learning_rate: float = 1e-4
+    critic_learning_rate: float = 1e-3
+    critic_l2: float = 1e-2  # L2 on the critic's hidden-layer weights (not biases, not the output layer)
+    batch_size: int = 128
+    buffer_size: int = 100_000
+    learning_starts_steps: int = 0  # the reference trains as soon as a batch is in the buffer
+    train_frequency: int = 1  # env steps per gradient step
+    normalize_observations: bool = True  # running mean/std, eq. 5.1
+    observation_clip: float = 5.0  # normalized observations are clipped to [-5, 5]
+    truncation_is_terminal: bool = False  # time limits are not terminal states: bootstrap through them
+
+
+@dataclass
+class GaussianConfig:
+    """Uncorrelated additive Gaussian action noise (eq. 4.3), in the normalized [-1, 1] action space."""
+
+    sigma: float = 0.2  # 0.2 dense, 0.6 sparse (thesis 5.3.2)
+
+
+@dataclass
+class OrnsteinUhlenbeckConfig:
+    """Correlated action noise: dx = theta (mu - x) dt + sigma sqrt(dt) N(0, 1), reset every episode."""
+
+    sigma: float = 0.2  # 0.2 dense, 0.6 sparse (thesis 5.3.2)
+    theta: float = 0.15
+    dt: float = 1e-2  # the reference implementation's step

@@ -19,7 +19,9 @@ class TrainingProgress:
 
     def __init__(self, config: RunConfig, *, enabled: bool, run_id: int) -> None:
         self.enabled = enabled
-        self.total = config.protocol.episodes
+        # Over episodes where the budget is in episodes (the chain), else over env steps.
+        self.by_steps = config.protocol.episodes is None
+        self.total = config.protocol.steps if self.by_steps else config.protocol.episodes
         env = env_key(config.env.id, config.env.kwargs)
         self.label = f"run {run_id} {config.agent_name}+{config.explorer_name} {env}"
         self.progress = Progress(
@@ -60,7 +62,8 @@ class TrainingProgress:
         if not self.enabled:
             return
         now = time.perf_counter()
-        if now - self.last_refresh < REFRESH_SECONDS and episodes < self.total:
+        done = steps if self.by_steps else episodes
+        if now - self.last_refresh < REFRESH_SECONDS and done < self.total:
             return
         self.last_refresh = now
         parts = [f"return {last_return:.3g}"]
@@ -72,4 +75,6 @@ class TrainingProgress:
         parts.append(f"{steps / max(now - self.started, 1e-9):.0f} steps/s")
         if solved:
             parts.append("[green]solved[/green]")
-        self.progress.update(self.task, completed=episodes, info="  ".join(parts))
+        if self.by_steps:
+            parts.insert(0, f"episode {episodes}")
+        self.progress.update(self.task, completed=done, info="  ".join(parts))

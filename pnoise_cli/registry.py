@@ -16,23 +16,33 @@ import envs  # noqa: F401  (registers the pnoise gymnasium ids)
 from envs.chain import MIN_LENGTH, optimal_return
 from pnoise_cli.agents.base import Agent
 from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
+from pnoise_cli.agents.ddpg import DDPGAgent
 from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.config import (
     BoltzmannConfig,
+    DDPGConfig,
     DQNConfig,
     EnvConfig,
     EpsGreedyConfig,
+    GaussianConfig,
     NoExplorerConfig,
+    OrnsteinUhlenbeckConfig,
     ParamNoiseConfig,
     ProtocolConfig,
     RunConfig,
     apply_overrides,
 )
 from pnoise_cli.errors import UsageError
-from pnoise_cli.explorers.action_noise import Boltzmann, EpsGreedy, NoExplorer
+from pnoise_cli.explorers.action_noise import (
+    Boltzmann,
+    EpsGreedy,
+    GaussianActionNoise,
+    NoExplorer,
+    OrnsteinUhlenbeckNoise,
+)
 from pnoise_cli.explorers.base import Explorer
 from pnoise_cli.explorers.param_noise import AdaptiveParamNoise
-from pnoise_cli.solve import OptimalReturnRule
+from pnoise_cli.solve import GoalReachedRule, OptimalReturnRule, ReturnThresholdRule, SolveRule
 
 
 @dataclass(frozen=True)
@@ -52,7 +62,7 @@ class EnvSpec:
     action_kind: str  # discrete | continuous
     summary: str
     kwargs: dict[str, KwargSpec] = field(default_factory=dict)
-    solve_rule: Callable[[dict[str, Any], ProtocolConfig], OptimalReturnRule] | None = None
+    solve_rule: Callable[[dict[str, Any], ProtocolConfig], SolveRule] | None = None
 
 
 @dataclass(frozen=True)
@@ -74,8 +84,38 @@ class ExplorerSpec:
     refuses: dict[str, str] = field(default_factory=dict)
 
 
-def chain_solve_rule(kwargs: dict[str, Any], protocol: ProtocolConfig) -> OptimalReturnRule:
+def chain_solve_rule(kwargs: dict[str, Any], protocol: ProtocolConfig) -> SolveRule:
     return OptimalReturnRule(optimal_return(int(kwargs["n"])), protocol.solve_window)
+
+
+def goal_reached_rule(kwargs: dict[str, Any], protocol: ProtocolConfig) -> SolveRule:
+    return GoalReachedRule()
+
+
+def threshold_rule(env_id: str) -> Callable[[dict[str, Any], ProtocolConfig], SolveRule] | None:
+    """gymnasium's reward threshold for ``env_id``, where it defines one."""
+    threshold = gym.spec(env_id).reward_threshold
+    if threshold is None:
+        return None
+    return lambda kwargs, protocol: ReturnThresholdRule(float(threshold))
+
+
+DENSE_ENVS = {
+    "HalfCheetah-v5": "6-DoF planar cheetah, run forward",
+    "Hopper-v5": "3-DoF one-legged hopper",
+    "InvertedDoublePendulum-v5": "cart with a double pendulum to balance",
+    "InvertedPendulum-v5": "cart with a pendulum to balance",
+    "Reacher-v5": "2-DoF arm reaching a target",
+    "Swimmer-v5": "3-link swimmer in a viscous fluid",
+    "Walker2d-v5": "6-DoF planar biped",
+}
+SPARSE_ENVS = {
+    "SparseMountainCar-v0": "mountain car, reward 1 only at the goal (rllab/VIME), T = 500",
+    "SparseCartpoleSwingup-v0": "cart-pole swing-up, reward 1 while cos(angle) > 0.8, T = 500",
+    "SparseDoublePendulum-v0": "double pendulum, base joint actuated, reward 1 near upright, T = 500",
+    "SparseHalfCheetah-v0": "half-cheetah, reward 1 once the torso is beyond x = 5 m, T = 500",
+    "SparseSwimmerGather-v0": "swimmer gathering apples (+1) and avoiding bombs (-1), T = 500",
+}
 
 
 ENVS: dict[str, EnvSpec] = {
@@ -87,6 +127,22 @@ ENVS: dict[str, EnvSpec] = {
         kwargs={"n": KwargSpec(int, 10, MIN_LENGTH, "chain length N")},
         solve_rule=chain_solve_rule,
     ),
+    **{
+        env_id: EnvSpec(
+            env_id,
+            "dense",
+            "continuous",
+            f"MuJoCo (gymnasium v5): {summary}",
+            solve_rule=threshold_rule(env_id),
+        )
+        for env_id, summary in DENSE_ENVS.items()
+    },
+    **{
+        env_id: EnvSpec(
+            env_id, "sparse", "continuous", f"sparse reward: {summary}", solve_rule=goal_reached_rule
+        )
+        for env_id, summary in SPARSE_ENVS.items()
+    },
 }
 
 AGENTS: dict[str, AgentSpec] = {
@@ -104,6 +160,13 @@ AGENTS: dict[str, AgentSpec] = {
         DQNConfig,
         BootstrappedDQNAgent,
     ),
+    "ddpg": AgentSpec(
+        "ddpg",
+        "DDPG, 2x64 actor and critic with LayerNorm, observation normalization (thesis 5.3.2)",
+        "continuous",
+        DDPGConfig,
+        DDPGAgent,
+    ),
 }
 
 _ONE_POLICY_ONLY = (
@@ -119,6 +182,15 @@ EXPLORERS: dict[str, ExplorerSpec] = {
         "eps-greedy", "eps-greedy, eps annealed linearly (eq. 4.1)", ("discrete",), EpsGreedyConfig
     ),
     "boltzmann": ExplorerSpec("boltzmann", "softmax over Q-values (eq. 4.2)", ("discrete",), BoltzmannConfig),
+    "gaussian": ExplorerSpec(
+        "gaussian", "additive Gaussian action noise (eq. 4.3)", ("continuous",), GaussianConfig
+    ),
+    "ou": ExplorerSpec(
+        "ou",
+        "Ornstein-Uhlenbeck correlated action noise, reset each episode",
+        ("continuous",),
+        OrnsteinUhlenbeckConfig,
+    ),
     "param": ExplorerSpec(
         "param",
         "adaptive parameter space noise (thesis ch. 4, Algorithm 5)",
@@ -184,20 +256,49 @@ def resolve_env_kwargs(spec: EnvSpec, given: dict[str, Any]) -> dict[str, Any]:
     return resolved
 
 
+#: The action-noise scale of thesis 5.3.2 that every continuous explorer is matched to.
+ACTION_SIGMA = {"dense": 0.2, "sparse": 0.6}
+
+
 def explorer_config(explorer: str, family: str) -> Any:
     """The explorer's defaults for an env family."""
     config = EXPLORERS[explorer].config_type()
     if explorer == "param-eps":
         config.eps = 0.01  # thesis 5.2.2: "to avoid getting stuck"
+    if family in ACTION_SIGMA:
+        if isinstance(config, GaussianConfig | OrnsteinUhlenbeckConfig):
+            config.sigma = ACTION_SIGMA[family]
+        if isinstance(config, ParamNoiseConfig):
+            config.sigma_init = 0.1  # the DDPG reference's initial scale
+            config.action_sigma = ACTION_SIGMA[family]  # delta := sigma (thesis 4.3.2)
+            config.distance_batch_size = DDPGConfig().batch_size
     return config
 
 
+def protocol_config(family: str) -> ProtocolConfig:
+    """How a family trains and evaluates: the chain protocol of thesis 5.1.1, or 1M steps with a
+    block of 10 noise-free evaluation episodes every 10 000 steps for continuous control."""
+    if family in ("dense", "sparse"):
+        return ProtocolConfig(
+            episodes=None,
+            steps=1_000_000,
+            eval_every_episodes=0,
+            eval_every_steps=10_000,
+            eval_episodes=10,
+            stop_when_solved=False,
+        )
+    return ProtocolConfig()
+
+
 def validate_protocol(protocol: ProtocolConfig) -> None:
-    if protocol.episodes < 1:
+    if protocol.episodes is not None and protocol.episodes < 1:
         raise UsageError(f"--episodes must be >= 1, got {protocol.episodes}")
     if protocol.steps is not None and protocol.steps < 1:
         raise UsageError(f"--steps must be >= 1, got {protocol.steps}")
-    if protocol.solve_window < 1 or protocol.eval_episodes < 0 or protocol.eval_every_episodes < 0:
+    if protocol.episodes is None and protocol.steps is None:
+        raise UsageError("a run needs a budget: --episodes or --steps")
+    evals = (protocol.eval_episodes, protocol.eval_every_episodes, protocol.eval_every_steps)
+    if protocol.solve_window < 1 or min(evals) < 0:
         raise UsageError("protocol.solve_window must be >= 1 and eval settings >= 0")
     if protocol.threads < 1:
         raise UsageError(f"protocol.threads must be >= 1, got {protocol.threads}")
@@ -216,6 +317,22 @@ def validate_agent(agent: Any) -> None:
             "mask_probability": 0 < agent.mask_probability <= 1,
             "hidden_sizes": all(size >= 1 for size in agent.hidden_sizes),
             "loss": agent.loss in ("mse", "huber"),
+        }
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            raise UsageError(f"--set agent.{bad[0]}={getattr(agent, bad[0])!r} is out of range")
+    if isinstance(agent, DDPGConfig):
+        checks = {
+            "gamma": 0 <= agent.gamma <= 1,
+            "tau": 0 < agent.tau <= 1,
+            "actor_learning_rate": agent.actor_learning_rate > 0,
+            "critic_learning_rate": agent.critic_learning_rate > 0,
+            "critic_l2": agent.critic_l2 >= 0,
+            "batch_size": agent.batch_size >= 1,
+            "buffer_size": agent.buffer_size >= agent.batch_size,
+            "train_frequency": agent.train_frequency >= 1,
+            "critic_action_layer": 1 <= agent.critic_action_layer <= len(agent.critic_hidden_sizes),
+            "observation_clip": agent.observation_clip > 0,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
@@ -248,7 +365,7 @@ def resolve_config(
         seed=seed,
         agent=agent_spec.config_type(),
         explorer=explorer_config(explorer, env_spec.family),
-        protocol=ProtocolConfig(),
+        protocol=protocol_config(env_spec.family),
     )
     if episodes is not None:
         config.protocol.episodes = episodes
@@ -323,11 +440,15 @@ def build_explorer(config: RunConfig, agent: Agent, seeds: Seeds) -> Explorer:
         return EpsGreedy(agent, seeds.explorer, config.explorer)
     if name == "boltzmann":
         return Boltzmann(agent, seeds.explorer, config.explorer)
+    if name == "gaussian":
+        return GaussianActionNoise(agent, seeds.explorer, config.explorer)
+    if name == "ou":
+        return OrnsteinUhlenbeckNoise(agent, seeds.explorer, config.explorer)
     if name in ("param", "param-eps"):
         return AdaptiveParamNoise(agent, seeds.explorer, config.explorer, seeds.noise)
     raise UsageError(f"unknown explorer {name!r}")
 
 
-def solve_rule(config: RunConfig) -> OptimalReturnRule | None:
+def solve_rule(config: RunConfig) -> SolveRule | None:
     spec = ENVS[config.env.id]
     return spec.solve_rule(config.env.kwargs, config.protocol) if spec.solve_rule else None

@@ -1,39 +1,115 @@
-"""Solve rules: when an episode, and when a whole run, counts as solved."""
+"""Solve rules: when an episode, and when a whole run, counts as solved.
+
+Each env family has its own (DESIGN.md): the chain needs 100 consecutive optimal evaluation
+returns (thesis 5.1.1); sparse tasks count episodes that reached the goal; dense tasks count
+episodes at or above gymnasium's reward threshold where one is defined.
+"""
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 
-@dataclass(frozen=True)
-class OptimalReturnRule:
-    """Chain (thesis 5.1.1): an episode is solved when it earns the optimal return; a run is
-    solved once ``window`` consecutive evaluation rollouts were solved."""
+class SolveRule(Protocol):
+    def episode_solved(self, episode_return: float, reached_goal: bool) -> bool:
+        """Whether one episode met the env's rule."""
 
-    optimal_return: float
-    window: int
-
-    def episode_solved(self, episode_return: float) -> bool:
-        return math.isclose(episode_return, self.optimal_return, rel_tol=1e-6, abs_tol=1e-9)
+    def tracker(self) -> SolveTracker:
+        """A fresh run-level tracker fed with evaluation blocks."""
 
 
 class SolveTracker:
-    """Counts consecutive solved evaluation episodes and remembers when the window first filled."""
+    """Run-level state: ``record_block`` is called with each evaluation block's per-episode
+    solved flags and returns; ``episodes_to_solve`` is the number of training episodes done when
+    the run first counted as solved."""
 
-    def __init__(self, window: int) -> None:
-        if window < 1:
-            raise ValueError(f"solve_window must be >= 1, got {window}")
-        self.window = window
-        self.streak = 0
+    def __init__(self) -> None:
         self.episodes_to_solve: int | None = None
 
     @property
     def solved(self) -> bool:
         return self.episodes_to_solve is not None
 
-    def record(self, eval_solved: bool, train_episodes_done: int) -> None:
-        """Record one evaluation episode, run after ``train_episodes_done`` training episodes."""
-        self.streak = self.streak + 1 if eval_solved else 0
-        if self.streak >= self.window and self.episodes_to_solve is None:
+    def block_solves(self, solved: list[bool], returns: list[float]) -> bool:
+        raise NotImplementedError
+
+    def record_block(self, solved: list[bool], returns: list[float], train_episodes_done: int) -> None:
+        if solved and self.episodes_to_solve is None and self.block_solves(solved, returns):
             self.episodes_to_solve = train_episodes_done
+
+
+class StreakTracker(SolveTracker):
+    """Solved once ``window`` consecutive evaluation episodes were solved."""
+
+    def __init__(self, window: int) -> None:
+        super().__init__()
+        if window < 1:
+            raise ValueError(f"solve_window must be >= 1, got {window}")
+        self.window = window
+        self.streak = 0
+
+    def block_solves(self, solved: list[bool], returns: list[float]) -> bool:
+        for flag in solved:
+            self.streak = self.streak + 1 if flag else 0
+        return self.streak >= self.window
+
+
+class MajorityTracker(SolveTracker):
+    """Solved once at least half of an evaluation block's episodes were solved."""
+
+    def block_solves(self, solved: list[bool], returns: list[float]) -> bool:
+        return 2 * sum(solved) >= len(solved)
+
+
+class MeanReturnTracker(SolveTracker):
+    """Solved once an evaluation block's mean return reaches the threshold."""
+
+    def __init__(self, threshold: float) -> None:
+        super().__init__()
+        self.threshold = threshold
+
+    def block_solves(self, solved: list[bool], returns: list[float]) -> bool:
+        return sum(returns) / len(returns) >= self.threshold
+
+
+@dataclass(frozen=True)
+class OptimalReturnRule:
+    """Chain (thesis 5.1.1): an episode is solved when it earns the optimal return; a run once
+    ``window`` consecutive evaluation rollouts were solved."""
+
+    optimal_return: float
+    window: int
+
+    def episode_solved(self, episode_return: float, reached_goal: bool = False) -> bool:
+        return math.isclose(episode_return, self.optimal_return, rel_tol=1e-6, abs_tol=1e-9)
+
+    def tracker(self) -> SolveTracker:
+        return StreakTracker(self.window)
+
+
+@dataclass(frozen=True)
+class GoalReachedRule:
+    """Sparse tasks: an episode is solved when it reached the goal (the env's info["is_success"]
+    on some step); a run once half of an evaluation block's episodes reach it."""
+
+    def episode_solved(self, episode_return: float, reached_goal: bool) -> bool:
+        return reached_goal
+
+    def tracker(self) -> SolveTracker:
+        return MajorityTracker()
+
+
+@dataclass(frozen=True)
+class ReturnThresholdRule:
+    """Dense tasks with a gymnasium reward threshold: an episode is solved at or above it; a run
+    once an evaluation block's mean return reaches it."""
+
+    threshold: float
+
+    def episode_solved(self, episode_return: float, reached_goal: bool = False) -> bool:
+        return episode_return >= self.threshold
+
+    def tracker(self) -> SolveTracker:
+        return MeanReturnTracker(self.threshold)

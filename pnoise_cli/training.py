@@ -23,7 +23,7 @@ from pnoise_cli.explorers.base import Explorer
 from pnoise_cli.progress import TrainingProgress
 from pnoise_cli.record_policy import RecordPolicy
 from pnoise_cli.registry import ENVS, Seeds, build_agent, build_explorer, env_key, make_env, solve_rule
-from pnoise_cli.solve import OptimalReturnRule, SolveTracker
+from pnoise_cli.solve import SolveRule, SolveTracker
 from storage.db import Database
 from storage.recording import EpisodeRecorder
 from storage.run_store import RunStore
@@ -50,6 +50,7 @@ class EpisodeResult:
     episode_return: float
     length: int
     trace: EpisodeTrace | None
+    reached_goal: bool = False  # some step's info["is_success"] was true
 
 
 @dataclass
@@ -71,15 +72,20 @@ def run_episode(
     trace: EpisodeTrace | None,
     on_step: Any = None,
     explorer_state: Any = None,
+    env_action: Any = None,
 ) -> EpisodeResult:
     """Roll out one episode with ``choose_action(obs)``; ``on_step(obs, a, r, next_obs, term, trunc)``
-    is called after each step (the training loop learns there)."""
+    is called after each step (the training loop learns there). ``env_action`` maps the agent's
+    action to the env's (DDPG's rescaling); the agent's own action is what is stored."""
     obs, _ = env.reset(seed=seed)
-    episode_return, length, done = 0.0, 0, False
+    episode_return, length, done, reached_goal = 0.0, 0, False, False
     while not done:
         action = choose_action(obs)
-        next_obs, reward, terminated, truncated, _ = env.step(action)
+        next_obs, reward, terminated, truncated, info = env.step(
+            action if env_action is None else env_action(action)
+        )
         reward = float(reward)
+        reached_goal = reached_goal or bool(info.get("is_success", False))
         if trace is not None:
             if explorer_state is not None:
                 trace.log_state(length, explorer_state())
@@ -90,7 +96,7 @@ def run_episode(
         length += 1
         obs = next_obs
         done = terminated or truncated
-    return EpisodeResult(episode_return, length, trace)
+    return EpisodeResult(episode_return, length, trace, reached_goal)
 
 
 class Recorder:
@@ -193,8 +199,8 @@ class Trainer:
         self.eval_env = make_env(config)
         self.agent = build_agent(config, self.env, self.seeds)
         self.explorer = build_explorer(config, self.agent, self.seeds)
-        self.rule: OptimalReturnRule | None = solve_rule(config)
-        self.tracker = SolveTracker(config.protocol.solve_window)
+        self.rule: SolveRule | None = solve_rule(config)
+        self.tracker: SolveTracker | None = self.rule.tracker() if self.rule else None
         self.record = record or RecordPolicy()
         self.show_progress = show_progress
         spec = ENVS[config.env.id]
@@ -226,16 +232,24 @@ class Trainer:
     def run_id(self) -> int:
         return self.store.run_id
 
-    def solved_by_rule(self, episode_return: float) -> bool:
-        return self.rule is not None and self.rule.episode_solved(episode_return)
+    def solved_by_rule(self, result: EpisodeResult) -> bool:
+        return self.rule is not None and self.rule.episode_solved(result.episode_return, result.reached_goal)
+
+    @property
+    def solved(self) -> bool:
+        return self.tracker is not None and self.tracker.solved
+
+    @property
+    def episodes_to_solve(self) -> int | None:
+        return None if self.tracker is None else self.tracker.episodes_to_solve
 
     def budget_left(self) -> bool:
         p = self.config.protocol
-        if self.train_episodes >= p.episodes:
+        if p.episodes is not None and self.train_episodes >= p.episodes:
             return False
         if p.steps is not None and self.global_step >= p.steps:
             return False
-        return not (p.stop_when_solved and self.tracker.solved)
+        return not (p.stop_when_solved and self.solved)
 
     def on_train_step(
         self,
@@ -250,8 +264,12 @@ class Trainer:
         self.global_step += 1
         losses = self.agent.learn(self.global_step, self.train_episodes)
         self.explorer.after_step(self.global_step)
-        if self.global_step % self.config.protocol.metrics_every_steps == 0:
+        p = self.config.protocol
+        if self.global_step % p.metrics_every_steps == 0:
             self.log_metrics(losses)
+        if p.eval_every_steps and self.global_step % p.eval_every_steps == 0:
+            # A separate env, so evaluating mid-episode leaves the training episode as it is.
+            self.evaluate()
 
     def log_metrics(self, losses: dict[str, float] | None) -> None:
         now = time.perf_counter()
@@ -278,6 +296,7 @@ class Trainer:
             trace=trace,
             on_step=self.on_train_step,
             explorer_state=self.explorer_numbers,
+            env_action=self.agent.env_action,
         )
         self.train_episodes += 1
         fields = self.episode_fields("train", index, result, state_at_start)
@@ -296,15 +315,19 @@ class Trainer:
                 seed=self.seeds.env + 1 if index == 0 else None,
                 trace=trace,
                 explorer_state=lambda: {"exploration_on": 0},
+                env_action=self.agent.env_action,
             )
             self.eval_episodes += 1
-            solved = self.solved_by_rule(result.episode_return)
-            self.tracker.record(solved, self.train_episodes)
             fields = self.episode_fields("eval", index, result, self.explorer.state())
             self.store_episode(fields, trace)
             results.append(result)
         if results:
-            self.final_eval_return = float(np.mean([r.episode_return for r in results]))
+            returns = [r.episode_return for r in results]
+            self.final_eval_return = float(np.mean(returns))
+            if self.tracker is not None:
+                self.tracker.record_block(
+                    [self.solved_by_rule(r) for r in results], returns, self.train_episodes
+                )
         return results
 
     def episode_fields(
@@ -316,7 +339,7 @@ class Trainer:
             "global_step": self.global_step,
             "return_": result.episode_return,
             "length": result.length,
-            "solved": self.solved_by_rule(result.episode_return),
+            "solved": self.solved_by_rule(result),
             "epsilon": state.get("epsilon"),
             "sigma": state.get("sigma"),
             "distance": state.get("distance"),
@@ -337,8 +360,8 @@ class Trainer:
         self.store.heartbeat(
             total_steps=self.global_step,
             train_episodes=self.train_episodes,
-            solved=self.tracker.solved,
-            episodes_to_solve=self.tracker.episodes_to_solve,
+            solved=self.solved,
+            episodes_to_solve=self.episodes_to_solve,
             final_eval_return=self.final_eval_return,
         )
 
@@ -360,7 +383,7 @@ class Trainer:
                         last_return=result.episode_return,
                         eval_return=self.final_eval_return,
                         explorer=self.explorer_numbers(),
-                        solved=self.tracker.solved,
+                        solved=self.solved,
                     )
                     if p.checkpoint_every_episodes and self.train_episodes % p.checkpoint_every_episodes == 0:
                         self.checkpoint()
@@ -395,8 +418,8 @@ class Trainer:
                 error,
                 total_steps=self.global_step,
                 train_episodes=self.train_episodes,
-                solved=self.tracker.solved,
-                episodes_to_solve=self.tracker.episodes_to_solve,
+                solved=self.solved,
+                episodes_to_solve=self.episodes_to_solve,
                 final_eval_return=self.final_eval_return,
             )
             self.env.close()
@@ -408,8 +431,8 @@ class Trainer:
             status=status,
             train_episodes=self.train_episodes,
             total_steps=self.global_step,
-            solved=self.tracker.solved,
-            episodes_to_solve=self.tracker.episodes_to_solve,
+            solved=self.solved,
+            episodes_to_solve=self.episodes_to_solve,
             final_eval_return=self.final_eval_return,
         )
 

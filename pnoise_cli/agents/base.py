@@ -47,6 +47,17 @@ class Agent(ABC):
         """The noise-free action used in evaluation."""
         return self.act_with(self.policy, obs)
 
+    def env_action(self, action: Any) -> Any:
+        """The agent's action as the env takes it (DDPG rescales [-1, 1] to the env's bounds)."""
+        return action
+
+    def random_action(self, rng: np.random.Generator) -> Any:
+        """A uniformly random action in the agent's own action space."""
+        space = self.action_space
+        if isinstance(space, gym.spaces.Discrete):
+            return int(space.start + rng.integers(space.n))
+        raise NotImplementedError(f"{type(self).__name__} defines no random action for {space}")
+
     def action_values(self, obs: np.ndarray) -> np.ndarray:
         """Q(obs, a) for every action; only discrete-action agents have them."""
         raise NotImplementedError(f"{type(self).__name__} has no action values")

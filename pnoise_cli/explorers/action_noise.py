@@ -1,4 +1,5 @@
-"""Action space noise: none, eps-greedy (eq. 4.1), Boltzmann (eq. 4.2)."""
+"""Action space noise: none, eps-greedy (eq. 4.1), Boltzmann (eq. 4.2), Gaussian (eq. 4.3) and
+Ornstein-Uhlenbeck (correlated, Lillicrap et al. 2015)."""
 
 from __future__ import annotations
 
@@ -7,8 +8,8 @@ from typing import Any
 import numpy as np
 
 from pnoise_cli.agents.base import Agent
-from pnoise_cli.config import BoltzmannConfig, EpsGreedyConfig
-from pnoise_cli.explorers.base import Explorer, random_action
+from pnoise_cli.config import BoltzmannConfig, EpsGreedyConfig, GaussianConfig, OrnsteinUhlenbeckConfig
+from pnoise_cli.explorers.base import Explorer
 
 
 class NoExplorer(Explorer):
@@ -50,7 +51,7 @@ class EpsGreedy(Explorer):
 
     def select_action(self, obs: np.ndarray) -> Any:
         if self.rng.random() < self.epsilon:
-            return random_action(self.agent.action_space, self.rng)
+            return self.agent.random_action(self.rng)
         return self.agent.behaviour_action(obs)
 
     def state(self) -> dict[str, float | None]:
@@ -77,3 +78,49 @@ class Boltzmann(Explorer):
         probs = np.exp(logits - logits.max())
         probs /= probs.sum()
         return int(self.rng.choice(len(probs), p=probs))
+
+
+class GaussianActionNoise(Explorer):
+    """a = pi(s) + N(0, sigma^2 I) (eq. 4.3), clipped to the normalized bounds [-1, 1]."""
+
+    def __init__(self, agent: Agent, rng: np.random.Generator, config: GaussianConfig) -> None:
+        super().__init__(agent, rng)
+        if config.sigma < 0:
+            raise ValueError(f"Gaussian sigma must be >= 0, got {config.sigma}")
+        self.config = config
+
+    def select_action(self, obs: np.ndarray) -> np.ndarray:
+        action = self.agent.behaviour_action(obs)
+        noise = self.rng.normal(0.0, self.config.sigma, size=np.shape(action))
+        return np.clip(action + noise, -1.0, 1.0).astype(np.float32)
+
+    def state(self) -> dict[str, float | None]:
+        return {"sigma": self.config.sigma}
+
+
+class OrnsteinUhlenbeckNoise(Explorer):
+    """a_t = pi(s_t) + x_t with x_{t+1} = x_t + theta (0 - x_t) dt + sigma sqrt(dt) N(0, I),
+    x reset to 0 at every episode start (thesis 5.3.2; the reference's dt = 1e-2)."""
+
+    def __init__(self, agent: Agent, rng: np.random.Generator, config: OrnsteinUhlenbeckConfig) -> None:
+        super().__init__(agent, rng)
+        if config.sigma < 0 or config.theta < 0 or config.dt <= 0:
+            raise ValueError("Ornstein-Uhlenbeck needs sigma >= 0, theta >= 0 and dt > 0")
+        self.config = config
+        self.x: np.ndarray | None = None
+
+    def on_episode_start(self, episode: int) -> None:
+        self.x = None
+
+    def next_noise(self, shape: tuple[int, ...]) -> np.ndarray:
+        c = self.config
+        x = np.zeros(shape) if self.x is None else self.x
+        self.x = x + c.theta * (0.0 - x) * c.dt + c.sigma * np.sqrt(c.dt) * self.rng.normal(size=shape)
+        return self.x
+
+    def select_action(self, obs: np.ndarray) -> np.ndarray:
+        action = self.agent.behaviour_action(obs)
+        return np.clip(action + self.next_noise(np.shape(action)), -1.0, 1.0).astype(np.float32)
+
+    def state(self) -> dict[str, float | None]:
+        return {"sigma": self.config.sigma}

@@ -5,20 +5,9 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
 from pnoise_cli.agents.base import Agent
-
-
-def random_action(space: gym.Space, rng: np.random.Generator) -> Any:
-    """A uniformly random action drawn from ``rng`` (not the space's own generator), so runs
-    reproduce from the run seed alone."""
-    if isinstance(space, gym.spaces.Discrete):
-        return int(space.start + rng.integers(space.n))
-    if isinstance(space, gym.spaces.Box):
-        return rng.uniform(space.low, space.high).astype(space.dtype)
-    raise TypeError(f"no random action for {space}")
 
 
 class Explorer(ABC):

@@ -22,7 +22,7 @@ from torch import nn
 
 from pnoise_cli.agents.base import Agent
 from pnoise_cli.config import ParamNoiseConfig
-from pnoise_cli.explorers.base import Explorer, random_action
+from pnoise_cli.explorers.base import Explorer
 
 
 def kl_threshold_from_eps(eps: float, n_actions: int) -> float:
@@ -93,7 +93,7 @@ class AdaptiveParamNoise(Explorer):
 
     def select_action(self, obs: np.ndarray) -> Any:
         if self.config.eps > 0 and self.rng.random() < self.config.eps:
-            return random_action(self.agent.action_space, self.rng)
+            return self.agent.random_action(self.rng)
         return self.agent.act_with(self.perturbed_policy, obs)
 
     def adapt_sigma(self, distance: float) -> None:

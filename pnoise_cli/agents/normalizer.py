@@ -1,0 +1,56 @@
+"""Running mean/std observation normalization (thesis eq. 5.1), clipped to [-clip, clip]."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+
+class RunningNormalizer:
+    """s_bar = clip((s - mu) / sigma, -clip, clip), with mu and sigma re-estimated from every
+    observation seen so far (parallel-variance update of Chan et al.)."""
+
+    def __init__(self, shape: tuple[int, ...], clip: float = 5.0, epsilon: float = 1e-2) -> None:
+        self.mean = np.zeros(shape, dtype=np.float64)
+        self.var = np.ones(shape, dtype=np.float64)
+        self.count = 0.0
+        self.clip = clip
+        # sigma is floored at epsilon so constant dimensions do not blow up (as the reference code).
+        self.epsilon = epsilon
+        self._mean_t = torch.zeros(shape)
+        self._std_t = torch.ones(shape)
+
+    def update(self, batch: np.ndarray) -> None:
+        batch = np.asarray(batch, dtype=np.float64).reshape(-1, *self.mean.shape)
+        batch_mean, batch_var, n = batch.mean(axis=0), batch.var(axis=0), batch.shape[0]
+        total = self.count + n
+        delta = batch_mean - self.mean
+        self.mean = self.mean + delta * n / total
+        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
+        self.var = m2 / total
+        self.count = total
+        self._mean_t = torch.as_tensor(self.mean, dtype=torch.float32)
+        self._std_t = torch.as_tensor(np.maximum(np.sqrt(self.var), self.epsilon), dtype=torch.float32)
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.clamp((obs - self._mean_t) / self._std_t, -self.clip, self.clip)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"mean": self.mean, "var": self.var, "count": self.count}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.mean, self.var, self.count = np.asarray(state["mean"]), np.asarray(state["var"]), state["count"]
+        self._mean_t = torch.as_tensor(self.mean, dtype=torch.float32)
+        self._std_t = torch.as_tensor(np.maximum(np.sqrt(self.var), self.epsilon), dtype=torch.float32)
+
+
+class IdentityNormalizer(RunningNormalizer):
+    """Normalization switched off."""
+
+    def update(self, batch: np.ndarray) -> None:
+        pass
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        return obs
