@@ -1,0 +1,93 @@
+"""SparseDoublePendulum (the thesis' "SparseDoublePendulumSwingup"): swing a double pendulum up.
+
+Port of VIME's ``envs/double_pendulum_env_x.py`` (on rllab's ``envs/box2d/double_pendulum_env.py``
+and its box2d model ``double_pendulum.xml.mako``; MJCF rebuild in ``assets/double_pendulum.xml``):
+two 1 m links of 0.5 kg under a fixed pivot, gravity 10, 0.02 s control period.
+
+- Observation (6, rllab's order): sin(a1), cos(a1), w1, sin(a2), cos(a2), w2, where a1, a2 are
+  the absolute (world) angles of link 1 and link 2 (0 hanging down, counter-clockwise positive)
+  and w1, w2 their absolute angular velocities.
+- Action (1): torque in [-50, 50] N m on one joint only: the base joint (pivot to link 1) by
+  default, as thesis 5.3.1.2 describes; ``actuated_joint="elbow"`` puts it between the links,
+  which is where rllab's box2d model has its (only) motor.
+- Start (rllab's reset): a1, a2 ~ N(0, 0.1^2), w1, w2 ~ N(0, 0.01^2), i.e. hanging down.
+- Reward: 1 when the tip of link 2 is within distance 1 of the fully upright tip position
+  (0, 2 * link length) above the pivot, else 0 (VIME: ``dist < 1``). No termination.
+  ``info["is_success"]`` is set exactly when the reward is 1. (rllab computes the tip x with a
+  mirrored sign, ``x - L sin(a2)``; the true tip position is used here.)
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar, Literal
+
+import mujoco
+import numpy as np
+from gymnasium import spaces, utils
+from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+
+from envs.sparse import ASSETS_DIR
+
+LINK_LENGTH = 1.0
+TIP_DISTANCE = 1.0
+FRAME_SKIP = 2  # rllab: frame_skip 2 of 0.01 s box2d steps
+RESET_STD = np.array([0.1, 0.1, 0.01, 0.01])  # a1, a2, w1, w2
+
+
+class SparseDoublePendulumEnv(MujocoEnv, utils.EzPickle):
+    """Double pendulum paying 1 while its tip is within 1 of the upright tip position."""
+
+    metadata: ClassVar[dict[str, Any]] = {
+        "render_modes": ["human", "rgb_array", "depth_array"],
+        "render_fps": 50,
+    }
+
+    def __init__(
+        self,
+        actuated_joint: Literal["base", "elbow"] = "base",
+        render_mode: str | None = None,
+        **kwargs: Any,
+    ) -> None:
+        if actuated_joint not in ("base", "elbow"):
+            raise ValueError(f"actuated_joint must be 'base' or 'elbow', got {actuated_joint!r}")
+        utils.EzPickle.__init__(self, actuated_joint, render_mode, **kwargs)
+        self.actuated_joint = actuated_joint
+        observation_space = spaces.Box(-np.inf, np.inf, shape=(6,), dtype=np.float64)
+        MujocoEnv.__init__(
+            self,
+            str(ASSETS_DIR / "double_pendulum.xml"),
+            FRAME_SKIP,
+            observation_space=observation_space,
+            render_mode=render_mode,
+            default_camera_config={"distance": 7.0, "elevation": 0.0, "azimuth": 90.0, "lookat": [0, 0, 0]},
+            **kwargs,
+        )
+        # The model's single motor drives the base joint; retarget it for rllab's elbow variant.
+        self.model.actuator_trnid[0, 0] = self.model.joint(actuated_joint).id
+        self._tip_site = self.model.site("tip").id
+        self._target = np.array([0.0, 2.0 * LINK_LENGTH])  # (x, z) above the pivot at the origin
+
+    def _get_obs(self) -> np.ndarray:
+        q1, q2 = self.data.qpos
+        v1, v2 = self.data.qvel
+        a1, a2, w1, w2 = q1, q1 + q2, v1, v1 + v2
+        return np.array([np.sin(a1), np.cos(a1), w1, np.sin(a2), np.cos(a2), w2], dtype=np.float64)
+
+    def tip_position(self) -> np.ndarray:
+        """The (x, z) position of the tip of link 2, relative to the pivot."""
+        return self.data.site_xpos[self._tip_site][[0, 2]].copy()
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        self.do_simulation(action, self.frame_skip)
+        mujoco.mj_forward(self.model, self.data)
+        dist = float(np.linalg.norm(self.tip_position() - self._target))
+        success = dist < TIP_DISTANCE
+        if self.render_mode == "human":
+            self.render()
+        info = {"is_success": bool(success), "tip_distance": dist}
+        return self._get_obs(), float(success), False, False, info
+
+    def reset_model(self) -> np.ndarray:
+        a1, a2, w1, w2 = self.np_random.normal(size=4) * RESET_STD
+        self.set_state(np.array([a1, a2 - a1]), np.array([w1, w2 - w1]))
+        return self._get_obs()
