@@ -63,7 +63,9 @@ def run_case(title: str, variants: list[Variant], steps: int, repeats: int, warm
             gc.collect()
             done, seconds = v.run(steps, SEED + r)
             v.rates.append(done / seconds)
-            print(f"  [{title}] repeat {r + 1}/{repeats} {v.name}: {v.rates[-1]:,.0f} steps/s", file=sys.stderr)
+            print(
+                f"  [{title}] repeat {r + 1}/{repeats} {v.name}: {v.rates[-1]:,.0f} steps/s", file=sys.stderr
+            )
     pnoise = next(v for v in variants if v.role == "pnoise")
     sb3 = next(v for v in variants if v.role == "sb3")
     ratio = pnoise.median / sb3.median
@@ -94,7 +96,11 @@ def print_table(title: str, variants: list[Variant], repeats: int, sb3_median: f
         widths = [max(len(h), *(len(row[i]) for row in rows)) for i, h in enumerate(headers)]
         print(f"{title} (env steps/s)")
         for line in [headers, *rows]:
-            print("  ".join(cell.rjust(w) if i else cell.ljust(w) for i, (cell, w) in enumerate(zip(line, widths))))
+            print(
+                "  ".join(
+                    cell.rjust(w) if i else cell.ljust(w) for i, (cell, w) in enumerate(zip(line, widths))
+                )
+            )
         return
     table = Table(title=f"{title} (env steps/s)")
     for i, h in enumerate(headers):

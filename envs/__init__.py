@@ -6,3 +6,15 @@ import gymnasium as gym
 
 if "Chain-v0" not in gym.registry:
     gym.register(id="Chain-v0", entry_point="envs.chain:ChainEnv")
+
+# Sparse-reward continuous control of thesis 5.3.1.2 (rllab / VIME definitions), T = 500 steps.
+SPARSE_ENVS = {
+    "SparseMountainCar-v0": "envs.sparse.mountain_car:SparseMountainCarEnv",
+    "SparseCartpoleSwingup-v0": "envs.sparse.cartpole_swingup:SparseCartpoleSwingupEnv",
+    "SparseDoublePendulum-v0": "envs.sparse.double_pendulum:SparseDoublePendulumEnv",
+    "SparseHalfCheetah-v0": "envs.sparse.half_cheetah:SparseHalfCheetahEnv",
+    "SparseSwimmerGather-v0": "envs.sparse.swimmer_gather:SparseSwimmerGatherEnv",
+}
+for _env_id, _entry_point in SPARSE_ENVS.items():
+    if _env_id not in gym.registry:
+        gym.register(id=_env_id, entry_point=_entry_point, max_episode_steps=500)

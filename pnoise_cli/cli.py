@@ -82,6 +82,10 @@ def train(
         str | None,
         typer.Option(help="Episodes to record as MCAP: none, all, every:N, first-last; prefix train:."),
     ] = None,
+    record_frames: Annotated[
+        bool,
+        typer.Option("--record-frames", help="Also record rendered frames (MuJoCo; MUJOCO_GL=egl|osmesa)."),
+    ] = False,
     quiet: Annotated[
         bool, typer.Option("--quiet", "-q", help="No progress bar; print only the run id.")
     ] = False,
@@ -105,6 +109,7 @@ def train(
         name=name,
         db=db,
         record=record,
+        record_frames=record_frames,
         quiet=quiet,
     )
 
@@ -162,6 +167,9 @@ def eval_(
     record: Annotated[
         bool, typer.Option("--record", help="Record every evaluation episode as MCAP.")
     ] = False,
+    record_frames: Annotated[
+        bool, typer.Option("--record-frames", help="Record the episodes with rendered frames (MuJoCo envs).")
+    ] = False,
     seed: Annotated[
         int | None, typer.Option(help="Evaluation seed (default: derived from the run's).")
     ] = None,
@@ -170,7 +178,15 @@ def eval_(
     """Evaluate a run's final policy, exploration off by default, and store the evaluation."""
     from pnoise_cli.commands import run_eval
 
-    run_eval(run_id=run_id, episodes=episodes, explore=explore, record=record, seed=seed, db=db)
+    run_eval(
+        run_id=run_id,
+        episodes=episodes,
+        explore=explore,
+        record=record or record_frames,
+        record_frames=record_frames,
+        seed=seed,
+        db=db,
+    )
 
 
 @app.command()

@@ -19,6 +19,13 @@ stdout = Console()
 stderr = Console(stderr=True)
 
 
+def use_software_rendering_by_default() -> None:
+    """MuJoCo renders through MUJOCO_GL; without a GPU, OSMesa (Debian's libosmesa6) works."""
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "osmesa")
+
+
 def split_list(text: str, what: str) -> list[str]:
     """'a,b,c' -> ['a', 'b', 'c']; an empty item is a mistake, not something to skip."""
     items = [item.strip() for item in text.split(",")]
@@ -41,9 +48,12 @@ def run_train(
     name: str | None,
     db: str | None,
     record: str | None,
+    record_frames: bool,
     quiet: bool,
 ) -> None:
-    from pnoise_cli.registry import resolve_config
+    if record_frames:
+        use_software_rendering_by_default()
+    from pnoise_cli.registry import ENVS, resolve_config
     from pnoise_cli.training import train
     from storage.db import open_database
 
@@ -58,8 +68,23 @@ def run_train(
         steps,
     )
     policy = RecordPolicy.parse(record)
+    if record_frames:
+        if not ENVS[env].renders:
+            raise UsageError(f"{env} renders no frames; --record-frames needs a MuJoCo env")
+        if not policy.active:
+            raise UsageError(
+                "--record-frames records the episodes --record chooses; add e.g. --record first-last"
+            )
     with open_database(db) as database:
-        result = train(config, database, name=name, tag=tag, record=policy, show_progress=not quiet)
+        result = train(
+            config,
+            database,
+            name=name,
+            tag=tag,
+            record=policy,
+            record_frames=record_frames,
+            show_progress=not quiet,
+        )
     if quiet:
         print(result.run_id)
         return
@@ -208,15 +233,32 @@ def run_sweep(
 
 
 def run_eval(
-    *, run_id: int, episodes: int, explore: str, record: bool, seed: int | None, db: str | None
+    *,
+    run_id: int,
+    episodes: int,
+    explore: str,
+    record: bool,
+    record_frames: bool,
+    seed: int | None,
+    db: str | None,
 ) -> None:
+    if record_frames:
+        use_software_rendering_by_default()
     from pnoise_cli.evaluation import evaluate_run
     from storage.db import open_database
 
     if episodes < 1:
         raise UsageError(f"--episodes must be >= 1, got {episodes}")
     with open_database(db, create=False) as database:
-        result = evaluate_run(database, run_id, episodes=episodes, explore=explore, record=record, seed=seed)
+        result = evaluate_run(
+            database,
+            run_id,
+            episodes=episodes,
+            explore=explore,
+            record=record,
+            seed=seed,
+            record_frames=record_frames,
+        )
     table = Table(title=f"evaluation {result.evaluation_id} of run {run_id} (explore {explore})")
     for column in ("Episode", "Return", "Length", "Solved"):
         table.add_column(column, justify="right")

@@ -45,7 +45,14 @@ class EvaluationResult:
 
 
 def evaluate_run(
-    db: Database, run_id: int, *, episodes: int, explore: str, record: bool, seed: int | None
+    db: Database,
+    run_id: int,
+    *,
+    episodes: int,
+    explore: str,
+    record: bool,
+    seed: int | None,
+    record_frames: bool = False,
 ) -> EvaluationResult:
     run = get_run(db, run_id)
     if run is None:
@@ -66,7 +73,7 @@ def evaluate_run(
     state = torch.load(path, map_location="cpu", weights_only=False)
     eval_seed = config.seed + EVAL_SEED_OFFSET if seed is None else seed
     seeds = Seeds.from_seed(eval_seed)
-    env = make_env(config)
+    env = make_env(config, render=record_frames)
     agent = build_agent(config, env, seeds)
     agent.load_state_dict(state["agent"])
     explorer = None
@@ -81,7 +88,7 @@ def evaluate_run(
     traces: list[EpisodeTrace] = []
     rows = []
     for i in range(episodes):
-        trace = EpisodeTrace("eval", i) if record else None
+        trace = EpisodeTrace("eval", i, frames=[] if record_frames else None) if record else None
         if explorer is not None:
             agent.on_episode_start()
             explorer.on_episode_start(i)

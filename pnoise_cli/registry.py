@@ -62,6 +62,7 @@ class EnvSpec:
     action_kind: str  # discrete | continuous
     summary: str
     kwargs: dict[str, KwargSpec] = field(default_factory=dict)
+    renders: bool = True  # can render RGB frames for --record-frames
     solve_rule: Callable[[dict[str, Any], ProtocolConfig], SolveRule] | None = None
 
 
@@ -125,6 +126,7 @@ ENVS: dict[str, EnvSpec] = {
         action_kind="discrete",
         summary="Chain of thesis 5.1: start in s2, 0.001 at s1, 1 at sN, horizon N+9",
         kwargs={"n": KwargSpec(int, 10, MIN_LENGTH, "chain length N")},
+        renders=False,
         solve_rule=chain_solve_rule,
     ),
     **{
@@ -421,7 +423,12 @@ class Seeds:
         )
 
 
-def make_env(config: RunConfig) -> gym.Env:
+def make_env(config: RunConfig, render: bool = False) -> gym.Env:
+    """The run's env; ``render`` makes it render RGB frames (MuJoCo: MUJOCO_GL=egl or osmesa)."""
+    if render:
+        if not ENVS[config.env.id].renders:
+            raise UsageError(f"{config.env.id} renders no frames; --record-frames needs a MuJoCo env")
+        return gym.make(config.env.id, render_mode="rgb_array", **config.env.kwargs)
     return gym.make(config.env.id, **config.env.kwargs)
 
 

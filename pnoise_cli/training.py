@@ -39,6 +39,7 @@ class EpisodeTrace:
     index: int
     steps: list[tuple[np.ndarray, Any, float, bool, bool]] = field(default_factory=list)
     explorer_states: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
+    frames: list[np.ndarray] | None = None  # rendered frame of each step's state, with --record-frames
 
     def log_state(self, t: int, state: dict[str, Any]) -> None:
         if not self.explorer_states or self.explorer_states[-1][1] != state:
@@ -73,13 +74,17 @@ def run_episode(
     on_step: Any = None,
     explorer_state: Any = None,
     env_action: Any = None,
+    should_stop: Any = None,
 ) -> EpisodeResult:
     """Roll out one episode with ``choose_action(obs)``; ``on_step(obs, a, r, next_obs, term, trunc)``
     is called after each step (the training loop learns there). ``env_action`` maps the agent's
-    action to the env's (DDPG's rescaling); the agent's own action is what is stored."""
+    action to the env's (DDPG's rescaling); the agent's own action is what is stored.
+    ``should_stop()`` ends the episode early after a step (the training budget ran out mid-episode)."""
     obs, _ = env.reset(seed=seed)
     episode_return, length, done, reached_goal = 0.0, 0, False, False
     while not done:
+        if trace is not None and trace.frames is not None:
+            trace.frames.append(small_frame(env.render()))
         action = choose_action(obs)
         next_obs, reward, terminated, truncated, info = env.step(
             action if env_action is None else env_action(action)
@@ -95,22 +100,41 @@ def run_episode(
         episode_return += reward
         length += 1
         obs = next_obs
-        done = terminated or truncated
+        done = terminated or truncated or (should_stop is not None and should_stop())
     return EpisodeResult(episode_return, length, trace, reached_goal)
+
+
+MAX_FRAME_SIDE = 320  # px: larger renders are subsampled, to keep recordings small
+
+
+def small_frame(frame: np.ndarray) -> np.ndarray:
+    """The rendered RGB frame, subsampled by an integer factor until it fits MAX_FRAME_SIDE."""
+    factor = max(1, -(-max(frame.shape[:2]) // MAX_FRAME_SIDE))
+    return np.ascontiguousarray(frame[::factor, ::factor, :3])
 
 
 class Recorder:
     """Writes chosen episode traces as MCAP files and registers them with the run."""
 
     def __init__(
-        self, store: RunStore, db: Database, config: RunConfig, policy: RecordPolicy, file_prefix: str = ""
+        self,
+        store: RunStore,
+        db: Database,
+        config: RunConfig,
+        policy: RecordPolicy,
+        file_prefix: str = "",
+        frames: bool = False,
     ) -> None:
         self.store, self.db, self.config, self.policy = store, db, config, policy
         self.file_prefix = file_prefix
+        self.frames = frames
         self.last_unwritten: tuple[EpisodeTrace, int] | None = None
 
-    def wants_trace(self, phase: str) -> bool:
-        return self.policy.records(phase)
+    def new_trace(self, phase: str, index: int) -> EpisodeTrace | None:
+        """A trace for this episode if the policy may record it, collecting frames if asked."""
+        if not self.policy.records(phase):
+            return None
+        return EpisodeTrace(phase, index, frames=[] if self.frames else None)
 
     def finish_episode(self, trace: EpisodeTrace, episode_id: int) -> None:
         """Record ``trace`` now if the policy wants it, else keep it as the possible 'last'."""
@@ -147,6 +171,8 @@ class Recorder:
                 recorder.log_explorer_state(next_state[0], next_state[1])
                 next_state = next(states, None)
             recorder.log_step(t, obs, action, reward, terminated, truncated)
+        for t, frame in enumerate(trace.frames or []):
+            recorder.log_frame(t, frame)
         info = recorder.close()
         self.store.add_recording(
             episode_id=episode_id, phase=trace.phase, episode_index=trace.index, info=info
@@ -189,19 +215,21 @@ class Trainer:
         name: str | None = None,
         tag: str | None = None,
         record: RecordPolicy | None = None,
+        record_frames: bool = False,
         show_progress: bool = True,
     ) -> None:
         self.config = config
         self.db = db
         torch.set_num_threads(config.protocol.threads)
         self.seeds = Seeds.from_seed(config.seed)
-        self.env = make_env(config)
-        self.eval_env = make_env(config)
+        self.record = record or RecordPolicy()
+        # Only the env whose episodes are recorded renders: rendering is slow.
+        self.env = make_env(config, render=record_frames and self.record.records("train"))
+        self.eval_env = make_env(config, render=record_frames and self.record.records("eval"))
         self.agent = build_agent(config, self.env, self.seeds)
         self.explorer = build_explorer(config, self.agent, self.seeds)
         self.rule: SolveRule | None = solve_rule(config)
         self.tracker: SolveTracker | None = self.rule.tracker() if self.rule else None
-        self.record = record or RecordPolicy()
         self.show_progress = show_progress
         spec = ENVS[config.env.id]
         self.store = RunStore.create(
@@ -221,7 +249,7 @@ class Trainer:
             package_versions=provenance.package_versions(),
             host=provenance.host(),
         )
-        self.recorder = Recorder(self.store, db, config, self.record)
+        self.recorder = Recorder(self.store, db, config, self.record, frames=record_frames)
         self.global_step = 0
         self.train_episodes = 0
         self.eval_episodes = 0
@@ -250,6 +278,10 @@ class Trainer:
         if p.steps is not None and self.global_step >= p.steps:
             return False
         return not (p.stop_when_solved and self.solved)
+
+    def step_budget_spent(self) -> bool:
+        steps = self.config.protocol.steps
+        return steps is not None and self.global_step >= steps
 
     def on_train_step(
         self,
@@ -287,7 +319,7 @@ class Trainer:
         index = self.train_episodes
         self.agent.on_episode_start()
         self.explorer.on_episode_start(index)
-        trace = EpisodeTrace("train", index) if self.recorder.wants_trace("train") else None
+        trace = self.recorder.new_trace("train", index)
         state_at_start = self.explorer.state()
         result = run_episode(
             self.env,
@@ -297,6 +329,7 @@ class Trainer:
             on_step=self.on_train_step,
             explorer_state=self.explorer_numbers,
             env_action=self.agent.env_action,
+            should_stop=self.step_budget_spent,
         )
         self.train_episodes += 1
         fields = self.episode_fields("train", index, result, state_at_start)
@@ -308,7 +341,7 @@ class Trainer:
         results = []
         for _ in range(self.config.protocol.eval_episodes):
             index = self.eval_episodes
-            trace = EpisodeTrace("eval", index) if self.recorder.wants_trace("eval") else None
+            trace = self.recorder.new_trace("eval", index)
             result = run_episode(
                 self.eval_env,
                 self.agent.eval_action,

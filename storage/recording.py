@@ -187,6 +187,18 @@ class EpisodeRecorder:
             raise ValueError("explorer state must not contain 't' (it is the step index)")
         self.log(EXPLORER_TOPIC, t, {"t": int(t), **state})
 
+    def log_frame(self, t: int, rgb: Any, frame_id: str = "camera") -> None:
+        """Record the rendered frame of step ``t`` as a PNG ``foxglove.CompressedImage``."""
+        from storage.images import COMPRESSED_IMAGE_SCHEMA, IMAGE_TOPIC, encode_png
+
+        if IMAGE_TOPIC not in self._channels:
+            self.add_channel(IMAGE_TOPIC, COMPRESSED_IMAGE_SCHEMA["title"], COMPRESSED_IMAGE_SCHEMA)
+        self.log(
+            IMAGE_TOPIC,
+            t,
+            {"timestamp": foxglove_time(t), "frame_id": frame_id, "data": encode_png(rgb), "format": "png"},
+        )
+
     def close(self) -> RecordingInfo:
         """Write the summary, close the file and describe it. Calling again returns the same info."""
         if self._info is None:

@@ -29,6 +29,7 @@ COS_THRESHOLD = 0.8
 FRAME_SKIP = 5  # 5 x 0.01 s = rllab's 0.05 s box2d step
 RESET_CENTER = np.array([0.0, 0.0, np.pi, 0.0])  # x, x_dot, theta, theta_dot
 RESET_HALF_WIDTH = np.array([1.0, 2.0, 1.0, 3.0])
+CAMERA = {"distance": 9.0, "elevation": -5.0, "azimuth": 90.0, "lookat": np.array([0.0, 0.0, 0.8])}
 
 
 class SparseCartpoleSwingupEnv(MujocoEnv, utils.EzPickle):
@@ -49,7 +50,7 @@ class SparseCartpoleSwingupEnv(MujocoEnv, utils.EzPickle):
             FRAME_SKIP,
             observation_space=observation_space,
             render_mode=render_mode,
-            default_camera_config={"distance": 9.0, "elevation": -5.0, "azimuth": 90.0, "lookat": [0, 0, 0.8]},
+            default_camera_config=CAMERA,
             **kwargs,
         )
 

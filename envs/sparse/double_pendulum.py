@@ -32,6 +32,7 @@ LINK_LENGTH = 1.0
 TIP_DISTANCE = 1.0
 FRAME_SKIP = 2  # rllab: frame_skip 2 of 0.01 s box2d steps
 RESET_STD = np.array([0.1, 0.1, 0.01, 0.01])  # a1, a2, w1, w2
+CAMERA = {"distance": 7.0, "elevation": 0.0, "azimuth": 90.0, "lookat": np.array([0.0, 0.0, 0.0])}
 
 
 class SparseDoublePendulumEnv(MujocoEnv, utils.EzPickle):
@@ -59,7 +60,7 @@ class SparseDoublePendulumEnv(MujocoEnv, utils.EzPickle):
             FRAME_SKIP,
             observation_space=observation_space,
             render_mode=render_mode,
-            default_camera_config={"distance": 7.0, "elevation": 0.0, "azimuth": 90.0, "lookat": [0, 0, 0]},
+            default_camera_config=CAMERA,
             **kwargs,
         )
         # The model's single motor drives the base joint; retarget it for rllab's elbow variant.

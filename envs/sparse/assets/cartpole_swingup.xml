@@ -7,7 +7,7 @@
   [-10, 10] N, control period 0.05 s (here 5 steps of 0.01 s). Friction in the box2d model is
   negligible (0.0005 and 2e-6) and is left out. The hinge turns about -y so that, as in box2d,
   a positive angle turns the pole counter-clockwise in the x-z plane (tip towards -x); angle 0 is
-  upright, pi hanging down.
+  upright, pi hanging down. The pole sits 0.26 m in front of the cart (y) only to be visible.
 -->
 <mujoco model="sparse_cartpole_swingup">
   <compiler angle="radian" inertiafromgeom="false"/>
@@ -31,7 +31,7 @@
       <joint name="slider" type="slide" axis="1 0 0"/>
       <inertial pos="0 0 0" mass="1" diaginertia="0.1 0.1 0.1"/>
       <geom name="cart" type="box" size="0.5773503 0.2 0.4330127" rgba="0.7 0.5 0.3 1"/>
-      <body name="pole" pos="0 0 0.4330127">
+      <body name="pole" pos="0 -0.26 0.4330127">
         <joint name="hinge" type="hinge" axis="0 -1 0"/>
         <!-- 0.1 kg plate 0.1 x 1.0: I_cm = m (w^2 + h^2) / 12 about the hinge axis. -->
         <inertial pos="0 0 0.5" mass="0.1" diaginertia="0.00841667 0.00841667 0.0000833"/>
