@@ -37,7 +37,7 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from throughput import Variant, pnoise_dqn_chain, run_case, sb3_dqn_chain  # noqa: E402
+from throughput import Variant, pnoise_dqn_chain, run_case, sb3_dqn_chain
 
 
 def forward_plan(mlp: nn.Module) -> Callable[[torch.Tensor], torch.Tensor]:
@@ -218,15 +218,14 @@ def check_manual_gradients(n: int) -> float:
     """Max |grad difference| between the hand-written backward and autograd on one batch."""
     import copy
 
+    import gymnasium as gym
     import numpy as np
 
+    import envs  # noqa: F401
     from pnoise_cli.agents.dqn import DQNAgent
     from pnoise_cli.registry import resolve_config
 
-    import envs  # noqa: F401
-
     config = resolve_config("dqn", "eps-greedy", "Chain-v0", {"n": n}, 0, {"agent.loss": "huber"})
-    import gymnasium as gym
 
     env = gym.make("Chain-v0", n=n)
     agent = DQNAgent(env.observation_space, env.action_space, config.agent, np.random.default_rng(0))
@@ -254,7 +253,8 @@ def check_manual_gradients(n: int) -> float:
         group["lr"] = 0.0
     agent.update(batch)
     return max(
-        (a.grad - b.grad).abs().max().item() for a, b in zip(reference.parameters(), agent.q_net.parameters())
+        (a.grad - b.grad).abs().max().item()
+        for a, b in zip(reference.parameters(), agent.q_net.parameters(), strict=True)
     )
 
 

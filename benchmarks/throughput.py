@@ -98,7 +98,8 @@ def print_table(title: str, variants: list[Variant], repeats: int, sb3_median: f
         for line in [headers, *rows]:
             print(
                 "  ".join(
-                    cell.rjust(w) if i else cell.ljust(w) for i, (cell, w) in enumerate(zip(line, widths))
+                    cell.rjust(w) if i else cell.ljust(w)
+                    for i, (cell, w) in enumerate(zip(line, widths, strict=True))
                 )
             )
         return
@@ -178,7 +179,7 @@ def pnoise_dqn_chain(
             start = time.perf_counter()
             trainer.run()  # includes the final checkpoint and the last database writes
             seconds = time.perf_counter() - start
-            return trainer.global_step, seconds  # the loop stops at an episode end: >= steps
+            return trainer.global_step, seconds  # the steps actually taken
         finally:
             db.close()
 

@@ -165,9 +165,21 @@ def test_running_normalizer_matches_numpy_and_clips() -> None:
 def test_soft_update_moves_targets_by_tau() -> None:
     online, target = nn.Linear(3, 2), nn.Linear(3, 2)
     before = [p.detach().clone() for p in target.parameters()]
-    soft_update(target, online, 0.001)
+    soft_update(list(target.parameters()), list(online.parameters()), 0.001)
     for b, t, o in zip(before, target.parameters(), online.parameters(), strict=True):
         assert torch.allclose(t, 0.999 * b + 0.001 * o)
+
+
+def test_critic_l2_is_weight_decay_on_hidden_weights_only() -> None:
+    # Adam's coupled weight decay adds l2 * w to the gradient: the gradient of 0.5 * l2 * ||w||^2.
+    _, _, agent, _ = build()
+    groups = agent.critic_optimizer.param_groups
+    assert groups[0]["weight_decay"] == 1e-2 and groups[1]["weight_decay"] == 0.0
+    decayed = {id(p) for p in groups[0]["params"]}
+    assert decayed == {id(w) for w in agent.critic.l2_weights()}
+    assert id(agent.critic.output.weight) not in decayed
+    assert all(id(p) not in decayed for p in agent.critic.output.parameters())
+    assert len(groups[0]["params"]) + len(groups[1]["params"]) == len(list(agent.critic.parameters()))
 
 
 def test_ddpg_learns_a_fixed_target_and_stores_normalized_actions() -> None:

@@ -72,9 +72,10 @@ def rms_action_distance(actions: torch.Tensor, perturbed_actions: torch.Tensor) 
 
 
 @torch.no_grad()
-def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
-    """theta_target <- (1 - tau) theta_target + tau theta (Lillicrap et al. 2015)."""
-    torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
+def soft_update(target: list[torch.Tensor], online: list[torch.Tensor], tau: float) -> None:
+    """theta_target <- (1 - tau) theta_target + tau theta (Lillicrap et al. 2015), for the
+    parameter lists of a target network and its online network."""
+    torch._foreach_lerp_(target, online, tau)
 
 
 class DDPGAgent(Agent):
@@ -103,9 +104,22 @@ class DDPGAgent(Agent):
         self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=c.actor_learning_rate, fused=True)
+        # The critic's L2 term 0.5 * l2 * sum(w^2) on its hidden weights (the reference's
+        # tf l2_regularizer) has gradient l2 * w: exactly Adam's coupled weight_decay on that group.
+        l2_ids = {id(w) for w in self.critic.l2_weights()}
         self.critic_optimizer = torch.optim.Adam(
-            self.critic.parameters(), lr=c.critic_learning_rate, fused=True
+            [
+                {"params": self.critic.l2_weights(), "weight_decay": c.critic_l2},
+                {"params": [p for p in self.critic.parameters() if id(p) not in l2_ids], "weight_decay": 0.0},
+            ],
+            lr=c.critic_learning_rate,
+            fused=True,
         )
+        # Parameter lists, built once: soft updates run after every gradient step.
+        self._target_pairs = [
+            (list(self.target_critic.parameters()), list(self.critic.parameters())),
+            (list(self.target_actor.parameters()), list(self.actor.parameters())),
+        ]
         self.normalizer = (
             RunningNormalizer((obs_dim,), clip=c.observation_clip)
             if c.normalize_observations
@@ -175,12 +189,7 @@ class DDPGAgent(Agent):
             next_q = self.target_critic(next_obs, self.target_actor(next_obs))
             target = batch.rewards + c.gamma * (1.0 - batch.dones) * next_q
         q = self.critic(obs, batch.actions)
-        critic_loss = (q - target).pow(2).mean()
-        if c.critic_l2 > 0:
-            # tf.contrib.layers.l2_regularizer(scale) of the reference: scale * sum(w^2) / 2.
-            critic_loss = critic_loss + 0.5 * c.critic_l2 * sum(
-                w.pow(2).sum() for w in self.critic.l2_weights()
-            )
+        critic_loss = (q - target).pow(2).mean()  # + the L2 term, applied as the optimizer's weight decay
         self.critic_optimizer.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_optimizer.step()
@@ -190,8 +199,8 @@ class DDPGAgent(Agent):
         actor_loss.backward()
         self.actor_optimizer.step()
 
-        soft_update(self.target_critic, self.critic, c.tau)
-        soft_update(self.target_actor, self.actor, c.tau)
+        for target_params, online_params in self._target_pairs:
+            soft_update(target_params, online_params, c.tau)
         return critic_loss.detach(), actor_loss.detach()
 
     def state_dict(self) -> dict[str, Any]:
