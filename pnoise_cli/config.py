@@ -38,6 +38,10 @@ class DQNConfig:
     # The reference code marks the horizon as terminal in the TD target; False bootstraps through
     # time-limit truncation instead (the gymnasium reading of `truncated`).
     truncation_is_terminal: bool = True
+    reward_clip: float | None = None  # Atari: rewards clipped to [-1, 1] for learning only
+    # Atari: a lost life ends the TD target (info["life_lost"]); the episode, and the score
+    # that is stored, go on until the game is over (Mnih et al. 2015).
+    terminal_on_life_loss: bool = False
     # Bootstrapped DQN (Osband et al. 2016); ignored by plain DQN.
     heads: int = 20
     mask_probability: float = 0.5

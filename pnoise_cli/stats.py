@@ -7,7 +7,8 @@ Percentiles use numpy's default linear interpolation between order statistics.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import math
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,3 +53,229 @@ def summarize(values: Iterable[float]) -> Summary:
         return Summary(n=0, median=None, q25=None, q75=None)
     q25, mid, q75 = np.percentile(data, [25.0, 50.0, 75.0])
     return Summary(n=int(data.size), median=float(mid), q25=float(q25), q75=float(q75))
+
+
+# -- aggregate estimators across tasks (Agarwal et al. 2021) ----------------------------------------
+#
+# R. Agarwal, M. Schwarzer, P. S. Castro, A. Courville, M. G. Bellemare, "Deep Reinforcement
+# Learning at the Edge of the Statistical Precipice", NeurIPS 2021. With a handful of seeds per task,
+# point estimates are unreliable; the paper recommends the interquartile mean (IQM) of normalized
+# scores pooled over all runs of all tasks, with percentile confidence intervals from a *stratified*
+# bootstrap (runs resampled within each task, so every resample keeps the task mix), and the
+# probability of improvement P(X > Y) as a scale-free pairwise comparison. The definitions below
+# follow the paper's reference implementation (the `rliable` library) so numbers are comparable.
+
+#: Bootstrap resamples per interval (rliable's default for interval estimates).
+BOOTSTRAP_REPS = 2000
+#: Fixed seed of every bootstrap: the same database always gives the same intervals.
+BOOTSTRAP_SEED = 0
+#: Two-sided coverage of the percentile intervals.
+CONFIDENCE = 0.95
+
+
+@dataclass(frozen=True)
+class Interval:
+    """A point estimate with a bootstrap percentile confidence interval ``[low, high]``."""
+
+    estimate: float
+    low: float
+    high: float
+
+
+def _trim(size: int) -> int:
+    # scipy.stats.trim_mean(x, 0.25), which rliable's IQM calls: floor(n / 4) values cut at each end.
+    return size // 4
+
+
+def iqm(values: Iterable[float]) -> float | None:
+    """The interquartile mean: the mean of the values left after cutting ``floor(n/4)`` of the
+    smallest and as many of the largest (the 25% trimmed mean of Agarwal et al. 2021 / rliable).
+    Robust to outlier runs like the median, but uses half the data instead of one or two values.
+    None when empty."""
+    data = np.sort(_as_array(values))
+    if data.size == 0:
+        return None
+    k = _trim(data.size)
+    return float(data[k : data.size - k].mean())
+
+
+def iqm_rows(matrix: np.ndarray) -> np.ndarray:
+    """The IQM of every row of a 2-D array (one bootstrap resample per row), vectorized."""
+    data = np.sort(np.asarray(matrix, dtype=float), axis=1)
+    k = _trim(data.shape[1])
+    return data[:, k : data.shape[1] - k].mean(axis=1)
+
+
+def _task_arrays(tasks: Sequence[Iterable[float]]) -> list[np.ndarray]:
+    arrays = [_as_array(task) for task in tasks]
+    return [a for a in arrays if a.size > 0]
+
+
+def _percentile_interval(estimate: float, samples: np.ndarray, confidence: float) -> Interval:
+    tail = 100.0 * (1.0 - confidence) / 2.0
+    low, high = np.percentile(samples, [tail, 100.0 - tail])
+    return Interval(float(estimate), float(low), float(high))
+
+
+def stratified_bootstrap(
+    tasks: Sequence[Iterable[float]],
+    statistic: Callable[[np.ndarray], np.ndarray] = iqm_rows,
+    *,
+    reps: int = BOOTSTRAP_REPS,
+    seed: int = BOOTSTRAP_SEED,
+    confidence: float = CONFIDENCE,
+) -> Interval | None:
+    """A percentile interval for ``statistic`` of the scores pooled over ``tasks`` (one sequence of
+    per-run scores per task), from a bootstrap stratified by task (Agarwal et al. 2021, sec. 4):
+    each resample draws, for every task, as many runs as it has, with replacement, from that task's
+    runs only. ``statistic`` maps a ``(reps, runs)`` array to one value per row (default: IQM).
+
+    The generator is seeded with ``seed`` on every call and the tasks are drawn in the order given,
+    so the same input always gives the same interval. Tasks without runs are ignored; None when no
+    task has any.
+    """
+    arrays = _task_arrays(tasks)
+    if not arrays:
+        return None
+    rng = np.random.default_rng(seed)
+    pooled = np.concatenate(arrays)
+    resampled = np.concatenate([a[rng.integers(0, a.size, size=(reps, a.size))] for a in arrays], axis=1)
+    estimate = float(statistic(pooled[None, :])[0])
+    return _percentile_interval(estimate, statistic(resampled), confidence)
+
+
+def _win_matrix(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """W[i, j] = 1 if x_i > y_j, 1/2 if x_i == y_j, else 0: the Mann-Whitney kernel."""
+    return (x[:, None] > y[None, :]) + 0.5 * (x[:, None] == y[None, :])
+
+
+def probability_of_improvement(
+    x_tasks: Sequence[Iterable[float]], y_tasks: Sequence[Iterable[float]]
+) -> float | None:
+    """P(X > Y) of Agarwal et al. 2021 (sec. 4.3): for each task, the probability that a run of X
+    scores higher than a run of Y, ties counted 1/2 (the Mann-Whitney U statistic divided by
+    ``n * m``), averaged over the tasks where both have runs (paired by position in the two
+    sequences). None when there is no such task."""
+    per_task = [
+        float(_win_matrix(x, y).mean())
+        for x, y in zip(map(_as_array, x_tasks), map(_as_array, y_tasks), strict=True)
+        if x.size and y.size
+    ]
+    return float(np.mean(per_task)) if per_task else None
+
+
+def probability_of_improvement_interval(
+    x_tasks: Sequence[Iterable[float]],
+    y_tasks: Sequence[Iterable[float]],
+    *,
+    reps: int = BOOTSTRAP_REPS,
+    seed: int = BOOTSTRAP_SEED,
+    confidence: float = CONFIDENCE,
+) -> Interval | None:
+    """P(X > Y) with a percentile interval from a stratified bootstrap that resamples X's and Y's
+    runs independently within each task (rliable's StratifiedIndependentBootstrap). Seeded as
+    ``stratified_bootstrap``; None when no task has runs of both."""
+    pairs = [
+        (x, y)
+        for x, y in zip(map(_as_array, x_tasks), map(_as_array, y_tasks), strict=True)
+        if x.size and y.size
+    ]
+    if not pairs:
+        return None
+    rng = np.random.default_rng(seed)
+    total = np.zeros(reps)
+    for x, y in pairs:
+        wins = _win_matrix(x, y)
+        # A resample's P(X > Y) is the mean of W over its drawn (i, j) pairs; with cx[i], cy[j] the
+        # times run i of X and run j of Y were drawn, that is cx @ W @ cy / (n m): no n x m x reps array.
+        cx = _draw_counts(rng, x.size, reps)
+        cy = _draw_counts(rng, y.size, reps)
+        total += np.einsum("ri,ij,rj->r", cx, wins, cy) / (x.size * y.size)
+    estimate = probability_of_improvement([x for x, _ in pairs], [y for _, y in pairs])
+    assert estimate is not None
+    return _percentile_interval(estimate, total / len(pairs), confidence)
+
+
+def _draw_counts(rng: np.random.Generator, size: int, reps: int) -> np.ndarray:
+    """How often each of ``size`` items was drawn, per resample of ``size`` draws with replacement."""
+    draws = rng.integers(0, size, size=(reps, size))
+    counts = np.zeros((reps, size))
+    np.add.at(counts, (np.arange(reps)[:, None], draws), 1.0)
+    return counts
+
+
+# -- a one-sided two-sample test for regressions ---------------------------------------------------
+
+#: Above this many values in total, the Mann-Whitney p-value uses the normal approximation.
+EXACT_MAX_VALUES = 60
+
+
+def _midranks(pooled: np.ndarray) -> np.ndarray:
+    """1-based ranks of ``pooled`` with ties given the mean of the ranks they span."""
+    order = np.argsort(pooled, kind="stable")
+    sorted_values = pooled[order]
+    ranks = np.empty(pooled.size)
+    start = 0
+    for end in range(1, pooled.size + 1):
+        if end == pooled.size or sorted_values[end] != sorted_values[start]:
+            ranks[order[start:end]] = (start + 1 + end) / 2.0
+            start = end
+    return ranks
+
+
+def mann_whitney_less(x: Iterable[float], y: Iterable[float]) -> float | None:
+    """One-sided Mann-Whitney U test of "X tends to be smaller than Y": the p-value
+    P(U <= u_observed) under the null that X and Y have the same distribution, with
+    U = #{x_i > y_j} + #{x_i == y_j} / 2.
+
+    Up to EXACT_MAX_VALUES values in total the p-value is exact: the permutation distribution of
+    the rank sum of X given the observed ties, counted by dynamic programming over all
+    C(n+m, n) splits (so it is valid for the few seeds of a benchmark, where the normal
+    approximation is poor). Beyond that: the normal approximation with tie and continuity
+    corrections. None when either sample is empty.
+    """
+    xs, ys = _as_array(x), _as_array(y)
+    n, m = xs.size, ys.size
+    if n == 0 or m == 0:
+        return None
+    ranks = _midranks(np.concatenate([xs, ys]))
+    rank_sum = float(ranks[:n].sum())  # U = rank_sum - n (n + 1) / 2
+    if n + m <= EXACT_MAX_VALUES:
+        return _exact_rank_sum_cdf(ranks, n, rank_sum)
+    total = n + m
+    mean = n * (total + 1) / 2.0
+    _, tie_counts = np.unique(ranks, return_counts=True)
+    ties = float((tie_counts**3 - tie_counts).sum())
+    variance = n * m / 12.0 * ((total + 1) - ties / (total * (total - 1)))
+    if variance <= 0:
+        return 1.0  # every value equal: no evidence either way
+    z = (rank_sum - mean + 0.5) / np.sqrt(variance)
+    return float(0.5 * math.erfc(-z / math.sqrt(2.0)))
+
+
+def _exact_rank_sum_cdf(ranks: np.ndarray, n: int, observed: float) -> float:
+    """P(sum of n ranks drawn without replacement from ``ranks`` <= observed), every n-subset
+    equally likely. Midranks are multiples of 1/2, so doubled they are integers to count over."""
+    doubled = np.rint(2 * ranks).astype(int)
+    limit = round(2 * observed)
+    # ways[k, s]: number of k-subsets of the items seen so far whose doubled rank sum is s <= limit.
+    ways = np.zeros((n + 1, limit + 1))
+    ways[0, 0] = 1.0
+    for r in doubled:
+        if r <= limit:
+            shifted = np.zeros_like(ways)
+            shifted[1:, r:] = ways[:-1, : limit + 1 - r]
+            ways += shifted
+    return float(min(1.0, ways[n].sum() / math.comb(ranks.size, n)))
+
+
+def holm(pvalues: Sequence[float]) -> list[float]:
+    """Holm-Bonferroni adjusted p-values (family-wise error control over several cells), in the
+    order given."""
+    order = sorted(range(len(pvalues)), key=lambda i: pvalues[i])
+    adjusted = [0.0] * len(pvalues)
+    running = 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (len(pvalues) - rank) * pvalues[i]))
+        adjusted[i] = running
+    return adjusted

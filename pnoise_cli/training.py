@@ -76,7 +76,7 @@ def run_episode(
     env_action: Any = None,
     should_stop: Any = None,
 ) -> EpisodeResult:
-    """Roll out one episode with ``choose_action(obs)``; ``on_step(obs, a, r, next_obs, term, trunc)``
+    """Roll out one episode with ``choose_action(obs)``; ``on_step(obs, a, r, next_obs, term, trunc, info)``
     is called after each step (the training loop learns there). ``env_action`` maps the agent's
     action to the env's (DDPG's rescaling); the agent's own action is what is stored.
     ``should_stop()`` ends the episode early after a step (the training budget ran out mid-episode)."""
@@ -96,7 +96,7 @@ def run_episode(
                 trace.log_state(length, explorer_state())
             trace.steps.append((obs, action, reward, terminated, truncated))
         if on_step is not None:
-            on_step(obs, action, reward, next_obs, terminated, truncated)
+            on_step(obs, action, reward, next_obs, terminated, truncated, info)
         episode_return += reward
         length += 1
         obs = next_obs
@@ -291,7 +291,11 @@ class Trainer:
         next_obs: np.ndarray,
         terminated: bool,
         truncated: bool,
+        info: dict[str, Any],
     ) -> None:
+        # A lost life is terminal for learning only (Atari): the episode itself goes on.
+        if info.get("life_lost") and getattr(self.config.agent, "terminal_on_life_loss", False):
+            terminated = True
         self.agent.observe(obs, action, reward, next_obs, terminated, truncated)
         self.global_step += 1
         losses = self.agent.learn(self.global_step, self.train_episodes)

@@ -80,7 +80,7 @@ class BootstrappedDQNAgent(DQNAgent):
         done = terminated or (truncated and self.config.truncation_is_terminal)
         # m ~ Bernoulli(p)^K: which heads may train on this transition.
         mask = (self.rng.random(self.config.heads) < self.config.mask_probability).astype(np.float32)
-        self.replay.add(obs, action, reward, next_obs, done, mask)
+        self.replay.add(obs, action, self.learning_reward(reward), next_obs, done, mask)
 
     def update(self, batch: Batch) -> torch.Tensor:
         """Every head k takes the DQN step of eq. 2.10 on the transitions its mask admits."""

@@ -97,7 +97,12 @@ class DQNAgent(Agent):
         truncated: bool,
     ) -> None:
         done = terminated or (truncated and self.config.truncation_is_terminal)
-        self.replay.add(obs, action, reward, next_obs, done)
+        self.replay.add(obs, action, self.learning_reward(reward), next_obs, done)
+
+    def learning_reward(self, reward: float) -> float:
+        """The reward the TD target sees: clipped where the config asks (Atari), else as is."""
+        clip = self.config.reward_clip
+        return reward if clip is None else max(-clip, min(clip, reward))
 
     def learning_started(self, global_step: int, completed_episodes: int) -> bool:
         c = self.config

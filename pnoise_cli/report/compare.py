@@ -4,6 +4,10 @@ The database is read with a single query: one row per matching run, with its cou
 training episodes computed in SQL by a correlated subquery (it uses the (run_id, phase, index)
 index, so a filter to a few runs never scans the whole episodes table). Medians and quartiles are
 then taken in Python over those per-run values, since SQLite has no percentile function.
+
+Cells are (env, group), where the group is the runs' values of the ``by`` fields: by default
+(agent, explorer); any stored run field (code_version, tag, ...) or a config key such as
+``agent.learning_rate`` may be used instead, to compare two code versions or two settings.
 """
 
 from __future__ import annotations
@@ -66,10 +70,104 @@ class CompareRow:
     unsolved_at_cap: int
     cap: int | None
     median_solved_train_episodes: float | None
+    # The cell's (field, value) pairs of the ``by`` fields; with the default by, agent and explorer.
+    group: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def group_values(self) -> tuple[Any, ...]:
+        return tuple(value for _, value in self.group)
 
 
-def _run_query(filters: CompareFilters) -> Any:
-    """The per-run SELECT: outcome columns, episode cap and solved-training-episode count."""
+# -- grouping fields --------------------------------------------------------------------------
+
+DEFAULT_BY: tuple[str, ...] = ("agent", "explorer")
+#: Run columns a comparison may group by. The env is always part of a cell, so it is not listed.
+RUN_FIELDS: dict[str, Any] = {
+    "agent": Run.agent,
+    "explorer": Run.explorer,
+    "code_version": Run.code_version,
+    "tag": Run.tag,
+    "name": Run.name,
+    "status": Run.status,
+    "host": Run.host,
+    "seed": Run.seed,
+    "config_hash": Run.config_hash,
+}
+_ENV_FIELDS = frozenset({"env", "env_id", "env_key", "env_family", "env_kwargs"})
+#: Top-level sections of a stored config (RunConfig.to_dict) that dotted keys may start with.
+CONFIG_SECTIONS = frozenset({"agent", "explorer", "protocol", "env", "seed", "agent_name", "explorer_name"})
+
+
+def config_path(name: str) -> tuple[str, ...] | None:
+    """The JSON path into ``runs.config`` that a ``by`` field names, or None for a run column.
+
+    "agent.learning_rate" -> ("agent", "learning_rate"); a "config." prefix is accepted and forces
+    the config reading ("config.seed" is the config's seed, "seed" the run column).
+    """
+    if name.startswith("config."):
+        return tuple(name.removeprefix("config.").split("."))
+    if name in RUN_FIELDS:
+        return None
+    parts = tuple(name.split("."))
+    if len(parts) >= 2 and parts[0] in CONFIG_SECTIONS:
+        return parts
+    return ()
+
+
+def check_by(by: Sequence[str]) -> tuple[str, ...]:
+    """``by`` as a tuple, checked: raises ValueError naming the first field that is not a run
+    column or a config key, or that names the env (always part of a cell)."""
+    fields = tuple(by)
+    if not fields:
+        raise ValueError("group by at least one field")
+    for name in fields:
+        if name in _ENV_FIELDS:
+            raise ValueError(f"cannot group by {name!r}: every cell is already one env")
+        path = config_path(name)
+        if path == () or (path is not None and not all(path)):
+            raise ValueError(
+                f"unknown field {name!r}: group by one of {', '.join(RUN_FIELDS)} or a config key such"
+                " as agent.learning_rate"
+            )
+    if len(set(fields)) != len(fields):
+        raise ValueError(f"a field appears twice in {', '.join(fields)}")
+    return fields
+
+
+def group_column(name: str) -> Any:
+    """The SQL expression of a ``by`` field: a run column, or a JSON value of the config."""
+    path = config_path(name)
+    if path is None:
+        return RUN_FIELDS[name]
+    return Run.config[path]
+
+
+def hashable(value: Any) -> Any:
+    """A JSON value as a dict key: lists and dicts become their canonical JSON text."""
+    if isinstance(value, list | dict):
+        return json.dumps(value, sort_keys=True)
+    return value
+
+
+def filter_clauses(filters: CompareFilters) -> list[Any]:
+    """The WHERE conditions on runs that ``filters`` asks for (used by every report query)."""
+    clauses: list[Any] = []
+    if filters.env:
+        clauses.append(or_(Run.env_id.in_(filters.env), Run.env_key.in_(filters.env)))
+    if filters.agent:
+        clauses.append(Run.agent.in_(filters.agent))
+    if filters.explorer:
+        clauses.append(Run.explorer.in_(filters.explorer))
+    if filters.tag:
+        clauses.append(Run.tag.in_(filters.tag))
+    if filters.status:
+        clauses.append(Run.status.in_(filters.status))
+    return clauses
+
+
+def _run_query(filters: CompareFilters, by: Sequence[str] = DEFAULT_BY) -> Any:
+    """The per-run SELECT: outcome columns, episode cap, solved-training-episode count and the
+    ``by`` fields (labelled by_0, by_1, ...)."""
     solved_train = (
         select(func.count(Episode.id))
         .where(Episode.run_id == Run.id, Episode.phase == "train", Episode.solved.is_(True))
@@ -89,18 +187,9 @@ def _run_query(filters: CompareFilters) -> Any:
         Run.train_episodes,
         Run.config[("protocol", "episodes")].as_integer().label("cap"),
         solved_train.label("solved_train"),
+        *(group_column(name).label(f"by_{i}") for i, name in enumerate(by)),
     )
-    if filters.env:
-        stmt = stmt.where(or_(Run.env_id.in_(filters.env), Run.env_key.in_(filters.env)))
-    if filters.agent:
-        stmt = stmt.where(Run.agent.in_(filters.agent))
-    if filters.explorer:
-        stmt = stmt.where(Run.explorer.in_(filters.explorer))
-    if filters.tag:
-        stmt = stmt.where(Run.tag.in_(filters.tag))
-    if filters.status:
-        stmt = stmt.where(Run.status.in_(filters.status))
-    return stmt
+    return stmt.where(*filter_clauses(filters))
 
 
 def _value_key(value: Any) -> tuple[int, Any]:
@@ -116,21 +205,50 @@ def _kwargs_key(kwargs: dict[str, Any] | None) -> tuple[tuple[str, tuple[int, An
     return tuple((name, _value_key(value)) for name, value in sorted((kwargs or {}).items()))
 
 
-def _row_sort_key(row: CompareRow) -> tuple[Any, ...]:
+def env_sort_key(
+    env_family: str, env_id: str, env_kwargs: dict[str, Any] | None, env_key: str
+) -> tuple[Any, ...]:
+    """Envs by family, id, then kwargs numerically (n=20 before n=100)."""
     # env_key last among the env fields only breaks ties between kwargs that compare equal.
-    return (row.env_family, row.env_id, _kwargs_key(row.env_kwargs), row.env_key, row.agent, row.explorer)
+    return (env_family, env_id, _kwargs_key(env_kwargs), env_key)
 
 
-def compare_rows(session: Session, filters: CompareFilters | None = None) -> list[CompareRow]:
-    """One CompareRow per (env_key, agent, explorer) among the runs that pass ``filters``, sorted by
-    env family, env id, env kwargs (numerically), agent and explorer."""
+def group_sort_key(values: Sequence[Any]) -> tuple[tuple[int, Any], ...]:
+    """Group values in order, numbers numerically; a missing value (None) sorts last."""
+    return tuple((3, "") if v is None else _value_key(v) for v in values)
+
+
+def _row_sort_key(row: CompareRow) -> tuple[Any, ...]:
+    env = env_sort_key(row.env_family, row.env_id, row.env_kwargs, row.env_key)
+    return (*env, group_sort_key(row.group_values))
+
+
+def _common(values: list[str]) -> str:
+    """The one value all runs of a cell share, or "*" when they differ."""
+    return values[0] if len(set(values)) == 1 else "*"
+
+
+def compare_rows(
+    session: Session, filters: CompareFilters | None = None, by: Sequence[str] = DEFAULT_BY
+) -> list[CompareRow]:
+    """One CompareRow per (env_key, group) among the runs that pass ``filters``, where the group is
+    the runs' values of the ``by`` fields (default agent and explorer); sorted by env family, env
+    id, env kwargs (numerically) and the group values. Raises ValueError for a bad ``by`` (see
+    check_by), and when a config key is missing from every matching run's config (a typo)."""
     filters = filters if filters is not None else CompareFilters()
-    cells: dict[tuple[str, str, str], list[Any]] = {}
-    for run in session.execute(_run_query(filters)):
-        cells.setdefault((run.env_key, run.agent, run.explorer), []).append(run)
+    by = check_by(by)
+    cells: dict[tuple[Any, ...], list[Any]] = {}
+    groups: dict[tuple[Any, ...], tuple[Any, ...]] = {}
+    for run in session.execute(_run_query(filters, by)):
+        values = tuple(run[-len(by) :])
+        key = (run.env_key, *map(hashable, values))
+        cells.setdefault(key, []).append(run)
+        groups.setdefault(key, values)
+    _check_config_keys_found(by, groups.values())
 
     rows = []
-    for (env_key, agent, explorer), runs in cells.items():
+    for key, runs in cells.items():
+        env_key = key[0]
         to_solve: list[float] = []
         at_cap = 0
         for run in runs:
@@ -150,8 +268,8 @@ def compare_rows(session: Session, filters: CompareFilters | None = None) -> lis
                 env_id=first.env_id,
                 env_kwargs=dict(first.env_kwargs or {}),
                 env_key=env_key,
-                agent=agent,
-                explorer=explorer,
+                agent=_common([r.agent for r in runs]),
+                explorer=_common([r.explorer for r in runs]),
                 runs=len(runs),
                 final_return=summarize(r.final_eval_return for r in runs if r.final_eval_return is not None),
                 solved_runs=sum(1 for r in runs if r.solved),
@@ -159,10 +277,20 @@ def compare_rows(session: Session, filters: CompareFilters | None = None) -> lis
                 unsolved_at_cap=at_cap,
                 cap=max(caps) if caps else None,
                 median_solved_train_episodes=median(r.solved_train for r in runs),
+                group=tuple(zip(by, groups[key], strict=True)),
             )
         )
     rows.sort(key=_row_sort_key)
     return rows
+
+
+def _check_config_keys_found(by: Sequence[str], groups: Any) -> None:
+    groups = list(groups)
+    if not groups:
+        return
+    for i, name in enumerate(by):
+        if config_path(name) is not None and all(values[i] is None for values in groups):
+            raise ValueError(f"no matching run has the config key {name!r}")
 
 
 def empty_message(filters: CompareFilters | None = None) -> str:
@@ -224,11 +352,52 @@ def format_episodes_to_solve(row: CompareRow) -> str:
     return f"{prefix}{text} ({row.unsolved_at_cap} at cap)"
 
 
-def _display_cells(row: CompareRow) -> list[str]:
+def by_of(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> tuple[str, ...]:
+    """The ``by`` fields to show: as given, else those of the rows, else DEFAULT_BY."""
+    if by is not None:
+        return tuple(by)
+    if rows and rows[0].group:
+        return tuple(name for name, _ in rows[0].group)
+    return DEFAULT_BY
+
+
+def field_header(name: str) -> str:
+    """Column header of a ``by`` field: "Agent", "Explorer", "Code version", or a config key as is."""
+    if config_path(name) is None:
+        return name.replace("_", " ").capitalize()
+    return name
+
+
+def columns(by: Sequence[str] = DEFAULT_BY) -> tuple[str, ...]:
+    """The human-readable column headers for a comparison grouped by ``by`` (default: COLUMNS)."""
+    return (COLUMNS[0], *(field_header(name) for name in by), *COLUMNS[3:])
+
+
+def format_value(value: Any) -> str:
+    """A group value for display: numbers as in format_number, None as '-', JSON as JSON."""
+    if value is None:
+        return MISSING
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, int | float):
+        return format_number(float(value)) if isinstance(value, float) else str(value)
+    if isinstance(value, str):
+        return value
+    return json.dumps(value, sort_keys=True)
+
+
+def _group_values(row: CompareRow, by: Sequence[str]) -> list[Any]:
+    if row.group:
+        return list(row.group_values)
+    # A row built without a group (an older caller): its agent and explorer are the group.
+    return [getattr(row, name) for name in by]
+
+
+def display_cells(row: CompareRow, by: Sequence[str] = DEFAULT_BY) -> list[str]:
+    """The human-readable cells of a row, in the order of ``columns(by)``."""
     return [
         row.env_key,
-        row.agent,
-        row.explorer,
+        *(format_value(v) for v in _group_values(row, by)),
         str(row.runs),
         format_final_return(row.final_return),
         f"{row.solved_runs}/{row.runs}",
@@ -237,15 +406,24 @@ def _display_cells(row: CompareRow) -> list[str]:
     ]
 
 
-def to_records(rows: Sequence[CompareRow]) -> list[dict[str, Any]]:
-    """Flat machine-readable records, one per row: numbers as numbers, None for missing."""
+_display_cells = display_cells
+
+
+def record_fields(by: Sequence[str] = DEFAULT_BY) -> tuple[str, ...]:
+    """The keys of to_records (the csv header) for a comparison grouped by ``by``."""
+    return (*RECORD_FIELDS[:3], *by, *RECORD_FIELDS[5:])
+
+
+def to_records(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> list[dict[str, Any]]:
+    """Flat machine-readable records, one per row: numbers as numbers, None for missing. The
+    group fields sit between env_id and runs (with the default by: agent and explorer)."""
+    by = by_of(rows, by)
     return [
         {
             "env_key": row.env_key,
             "env_family": row.env_family,
             "env_id": row.env_id,
-            "agent": row.agent,
-            "explorer": row.explorer,
+            **dict(zip(by, _group_values(row, by), strict=True)),
             "runs": row.runs,
             "final_return_n": row.final_return.n,
             "final_return_median": row.final_return.median,
@@ -261,7 +439,7 @@ def to_records(rows: Sequence[CompareRow]) -> list[dict[str, Any]]:
     ]
 
 
-# The keys of to_records, in order: the csv header.
+# The keys of to_records with the default by, in order: the csv header.
 RECORD_FIELDS: tuple[str, ...] = (
     "env_key",
     "env_family",
@@ -281,51 +459,71 @@ RECORD_FIELDS: tuple[str, ...] = (
 )
 
 
-def render_table(rows: Sequence[CompareRow]) -> Table:
+def render_table(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> Table:
     """A rich Table titled "pnoise compare"."""
+    by = by_of(rows, by)
     table = Table(title="pnoise compare")
     # Text, not str: rich would read "[q25, q75]" (or brackets in an env key) as console markup.
     # The group's names never wrap: a cell is found by them. Numbers may wrap in narrow terminals.
-    for index, name in enumerate(COLUMNS):
+    for index, name in enumerate(columns(by)):
         table.add_column(
-            Text(name), justify="right" if name in NUMERIC_COLUMNS else "left", no_wrap=index < 3
+            Text(name), justify="right" if name in NUMERIC_COLUMNS else "left", no_wrap=index <= len(by)
         )
     for row in rows:
-        table.add_row(*(Text(cell) for cell in _display_cells(row)))
+        table.add_row(*(Text(cell) for cell in display_cells(row, by)))
     return table
 
 
-def render_csv(rows: Sequence[CompareRow]) -> str:
-    """CSV with a header row of RECORD_FIELDS; missing values are empty cells."""
+def _csv_value(value: Any) -> Any:
+    if value is None:
+        return ""
+    return json.dumps(value, sort_keys=True) if isinstance(value, list | dict) else value
+
+
+def render_csv(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> str:
+    """CSV with a header row of record_fields(by); missing values are empty cells."""
+    by = by_of(rows, by)
     buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=RECORD_FIELDS, lineterminator="\n")
+    writer = csv.DictWriter(buffer, fieldnames=record_fields(by), lineterminator="\n")
     writer.writeheader()
-    for record in to_records(rows):
-        writer.writerow({k: ("" if v is None else v) for k, v in record.items()})
+    for record in to_records(rows, by):
+        writer.writerow({k: _csv_value(v) for k, v in record.items()})
     return buffer.getvalue()
 
 
-def render_json(rows: Sequence[CompareRow]) -> str:
+def render_json(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> str:
     """A JSON list of records (see to_records)."""
-    return json.dumps(to_records(rows), indent=2)
+    return json.dumps(to_records(rows, by), indent=2)
 
 
-def _markdown_cell(text: str) -> str:
-    # A literal pipe would end the cell.
+def markdown_cell(text: str) -> str:
+    """A markdown table cell's text: a literal pipe would end the cell."""
     return text.replace("|", "\\|")
 
 
-def render_markdown(rows: Sequence[CompareRow]) -> str:
+_markdown_cell = markdown_cell
+
+
+def render_markdown(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> str:
     """A GitHub pipe table with the same columns and cells as the rich table."""
-    header = "| " + " | ".join(COLUMNS) + " |"
-    rule = "|" + "|".join("---:" if name in NUMERIC_COLUMNS else "---" for name in COLUMNS) + "|"
+    by = by_of(rows, by)
+    names = columns(by)
+    header = "| " + " | ".join(markdown_cell(name) for name in names) + " |"
+    rule = "|" + "|".join("---:" if name in NUMERIC_COLUMNS else "---" for name in names) + "|"
     lines = [header, rule]
-    lines += ["| " + " | ".join(_markdown_cell(c) for c in _display_cells(row)) + " |" for row in rows]
+    lines += ["| " + " | ".join(markdown_cell(c) for c in display_cells(row, by)) + " |" for row in rows]
     return "\n".join(lines) + "\n"
 
 
-def render(rows: Sequence[CompareRow], fmt: Format = "table", empty: str | None = None) -> str | Table:
-    """Render rows as a rich Table ("table") or as text ("csv", "json", "markdown").
+def render(
+    rows: Sequence[CompareRow],
+    fmt: Format = "table",
+    empty: str | None = None,
+    by: Sequence[str] | None = None,
+) -> str | Table:
+    """Render rows as a rich Table ("table") or as text ("csv", "json", "markdown"). ``by`` names
+    the group columns (default: those of the rows, else agent and explorer), which matters for the
+    csv header when there are no rows.
 
     With no rows, the human formats (table, markdown) return the message ``empty`` (default
     "no finished runs match"; see empty_message); csv and json stay parseable (a header / "[]").
@@ -335,9 +533,9 @@ def render(rows: Sequence[CompareRow], fmt: Format = "table", empty: str | None 
     if not rows and fmt in ("table", "markdown"):
         return empty if empty is not None else empty_message()
     if fmt == "table":
-        return render_table(rows)
+        return render_table(rows, by)
     if fmt == "csv":
-        return render_csv(rows)
+        return render_csv(rows, by)
     if fmt == "json":
-        return render_json(rows)
-    return render_markdown(rows)
+        return render_json(rows, by)
+    return render_markdown(rows, by)

@@ -1,0 +1,188 @@
+"""The aggregate estimators of pnoise_cli.stats against cases computed by hand (Agarwal et al. 2021:
+IQM, stratified bootstrap, probability of improvement) and the exact Mann-Whitney test against a
+brute-force enumeration of every permutation."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from pnoise_cli.stats import (
+    EXACT_MAX_VALUES,
+    Interval,
+    _exact_rank_sum_cdf,
+    _midranks,
+    holm,
+    iqm,
+    iqm_rows,
+    mann_whitney_less,
+    probability_of_improvement,
+    probability_of_improvement_interval,
+    stratified_bootstrap,
+)
+
+# -- IQM ------------------------------------------------------------------------------------------
+
+
+def test_iqm_known_arrays() -> None:
+    assert iqm(range(1, 9)) == 4.5  # cut 2 at each end: mean(3, 4, 5, 6)
+    assert iqm([100, 0, 3, 1, 2]) == 2.0  # n = 5 cuts floor(5/4) = 1 at each end: mean(1, 2, 3)
+    assert iqm([1, 2, 3, 4]) == 2.5  # mean(2, 3)
+    assert iqm([1, 2, 30]) == 11.0  # n = 3 cuts nothing (scipy.stats.trim_mean(x, 0.25) does the same)
+    assert iqm([7]) == 7.0
+    assert iqm([]) is None
+
+
+def test_iqm_rows_matches_iqm() -> None:
+    rng = np.random.default_rng(3)
+    matrix = rng.normal(size=(5, 11))
+    assert iqm_rows(matrix) == pytest.approx([iqm(row) for row in matrix])
+
+
+# -- stratified bootstrap ---------------------------------------------------------------------------
+
+
+def test_bootstrap_is_reproducible() -> None:
+    rng = np.random.default_rng(5)
+    tasks = [rng.normal(size=n).tolist() for n in (4, 2, 3)]
+    first = stratified_bootstrap(tasks)
+    assert first == stratified_bootstrap(tasks)  # fixed default seed
+    assert first == stratified_bootstrap([np.array(t) for t in tasks])
+    assert first != stratified_bootstrap(tasks, seed=1)
+    assert first is not None and first.low <= first.estimate <= first.high
+    assert first.estimate == iqm(itertools.chain(*tasks))
+
+
+def test_bootstrap_is_stratified_by_task() -> None:
+    # Every resample draws 5 runs from the all-0 task and 3 from the all-1 task, so the pooled mean
+    # is 3/8 in each; a bootstrap over the pooled runs would vary.
+    interval = stratified_bootstrap([[0.0] * 5, [1.0] * 3], lambda m: m.mean(axis=1))
+    assert interval == Interval(0.375, 0.375, 0.375)
+
+
+def test_bootstrap_percentiles_by_hand() -> None:
+    # One task [0, 1]: a resample's mean is 0, 1/2 or 1 with probabilities 1/4, 1/2, 1/4, so the
+    # 2.5th and 97.5th percentiles of many resamples are 0 and 1.
+    interval = stratified_bootstrap([[0.0, 1.0]], lambda m: m.mean(axis=1), reps=4000)
+    assert interval == Interval(0.5, 0.0, 1.0)
+
+
+def test_bootstrap_ignores_empty_tasks() -> None:
+    assert stratified_bootstrap([[], []]) is None
+    assert stratified_bootstrap([[1.0, 2.0], []]) == stratified_bootstrap([[1.0, 2.0]])
+
+
+def test_bootstrap_coverage() -> None:
+    # 3 tasks x 8 runs from N(0, 1): the population IQM is 0 (symmetry), and a 95% interval should
+    # contain it in about 95% of repeated experiments (percentile intervals undercover a little at n = 24).
+    rng = np.random.default_rng(12345)
+    trials = 300
+    hits = 0
+    for trial in range(trials):
+        tasks = [rng.normal(size=8) for _ in range(3)]
+        interval = stratified_bootstrap(tasks, reps=1000, seed=trial)
+        assert interval is not None
+        hits += interval.low <= 0.0 <= interval.high
+    assert 0.88 <= hits / trials <= 0.99
+
+
+# -- probability of improvement ---------------------------------------------------------------------
+
+
+def test_probability_of_improvement_by_hand() -> None:
+    # Task 1: x = [1, 2, 3] vs y = [2, 2]: wins (1 vs 2) 0 0, (2 vs 2) 1/2 1/2, (3 vs 2) 1 1 -> 3/6.
+    # Task 2: x = [5] vs y = [1, 2, 7]: 1 + 1 + 0 -> 2/3. Task 3 has no y runs and is skipped.
+    x = [[1, 2, 3], [5], [4]]
+    y = [[2, 2], [1, 2, 7], []]
+    assert probability_of_improvement(x, y) == pytest.approx((1 / 2 + 2 / 3) / 2)
+    assert probability_of_improvement(y[:2], x[:2]) == pytest.approx(1 - (1 / 2 + 2 / 3) / 2)
+    assert probability_of_improvement([[1.0]], [[1.0]]) == 0.5  # a tie counts 1/2
+    assert probability_of_improvement([[]], [[1.0]]) is None
+
+
+def test_probability_of_improvement_interval() -> None:
+    x = [[1, 2, 3, 4], [5, 6, 7]]
+    y = [[2, 2, 3], [1, 2, 7, 8]]
+    interval = probability_of_improvement_interval(x, y, reps=300, seed=7)
+    assert interval is not None
+    assert interval.estimate == probability_of_improvement(x, y)
+    assert 0.0 <= interval.low <= interval.estimate <= interval.high <= 1.0
+    assert interval == probability_of_improvement_interval(x, y, reps=300, seed=7)
+
+    # The count trick equals resampling the runs and averaging the win matrix over drawn pairs.
+    rng = np.random.default_rng(7)
+    brute = np.zeros(300)
+    for xs, ys in zip(x, y, strict=True):
+        xa, ya = np.asarray(xs, float), np.asarray(ys, float)
+        ix = rng.integers(0, xa.size, size=(300, xa.size))
+        iy = rng.integers(0, ya.size, size=(300, ya.size))
+        for r in range(300):
+            a, b = xa[ix[r]], ya[iy[r]]
+            brute[r] += ((a[:, None] > b[None, :]) + 0.5 * (a[:, None] == b[None, :])).mean()
+    brute /= len(x)
+    assert interval.low == pytest.approx(np.percentile(brute, 2.5))
+    assert interval.high == pytest.approx(np.percentile(brute, 97.5))
+
+
+def test_probability_of_improvement_separated() -> None:
+    interval = probability_of_improvement_interval([[5, 6, 7]], [[1, 2, 3]])
+    assert interval == Interval(1.0, 1.0, 1.0)
+
+
+# -- Mann-Whitney --------------------------------------------------------------------------------
+
+
+def _brute_force_p(x: list[float], y: list[float]) -> float:
+    """P(rank sum of X <= observed) over every split of the pooled values into |X| and |Y|."""
+    pooled = np.array(x + y, dtype=float)
+    ranks = _midranks(pooled)
+    observed = ranks[: len(x)].sum()
+    sums = [ranks[list(c)].sum() for c in itertools.combinations(range(pooled.size), len(x))]
+    return sum(s <= observed + 1e-9 for s in sums) / len(sums)
+
+
+def test_midranks() -> None:
+    assert _midranks(np.array([3.0, 1.0, 1.0, 2.0, 1.0])).tolist() == [5, 2, 2, 4, 2]
+
+
+def test_mann_whitney_by_hand() -> None:
+    assert mann_whitney_less([1, 2, 3], [4, 5, 6]) == pytest.approx(1 / 20)  # the one most extreme split
+    assert mann_whitney_less([4, 5, 6], [1, 2, 3]) == 1.0
+    assert mann_whitney_less([1, 2], [3]) == pytest.approx(1 / 3)
+    # Ties: pooled midranks [2, 2, 2, 4], X's sum 4; of the 6 pairs, 3 sum to 4 and 3 to 6.
+    assert mann_whitney_less([1, 1], [1, 2]) == pytest.approx(0.5)
+    assert mann_whitney_less([1, 1], [1, 1]) == 1.0
+    assert mann_whitney_less([], [1]) is None
+
+
+def test_mann_whitney_matches_brute_force() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        n, m = rng.integers(1, 7, size=2)
+        # Rounded values give ties, which the exact test must handle.
+        x = np.round(rng.normal(0.0, 1.0, size=n), 1).tolist()
+        y = np.round(rng.normal(0.7, 1.0, size=m), 1).tolist()
+        assert mann_whitney_less(x, y) == pytest.approx(_brute_force_p(x, y))
+
+
+def test_mann_whitney_normal_approximation_is_close() -> None:
+    rng = np.random.default_rng(1)
+    x = rng.normal(0.0, 1.0, size=35)
+    y = rng.normal(0.8, 1.0, size=35)
+    assert x.size + y.size > EXACT_MAX_VALUES
+    approx = mann_whitney_less(x, y)
+    ranks = _midranks(np.concatenate([x, y]))
+    exact = _exact_rank_sum_cdf(ranks, x.size, float(ranks[: x.size].sum()))
+    assert approx is not None
+    assert approx == pytest.approx(exact, abs=0.005)
+    assert approx < 0.05
+
+
+def test_holm() -> None:
+    assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
+    assert holm([0.5]) == [0.5]
+    assert holm([]) == []
+    assert all(math.isclose(a, 1.0) for a in holm([0.6, 0.9]))
