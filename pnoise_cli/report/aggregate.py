@@ -1,0 +1,596 @@
+"""`pnoise compare --aggregate`: scores pooled across the envs (tasks) of an env family.
+
+Following Agarwal et al. 2021 ("Deep Reinforcement Learning at the Edge of the Statistical
+Precipice", NeurIPS), each run's outcome is first put on a common scale (a normalized score), then
+per group (by default an agent/explorer pair; any ``by`` of ``compare``) we report
+
+- the interquartile mean (IQM) of the normalized scores of all its runs on all tasks of the
+  family, with a 95% percentile interval from a bootstrap stratified by task, and
+- for every pair of groups, the probability of improvement P(X > Y): the chance that a run of X
+  beats a run of Y on the same task (ties 1/2), averaged over the tasks both ran, with a 95%
+  interval from an independent stratified bootstrap.
+
+Normalization, per family (stated in the output):
+
+- chain: ``(R - R_random) / (R_optimal - R_random)`` on the final evaluation return ``R``, with
+  ``R_optimal(n)`` the always-right return (12 for every n) and ``R_random(n)`` the expected return
+  of the uniform random policy, computed exactly by propagating its state distribution.
+- sparse: the success rate of the final evaluation block (the fraction of its noise-free episodes
+  that met the goal rule), already on [0, 1]; raw returns differ in scale between these envs.
+- dense and any other family: min-max per env over the runs in the comparison. The project stores
+  no published random/reference MuJoCo scores to cite, so these scores depend on the selection.
+
+All bootstrap resampling uses a fixed seed (``pnoise_cli.stats.BOOTSTRAP_SEED``), so one database
+gives one set of numbers.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cache
+from typing import Any
+
+import numpy as np
+from rich.console import Group, RenderableType
+from rich.table import Table
+from rich.text import Text
+from sqlalchemy import and_, case, func, select
+from sqlalchemy.orm import Session
+
+from envs.chain import REWARD_LEFT_END, REWARD_RIGHT_END, optimal_return
+from pnoise_cli.report.compare import (
+    DEFAULT_BY,
+    FORMATS,
+    CompareFilters,
+    Format,
+    check_by,
+    empty_message,
+    env_sort_key,
+    field_header,
+    filter_clauses,
+    format_number,
+    format_value,
+    group_column,
+    group_sort_key,
+    hashable,
+    markdown_cell,
+)
+from pnoise_cli.stats import (
+    BOOTSTRAP_REPS,
+    BOOTSTRAP_SEED,
+    CONFIDENCE,
+    Interval,
+    probability_of_improvement_interval,
+    stratified_bootstrap,
+)
+from storage.models import Episode, Run
+
+# -- normalization ------------------------------------------------------------------------------
+
+RANDOM_OPTIMAL = "random-optimal"
+SUCCESS_RATE = "success-rate"
+MIN_MAX = "min-max"
+
+NORMALIZATION_TEXT: dict[str, str] = {
+    RANDOM_OPTIMAL: (
+        "(R - R_random) / (R_optimal - R_random) of the final evaluation return R, with "
+        "R_optimal = 12 (always right) and R_random the exact expected return of the uniform random policy"
+    ),
+    SUCCESS_RATE: (
+        "success rate of the final evaluation block (fraction of its noise-free episodes that "
+        "reached the goal)"
+    ),
+    MIN_MAX: (
+        "min-max per env over the runs in this comparison: (R - min) / (max - min) of the final "
+        "evaluation return (1/2 when all are equal); no published random/reference scores are stored in "
+        "the project, so these scores change when the selection of runs changes"
+    ),
+}
+
+
+def normalization_of(family: str) -> str:
+    """How runs of ``family`` are normalized: RANDOM_OPTIMAL, SUCCESS_RATE or MIN_MAX."""
+    return {"chain": RANDOM_OPTIMAL, "sparse": SUCCESS_RATE}.get(family, MIN_MAX)
+
+
+@cache
+def chain_random_return(n: int) -> float:
+    """The expected return of the uniform random policy on the chain of length ``n`` (horizon
+    n + 9, start in s_2), computed exactly: the state distribution is propagated step by step and
+    each step's expected reward added. The chain's dynamics are those of ``envs.chain.ChainEnv``."""
+    horizon = n + 9
+    p = np.zeros(n + 1)  # p[s]: probability of being in state s (1-based; p[0] unused)
+    p[2] = 1.0
+    total = 0.0
+    for _ in range(horizon):
+        q = np.zeros(n + 1)
+        for s in range(1, n + 1):
+            q[min(s + 1, n)] += 0.5 * p[s]  # right; s_N stays in s_N
+            q[max(s - 1, 1)] += 0.5 * p[s]  # left; s_1 stays in s_1
+        p = q
+        total += REWARD_LEFT_END * p[1] + REWARD_RIGHT_END * p[n]
+    return float(total)
+
+
+def chain_score(final_return: float, n: int) -> float:
+    """The chain's normalized score: 0 for the random policy's expected return, 1 for optimal."""
+    low, high = chain_random_return(n), optimal_return(n)
+    return (final_return - low) / (high - low)
+
+
+# -- per-run scores -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunScore:
+    """One run's normalized score; ``raw`` is what was normalized (final return or success rate)."""
+
+    run_id: int
+    env_family: str
+    env_id: str
+    env_kwargs: dict[str, Any]
+    env_key: str
+    group: tuple[Any, ...]  # the run's values of the by fields
+    raw: float
+    score: float
+
+
+def final_success_rates(
+    session: Session, filters: CompareFilters, family: str = "sparse"
+) -> dict[int, float]:
+    """Run id -> the success rate of its final evaluation block, for the runs of ``family`` that
+    pass ``filters``, in one grouped query: the block is the run's training-time evaluation
+    episodes at the largest global step that has any (a block is evaluated without training steps
+    in between, so its episodes share one global_step)."""
+    runs = select(Run.id).where(*filter_clauses(filters), Run.env_family == family)
+    last = (
+        select(Episode.run_id, func.max(Episode.global_step).label("step"))
+        .where(Episode.run_id.in_(runs), Episode.phase == "eval", Episode.evaluation_id.is_(None))
+        .group_by(Episode.run_id)
+        .subquery()
+    )
+    stmt = (
+        select(Episode.run_id, func.avg(case((Episode.solved.is_(True), 1.0), else_=0.0)))
+        .join(last, and_(Episode.run_id == last.c.run_id, Episode.global_step == last.c.step))
+        .where(Episode.phase == "eval", Episode.evaluation_id.is_(None))
+        .group_by(Episode.run_id)
+    )
+    return {int(run_id): float(rate) for run_id, rate in session.execute(stmt)}
+
+
+def run_scores(
+    session: Session, filters: CompareFilters | None = None, by: Sequence[str] = DEFAULT_BY
+) -> tuple[list[RunScore], int]:
+    """The normalized score of every run that passes ``filters`` (see the module docstring), and
+    how many of them have no score (no final evaluation)."""
+    filters = filters if filters is not None else CompareFilters()
+    by = check_by(by)
+    stmt = select(
+        Run.id,
+        Run.env_family,
+        Run.env_id,
+        Run.env_kwargs,
+        Run.env_key,
+        Run.final_eval_return,
+        *(group_column(name).label(f"by_{i}") for i, name in enumerate(by)),
+    ).where(*filter_clauses(filters))
+    rows = list(session.execute(stmt))
+    success = final_success_rates(session, filters) if any(r.env_family == "sparse" for r in rows) else {}
+
+    raw: list[tuple[Any, float]] = []
+    for row in rows:
+        method = normalization_of(row.env_family)
+        value = success.get(row.id) if method == SUCCESS_RATE else row.final_eval_return
+        if value is not None:
+            raw.append((row, float(value)))
+
+    # Min-max bounds per env over every selected run of that env, whatever its group.
+    bounds: dict[str, tuple[float, float]] = {}
+    for row, value in raw:
+        if normalization_of(row.env_family) == MIN_MAX:
+            low, high = bounds.get(row.env_key, (value, value))
+            bounds[row.env_key] = (min(low, value), max(high, value))
+
+    scores = []
+    for row, value in raw:
+        method = normalization_of(row.env_family)
+        if method == RANDOM_OPTIMAL:
+            score = chain_score(value, int((row.env_kwargs or {}).get("n", 10)))
+        elif method == SUCCESS_RATE:
+            score = value
+        else:
+            low, high = bounds[row.env_key]
+            score = 0.5 if high == low else (value - low) / (high - low)
+        scores.append(
+            RunScore(
+                run_id=int(row.id),
+                env_family=row.env_family,
+                env_id=row.env_id,
+                env_kwargs=dict(row.env_kwargs or {}),
+                env_key=row.env_key,
+                group=tuple(row[-len(by) :]),
+                raw=value,
+                score=float(score),
+            )
+        )
+    return scores, len(rows) - len(raw)
+
+
+# -- aggregation --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ScoreRow:
+    """The IQM of one group's normalized scores over the tasks (envs) of one family.
+
+    ``runs`` counts scored runs over all its tasks; ``seeds_min``/``seeds_max`` are the fewest and
+    most runs it has on one task.
+    """
+
+    env_family: str
+    group: tuple[tuple[str, Any], ...]
+    tasks: int
+    runs: int
+    seeds_min: int
+    seeds_max: int
+    iqm: Interval
+    normalization: str
+
+
+@dataclass(frozen=True)
+class ImprovementRow:
+    """P(X > Y) between two groups of one family, over the ``tasks`` both have runs on."""
+
+    env_family: str
+    x: tuple[tuple[str, Any], ...]
+    y: tuple[tuple[str, Any], ...]
+    tasks: int
+    probability: Interval
+
+
+@dataclass(frozen=True)
+class Aggregate:
+    """Everything ``compare --aggregate`` shows: score rows, improvement rows and notes."""
+
+    by: tuple[str, ...]
+    scores: list[ScoreRow]
+    improvements: list[ImprovementRow]
+    notes: list[str]
+    reps: int
+    seed: int
+    confidence: float
+    unscored_runs: int
+
+
+def aggregate_rows(
+    session: Session,
+    filters: CompareFilters | None = None,
+    by: Sequence[str] = DEFAULT_BY,
+    *,
+    reps: int = BOOTSTRAP_REPS,
+    seed: int = BOOTSTRAP_SEED,
+    confidence: float = CONFIDENCE,
+) -> Aggregate:
+    """Per env family: the IQM with a stratified-bootstrap interval for each group, and P(X > Y)
+    with an interval for each pair of groups (Agarwal et al. 2021). Families, tasks and groups are
+    in ``compare``'s order, and every bootstrap is seeded with ``seed``, so the same database always
+    gives the same numbers. Raises ValueError for a bad ``by``."""
+    by = check_by(by)
+    scores, unscored = run_scores(session, filters, by)
+    # family -> env_key -> group key -> scores; group key -> group values (for display)
+    table: dict[str, dict[str, dict[tuple[Any, ...], list[float]]]] = {}
+    env_order: dict[str, tuple[Any, ...]] = {}
+    values: dict[tuple[Any, ...], tuple[Any, ...]] = {}
+    for s in scores:
+        key = tuple(map(hashable, s.group))
+        values.setdefault(key, s.group)
+        table.setdefault(s.env_family, {}).setdefault(s.env_key, {}).setdefault(key, []).append(s.score)
+        env_order[s.env_key] = env_sort_key(s.env_family, s.env_id, s.env_kwargs, s.env_key)
+
+    score_rows: list[ScoreRow] = []
+    improvements: list[ImprovementRow] = []
+    notes: list[str] = []
+    for family in sorted(table):
+        envs = sorted(table[family], key=env_order.__getitem__)
+        groups = sorted(
+            {g for env in envs for g in table[family][env]}, key=lambda g: group_sort_key(values[g])
+        )
+        method = normalization_of(family)
+        notes.append(f"{family}: {NORMALIZATION_TEXT[method]}")
+        coverage = set()
+        for g in groups:
+            per_task = [table[family][env].get(g, []) for env in envs]
+            counts = [len(t) for t in per_task if t]
+            coverage.add(len(counts))
+            interval = stratified_bootstrap(per_task, reps=reps, seed=seed, confidence=confidence)
+            assert interval is not None  # the group has a score on some task of the family
+            score_rows.append(
+                ScoreRow(
+                    env_family=family,
+                    group=tuple(zip(by, values[g], strict=True)),
+                    tasks=len(counts),
+                    runs=sum(counts),
+                    seeds_min=min(counts),
+                    seeds_max=max(counts),
+                    iqm=interval,
+                    normalization=method,
+                )
+            )
+        if len(coverage) > 1:
+            notes.append(
+                f"{family}: the groups ran different sets of envs, so their IQMs pool different tasks;"
+                " P(X > Y) uses only the envs both ran"
+            )
+        for i, gx in enumerate(groups):
+            for gy in groups[i + 1 :]:
+                x = [table[family][env].get(gx, []) for env in envs]
+                y = [table[family][env].get(gy, []) for env in envs]
+                interval = probability_of_improvement_interval(
+                    x, y, reps=reps, seed=seed, confidence=confidence
+                )
+                if interval is None:
+                    continue  # no env that both ran
+                improvements.append(
+                    ImprovementRow(
+                        env_family=family,
+                        x=tuple(zip(by, values[gx], strict=True)),
+                        y=tuple(zip(by, values[gy], strict=True)),
+                        tasks=sum(1 for a, b in zip(x, y, strict=True) if a and b),
+                        probability=interval,
+                    )
+                )
+    if unscored:
+        notes.append(f"{unscored} selected run(s) have no final evaluation and are left out")
+    notes.append(
+        f"intervals: {confidence:.0%} percentile, stratified bootstrap over runs within each env,"
+        f" {reps} resamples, seed {seed} (Agarwal et al. 2021)"
+    )
+    return Aggregate(
+        by=by,
+        scores=score_rows,
+        improvements=improvements,
+        notes=notes,
+        reps=reps,
+        seed=seed,
+        confidence=confidence,
+        unscored_runs=unscored,
+    )
+
+
+# -- formatting ---------------------------------------------------------------------------------
+
+
+def group_label(group: tuple[tuple[str, Any], ...]) -> str:
+    """A group's values joined by " / ", e.g. "dqn / param"."""
+    return " / ".join(format_value(value) for _, value in group)
+
+
+def by_header(by: Sequence[str]) -> str:
+    """The header of the group column: "Agent / Explorer"."""
+    return " / ".join(field_header(name) for name in by)
+
+
+def format_interval(interval: Interval) -> str:
+    """'estimate [low, high]' with 3 decimals at most."""
+    return f"{_fmt(interval.estimate)} [{_fmt(interval.low)}, {_fmt(interval.high)}]"
+
+
+def _fmt(value: float) -> str:
+    return format_number(round(value, 3))
+
+
+def format_runs(row: ScoreRow) -> str:
+    """Runs with the seeds per task: "12 (3/env)" or "11 (3-5/env)"."""
+    seeds = str(row.seeds_min) if row.seeds_min == row.seeds_max else f"{row.seeds_min}-{row.seeds_max}"
+    return f"{row.runs} ({seeds}/env)"
+
+
+SCORE_COLUMNS = ("Family", "{by}", "Envs", "Runs (seeds/env)", "IQM [95% CI]", "Normalization")
+IMPROVEMENT_COLUMNS = ("Family", "X", "Y", "Envs", "P(X > Y) [95% CI]")
+_NUMERIC = frozenset({"Envs", "Runs (seeds/env)", "IQM [95% CI]", "P(X > Y) [95% CI]"})
+
+
+def _score_header(agg: Aggregate) -> list[str]:
+    ci = f"IQM [{agg.confidence:.0%} CI]"
+    return [c.replace("{by}", by_header(agg.by)).replace("IQM [95% CI]", ci) for c in SCORE_COLUMNS]
+
+
+def _improvement_header(agg: Aggregate) -> list[str]:
+    return [c.replace("[95% CI]", f"[{agg.confidence:.0%} CI]") for c in IMPROVEMENT_COLUMNS]
+
+
+def score_cells(row: ScoreRow) -> list[str]:
+    return [
+        row.env_family,
+        group_label(row.group),
+        str(row.tasks),
+        format_runs(row),
+        format_interval(row.iqm),
+        row.normalization,
+    ]
+
+
+def improvement_cells(row: ImprovementRow) -> list[str]:
+    return [
+        row.env_family,
+        group_label(row.x),
+        group_label(row.y),
+        str(row.tasks),
+        format_interval(row.probability),
+    ]
+
+
+def _is_numeric(index: int, columns: Sequence[str]) -> bool:
+    return columns[index] in _NUMERIC
+
+
+def render_aggregate_table(agg: Aggregate) -> RenderableType:
+    """Two rich tables (IQM per group, P(X > Y) per pair) and the notes."""
+    scores = Table(title="pnoise compare --aggregate: IQM of normalized scores")
+    for i, name in enumerate(_score_header(agg)):
+        scores.add_column(Text(name), justify="right" if _is_numeric(i, SCORE_COLUMNS) else "left")
+    for row in agg.scores:
+        scores.add_row(*(Text(c) for c in score_cells(row)))
+    parts: list[RenderableType] = [scores]
+    if agg.improvements:
+        improvements = Table(title="Probability of improvement")
+        for i, name in enumerate(_improvement_header(agg)):
+            improvements.add_column(
+                Text(name), justify="right" if _is_numeric(i, IMPROVEMENT_COLUMNS) else "left"
+            )
+        for row in agg.improvements:
+            improvements.add_row(*(Text(c) for c in improvement_cells(row)))
+        parts.append(improvements)
+    parts += [Text(f"note: {note}") for note in agg.notes]
+    return Group(*parts)
+
+
+AGGREGATE_CSV_FIELDS: tuple[str, ...] = (
+    "env_family",
+    "statistic",
+    "group",
+    "versus",
+    "envs",
+    "runs",
+    "seeds_min",
+    "seeds_max",
+    "estimate",
+    "ci_low",
+    "ci_high",
+    "normalization",
+)
+
+
+def aggregate_records(agg: Aggregate) -> dict[str, Any]:
+    """The machine-readable aggregate (the JSON document): groups as {field: value} objects."""
+    return {
+        "by": list(agg.by),
+        "bootstrap": {
+            "reps": agg.reps,
+            "seed": agg.seed,
+            "confidence": agg.confidence,
+            "method": "percentile",
+        },
+        "scores": [
+            {
+                "env_family": r.env_family,
+                "group": dict(r.group),
+                "envs": r.tasks,
+                "runs": r.runs,
+                "seeds_min": r.seeds_min,
+                "seeds_max": r.seeds_max,
+                "iqm": r.iqm.estimate,
+                "ci_low": r.iqm.low,
+                "ci_high": r.iqm.high,
+                "normalization": r.normalization,
+            }
+            for r in agg.scores
+        ],
+        "improvements": [
+            {
+                "env_family": r.env_family,
+                "x": dict(r.x),
+                "y": dict(r.y),
+                "envs": r.tasks,
+                "probability": r.probability.estimate,
+                "ci_low": r.probability.low,
+                "ci_high": r.probability.high,
+            }
+            for r in agg.improvements
+        ],
+        "notes": agg.notes,
+        "unscored_runs": agg.unscored_runs,
+    }
+
+
+def render_aggregate_csv(agg: Aggregate) -> str:
+    """One long-format CSV: a row per IQM (statistic "iqm") and per pair (statistic
+    "p_improvement", group = X, versus = Y); empty cells where a field does not apply."""
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=AGGREGATE_CSV_FIELDS, lineterminator="\n")
+    writer.writeheader()
+    for r in agg.scores:
+        writer.writerow(
+            {
+                "env_family": r.env_family,
+                "statistic": "iqm",
+                "group": group_label(r.group),
+                "versus": "",
+                "envs": r.tasks,
+                "runs": r.runs,
+                "seeds_min": r.seeds_min,
+                "seeds_max": r.seeds_max,
+                "estimate": r.iqm.estimate,
+                "ci_low": r.iqm.low,
+                "ci_high": r.iqm.high,
+                "normalization": r.normalization,
+            }
+        )
+    for r in agg.improvements:
+        writer.writerow(
+            {
+                "env_family": r.env_family,
+                "statistic": "p_improvement",
+                "group": group_label(r.x),
+                "versus": group_label(r.y),
+                "envs": r.tasks,
+                "estimate": r.probability.estimate,
+                "ci_low": r.probability.low,
+                "ci_high": r.probability.high,
+                "normalization": normalization_of(r.env_family),
+            }
+        )
+    return buffer.getvalue()
+
+
+def render_aggregate_json(agg: Aggregate) -> str:
+    return json.dumps(aggregate_records(agg), indent=2)
+
+
+def _markdown_table(
+    header: Sequence[str], rows: Sequence[Sequence[str]], numeric: Sequence[bool]
+) -> list[str]:
+    lines = ["| " + " | ".join(markdown_cell(h) for h in header) + " |"]
+    lines.append("|" + "|".join("---:" if n else "---" for n in numeric) + "|")
+    lines += ["| " + " | ".join(markdown_cell(c) for c in row) + " |" for row in rows]
+    return lines
+
+
+def render_aggregate_markdown(agg: Aggregate) -> str:
+    """The two tables as GitHub pipe tables, then the notes as a list."""
+    lines = _markdown_table(
+        _score_header(agg),
+        [score_cells(r) for r in agg.scores],
+        [_is_numeric(i, SCORE_COLUMNS) for i in range(len(SCORE_COLUMNS))],
+    )
+    if agg.improvements:
+        lines.append("")
+        lines += _markdown_table(
+            _improvement_header(agg),
+            [improvement_cells(r) for r in agg.improvements],
+            [_is_numeric(i, IMPROVEMENT_COLUMNS) for i in range(len(IMPROVEMENT_COLUMNS))],
+        )
+    lines.append("")
+    lines += [f"- {note}" for note in agg.notes]
+    return "\n".join(lines) + "\n"
+
+
+def render_aggregate(agg: Aggregate, fmt: Format = "table", empty: str | None = None) -> str | RenderableType:
+    """Render an Aggregate as rich renderables ("table") or text ("csv", "json", "markdown").
+    With no scored run, table and markdown return ``empty`` (default: empty_message()); csv and
+    json stay parseable."""
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown format {fmt!r}; expected one of {', '.join(FORMATS)}")
+    if not agg.scores and fmt in ("table", "markdown"):
+        return empty if empty is not None else empty_message()
+    if fmt == "table":
+        return render_aggregate_table(agg)
+    if fmt == "csv":
+        return render_aggregate_csv(agg)
+    if fmt == "json":
+        return render_aggregate_json(agg)
+    return render_aggregate_markdown(agg)
