@@ -21,6 +21,10 @@ class Agent(ABC):
 
     #: "kl" (eq. 4.9, policies defined by Q-values) or "rms" (eq. 4.12, continuous actions).
     distance_kind: str
+    #: The agent's experience (anything with ``__len__`` and ``sample_states``) and its config
+    #: (with ``truncation_is_terminal``); every agent here has both.
+    replay: Any
+    config: Any
 
     def __init__(self, observation_space: gym.Space, action_space: gym.Space) -> None:
         self.observation_space = observation_space
@@ -81,9 +85,16 @@ class Agent(ABC):
     def learn(self, global_step: int, completed_episodes: int) -> dict[str, float] | None:
         """Called after each env step; does whatever training is due. Returns losses when it trained."""
 
-    @abstractmethod
     def sample_states(self, batch_size: int) -> torch.Tensor | None:
         """A batch of replay states for distance estimates, or None while the buffer is too small."""
+        if len(self.replay) < batch_size:
+            return None
+        return self.replay.sample_states(batch_size)
+
+    def ends_bootstrap(self, terminated: bool, truncated: bool) -> bool:
+        """Whether the TD target stops after this transition: at a terminal state, and at a time
+        limit only where the config treats it as terminal."""
+        return terminated or (truncated and self.config.truncation_is_terminal)
 
     def explorer_state(self) -> dict[str, float | int]:
         """Agent-side exploration state worth logging (e.g. the active bootstrap head)."""

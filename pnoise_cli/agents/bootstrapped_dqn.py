@@ -77,7 +77,7 @@ class BootstrappedDQNAgent(DQNAgent):
         terminated: bool,
         truncated: bool,
     ) -> None:
-        done = terminated or (truncated and self.config.truncation_is_terminal)
+        done = self.ends_bootstrap(terminated, truncated)
         # m ~ Bernoulli(p)^K: which heads may train on this transition.
         mask = (self.rng.random(self.config.heads) < self.config.mask_probability).astype(np.float32)
         self.replay.add(obs, action, self.learning_reward(reward), next_obs, done, mask)

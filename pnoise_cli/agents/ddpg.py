@@ -151,11 +151,6 @@ class DDPGAgent(Agent):
         normalized = self.normalizer(states)
         return float(rms_action_distance(self.actor(normalized), perturbed(normalized)))
 
-    def sample_states(self, batch_size: int) -> torch.Tensor | None:
-        if len(self.replay) < batch_size:
-            return None
-        return self.replay.sample_states(batch_size)
-
     def observe(
         self,
         obs: np.ndarray,
@@ -165,7 +160,7 @@ class DDPGAgent(Agent):
         terminated: bool,
         truncated: bool,
     ) -> None:
-        done = terminated or (truncated and self.config.truncation_is_terminal)
+        done = self.ends_bootstrap(terminated, truncated)
         self.replay.add(obs, np.clip(action, -1.0, 1.0), reward, next_obs, done)
         self.normalizer.update(obs)
 

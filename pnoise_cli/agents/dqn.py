@@ -82,11 +82,6 @@ class DQNAgent(Agent):
     def policy_distance(self, perturbed: nn.Module, states: torch.Tensor) -> float:
         return float(kl_of_softmax(self.q_net(states), perturbed(states)))
 
-    def sample_states(self, batch_size: int) -> torch.Tensor | None:
-        if len(self.replay) < batch_size:
-            return None
-        return self.replay.sample_states(batch_size)
-
     def observe(
         self,
         obs: np.ndarray,
@@ -96,7 +91,7 @@ class DQNAgent(Agent):
         terminated: bool,
         truncated: bool,
     ) -> None:
-        done = terminated or (truncated and self.config.truncation_is_terminal)
+        done = self.ends_bootstrap(terminated, truncated)
         self.replay.add(obs, action, self.learning_reward(reward), next_obs, done)
 
     def learning_reward(self, reward: float) -> float:
