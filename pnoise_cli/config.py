@@ -35,9 +35,12 @@ class DQNConfig:
     learning_starts_steps: int = 0  # and/or after this many env steps (Atari: 50 000)
     train_frequency: int = 1  # env steps per gradient step
     loss: str = "mse"  # "mse": the squared TD error of eq. 2.10; "huber" as in baselines
-    # The reference code marks the horizon as terminal in the TD target; False bootstraps through
-    # time-limit truncation instead (the gymnasium reading of `truncated`).
-    truncation_is_terminal: bool = True
+    # The chain's horizon N + 9 is a time limit, and the state does not show the time left, so
+    # the TD target bootstraps through it (the gymnasium reading of `truncated`; Pardo et al.
+    # 2018). True cuts the target there as the reference code's `done` did: on the chain that
+    # aliases states across time and keeps the greedy policy from staying optimal for 100
+    # evaluations at large N (docs/results/chain.md).
+    truncation_is_terminal: bool = False
     reward_clip: float | None = None  # Atari: rewards clipped to [-1, 1] for learning only
     # Atari: a lost life ends the TD target (info["life_lost"]); the episode, and the score
     # that is stored, go on until the game is over (Mnih et al. 2015).

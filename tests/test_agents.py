@@ -106,14 +106,16 @@ def test_training_starts_after_five_episodes_and_target_updates_every_100_steps(
         assert torch.equal(a, b)
 
 
-def test_truncation_is_terminal_by_default_and_can_bootstrap() -> None:
+def test_bootstraps_through_truncation_by_default_and_can_cut_there() -> None:
     _, env, agent, _ = build()
     obs, _ = env.reset(seed=0)
     agent.observe(obs, 0, 0.0, obs, False, True)
-    assert agent.replay.dones[0] == 1.0
-    _, _, bootstrapping, _ = build(**{"agent.truncation_is_terminal": False})
-    bootstrapping.observe(obs, 0, 0.0, obs, False, True)
-    assert bootstrapping.replay.dones[0] == 0.0
+    assert agent.replay.dones[0] == 0.0
+    agent.observe(obs, 0, 0.0, obs, True, False)
+    assert agent.replay.dones[1] == 1.0
+    _, _, cutting, _ = build(**{"agent.truncation_is_terminal": True})
+    cutting.observe(obs, 0, 0.0, obs, False, True)
+    assert cutting.replay.dones[0] == 1.0
 
 
 def test_multi_head_network_shapes_and_independent_heads() -> None:

@@ -1,0 +1,197 @@
+"""`pnoise report --check BASELINE.json`: has any cell got significantly worse than a saved baseline?
+
+A baseline stores, per cell (env key + the ``by`` group, default agent/explorer), the final
+evaluation returns of its runs. A cell counts as a regression when
+
+1. the current median final return is below the baseline's, and
+2. a one-sided Mann-Whitney U test of "current runs tend to score lower than baseline runs" gives
+   p <= alpha (default 0.05).
+
+The p-value is the exact permutation p-value given ties (``pnoise_cli.stats.mann_whitney_less``),
+which is valid for the few seeds of a benchmark; "<=" rather than "<" keeps the test at level alpha
+(exact p-values take discrete values: with 3 seeds against 3 the smallest is 1/20 = 0.05, reached
+only when every current run is below every baseline run). Rule 1 keeps a cell whose median did not
+drop from being flagged on a shift elsewhere in the distribution. With ``correction="holm"`` the
+p-values are Holm-adjusted over all tested cells, which bounds the chance of any false alarm by
+alpha when many cells are checked (at the cost of power with few seeds). Cells of the baseline that
+have no current runs are not regressions; ``missing_cells`` lists them.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from pnoise_cli.report.compare import (
+    DEFAULT_BY,
+    CompareFilters,
+    check_by,
+    filter_clauses,
+    format_number,
+    group_column,
+    hashable,
+)
+from pnoise_cli.stats import holm, mann_whitney_less, median
+from storage.models import Run
+
+BASELINE_VERSION = 1
+ALPHA = 0.05
+
+
+@dataclass(frozen=True)
+class Regression:
+    """A cell whose final evaluation returns got significantly worse than the baseline's."""
+
+    env_key: str
+    group: dict[str, Any]
+    baseline_median: float
+    current_median: float
+    baseline_runs: int
+    current_runs: int
+    p_value: float  # one-sided Mann-Whitney (Holm-adjusted when asked for)
+
+    def describe(self) -> str:
+        group = ", ".join(f"{k}={v}" for k, v in self.group.items())
+        return (
+            f"{self.env_key} [{group}]: median final return {format_number(self.current_median)} "
+            f"({self.current_runs} runs) < baseline {format_number(self.baseline_median)} "
+            f"({self.baseline_runs} runs), one-sided Mann-Whitney p = {self.p_value:.3g}"
+        )
+
+
+def _cells(
+    session: Session, filters: CompareFilters, by: Sequence[str]
+) -> dict[tuple[Any, ...], dict[str, Any]]:
+    """Cell key -> {"env_key", "group", "final_returns"} over runs with a final evaluation return."""
+    stmt = (
+        select(
+            Run.env_key, Run.final_eval_return, *(group_column(n).label(f"by_{i}") for i, n in enumerate(by))
+        )
+        .where(*filter_clauses(filters), Run.final_eval_return.is_not(None))
+        .order_by(Run.id)
+    )
+    cells: dict[tuple[Any, ...], dict[str, Any]] = {}
+    for row in session.execute(stmt):
+        values = tuple(row[2:])
+        key = (row.env_key, *map(hashable, values))
+        cell = cells.setdefault(
+            key, {"env_key": row.env_key, "group": dict(zip(by, values, strict=True)), "final_returns": []}
+        )
+        cell["final_returns"].append(float(row.final_eval_return))
+    return cells
+
+
+def _key(env_key: str, group: dict[str, Any], by: Sequence[str]) -> tuple[Any, ...]:
+    return (env_key, *(hashable(group.get(name)) for name in by))
+
+
+def save_baseline(
+    session: Session, path: Path | str, filters: CompareFilters | None = None, by: Sequence[str] = DEFAULT_BY
+) -> Path:
+    """Write the final evaluation returns of every cell that passes ``filters`` to ``path`` (JSON,
+    also recording ``by`` and the filters, which a check reuses). Returns the path."""
+    filters = filters if filters is not None else CompareFilters()
+    by = check_by(by)
+    cells = sorted(
+        _cells(session, filters, by).values(), key=lambda c: json.dumps(c, sort_keys=True, default=str)
+    )
+    document = {
+        "pnoise_baseline": BASELINE_VERSION,
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "by": list(by),
+        "filters": asdict(filters),
+        "cells": cells,
+    }
+    path = Path(path)
+    path.write_text(json.dumps(document, indent=2) + "\n")
+    return path
+
+
+def load_baseline(path: Path | str) -> dict[str, Any]:
+    """The baseline document; ValueError with a one-line reason for a file that is not one."""
+    try:
+        document = json.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ValueError(f"cannot read baseline {path}: {exc.strerror}") from exc
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path} is not JSON: {exc.msg} (line {exc.lineno})") from exc
+    if not isinstance(document, dict) or "pnoise_baseline" not in document:
+        raise ValueError(f"{path} is not a pnoise baseline (write one with save_baseline)")
+    if document["pnoise_baseline"] > BASELINE_VERSION:
+        raise ValueError(
+            f"{path} was written by a newer pnoise (baseline version {document['pnoise_baseline']})"
+        )
+    return document
+
+
+def _filters_of(document: dict[str, Any], filters: CompareFilters | None) -> CompareFilters:
+    if filters is not None:
+        return filters
+    return CompareFilters(**document.get("filters", {}))
+
+
+def check_against_baseline(
+    session: Session,
+    path: Path | str,
+    filters: CompareFilters | None = None,
+    *,
+    alpha: float = ALPHA,
+    correction: Literal["none", "holm"] = "none",
+) -> list[Regression]:
+    """The cells of the baseline at ``path`` that got significantly worse (see the module
+    docstring for the rule). Current runs are selected with ``filters``, by default the filters the
+    baseline was saved with, and grouped by the baseline's ``by``. Sorted by env key and group."""
+    document = load_baseline(path)
+    by = check_by(document.get("by", DEFAULT_BY))
+    current = _cells(session, _filters_of(document, filters), by)
+    tested: list[tuple[dict[str, Any], list[float], list[float], float]] = []
+    for cell in document["cells"]:
+        now = current.get(_key(cell["env_key"], cell["group"], by))
+        if now is None:
+            continue
+        base, cur = cell["final_returns"], now["final_returns"]
+        p = mann_whitney_less(cur, base)
+        if p is not None:
+            tested.append((cell, base, cur, p))
+    pvalues = [p for *_, p in tested]
+    if correction == "holm":
+        pvalues = holm(pvalues)
+    elif correction != "none":
+        raise ValueError(f"unknown correction {correction!r}; expected 'none' or 'holm'")
+    regressions = []
+    for (cell, base, cur, _), p in zip(tested, pvalues, strict=True):
+        base_median, cur_median = median(base), median(cur)
+        assert base_median is not None and cur_median is not None
+        if cur_median < base_median and p <= alpha:
+            regressions.append(
+                Regression(
+                    env_key=cell["env_key"],
+                    group=cell["group"],
+                    baseline_median=base_median,
+                    current_median=cur_median,
+                    baseline_runs=len(base),
+                    current_runs=len(cur),
+                    p_value=p,
+                )
+            )
+    return sorted(regressions, key=lambda r: (r.env_key, json.dumps(r.group, sort_keys=True, default=str)))
+
+
+def missing_cells(session: Session, path: Path | str, filters: CompareFilters | None = None) -> list[str]:
+    """The baseline's cells without current runs (``"env_key [field=value, ...]"``): not
+    regressions, but a check that silently skipped them would hide a deleted benchmark."""
+    document = load_baseline(path)
+    by = check_by(document.get("by", DEFAULT_BY))
+    current = _cells(session, _filters_of(document, filters), by)
+    return [
+        f"{cell['env_key']} [{', '.join(f'{k}={v}' for k, v in cell['group'].items())}]"
+        for cell in document["cells"]
+        if _key(cell["env_key"], cell["group"], by) not in current
+    ]

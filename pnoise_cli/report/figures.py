@@ -1,0 +1,218 @@
+"""The report's figures (matplotlib, Agg backend), in the thesis' style: the median over seeds as
+a line with the interquartile range shaded, one panel per env, one colour per group.
+
+Every function returns a matplotlib Figure (or None when there is nothing to draw); ``save``
+writes it as PNG and SVG and returns the PNG bytes for inlining.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # no display: the report is written by a CLI and in CI
+
+import matplotlib.pyplot as plt
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+
+from pnoise_cli.report.compare import CompareRow
+from pnoise_cli.report.curves import Panel, group_label
+
+STYLE: dict[str, Any] = {
+    "font.size": 9,
+    "axes.titlesize": 9,
+    "axes.labelsize": 9,
+    "legend.fontsize": 8,
+    "axes.spines.top": False,
+    "axes.spines.right": False,
+    "axes.grid": True,
+    "grid.alpha": 0.3,
+    "lines.linewidth": 1.5,
+    "svg.fonttype": "none",  # text stays text in the SVG (smaller, searchable)
+    "svg.hashsalt": "pnoise",  # stable ids, so the same data gives the same SVG
+}
+IQR_ALPHA = 0.25
+PANEL_SIZE = (3.6, 2.6)  # inches per panel
+MAX_COLUMNS = 3
+DPI = 110
+SOLVED_COLOUR = "tab:green"
+UNSOLVED_COLOUR = "tab:blue"
+
+
+def colours(labels: Sequence[str]) -> dict[str, Any]:
+    """One colour per group label, the same in every figure (tab10, then tab20 for more groups)."""
+    unique = list(dict.fromkeys(labels))
+    cmap = plt.get_cmap("tab10" if len(unique) <= 10 else "tab20")
+    return {label: cmap(i % cmap.N) for i, label in enumerate(unique)}
+
+
+def _grid(count: int) -> tuple[Figure, list[Any]]:
+    cols = min(MAX_COLUMNS, count)
+    rows = math.ceil(count / cols)
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(PANEL_SIZE[0] * cols, PANEL_SIZE[1] * rows + 0.6), squeeze=False
+    )
+    flat = list(axes.flat)
+    for ax in flat[count:]:
+        ax.set_visible(False)
+    return fig, flat[:count]
+
+
+def _legend(fig: Figure, handles: dict[str, Any], title: str | None = None) -> None:
+    if handles:
+        fig.legend(
+            list(handles.values()),
+            list(handles),
+            loc="lower center",
+            ncol=min(4, len(handles)),
+            frameon=False,
+            title=title,
+            bbox_to_anchor=(0.5, 0.0),
+        )
+
+
+def _steps_axis(ax: Any) -> None:
+    ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4), useMathText=True)
+
+
+def curve_figure(
+    panels: Sequence[Panel], title: str, ylabel: str, palette: dict[str, Any], legend_title: str
+) -> Figure | None:
+    """One panel per env: each group's median over seeds against env steps, IQR shaded."""
+    if not panels:
+        return None
+    with plt.rc_context(STYLE):
+        fig, axes = _grid(len(panels))
+        handles: dict[str, Any] = {}
+        for ax, panel in zip(axes, panels, strict=True):
+            for band in panel.bands:
+                colour = palette.get(band.label, "black")
+                (line,) = ax.plot(band.steps, band.median, color=colour)
+                ax.fill_between(band.steps, band.q25, band.q75, color=colour, alpha=IQR_ALPHA, linewidth=0)
+                handles.setdefault(band.label, line)
+            ax.set_title(panel.env_key)
+            ax.set_xlabel("env steps")
+            ax.set_ylabel(ylabel)
+            _steps_axis(ax)
+        fig.suptitle(title)
+        _legend(fig, handles, legend_title)
+        fig.tight_layout(rect=(0, _legend_room(fig, handles), 1, 1))
+    return fig
+
+
+def _legend_room(fig: Figure, handles: dict[str, Any]) -> float:
+    rows = math.ceil(len(handles) / 4) if handles else 0
+    height = fig.get_size_inches()[1]
+    return min(0.4, (0.25 * rows + 0.25) / height) if rows else 0.0
+
+
+def noise_figure(
+    sigma: Sequence[Panel], distance: Sequence[Panel], palette: dict[str, Any], legend_title: str
+) -> Figure | None:
+    """Parameter noise over time, per env (columns): the perturbation scale sigma (top row) and
+    the measured policy distance (bottom row), median over seeds with IQR shaded."""
+    envs = list(dict.fromkeys([p.env_key for p in sigma] + [p.env_key for p in distance]))
+    if not envs:
+        return None
+    series = {"sigma": {p.env_key: p for p in sigma}, "distance": {p.env_key: p for p in distance}}
+    with plt.rc_context(STYLE):
+        fig, axes = plt.subplots(
+            2, len(envs), figsize=(PANEL_SIZE[0] * len(envs), PANEL_SIZE[1] * 2 + 0.6), squeeze=False
+        )
+        handles: dict[str, Any] = {}
+        for col, env in enumerate(envs):
+            for row, (name, ylabel) in enumerate(
+                (("sigma", "sigma (parameter std)"), ("distance", "distance"))
+            ):
+                ax = axes[row][col]
+                panel = series[name].get(env)
+                for band in panel.bands if panel else []:
+                    colour = palette.get(band.label, "black")
+                    (line,) = ax.plot(band.steps, band.median, color=colour)
+                    ax.fill_between(
+                        band.steps, band.q25, band.q75, color=colour, alpha=IQR_ALPHA, linewidth=0
+                    )
+                    handles.setdefault(band.label, line)
+                if panel is None:
+                    ax.text(0.5, 0.5, "not logged", ha="center", va="center", transform=ax.transAxes)
+                ax.set_title(f"{env}: {name}")
+                ax.set_xlabel("env steps")
+                ax.set_ylabel(ylabel)
+                _steps_axis(ax)
+        fig.suptitle("Adaptive parameter noise: sigma and measured distance")
+        _legend(fig, handles, legend_title)
+        fig.tight_layout(rect=(0, _legend_room(fig, handles), 1, 1))
+    return fig
+
+
+def chain_figure(rows: Sequence[CompareRow]) -> Figure | None:
+    """Thesis Fig. 5.2: median training episodes until solved against chain length N, one panel per
+    group. A filled marker is a median reached by solving runs; a hollow one rests on runs that did
+    not solve within the cap (at least half of them), so it is only a lower bound."""
+    chain = [r for r in rows if r.env_id == "Chain-v0" and "n" in r.env_kwargs]
+    if not chain:
+        return None
+    groups: dict[str, list[CompareRow]] = {}
+    for row in chain:
+        groups.setdefault(
+            group_label(row.group_values) if row.group else f"{row.agent} / {row.explorer}", []
+        ).append(row)
+    with plt.rc_context(STYLE):
+        fig, axes = _grid(len(groups))
+        caps = [r.cap for r in chain if r.cap is not None]
+        for ax, (label, cells) in zip(axes, groups.items(), strict=True):
+            cells = sorted(cells, key=lambda r: r.env_kwargs["n"])
+            for cell in cells:
+                if cell.median_episodes_to_solve is None:
+                    continue
+                censored = 2 * cell.unsolved_at_cap >= cell.runs
+                ax.plot(
+                    cell.env_kwargs["n"],
+                    cell.median_episodes_to_solve,
+                    marker="o",
+                    linestyle="none",
+                    markersize=6,
+                    color=UNSOLVED_COLOUR if censored else SOLVED_COLOUR,
+                    markerfacecolor="none" if censored else SOLVED_COLOUR,
+                )
+            for cap in sorted(set(caps)):
+                ax.axhline(cap, color="grey", linestyle=":", linewidth=1)
+            ax.set_title(label)
+            ax.set_xlabel("chain length N")
+            ax.set_ylabel("episodes to solve (median)")
+            if caps:
+                ax.set_ylim(0, max(caps) * 1.08)
+        handles = {
+            "solved (median over seeds)": Line2D(
+                [], [], marker="o", linestyle="none", color=SOLVED_COLOUR, markerfacecolor=SOLVED_COLOUR
+            ),
+            "not solved within the cap (median >= cap)": Line2D(
+                [], [], marker="o", linestyle="none", color=UNSOLVED_COLOUR, markerfacecolor="none"
+            ),
+        }
+        if caps:
+            handles["episode cap"] = Line2D([], [], color="grey", linestyle=":")
+        fig.suptitle("Chain: median episodes until solved")
+        _legend(fig, handles)
+        fig.tight_layout(rect=(0, _legend_room(fig, handles), 1, 1))
+    return fig
+
+
+def save(fig: Figure, out_dir: Path, name: str) -> bytes:
+    """Write ``name``.png and ``name``.svg into ``out_dir``; return the PNG bytes. Closes ``fig``."""
+    try:
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=DPI)
+        png = buffer.getvalue()
+        (out_dir / f"{name}.png").write_bytes(png)
+        # No date in the SVG metadata: the same data gives the same file.
+        fig.savefig(out_dir / f"{name}.svg", format="svg", metadata={"Date": None})
+        return png
+    finally:
+        plt.close(fig)
