@@ -18,3 +18,10 @@ SPARSE_ENVS = {
 for _env_id, _entry_point in SPARSE_ENVS.items():
     if _env_id not in gym.registry:
         gym.register(id=_env_id, entry_point=_entry_point, max_episode_steps=500)
+
+# Atari 2600 games of thesis 5.2.1 with the DQN preprocessing of Mnih et al. (2015), as
+# "pnoise/<Game>-v0"; other ale-py games are registered when first named by their ALE id.
+from envs.atari import THESIS_GAMES, register_atari  # noqa: E402
+
+for _game, (_rom, _n_actions) in THESIS_GAMES.items():
+    register_atari(_game, _rom)

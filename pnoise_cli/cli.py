@@ -77,6 +77,10 @@ def train(
     ] = None,
     tag: Annotated[str | None, typer.Option(help="A label to group and filter runs by.")] = None,
     name: Annotated[str | None, typer.Option(help="A name for the run.")] = None,
+    device: Annotated[
+        str | None,
+        typer.Option(help="auto|cpu|cuda: where the Atari agents run (default auto: a GPU if present)."),
+    ] = None,
     db: DbOption = None,
     record: Annotated[
         str | None,
@@ -110,6 +114,7 @@ def train(
         db=db,
         record=record,
         record_frames=record_frames,
+        device=device,
         quiet=quiet,
     )
 
@@ -132,6 +137,10 @@ def sweep(
     ] = None,
     tag: Annotated[str | None, typer.Option(help="A label for every run of the sweep.")] = None,
     jobs: Annotated[int, typer.Option(help="Runs in parallel (processes).")] = 1,
+    device: Annotated[
+        str | None,
+        typer.Option(help="auto|cpu|cuda: where the Atari agents run (default auto: a GPU if present)."),
+    ] = None,
     db: DbOption = None,
     dry_run: Annotated[
         bool, typer.Option(help="List the cells and what would be skipped; run nothing.")
@@ -155,6 +164,7 @@ def sweep(
         jobs=jobs,
         db=db,
         dry_run=dry_run,
+        device=device,
     )
 
 
@@ -173,6 +183,9 @@ def eval_(
     seed: Annotated[
         int | None, typer.Option(help="Evaluation seed (default: derived from the run's).")
     ] = None,
+    device: Annotated[
+        str | None, typer.Option(help="auto|cpu|cuda: where to evaluate an Atari run (default auto).")
+    ] = None,
     db: DbOption = None,
 ) -> None:
     """Evaluate a run's final policy, exploration off by default, and store the evaluation."""
@@ -186,37 +199,110 @@ def eval_(
         record_frames=record_frames,
         seed=seed,
         db=db,
+        device=device,
     )
+
+
+EnvFilter = Annotated[
+    list[str] | None, typer.Option("--env", help="Env id or env key (e.g. 'Chain-v0(n=20)'); repeatable.")
+]
+AgentFilter = Annotated[list[str] | None, typer.Option("--agent", help="Agent; repeatable.")]
+ExploreFilter = Annotated[list[str] | None, typer.Option("--explore", help="Explorer; repeatable.")]
+TagFilter = Annotated[list[str] | None, typer.Option("--tag", help="Tag; repeatable.")]
+StatusFilter = Annotated[
+    list[str] | None, typer.Option("--status", help="Run status to include (default finished).")
+]
+ByOption = Annotated[
+    str | None,
+    typer.Option(
+        "--by",
+        help="Comma-separated fields to group by: agent, explorer, code_version, tag, ... or a config key "
+        "such as agent.learning_rate (default agent,explorer).",
+    ),
+]
 
 
 @app.command()
 @user_errors
 def compare(
-    env: Annotated[
-        list[str] | None, typer.Option(help="Env id or env key (e.g. 'Chain-v0(n=20)'); repeatable.")
-    ] = None,
-    agent: Annotated[list[str] | None, typer.Option(help="Agent; repeatable.")] = None,
-    explore: Annotated[list[str] | None, typer.Option(help="Explorer; repeatable.")] = None,
-    tag: Annotated[list[str] | None, typer.Option(help="Tag; repeatable.")] = None,
-    status: Annotated[
-        list[str] | None, typer.Option(help="Run status to include (default finished).")
-    ] = None,
+    env: EnvFilter = None,
+    agent: AgentFilter = None,
+    explore: ExploreFilter = None,
+    tag: TagFilter = None,
+    status: StatusFilter = None,
+    by: ByOption = None,
+    aggregate: Annotated[
+        bool,
+        typer.Option(
+            "--aggregate",
+            help="Across the envs of each family: normalized scores, IQM with stratified-bootstrap 95% CIs, "
+            "and the probability that one group improves on another (Agarwal et al. 2021).",
+        ),
+    ] = False,
     format_: Annotated[str, typer.Option("--format", help="table, csv, json or markdown.")] = "table",
     db: DbOption = None,
 ) -> None:
     """Median final evaluation return [IQR], solved k/n, episodes to solve, per (env, agent, explorer)."""
     from pnoise_cli.commands import run_compare
 
-    run_compare(env=env, agent=agent, explore=explore, tag=tag, status=status, fmt=format_, db=db)
+    run_compare(
+        env=env,
+        agent=agent,
+        explore=explore,
+        tag=tag,
+        status=status,
+        by=by,
+        aggregate=aggregate,
+        fmt=format_,
+        db=db,
+    )
 
 
 @app.command()
 @user_errors
-def report(db: DbOption = None) -> None:
-    """What the database holds: runs by status, and per env family."""
+def report(
+    html: Annotated[
+        str | None,
+        typer.Option("--out", "--html", help="Write the HTML report and its figures to this folder."),
+    ] = None,
+    save_baseline: Annotated[
+        str | None, typer.Option(help="Save the per-cell final returns as a baseline JSON file.")
+    ] = None,
+    check: Annotated[
+        str | None,
+        typer.Option(help="Compare with a saved baseline; exit 1 when a cell got significantly worse."),
+    ] = None,
+    alpha: Annotated[
+        float, typer.Option(help="Significance level of --check (one-sided Mann-Whitney).")
+    ] = 0.05,
+    holm: Annotated[bool, typer.Option("--holm", help="Holm-correct --check across cells.")] = False,
+    env: EnvFilter = None,
+    agent: AgentFilter = None,
+    explore: ExploreFilter = None,
+    tag: TagFilter = None,
+    status: StatusFilter = None,
+    by: ByOption = None,
+    db: DbOption = None,
+) -> None:
+    """What the database holds; with --out, a self-contained HTML report with the thesis' figures."""
     from pnoise_cli.commands import run_report
 
-    run_report(db=db)
+    code = run_report(
+        db=db,
+        html=html,
+        save_baseline=save_baseline,
+        check=check,
+        alpha=alpha,
+        holm=holm,
+        env=env,
+        agent=agent,
+        explore=explore,
+        tag=tag,
+        status=status,
+        by=by,
+    )
+    if code:
+        raise typer.Exit(code)
 
 
 @app.command(name="list")

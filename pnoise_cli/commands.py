@@ -50,6 +50,7 @@ def run_train(
     record: str | None,
     record_frames: bool,
     quiet: bool,
+    device: str | None = None,
 ) -> None:
     if record_frames:
         use_software_rendering_by_default()
@@ -66,6 +67,7 @@ def run_train(
         parse_assignments(overrides, "--set"),
         episodes,
         steps,
+        device=device,
     )
     policy = RecordPolicy.parse(record)
     if record_frames:
@@ -149,6 +151,7 @@ def run_sweep(
     jobs: int,
     db: str | None,
     dry_run: bool,
+    device: str | None = None,
 ) -> None:
     import multiprocessing
 
@@ -184,7 +187,9 @@ def run_sweep(
             skipped_invalid.append(f"{agent} + {explorer} on {env}: {problem}")
             continue
         for kwargs, seed in itertools.product(sweep_axes(env_kwargs), range(first_seed, first_seed + seeds)):
-            configs.append(resolve_config(agent, explorer, env, kwargs, seed, set_values, episodes, steps))
+            configs.append(
+                resolve_config(agent, explorer, env, kwargs, seed, set_values, episodes, steps, device=device)
+            )
     for line in skipped_invalid:
         stderr.print(f"skipping {line}", highlight=False)
     if not configs:
@@ -241,6 +246,7 @@ def run_eval(
     record_frames: bool,
     seed: int | None,
     db: str | None,
+    device: str | None = None,
 ) -> None:
     if record_frames:
         use_software_rendering_by_default()
@@ -258,6 +264,7 @@ def run_eval(
             record=record,
             seed=seed,
             record_frames=record_frames,
+            device=device,
         )
     table = Table(title=f"evaluation {result.evaluation_id} of run {run_id} (explore {explore})")
     for column in ("Episode", "Return", "Length", "Solved"):
@@ -271,6 +278,33 @@ def run_eval(
     )
 
 
+def compare_filters(
+    env: list[str] | None,
+    agent: list[str] | None,
+    explore: list[str] | None,
+    tag: list[str] | None,
+    status: list[str] | None,
+) -> Any:
+    from pnoise_cli.report.compare import CompareFilters
+    from storage.models import RUN_STATUSES
+
+    for s in status or []:
+        if s not in RUN_STATUSES:
+            raise UsageError(f"unknown --status {s!r}; choose one of: {', '.join(RUN_STATUSES)}")
+    return CompareFilters(env=env, agent=agent, explorer=explore, tag=tag, status=status or ["finished"])
+
+
+def group_fields(by: str | None) -> list[str]:
+    from pnoise_cli.report.compare import DEFAULT_BY, check_by
+
+    fields = split_list(by, "by") if by else list(DEFAULT_BY)
+    try:
+        check_by(fields)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    return fields
+
+
 def run_compare(
     *,
     env: list[str] | None,
@@ -278,35 +312,95 @@ def run_compare(
     explore: list[str] | None,
     tag: list[str] | None,
     status: list[str] | None,
+    by: str | None,
+    aggregate: bool,
     fmt: str,
     db: str | None,
 ) -> None:
-    from pnoise_cli.report.compare import FORMATS, CompareFilters, compare_rows, empty_message, render
+    from pnoise_cli.report.aggregate import aggregate_rows, render_aggregate
+    from pnoise_cli.report.compare import FORMATS, compare_rows, empty_message, render
     from storage.db import open_database
-    from storage.models import RUN_STATUSES
 
     if fmt not in FORMATS:
         raise UsageError(f"unknown --format {fmt!r}; choose one of: {', '.join(FORMATS)}")
-    for s in status or []:
-        if s not in RUN_STATUSES:
-            raise UsageError(f"unknown --status {s!r}; choose one of: {', '.join(RUN_STATUSES)}")
-    filters = CompareFilters(env=env, agent=agent, explorer=explore, tag=tag, status=status or ["finished"])
+    filters = compare_filters(env, agent, explore, tag, status)
+    fields = group_fields(by)
     with open_database(db, create=False) as database, database.session() as session:
-        rows = compare_rows(session, filters)
-    output = render(rows, fmt, empty=empty_message(filters))
+        try:
+            if aggregate:
+                output = render_aggregate(
+                    aggregate_rows(session, filters, fields), fmt, empty=empty_message(filters)
+                )
+            else:
+                output = render(
+                    compare_rows(session, filters, fields), fmt, empty=empty_message(filters), by=fields
+                )
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
     if isinstance(output, str):
         print(output)
     else:
         stdout.print(output)
 
 
-def run_report(*, db: str | None) -> None:
+def run_report(
+    *,
+    db: str | None,
+    html: str | None = None,
+    save_baseline: str | None = None,
+    check: str | None = None,
+    alpha: float = 0.05,
+    holm: bool = False,
+    env: list[str] | None = None,
+    agent: list[str] | None = None,
+    explore: list[str] | None = None,
+    tag: list[str] | None = None,
+    status: list[str] | None = None,
+    by: str | None = None,
+) -> int:
+    """Returns the exit code: 1 when --check found a regression."""
+    from pathlib import Path
+
+    from pnoise_cli.report.baseline import check_against_baseline, missing_cells
+    from pnoise_cli.report.baseline import save_baseline as write_baseline
+    from pnoise_cli.report.html import write_report
     from pnoise_cli.report.summary import database_summary, render_summary
     from storage.db import open_database
 
+    if not 0 < alpha < 1:
+        raise UsageError(f"--alpha must be between 0 and 1, got {alpha}")
+    if check is not None and not Path(check).is_file():
+        raise UsageError(f"no baseline file at {check}")
+    filters = compare_filters(env, agent, explore, tag, status)
+    any_filter = any((env, agent, explore, tag, status))
+    fields = group_fields(by)
+    code = 0
     with open_database(db, create=False) as database, database.session() as session:
-        summary = database_summary(session)
-    stdout.print(render_summary(summary))
+        stdout.print(render_summary(database_summary(session)))
+        try:
+            if html is not None:
+                path = write_report(session, database.data_dir, Path(html), filters, by=fields)
+                stdout.print(f"report written to {path}")
+            if save_baseline is not None:
+                write_baseline(session, Path(save_baseline), filters, fields)
+                stdout.print(f"baseline saved to {save_baseline}")
+            if check is not None:
+                chosen = filters if any_filter else None
+                correction = "holm" if holm else "none"
+                regressions = check_against_baseline(
+                    session, Path(check), chosen, alpha=alpha, correction=correction
+                )
+                for missing in missing_cells(session, Path(check), chosen):
+                    stderr.print(f"warning: baseline cell {missing} has no runs now", highlight=False)
+                for regression in regressions:
+                    stderr.print(regression.describe(), highlight=False)
+                if regressions:
+                    code = 1
+                else:
+                    stdout.print(f"no cell is significantly worse than {check}")
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+    return code
 
 
 def run_list() -> None:
@@ -338,7 +432,12 @@ def run_list() -> None:
     for e in EXPLORERS:
         combos.add_column(e, justify="center")
     for a in AGENTS:
-        env_id = next(i for i, s in ENVS.items() if s.action_kind == AGENTS[a].action_kind)
+        families = AGENTS[a].families
+        env_id = next(
+            i
+            for i, s in ENVS.items()
+            if s.action_kind == AGENTS[a].action_kind and (not families or s.family in families)
+        )
         combos.add_row(a, *("yes" if combination_problem(a, e, env_id) is None else "-" for e in EXPLORERS))
     for table in (agents, explorers, environments, combos):
         stdout.print(table)

@@ -264,3 +264,32 @@ class OrnsteinUhlenbeckConfig:
     sigma: float = 0.2  # 0.2 dense, 0.6 sparse (thesis 5.3.2)
     theta: float = 0.15
     dt: float = 1e-2  # the reference implementation's step
+
+
+@dataclass
+class AtariDQNConfig:
+    """DQN on Atari pixels (thesis 5.2.2, Table 5.1; Mnih et al. 2015): the Nature CNN, the fully
+    connected part with LayerNorm, a replay memory storing each frame once. The defaults are
+    Table 5.1's; what the table leaves open follows Mnih et al. and the baselines deepq reference.
+    """
+
+    hidden_sizes: list[int] = field(default_factory=lambda: [512])  # the FC part after the convs
+    layer_norm: bool = True  # in the FC part, "since we wish to perturb the Q-network" (5.2.2)
+    gamma: float = 0.99
+    learning_rate: float = 1e-4  # Adam
+    batch_size: int = 32
+    buffer_size: int = 1_000_000  # frame slots: ~1M transitions (4 slots per episode go to its edges)
+    target_update_interval: int = 10_000  # env (agent) steps between hard target-network copies
+    learning_starts_episodes: int = 0
+    learning_starts_steps: int = 50_000  # "we perform 50 000 random actions ... before training starts"
+    random_warmup: bool = True  # act uniformly at random until learning starts (explorer bypassed)
+    # Table 5.1 does not say; Mnih et al. (2015) and baselines' deepq update every 4 agent steps.
+    train_frequency: int = 4
+    loss: str = "huber"  # = the output layer's gradient clipped to [-1, 1] (Table 5.1)
+    # The 108 000-frame limit is a time limit, not a terminal state: bootstrap through it.
+    truncation_is_terminal: bool = False
+    reward_clip: float | None = 1.0  # r in [-1, 1] for learning; the env returns the true score
+    terminal_on_life_loss: bool = True  # for learning only, via info["life_lost"]
+    # auto: cuda when torch.cuda.is_available(), else cpu. The device changes where the tensors
+    # live, not the code path: runs agree across devices up to floating-point differences.
+    device: str = "auto"

@@ -19,6 +19,7 @@ from pnoise_cli.registry import (
     ENVS,
     EXPLORERS,
     Seeds,
+    apply_device,
     build_agent,
     build_explorer,
     combination_problem,
@@ -53,6 +54,7 @@ def evaluate_run(
     record: bool,
     seed: int | None,
     record_frames: bool = False,
+    device: str | None = None,
 ) -> EvaluationResult:
     run = get_run(db, run_id)
     if run is None:
@@ -66,6 +68,8 @@ def evaluate_run(
     if explore not in EXPLORERS:
         raise UsageError(f"unknown explorer {explore!r}; choose one of: {', '.join(EXPLORERS)}")
     config = config_from_dict(run.config)
+    if device is not None:
+        apply_device(config, device)  # e.g. a run trained on a GPU, evaluated on a CPU machine
     problem = combination_problem(config.agent_name, explore, config.env.id)
     if problem:
         raise UsageError(f"cannot evaluate run {run_id} with --explore {explore}: {problem}")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cache
 from typing import Any
 
 import gymnasium as gym
@@ -13,12 +14,15 @@ import numpy as np
 import torch
 
 import envs  # noqa: F401  (registers the pnoise gymnasium ids)
+from envs.atari import THESIS_GAMES, ale_game_of, register_atari
 from envs.chain import MIN_LENGTH, optimal_return
+from pnoise_cli.agents.atari import DEVICES, AtariDQNAgent, PolicyHeadDQNAgent, resolve_device
 from pnoise_cli.agents.base import Agent
 from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
 from pnoise_cli.agents.ddpg import DDPGAgent
 from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.config import (
+    AtariDQNConfig,
     BoltzmannConfig,
     DDPGConfig,
     DQNConfig,
@@ -42,6 +46,7 @@ from pnoise_cli.explorers.action_noise import (
 )
 from pnoise_cli.explorers.base import Explorer
 from pnoise_cli.explorers.param_noise import AdaptiveParamNoise
+from pnoise_cli.explorers.warmup import RandomWarmup
 from pnoise_cli.solve import GoalReachedRule, OptimalReturnRule, ReturnThresholdRule, SolveRule
 
 
@@ -53,6 +58,7 @@ class KwargSpec:
     default: Any
     minimum: float | None = None
     help: str = ""
+    maximum: float | None = None
 
 
 @dataclass(frozen=True)
@@ -64,6 +70,7 @@ class EnvSpec:
     kwargs: dict[str, KwargSpec] = field(default_factory=dict)
     renders: bool = True  # can render RGB frames for --record-frames
     solve_rule: Callable[[dict[str, Any], ProtocolConfig], SolveRule] | None = None
+    gym_id: str | None = None  # the gymnasium id make_env builds, where it is not ``id`` (Atari)
 
 
 @dataclass(frozen=True)
@@ -73,6 +80,10 @@ class AgentSpec:
     action_kind: str
     config_type: type
     factory: Callable[..., Agent]
+    #: env family -> (config type, factory) used instead on that family (Atari: the CNN agent)
+    family_variants: dict[str, tuple[type, Callable[..., Agent]]] = field(default_factory=dict)
+    #: the only env families the agent runs on; empty: every family of its action kind
+    families: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -119,6 +130,55 @@ SPARSE_ENVS = {
 }
 
 
+#: Atari env kwargs; the rest of the DQN preprocessing (thesis 5.2.1) is fixed.
+ATARI_KWARGS = {
+    "sticky": KwargSpec(
+        float, 0.0, 0.0, "sticky-action probability (ALE repeat_action_probability; Machado: 0.25)", 1.0
+    )
+}
+
+
+def atari_spec(env_id: str, game: str, rom: str, summary: str) -> EnvSpec:
+    return EnvSpec(
+        env_id,
+        "atari",
+        "discrete",
+        summary,
+        kwargs=ATARI_KWARGS,
+        gym_id=register_atari(game, rom),
+    )
+
+
+@cache
+def ale_env_spec(env_id: str) -> EnvSpec | None:
+    """The spec of any ale-py game named by its ALE id ('ALE/Asteroids-v5'): the same DQN
+    preprocessing and kwargs as the short names (so no sticky actions unless asked), or None."""
+    rom = ale_game_of(env_id)
+    if rom is None:
+        return None
+    game = env_id.removeprefix("ALE/").rsplit("-v", 1)[0]
+    return atari_spec(env_id, game, rom, f"Atari 2600 {game} by its ALE id, with the DQN preprocessing")
+
+
+class EnvTable(dict[str, EnvSpec]):
+    """The env registry: the listed envs, plus any ale-py game named by its ALE id, whose spec
+    is made on first use and not listed."""
+
+    def __missing__(self, env_id: str) -> EnvSpec:
+        spec = ale_env_spec(env_id)
+        if spec is None:
+            raise KeyError(env_id)
+        return spec
+
+    def get(self, env_id: str, default: EnvSpec | None = None) -> EnvSpec | None:  # type: ignore[override]
+        return dict.get(self, env_id) or ale_env_spec(env_id) or default
+
+    def __contains__(self, env_id: object) -> bool:
+        return dict.__contains__(self, env_id) or (
+            isinstance(env_id, str) and ale_env_spec(env_id) is not None
+        )
+
+
 ENVS: dict[str, EnvSpec] = {
     "Chain-v0": EnvSpec(
         id="Chain-v0",
@@ -146,14 +206,29 @@ ENVS: dict[str, EnvSpec] = {
         for env_id, summary in SPARSE_ENVS.items()
     },
 }
+# Atari (thesis 5.2.1): the 21 games by short name; any other ale-py game by its ALE id.
+ENVS = EnvTable(ENVS)
+ENVS.update(
+    {
+        game: atari_spec(
+            game,
+            game,
+            rom,
+            f"Atari 2600, {n_actions} actions (thesis 5.2.1): 4x84x84 frames, skip 4, <= 30 no-ops",
+        )
+        for game, (rom, n_actions) in THESIS_GAMES.items()
+    }
+)
 
 AGENTS: dict[str, AgentSpec] = {
     "dqn": AgentSpec(
         "dqn",
-        "DQN with an MLP Q-network and LayerNorm (thesis 2.3.1, 5.1.1)",
+        "DQN with an MLP Q-network and LayerNorm (thesis 2.3.1, 5.1.1); on Atari the Nature CNN (5.2.2)",
         "discrete",
         DQNConfig,
         DQNAgent,
+        # On Atari: the Nature CNN with LayerNorm in its FC part (thesis 5.2.2, Table 5.1).
+        family_variants={"atari": (AtariDQNConfig, AtariDQNAgent)},
     ),
     "bootstrapped-dqn": AgentSpec(
         "bootstrapped-dqn",
@@ -168,6 +243,14 @@ AGENTS: dict[str, AgentSpec] = {
         "continuous",
         DDPGConfig,
         DDPGAgent,
+    ),
+    "dqn-policy-head": AgentSpec(
+        "dqn-policy-head",
+        "Atari DQN with a separate softmax policy head on the conv torso; rollouts use it (thesis 5.2.2)",
+        "discrete",
+        AtariDQNConfig,
+        PolicyHeadDQNAgent,
+        families=("atari",),
     ),
 }
 
@@ -221,6 +304,10 @@ def combination_problem(agent: str, explorer: str, env_id: str) -> str | None:
     if env_spec.action_kind not in explorer_spec.action_kinds:
         kinds = " or ".join(explorer_spec.action_kinds)
         return f"{explorer} works on {kinds} actions, {env_id} has {env_spec.action_kind} actions"
+    if agent_spec.families and env_spec.family not in agent_spec.families:
+        return f"{agent} runs on {' and '.join(agent_spec.families)} envs only; {env_id} is {env_spec.family}"
+    if env_spec.family == "atari" and not agent_spec.families and "atari" not in agent_spec.family_variants:
+        return f"{agent} has no pixel (CNN) version; on Atari use dqn or dqn-policy-head"
     return explorer_spec.refuses.get(agent)
 
 
@@ -254,6 +341,10 @@ def resolve_env_kwargs(spec: EnvSpec, given: dict[str, Any]) -> dict[str, Any]:
             raise UsageError(
                 f"--env-kwarg {name}={value} is out of range: {spec.id} needs {name} >= {kwarg.minimum:g}"
             )
+        if kwarg.maximum is not None and value > kwarg.maximum:
+            raise UsageError(
+                f"--env-kwarg {name}={value} is out of range: {spec.id} needs {name} <= {kwarg.maximum:g}"
+            )
         resolved[name] = value
     return resolved
 
@@ -274,7 +365,27 @@ def explorer_config(explorer: str, family: str) -> Any:
             config.sigma_init = 0.1  # the DDPG reference's initial scale
             config.action_sigma = ACTION_SIGMA[family]  # delta := sigma (thesis 4.3.2)
             config.distance_batch_size = DDPGConfig().batch_size
+    if family == "atari":
+        if isinstance(config, EpsGreedyConfig):
+            # Table 5.1: eps from 1 to 0.1, linearly over the first 10^6 steps.
+            config.eps_start, config.eps_end = 1.0, 0.1
+            config.anneal_length, config.anneal_unit = 1_000_000, "steps"
+        if isinstance(config, ParamNoiseConfig):
+            # Thesis 5.2.2: sigma adapted every 50 steps against the KL of eps = 0.1 (eq. 4.11, with
+            # the game's |A|). `param-eps` adds the eps = 0.01 the thesis keeps; `param` stays pure.
+            config.sigma_init, config.adapt_interval, config.delta_eps = 0.01, 50, 0.1
     return config
+
+
+def agent_variant(agent: str, family: str) -> tuple[type, Callable[..., Agent]]:
+    """The (config type, factory) ``agent`` uses on ``family``."""
+    spec = AGENTS[agent]
+    return spec.family_variants.get(family, (spec.config_type, spec.factory))
+
+
+def agent_config(agent: str, family: str) -> Any:
+    """The agent's defaults for an env family: Atari gets AtariDQNConfig (Table 5.1)."""
+    return agent_variant(agent, family)[0]()
 
 
 def protocol_config(family: str) -> ProtocolConfig:
@@ -288,6 +399,18 @@ def protocol_config(family: str) -> ProtocolConfig:
             eval_every_steps=10_000,
             eval_episodes=10,
             stop_when_solved=False,
+        )
+    if family == "atari":
+        # Thesis 5.2: 40M frames = 10M agent steps; Table 5.2 scores the final policy, noise off,
+        # over 10 episodes: the last of the blocks every 1M steps.
+        return ProtocolConfig(
+            episodes=None,
+            steps=10_000_000,
+            eval_every_episodes=0,
+            eval_every_steps=1_000_000,
+            eval_episodes=10,
+            stop_when_solved=False,
+            metrics_every_steps=10_000,
         )
     return ProtocolConfig()
 
@@ -323,6 +446,23 @@ def validate_agent(agent: Any) -> None:
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
             raise UsageError(f"--set agent.{bad[0]}={getattr(agent, bad[0])!r} is out of range")
+    if isinstance(agent, AtariDQNConfig):
+        checks = {
+            "gamma": 0 <= agent.gamma <= 1,
+            "learning_rate": agent.learning_rate > 0,
+            "batch_size": agent.batch_size >= 1,
+            "buffer_size": agent.buffer_size >= max(agent.batch_size, 8),
+            "target_update_interval": agent.target_update_interval >= 1,
+            "train_frequency": agent.train_frequency >= 1,
+            "learning_starts_steps": agent.learning_starts_steps >= 0,
+            "hidden_sizes": all(size >= 1 for size in agent.hidden_sizes),
+            "loss": agent.loss in ("mse", "huber"),
+            "reward_clip": agent.reward_clip is None or agent.reward_clip > 0,
+        }
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            raise UsageError(f"--set agent.{bad[0]}={getattr(agent, bad[0])!r} is out of range")
+        resolve_device(agent.device)  # a UsageError for an unknown or absent device
     if isinstance(agent, DDPGConfig):
         checks = {
             "gamma": 0 <= agent.gamma <= 1,
@@ -350,9 +490,11 @@ def resolve_config(
     overrides: dict[str, Any] | None = None,
     episodes: int | None = None,
     steps: int | None = None,
+    device: str | None = None,
 ) -> RunConfig:
-    """Names, combination, env kwargs, family defaults, then ``--set`` overrides, all checked."""
-    agent_spec: AgentSpec = _lookup(AGENTS, agent, "agent")
+    """Names, combination, env kwargs, family defaults, then ``--set`` overrides and ``--device``,
+    all checked."""
+    _lookup(AGENTS, agent, "agent")
     _lookup(EXPLORERS, explorer, "explorer")
     env_spec: EnvSpec = _lookup(ENVS, env_id, "env")
     problem = combination_problem(agent, explorer, env_id)
@@ -365,7 +507,7 @@ def resolve_config(
         explorer_name=explorer,
         env=EnvConfig(env_id, resolve_env_kwargs(env_spec, env_kwargs)),
         seed=seed,
-        agent=agent_spec.config_type(),
+        agent=agent_config(agent, env_spec.family),
         explorer=explorer_config(explorer, env_spec.family),
         protocol=protocol_config(env_spec.family),
     )
@@ -374,14 +516,30 @@ def resolve_config(
     if steps is not None:
         config.protocol.steps = steps
     apply_overrides(config, overrides or {})
+    if device is not None:
+        apply_device(config, device)
     validate_protocol(config.protocol)
     validate_agent(config.agent)
     return config
 
 
+def apply_device(config: RunConfig, device: str) -> None:
+    """``--device auto|cpu|cuda``: where the Atari agents' networks and replay batches live. The
+    other agents run on the CPU; for them cpu and auto change nothing, cuda is refused."""
+    if device not in DEVICES and not device.startswith("cuda:"):
+        raise UsageError(f"--device {device!r}: use one of {', '.join(DEVICES)}")
+    if hasattr(config.agent, "device"):
+        config.agent.device = device
+    elif device.startswith("cuda"):
+        raise UsageError(
+            f"--device {device}: {config.agent_name} on {config.env.id} runs on the CPU; "
+            "only the Atari agents (dqn, dqn-policy-head on Atari envs) use a GPU"
+        )
+
+
 def config_from_dict(data: dict[str, Any]) -> RunConfig:
     """Rebuild a stored config (``RunConfig.to_dict``) for eval."""
-    agent_spec = AGENTS[data["agent_name"]]
+    agent_type = agent_variant(data["agent_name"], ENVS[data["env"]["id"]].family)[0]
     explorer_spec = EXPLORERS[data["explorer_name"]]
 
     def build(cls: type, values: dict[str, Any]) -> Any:
@@ -393,7 +551,7 @@ def config_from_dict(data: dict[str, Any]) -> RunConfig:
         explorer_name=data["explorer_name"],
         env=EnvConfig(**data["env"]),
         seed=int(data["seed"]),
-        agent=build(agent_spec.config_type, data["agent"]),
+        agent=build(agent_type, data["agent"]),
         explorer=build(explorer_spec.config_type, data["explorer"]),
         protocol=build(ProtocolConfig, data["protocol"]),
     )
@@ -425,21 +583,31 @@ class Seeds:
 
 def make_env(config: RunConfig, render: bool = False) -> gym.Env:
     """The run's env; ``render`` makes it render RGB frames (MuJoCo: MUJOCO_GL=egl or osmesa)."""
+    spec = ENVS[config.env.id]
+    gym_id = spec.gym_id or config.env.id
     if render:
-        if not ENVS[config.env.id].renders:
+        if not spec.renders:
             raise UsageError(f"{config.env.id} renders no frames; --record-frames needs a MuJoCo env")
-        return gym.make(config.env.id, render_mode="rgb_array", **config.env.kwargs)
-    return gym.make(config.env.id, **config.env.kwargs)
+        return gym.make(gym_id, render_mode="rgb_array", **config.env.kwargs)
+    return gym.make(gym_id, **config.env.kwargs)
 
 
 def build_agent(config: RunConfig, env: gym.Env, seeds: Seeds) -> Agent:
     torch.manual_seed(seeds.torch_init)
-    return AGENTS[config.agent_name].factory(
-        env.observation_space, env.action_space, config.agent, seeds.agent
-    )
+    factory = agent_variant(config.agent_name, ENVS[config.env.id].family)[1]
+    return factory(env.observation_space, env.action_space, config.agent, seeds.agent)
 
 
 def build_explorer(config: RunConfig, agent: Agent, seeds: Seeds) -> Explorer:
+    """The run's explorer; agents with ``random_warmup`` (Atari) act uniformly at random until
+    learning starts (thesis 5.2.2), whichever explorer follows."""
+    explorer = _build_explorer(config, agent, seeds)
+    if getattr(config.agent, "random_warmup", False):
+        return RandomWarmup(explorer, agent, seeds.explorer)
+    return explorer
+
+
+def _build_explorer(config: RunConfig, agent: Agent, seeds: Seeds) -> Explorer:
     name = config.explorer_name
     if name == "none":
         return NoExplorer(agent, seeds.explorer)

@@ -190,7 +190,7 @@ def probability_of_improvement_interval(
         # times run i of X and run j of Y were drawn, that is cx @ W @ cy / (n m): no n x m x reps array.
         cx = _draw_counts(rng, x.size, reps)
         cy = _draw_counts(rng, y.size, reps)
-        total += np.einsum("ri,ij,rj->r", cx, wins, cy) / (x.size * y.size)
+        total += ((cx @ wins) * cy).sum(axis=1) / (x.size * y.size)
     estimate = probability_of_improvement([x for x, _ in pairs], [y for _, y in pairs])
     assert estimate is not None
     return _percentile_interval(estimate, total / len(pairs), confidence)
@@ -199,9 +199,9 @@ def probability_of_improvement_interval(
 def _draw_counts(rng: np.random.Generator, size: int, reps: int) -> np.ndarray:
     """How often each of ``size`` items was drawn, per resample of ``size`` draws with replacement."""
     draws = rng.integers(0, size, size=(reps, size))
-    counts = np.zeros((reps, size))
-    np.add.at(counts, (np.arange(reps)[:, None], draws), 1.0)
-    return counts
+    # One bincount over (resample, item) pairs flattened to resample * size + item.
+    flat = (np.arange(reps)[:, None] * size + draws).ravel()
+    return np.bincount(flat, minlength=reps * size).reshape(reps, size).astype(float)
 
 
 # -- a one-sided two-sample test for regressions ---------------------------------------------------

@@ -73,7 +73,7 @@ def stored(tmp_path_factory) -> Path:
 BAD_INPUTS = [
     (["train", "--agent", "ppo"], "unknown agent 'ppo'; choose one of: dqn, bootstrapped-dqn"),
     (["train", "--explore", "curiosity"], "unknown explorer 'curiosity'; choose one of: none, eps-greedy"),
-    (["train", "--env", "Pong"], "unknown env 'Pong'; choose one of: Chain-v0"),
+    (["train", "--env", "Pongg"], "unknown env 'Pongg'; choose one of: Chain-v0"),
     (
         ["train", "--agent", "bootstrapped-dqn", "--explore", "param"],
         "cannot work: parameter noise perturbs one",
@@ -268,6 +268,6 @@ def test_console_script_exits_2_without_traceback(tmp_path: Path) -> None:
     )
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
-        "error: unknown agent 'nope'; choose one of: dqn, bootstrapped-dqn, ddpg"
+        "error: unknown agent 'nope'; choose one of: dqn, bootstrapped-dqn, ddpg, dqn-policy-head"
     ]
     assert not (tmp_path / "x.db").exists()

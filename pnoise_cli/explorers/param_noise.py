@@ -84,7 +84,9 @@ class AdaptiveParamNoise(Explorer):
         ):
             dest.copy_(source)
             if perturb:
-                dest.add_(torch.randn(source.shape, generator=self.noise_generator), alpha=self.sigma)
+                # Drawn on the CPU generator (the same draws on every device), then moved.
+                noise = torch.randn(source.shape, generator=self.noise_generator)
+                dest.add_(noise.to(dest.device), alpha=self.sigma)
         for source, dest in zip(self.agent.policy.buffers(), target.buffers(), strict=True):
             dest.copy_(source)
 

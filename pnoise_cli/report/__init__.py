@@ -1,1 +1,4 @@
-"""Read-only views of a pnoise database: ``compare`` tables across runs and the database summary."""
+"""Read-only views of a pnoise database: ``compare`` tables across runs (``compare``), scores
+aggregated across envs (``aggregate``), the HTML report with its figures (``html``, ``figures``,
+``curves``), regression checks against a saved baseline (``baseline``) and the database summary
+(``summary``)."""

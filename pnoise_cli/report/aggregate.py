@@ -59,6 +59,7 @@ from pnoise_cli.report.compare import (
     hashable,
     markdown_cell,
 )
+from pnoise_cli.report.curves import during_training
 from pnoise_cli.stats import (
     BOOTSTRAP_REPS,
     BOOTSTRAP_SEED,
@@ -116,9 +117,15 @@ def chain_random_return(n: int) -> float:
     return float(total)
 
 
+@cache
+def chain_optimal_return(n: int) -> float:
+    """``envs.chain.optimal_return`` (a rollout), computed once per chain length."""
+    return optimal_return(n)
+
+
 def chain_score(final_return: float, n: int) -> float:
     """The chain's normalized score: 0 for the random policy's expected return, 1 for optimal."""
-    low, high = chain_random_return(n), optimal_return(n)
+    low, high = chain_random_return(n), chain_optimal_return(n)
     return (final_return - low) / (high - low)
 
 
@@ -149,14 +156,14 @@ def final_success_rates(
     runs = select(Run.id).where(*filter_clauses(filters), Run.env_family == family)
     last = (
         select(Episode.run_id, func.max(Episode.global_step).label("step"))
-        .where(Episode.run_id.in_(runs), Episode.phase == "eval", Episode.evaluation_id.is_(None))
+        .where(Episode.run_id.in_(runs), Episode.phase == "eval", during_training())
         .group_by(Episode.run_id)
         .subquery()
     )
     stmt = (
         select(Episode.run_id, func.avg(case((Episode.solved.is_(True), 1.0), else_=0.0)))
         .join(last, and_(Episode.run_id == last.c.run_id, Episode.global_step == last.c.step))
-        .where(Episode.phase == "eval", Episode.evaluation_id.is_(None))
+        .where(Episode.phase == "eval", during_training())
         .group_by(Episode.run_id)
     )
     return {int(run_id): float(rate) for run_id, rate in session.execute(stmt)}

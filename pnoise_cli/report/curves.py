@@ -115,6 +115,15 @@ def runs_by_env(runs: Sequence[SelectedRun]) -> dict[str, list[SelectedRun]]:
     return {k: envs[k] for k in sorted(envs, key=order.__getitem__)}
 
 
+def during_training() -> Any:
+    """The condition "an episode of training time, not of a later `pnoise eval`" (evaluation_id
+    IS NULL), written so that SQLite does not answer it from the evaluation_id index: without
+    table statistics SQLite takes IS NULL on an index as selective and would scan every episode
+    row through it, instead of reaching each selected run's rows by the (run_id, phase, index)
+    index. Evaluation ids start at 1, so 0 never names one."""
+    return func.coalesce(Episode.evaluation_id, 0) == 0
+
+
 def _source(kind: str, key: str) -> tuple[Any, Any, Any, list[Any]]:
     """(run_id column, step column, value column, conditions) of a series.
 
@@ -125,7 +134,7 @@ def _source(kind: str, key: str) -> tuple[Any, Any, Any, list[Any]]:
         return Metric.run_id, Metric.step, Metric.value, [Metric.key == key]
     phase, _, column = key.partition(":")
     value = getattr(Episode, column) if column else Episode.return_
-    conditions = [Episode.phase == phase, Episode.evaluation_id.is_(None)]
+    conditions = [Episode.phase == phase, during_training()]
     if column:
         conditions.append(value.is_not(None))
     return Episode.run_id, Episode.global_step, value, conditions

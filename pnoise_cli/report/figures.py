@@ -38,8 +38,9 @@ STYLE: dict[str, Any] = {
     "svg.hashsalt": "pnoise",  # stable ids, so the same data gives the same SVG
 }
 IQR_ALPHA = 0.25
-PANEL_SIZE = (3.6, 2.6)  # inches per panel
+PANEL_SIZE = (3.6, 2.7)  # inches per panel
 MAX_COLUMNS = 3
+LEGEND_COLUMNS = 4
 DPI = 110
 SOLVED_COLOUR = "tab:green"
 UNSOLVED_COLOUR = "tab:blue"
@@ -52,16 +53,31 @@ def colours(labels: Sequence[str]) -> dict[str, Any]:
     return {label: cmap(i % cmap.N) for i, label in enumerate(unique)}
 
 
-def _grid(count: int) -> tuple[Figure, list[Any]]:
-    cols = min(MAX_COLUMNS, count)
+def _grid(count: int, columns: int = MAX_COLUMNS, legend_rows: int = 1) -> tuple[Figure, list[Any]]:
+    """A figure of ``count`` panels, ``columns`` per row, with room for a suptitle on top and a
+    legend of ``legend_rows`` rows below. Margins are fixed in inches rather than found by
+    tight_layout, which measures every tick label and took most of a report's time."""
+    cols = min(columns, count)
     rows = math.ceil(count / cols)
-    fig, axes = plt.subplots(
-        rows, cols, figsize=(PANEL_SIZE[0] * cols, PANEL_SIZE[1] * rows + 0.6), squeeze=False
+    top, bottom = 0.8, 0.5 + (0.22 * legend_rows + 0.3 if legend_rows else 0.0)
+    width, height = PANEL_SIZE[0] * cols, PANEL_SIZE[1] * rows + top + bottom - 0.5
+    fig, axes = plt.subplots(rows, cols, figsize=(width, height), squeeze=False)
+    fig.subplots_adjust(
+        left=0.85 / width,
+        right=1 - 0.15 / width,
+        top=1 - top / height,
+        bottom=bottom / height,
+        wspace=0.85 / (PANEL_SIZE[0] - 0.85),
+        hspace=0.85 / (PANEL_SIZE[1] - 0.85),
     )
     flat = list(axes.flat)
     for ax in flat[count:]:
         ax.set_visible(False)
     return fig, flat[:count]
+
+
+def _legend_rows(labels: int) -> int:
+    return math.ceil(labels / LEGEND_COLUMNS) if labels else 0
 
 
 def _legend(fig: Figure, handles: dict[str, Any], title: str | None = None) -> None:
@@ -70,7 +86,7 @@ def _legend(fig: Figure, handles: dict[str, Any], title: str | None = None) -> N
             list(handles.values()),
             list(handles),
             loc="lower center",
-            ncol=min(4, len(handles)),
+            ncol=min(LEGEND_COLUMNS, len(handles)),
             frameon=False,
             title=title,
             bbox_to_anchor=(0.5, 0.0),
@@ -88,7 +104,8 @@ def curve_figure(
     if not panels:
         return None
     with plt.rc_context(STYLE):
-        fig, axes = _grid(len(panels))
+        labels = {b.label for p in panels for b in p.bands}
+        fig, axes = _grid(len(panels), legend_rows=_legend_rows(len(labels)))
         handles: dict[str, Any] = {}
         for ax, panel in zip(axes, panels, strict=True):
             for band in panel.bands:
@@ -102,14 +119,7 @@ def curve_figure(
             _steps_axis(ax)
         fig.suptitle(title)
         _legend(fig, handles, legend_title)
-        fig.tight_layout(rect=(0, _legend_room(fig, handles), 1, 1))
     return fig
-
-
-def _legend_room(fig: Figure, handles: dict[str, Any]) -> float:
-    rows = math.ceil(len(handles) / 4) if handles else 0
-    height = fig.get_size_inches()[1]
-    return min(0.4, (0.25 * rows + 0.25) / height) if rows else 0.0
 
 
 def noise_figure(
@@ -121,16 +131,18 @@ def noise_figure(
     if not envs:
         return None
     series = {"sigma": {p.env_key: p for p in sigma}, "distance": {p.env_key: p for p in distance}}
+    labels = {b.label for panels in (sigma, distance) for p in panels for b in p.bands}
     with plt.rc_context(STYLE):
-        fig, axes = plt.subplots(
-            2, len(envs), figsize=(PANEL_SIZE[0] * len(envs), PANEL_SIZE[1] * 2 + 0.6), squeeze=False
+        # Each env gets a (sigma, distance) pair of panels side by side, two envs per row.
+        fig, axes = _grid(
+            2 * len(envs), columns=4 if len(envs) > 1 else 2, legend_rows=_legend_rows(len(labels))
         )
         handles: dict[str, Any] = {}
-        for col, env in enumerate(envs):
-            for row, (name, ylabel) in enumerate(
+        for k, env in enumerate(envs):
+            for j, (name, ylabel) in enumerate(
                 (("sigma", "sigma (parameter std)"), ("distance", "distance"))
             ):
-                ax = axes[row][col]
+                ax = axes[2 * k + j]
                 panel = series[name].get(env)
                 for band in panel.bands if panel else []:
                     colour = palette.get(band.label, "black")
@@ -147,7 +159,6 @@ def noise_figure(
                 _steps_axis(ax)
         fig.suptitle("Adaptive parameter noise: sigma and measured distance")
         _legend(fig, handles, legend_title)
-        fig.tight_layout(rect=(0, _legend_room(fig, handles), 1, 1))
     return fig
 
 
@@ -164,7 +175,7 @@ def chain_figure(rows: Sequence[CompareRow]) -> Figure | None:
             group_label(row.group_values) if row.group else f"{row.agent} / {row.explorer}", []
         ).append(row)
     with plt.rc_context(STYLE):
-        fig, axes = _grid(len(groups))
+        fig, axes = _grid(len(groups), legend_rows=1)
         caps = [r.cap for r in chain if r.cap is not None]
         for ax, (label, cells) in zip(axes, groups.items(), strict=True):
             cells = sorted(cells, key=lambda r: r.env_kwargs["n"])
@@ -200,7 +211,6 @@ def chain_figure(rows: Sequence[CompareRow]) -> Figure | None:
             handles["episode cap"] = Line2D([], [], color="grey", linestyle=":")
         fig.suptitle("Chain: median episodes until solved")
         _legend(fig, handles)
-        fig.tight_layout(rect=(0, _legend_room(fig, handles), 1, 1))
     return fig
 
 
