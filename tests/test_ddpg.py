@@ -210,3 +210,23 @@ def test_ddpg_learns_a_fixed_target_and_stores_normalized_actions() -> None:
 def test_combinations_that_cannot_work_are_refused(agent: str, explorer: str, env: str, reason: str) -> None:
     with pytest.raises(UsageError, match=reason):
         resolve_config(agent, explorer, env, {}, 0)
+
+
+def test_actor_backward_adds_nothing_to_the_critic_gradients() -> None:
+    import copy
+
+    _, env, agent, _ = build(env="InvertedPendulum-v5")
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        agent.observe(obs + rng.normal(size=obs.shape), agent.random_action(rng), 0.5, obs, False, False)
+    batch = agent.replay.sample(128)
+    twin = copy.deepcopy(agent)
+    agent.update(batch)
+    # The critic's gradients after the full update must be those of the critic loss alone.
+    o, o2 = twin.normalizer(batch.obs), twin.normalizer(batch.next_obs)
+    with torch.no_grad():
+        target = batch.rewards + 0.99 * (1 - batch.dones) * twin.target_critic(o2, twin.target_actor(o2))
+    ((twin.critic(o, batch.actions) - target) ** 2).mean().backward()
+    for mine, reference in zip(agent.critic.parameters(), twin.critic.parameters(), strict=True):
+        torch.testing.assert_close(mine.grad, reference.grad)

@@ -115,6 +115,7 @@ class DDPGAgent(Agent):
             lr=c.critic_learning_rate,
             fused=True,
         )
+        self._actor_params = list(self.actor.parameters())
         # Parameter lists, built once: soft updates run after every gradient step.
         self._target_pairs = [
             (list(self.target_critic.parameters()), list(self.critic.parameters())),
@@ -191,7 +192,8 @@ class DDPGAgent(Agent):
 
         actor_loss = -self.critic(obs, self.actor(obs)).mean()
         self.actor_optimizer.zero_grad(set_to_none=True)
-        actor_loss.backward()
+        # Only the actor's gradients: the critic's would be computed for nothing (eq. 2.12 moves theta).
+        actor_loss.backward(inputs=self._actor_params)
         self.actor_optimizer.step()
 
         for target_params, online_params in self._target_pairs:
