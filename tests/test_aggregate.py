@@ -314,3 +314,31 @@ def test_compare_by_rejects_bad_fields(session: Session) -> None:
     default = compare_rows(session, CompareFilters())
     assert default == compare_rows(session, CompareFilters(), by=("agent", "explorer"))
     assert default[0].group == (("agent", "dqn"), ("explorer", "param"))
+
+
+def test_atari_scores_are_human_normalized_with_published_scores(session: Session) -> None:
+    from pnoise_cli.report.aggregate import HUMAN_NORMALIZED
+    from pnoise_cli.report.atari_scores import ATARI_RANDOM_HUMAN, human_normalized
+
+    assert len(ATARI_RANDOM_HUMAN) == 21
+    # Pong: random -20.7, human 14.6 (Mnih et al. 2015).
+    assert human_normalized("Pong", -20.7) == 0.0
+    assert human_normalized("ALE/Pong-v5", 14.6) == pytest.approx(1.0)
+    assert human_normalized("Breakout", 16.1) == pytest.approx((16.1 - 1.7) / (30.5 - 1.7))
+    assert human_normalized("Asteroids", 100.0) is None  # not one of the thesis' 21
+    for final in (-20.7, 14.6):
+        add_run(session, env_id="Pong", n=None, family="atari", explorer="param-eps", final=final)
+    add_run(session, env_id="ALE/Asteroids-v5", n=None, family="atari", explorer="param-eps", final=10.0)
+    add_run(session, env_id="ALE/Asteroids-v5", n=None, family="atari", explorer="param-eps", final=30.0)
+    session.commit()
+    scores, _ = run_scores(session, CompareFilters())
+    by_env = {(s.env_key, s.raw): s.score for s in scores}
+    assert by_env[("Pong", -20.7)] == 0.0 and by_env[("Pong", 14.6)] == pytest.approx(1.0)
+    # An ALE game without stored scores falls back to min-max over the runs compared.
+    assert by_env[("ALE/Asteroids-v5", 10.0)] == 0.0 and by_env[("ALE/Asteroids-v5", 30.0)] == 1.0
+    agg = aggregate_rows(session, CompareFilters(), reps=100)
+    assert {r.normalization for r in agg.scores} == {HUMAN_NORMALIZED}
+    assert any(
+        note.startswith("atari: human-normalized") and "Mnih et al. (2015)" in note for note in agg.notes
+    )
+    assert any(note.startswith("atari: ALE/Asteroids-v5: min-max") for note in agg.notes)

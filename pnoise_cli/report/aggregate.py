@@ -42,6 +42,8 @@ from sqlalchemy import and_, case, func, select
 from sqlalchemy.orm import Session
 
 from envs.chain import REWARD_LEFT_END, REWARD_RIGHT_END, optimal_return
+from pnoise_cli.report.atari_scores import ATARI_RANDOM_HUMAN, game_name, human_normalized
+from pnoise_cli.report.atari_scores import SOURCE as ATARI_SOURCE
 from pnoise_cli.report.compare import (
     DEFAULT_BY,
     FORMATS,
@@ -73,6 +75,7 @@ from storage.models import Episode, Run
 # -- normalization ------------------------------------------------------------------------------
 
 RANDOM_OPTIMAL = "random-optimal"
+HUMAN_NORMALIZED = "human-normalized"
 SUCCESS_RATE = "success-rate"
 MIN_MAX = "min-max"
 
@@ -85,6 +88,10 @@ NORMALIZATION_TEXT: dict[str, str] = {
         "success rate of the final evaluation block (fraction of its noise-free episodes that "
         "reached the goal)"
     ),
+    HUMAN_NORMALIZED: (
+        "human-normalized (R - R_random) / (R_human - R_random) of the final evaluation return, with "
+        "the published random and human scores of " + ATARI_SOURCE
+    ),
     MIN_MAX: (
         "min-max per env over the runs in this comparison: (R - min) / (max - min) of the final "
         "evaluation return (1/2 when all are equal); no published random/reference scores are stored in "
@@ -95,7 +102,16 @@ NORMALIZATION_TEXT: dict[str, str] = {
 
 def normalization_of(family: str) -> str:
     """How runs of ``family`` are normalized: RANDOM_OPTIMAL, SUCCESS_RATE or MIN_MAX."""
-    return {"chain": RANDOM_OPTIMAL, "sparse": SUCCESS_RATE}.get(family, MIN_MAX)
+    return {"chain": RANDOM_OPTIMAL, "sparse": SUCCESS_RATE, "atari": HUMAN_NORMALIZED}.get(family, MIN_MAX)
+
+
+def run_normalization(family: str, env_id: str) -> str:
+    """``normalization_of(family)``, except that an ALE game outside the thesis' 21 (no published
+    scores stored) falls back to min-max."""
+    method = normalization_of(family)
+    if method == HUMAN_NORMALIZED and game_name(env_id) not in ATARI_RANDOM_HUMAN:
+        return MIN_MAX
+    return method
 
 
 @cache
@@ -198,14 +214,16 @@ def run_scores(
     # Min-max bounds per env over every selected run of that env, whatever its group.
     bounds: dict[str, tuple[float, float]] = {}
     for row, value in raw:
-        if normalization_of(row.env_family) == MIN_MAX:
+        if run_normalization(row.env_family, row.env_id) == MIN_MAX:
             low, high = bounds.get(row.env_key, (value, value))
             bounds[row.env_key] = (min(low, value), max(high, value))
 
     scores = []
     for row, value in raw:
-        method = normalization_of(row.env_family)
-        if method == RANDOM_OPTIMAL:
+        method = run_normalization(row.env_family, row.env_id)
+        if method == HUMAN_NORMALIZED:
+            score = human_normalized(row.env_id, value)
+        elif method == RANDOM_OPTIMAL:
             score = chain_score(value, int((row.env_kwargs or {}).get("n", 10)))
         elif method == SUCCESS_RATE:
             score = value
@@ -291,8 +309,10 @@ def aggregate_rows(
     # family -> env_key -> group key -> scores; group key -> group values (for display)
     table: dict[str, dict[str, dict[tuple[Any, ...], list[float]]]] = {}
     env_order: dict[str, tuple[Any, ...]] = {}
+    env_ids: dict[str, str] = {}
     values: dict[tuple[Any, ...], tuple[Any, ...]] = {}
     for s in scores:
+        env_ids[s.env_key] = s.env_id
         key = tuple(map(hashable, s.group))
         values.setdefault(key, s.group)
         table.setdefault(s.env_family, {}).setdefault(s.env_key, {}).setdefault(key, []).append(s.score)
@@ -308,6 +328,9 @@ def aggregate_rows(
         )
         method = normalization_of(family)
         notes.append(f"{family}: {NORMALIZATION_TEXT[method]}")
+        fallback = sorted(env for env in envs if run_normalization(family, env_ids[env]) != method)
+        if fallback:
+            notes.append(f"{family}: {', '.join(fallback)}: {NORMALIZATION_TEXT[MIN_MAX]}")
         coverage = set()
         for g in groups:
             per_task = [table[family][env].get(g, []) for env in envs]
