@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import copy
+
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 from torch import nn
 
-from pnoise_cli.agents.ddpg import Critic, DDPGAgent, rms_action_distance, soft_update
+from pnoise_cli.agents.ddpg import Critic, DDPGAgent, FlatAdam, rms_action_distance, soft_update
 from pnoise_cli.agents.normalizer import RunningNormalizer
+from pnoise_cli.config import DDPGConfig
 from pnoise_cli.errors import UsageError
 from pnoise_cli.explorers.action_noise import GaussianActionNoise, OrnsteinUhlenbeckNoise
 from pnoise_cli.explorers.param_noise import AdaptiveParamNoise
@@ -170,18 +174,6 @@ def test_soft_update_moves_targets_by_tau() -> None:
         assert torch.allclose(t, 0.999 * b + 0.001 * o)
 
 
-def test_critic_l2_is_weight_decay_on_hidden_weights_only() -> None:
-    # Adam's coupled weight decay adds l2 * w to the gradient: the gradient of 0.5 * l2 * ||w||^2.
-    _, _, agent, _ = build()
-    groups = agent.critic_optimizer.param_groups
-    assert groups[0]["weight_decay"] == 1e-2 and groups[1]["weight_decay"] == 0.0
-    decayed = {id(p) for p in groups[0]["params"]}
-    assert decayed == {id(w) for w in agent.critic.l2_weights()}
-    assert id(agent.critic.output.weight) not in decayed
-    assert all(id(p) not in decayed for p in agent.critic.output.parameters())
-    assert len(groups[0]["params"]) + len(groups[1]["params"]) == len(list(agent.critic.parameters()))
-
-
 def test_ddpg_learns_a_fixed_target_and_stores_normalized_actions() -> None:
     _, env, agent, _ = build(env="InvertedPendulum-v5")
     assert isinstance(agent, DDPGAgent)
@@ -212,21 +204,306 @@ def test_combinations_that_cannot_work_are_refused(agent: str, explorer: str, en
         resolve_config(agent, explorer, env, {}, 0)
 
 
-def test_actor_backward_adds_nothing_to_the_critic_gradients() -> None:
-    import copy
+def test_running_normalizer_one_row_at_a_time_matches_numpy() -> None:
+    # The agent feeds one observation per env step: Welford's update in place.
+    rng = np.random.default_rng(1)
+    data = rng.normal(-2.0, 3.0, size=(500, 3))
+    norm = RunningNormalizer((3,))
+    for row in data:
+        norm.update(row)
+    assert norm.count == 500
+    assert np.allclose(norm.mean, data.mean(0)) and np.allclose(norm.var, data.var(0))
+    x = torch.tensor([[0.0, 1.0, -1.0]])
+    expected = (x - torch.tensor(data.mean(0), dtype=torch.float32)) / torch.tensor(
+        data.std(0), dtype=torch.float32
+    )
+    torch.testing.assert_close(norm(x), expected)
+    state = norm.state_dict()
+    norm.update(data[0])  # the state dict is a snapshot, not a view
+    twin = RunningNormalizer((3,))
+    twin.load_state_dict(state)
+    assert twin.count == 500 and np.allclose(twin.mean, data.mean(0))
 
-    _, env, agent, _ = build(env="InvertedPendulum-v5")
-    obs, _ = env.reset(seed=0)
-    rng = np.random.default_rng(0)
-    for _ in range(200):
-        agent.observe(obs + rng.normal(size=obs.shape), agent.random_action(rng), 0.5, obs, False, False)
+
+# --- the fast update against plain autograd ------------------------------------------------------
+
+
+def random_agent(action_layer: int = 2, layer_norm: bool = True, hidden: tuple[int, ...] = (64, 64), **kw):
+    """A DDPGAgent on HalfCheetah-sized spaces with 300 random transitions, targets moved away
+    from the online networks, and every LayerNorm gain and bias randomized."""
+    config = DDPGConfig(
+        actor_hidden_sizes=list(hidden),
+        critic_hidden_sizes=list(hidden),
+        layer_norm=layer_norm,
+        critic_action_layer=action_layer,
+        **kw,
+    )
+    obs_space = gym.spaces.Box(-np.inf, np.inf, (17,), np.float64)
+    act_space = gym.spaces.Box(-1.0, 1.0, (6,), np.float32)
+    torch.manual_seed(0)
+    agent = DDPGAgent(obs_space, act_space, config, np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        obs = rng.normal(1.0, 3.0, 17)
+        agent.observe(
+            obs, rng.uniform(-1, 1, 6), float(rng.normal()), obs + rng.normal(0, 0.1, 17), False, False
+        )
+    with torch.no_grad():
+        for module in (agent.actor, agent.critic, agent.target_actor, agent.target_critic):
+            for m in module.modules():
+                if isinstance(m, nn.LayerNorm):
+                    m.weight.uniform_(0.5, 1.5)
+                    m.bias.uniform_(-0.2, 0.2)
+        for p in [*agent.target_actor.parameters(), *agent.target_critic.parameters()]:
+            p.add_(torch.randn_like(p) * 0.05)
+    return agent
+
+
+class ReferenceDDPG:
+    """The agent's update written plainly: nn.Module forwards, autograd, torch.optim.Adam(fused)
+    with the critic's L2 as weight_decay on a param group of its hidden weights, _foreach_lerp_."""
+
+    def __init__(self, agent: DDPGAgent) -> None:
+        c = self.config = agent.config
+        self.normalizer = agent.normalizer
+        self.actor, self.critic = copy.deepcopy(agent.actor), copy.deepcopy(agent.critic)
+        self.target_actor, self.target_critic = (
+            copy.deepcopy(agent.target_actor),
+            copy.deepcopy(agent.target_critic),
+        )
+        l2 = self.critic.l2_weights()
+        rest = [p for p in self.critic.parameters() if all(p is not w for w in l2)]
+        self.critic_optimizer = torch.optim.Adam(
+            [{"params": l2, "weight_decay": c.critic_l2}, {"params": rest, "weight_decay": 0.0}],
+            lr=c.critic_learning_rate,
+            fused=True,
+        )
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=c.actor_learning_rate, fused=True)
+
+    def update(self, batch) -> tuple[float, float]:
+        c = self.config
+        obs, next_obs = self.normalizer(batch.obs), self.normalizer(batch.next_obs)
+        with torch.no_grad():
+            target = batch.rewards + c.gamma * (1.0 - batch.dones) * self.target_critic(
+                next_obs, self.target_actor(next_obs)
+            )
+        critic_loss = (self.critic(obs, batch.actions) - target).pow(2).mean()
+        self.critic_optimizer.zero_grad()
+        critic_loss.backward()
+        self.critic_optimizer.step()
+        actor_loss = -self.critic(obs, self.actor(obs)).mean()
+        self.actor_optimizer.zero_grad()
+        actor_loss.backward(inputs=list(self.actor.parameters()))
+        self.actor_optimizer.step()
+        for target_net, online in ((self.target_critic, self.critic), (self.target_actor, self.actor)):
+            soft_update(list(target_net.parameters()), list(online.parameters()), c.tau)
+        return critic_loss.item(), actor_loss.item()
+
+    def state_dict(self) -> dict:
+        # The checkpoint format before FlatAdam: torch.optim state dicts.
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "target_actor": self.target_actor.state_dict(),
+            "target_critic": self.target_critic.state_dict(),
+            "actor_optimizer": self.actor_optimizer.state_dict(),
+            "critic_optimizer": self.critic_optimizer.state_dict(),
+            "normalizer": self.normalizer.state_dict(),
+            "gradient_steps": 0,
+        }
+
+
+NETWORKS = ("actor", "critic", "target_actor", "target_critic")
+SHAPES = [
+    pytest.param(2, True, (64, 64), id="thesis"),
+    pytest.param(1, True, (64, 64), id="action-at-input"),
+    pytest.param(2, False, (64, 64), id="no-layer-norm"),
+    pytest.param(1, False, (64, 64), id="action-at-input-no-layer-norm"),
+    pytest.param(2, True, (32, 48, 16), id="three-layers"),
+    pytest.param(3, False, (32, 48, 16), id="three-layers-action-last"),
+]
+
+
+def assert_networks_close(agent: DDPGAgent, reference: ReferenceDDPG, atol: float) -> None:
+    for name in NETWORKS:
+        mine, theirs = (
+            dict(getattr(agent, name).named_parameters()),
+            dict(getattr(reference, name).named_parameters()),
+        )
+        for key, p in theirs.items():
+            torch.testing.assert_close(
+                mine[key], p, atol=atol, rtol=0, msg=lambda m, n=name, k=key: f"{n}.{k}: {m}"
+            )
+
+
+@pytest.mark.parametrize(("action_layer", "layer_norm", "hidden"), SHAPES)
+def test_hand_written_gradients_match_autograd(action_layer: int, layer_norm: bool, hidden: tuple) -> None:
+    agent = random_agent(action_layer, layer_norm, hidden, actor_learning_rate=0.0, critic_learning_rate=0.0)
+    reference = ReferenceDDPG(agent)
+    for _ in range(3):  # lr 0: the networks stay put, so every batch's gradients compare
+        batch = agent.replay.sample(128)
+        critic_loss, actor_loss = agent.update(batch)
+        ref_critic_loss, ref_actor_loss = reference.update(batch)
+        assert float(critic_loss) == pytest.approx(ref_critic_loss, rel=1e-6)
+        assert float(actor_loss) == pytest.approx(ref_actor_loss, rel=1e-6)
+        for name in ("actor", "critic"):
+            theirs = dict(getattr(reference, name).named_parameters())
+            for key, p in getattr(agent, name).named_parameters():
+                # .grad incl. the L2 term; autograd's .grad is the loss's alone, the optimizer adds L2
+                expected = theirs[key].grad.clone()
+                if name == "critic" and any(p is w for w in agent.critic.l2_weights()):
+                    expected += agent.config.critic_l2 * theirs[key].detach()
+                torch.testing.assert_close(
+                    p.grad, expected, atol=1e-5, rtol=1e-5, msg=lambda m, k=key: f"{k}: {m}"
+                )
+    assert_networks_close(agent, reference, atol=1e-6)  # only the targets moved
+
+
+@pytest.mark.parametrize(("action_layer", "layer_norm", "hidden"), SHAPES[:4])
+def test_updates_follow_the_autograd_reference(action_layer: int, layer_norm: bool, hidden: tuple) -> None:
+    # Adam's step, the critic's L2 on its hidden weights only, soft targets: 20 real updates.
+    agent = random_agent(action_layer, layer_norm, hidden)
+    reference = ReferenceDDPG(agent)
+    for _ in range(20):
+        batch = agent.replay.sample(128)
+        agent.update(batch)
+        reference.update(batch)
+    assert_networks_close(agent, reference, atol=1e-5)
+    # A checkpoint of the reference (torch.optim state, the format before FlatAdam) loads and goes on.
+    resumed = random_agent(action_layer, layer_norm, hidden)
+    resumed.load_state_dict(reference.state_dict())
+    for _ in range(5):
+        batch = agent.replay.sample(128)
+        resumed.update(batch)
+        reference.update(batch)
+    assert_networks_close(resumed, reference, atol=1e-5)
+
+
+def test_critic_l2_is_on_hidden_weights_only() -> None:
+    # Against autograd on the explicit term 0.5 * l2 * sum over hidden weights of ||w||^2 (lr 0).
+    agent = random_agent(critic_learning_rate=0.0)
+    twin = copy.deepcopy(agent.critic)
+    batch = agent.replay.sample(128)
+    obs, next_obs = agent.normalizer(batch.obs), agent.normalizer(batch.next_obs)
+    with torch.no_grad():
+        target = batch.rewards + 0.99 * (1 - batch.dones) * agent.target_critic(
+            next_obs, agent.target_actor(next_obs)
+        )
+    agent.update(batch)
+    hidden_weights = [twin.state_layers[0].weight, twin.joint_layers[0].weight]
+    l2 = 0.5 * 1e-2 * sum(w.pow(2).sum() for w in hidden_weights)
+    (((twin(obs, batch.actions) - target) ** 2).mean() + l2).backward()
+    for (key, mine), reference in zip(agent.critic.named_parameters(), twin.parameters(), strict=True):
+        torch.testing.assert_close(mine.grad, reference.grad, atol=1e-5, rtol=1e-5, msg=key)
+
+
+def test_actor_backward_adds_nothing_to_the_critic_gradients() -> None:
+    agent = random_agent()
     batch = agent.replay.sample(128)
     twin = copy.deepcopy(agent)
     agent.update(batch)
-    # The critic's gradients after the full update must be those of the critic loss alone.
-    o, o2 = twin.normalizer(batch.obs), twin.normalizer(batch.next_obs)
+    # The critic's gradients after the full update must be those of the critic step alone.
+    obs, next_obs = twin.normalizer(batch.obs), twin.normalizer(batch.next_obs)
     with torch.no_grad():
-        target = batch.rewards + 0.99 * (1 - batch.dones) * twin.target_critic(o2, twin.target_actor(o2))
-    ((twin.critic(o, batch.actions) - target) ** 2).mean().backward()
+        target = batch.rewards + 0.99 * (1 - batch.dones) * twin.target_critic(
+            next_obs, twin.target_actor(next_obs)
+        )
+    twin.critic_gradients(obs, batch.actions, target)
     for mine, reference in zip(agent.critic.parameters(), twin.critic.parameters(), strict=True):
         torch.testing.assert_close(mine.grad, reference.grad)
+
+
+def test_update_moves_targets_by_tau() -> None:
+    agent = random_agent()
+    before = {
+        name: [p.detach().clone() for p in getattr(agent, f"target_{name}").parameters()]
+        for name in ("actor", "critic")
+    }
+    agent.update(agent.replay.sample(128))
+    for name in ("actor", "critic"):
+        online, target = getattr(agent, name).parameters(), getattr(agent, f"target_{name}").parameters()
+        for b, t, o in zip(before[name], target, online, strict=True):
+            torch.testing.assert_close(t, 0.999 * b + 0.001 * o)
+
+
+@pytest.mark.parametrize("weight_decay", [0.0, 1e-2])
+def test_flat_adam_is_torch_adam(weight_decay: float) -> None:
+    # FlatAdam calls torch's private fused kernel: pinned to torch.optim.Adam, fused and not,
+    # with the critic's L2 (coupled weight decay on a leading group) added to the gradient.
+    torch.manual_seed(0)
+    shapes = [(64, 17), (64, 70), (64,), (1, 64), (1,)]
+    decayed = 2  # the first two tensors
+    params = [torch.randn(s) for s in shapes]
+    flat = torch.cat([p.reshape(-1) for p in params])
+    grad = torch.zeros_like(flat)
+    n_decayed = sum(p.numel() for p in params[:decayed])
+    mine = FlatAdam(flat, grad, lr=1e-3)
+    references = []
+    for fused in (True, False):
+        copies = [nn.Parameter(p.clone()) for p in params]
+        groups = [
+            {"params": copies[:decayed], "weight_decay": weight_decay},
+            {"params": copies[decayed:], "weight_decay": 0.0},
+        ]
+        references.append((copies, torch.optim.Adam(groups, lr=1e-3, fused=fused)))
+    for _ in range(8):
+        grads = [torch.randn(s) * 0.1 for s in shapes]
+        grad.copy_(torch.cat([g.reshape(-1) for g in grads]))
+        grad[:n_decayed].add_(flat[:n_decayed], alpha=weight_decay)
+        mine.step()
+        for copies, optimizer in references:
+            for p, g in zip(copies, grads, strict=True):
+                p.grad = g.clone()
+            optimizer.step()
+    for copies, optimizer in references:
+        torch.testing.assert_close(
+            flat, torch.cat([p.detach().reshape(-1) for p in copies]), atol=1e-6, rtol=0
+        )
+        state = optimizer.state[copies[0]]
+        assert float(state["step"]) == float(mine.step_count) == 8
+
+
+def test_state_dict_round_trip_and_deepcopy() -> None:
+    agent = random_agent()
+    for _ in range(3):
+        agent.update(agent.replay.sample(128))
+    state = copy.deepcopy(agent.state_dict())
+    twin = copy.deepcopy(agent)
+    fresh = random_agent(hidden=(64, 64))
+    fresh.load_state_dict(state)
+    fresh.replay = copy.deepcopy(agent.replay)
+    before = [p.detach().clone() for p in agent.actor.parameters()]
+    batches = [agent.replay.sample(128) for _ in range(3)]
+    for batch in batches:
+        for a in (agent, twin, fresh):
+            a.update(batch)
+    for other in (twin, fresh):
+        for name in NETWORKS:
+            for p, q in zip(
+                getattr(agent, name).parameters(), getattr(other, name).parameters(), strict=True
+            ):
+                torch.testing.assert_close(p, q, atol=0, rtol=0)
+        assert other.actor_optimizer.state_dict()["step"] == agent.actor_optimizer.state_dict()["step"] == 6
+    # The copy has its own buffers: updating it moved nothing of the original but its own steps.
+    twin.update(batches[0])
+    assert not torch.equal(next(twin.actor.parameters()), next(agent.actor.parameters()))
+    assert not torch.equal(before[0], next(agent.actor.parameters()))
+
+
+def test_act_with_and_distance_use_the_module_they_are_given() -> None:
+    agent = random_agent()
+    perturbed = copy.deepcopy(agent.policy).requires_grad_(False)
+    with torch.no_grad():
+        for p in perturbed.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    obs = np.random.default_rng(2).normal(size=17)
+    for policy in (agent.policy, perturbed):
+        with torch.no_grad():
+            expected = policy(agent.normalizer(torch.as_tensor(obs, dtype=torch.float32)[None]))[0]
+        np.testing.assert_allclose(agent.act_with(policy, obs), expected.numpy(), atol=1e-6)
+    states = agent.replay.sample_states(64)
+    with torch.no_grad():
+        normalized = agent.normalizer(states)
+        expected = float(rms_action_distance(agent.actor(normalized), perturbed(normalized)))
+    assert agent.policy_distance(perturbed, states) == pytest.approx(expected, rel=1e-5)
+    assert expected > 0

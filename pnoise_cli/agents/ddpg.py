@@ -3,6 +3,13 @@
 The actor outputs tanh actions in [-1, 1]; everything inside the agent (replay, explorers,
 the parameter-noise distance of eq. 4.12) lives in that normalized action space, and
 ``env_action`` rescales to the env's bounds only at the boundary.
+
+Speed (the networks are tiny, so per-call overhead dominates): every parameter of each of the four
+networks is a view into one flat buffer per network, and each online network's gradients views
+into one flat gradient buffer. An update is then straight tensor calls: the forward passes as
+functional calls, both backward passes written out (the ops autograd would run, without building
+a graph), one Adam kernel per network (``FlatAdam``) and one ``lerp_`` per target network. The
+modules keep their ordinary ``forward``: it is the reference the tests hold the fast path to.
 """
 
 from __future__ import annotations
@@ -14,10 +21,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from pnoise_cli.agents.base import Agent
-from pnoise_cli.agents.networks import MLP, hidden_block
+from pnoise_cli.agents.networks import MLP, Dense, dense_blocks, hidden_block, run_blocks
 from pnoise_cli.agents.normalizer import IdentityNormalizer, RunningNormalizer
 from pnoise_cli.agents.replay import Batch, ReplayBuffer
 from pnoise_cli.config import DDPGConfig
@@ -32,6 +40,10 @@ class Actor(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.body(obs))
+
+    def fast_forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """``forward`` as functional calls on the same tensors."""
+        return torch.tanh(self.body.fast_forward(obs))
 
 
 class Critic(nn.Module):
@@ -56,10 +68,19 @@ class Critic(nn.Module):
         self.state_layers = nn.Sequential(*before)
         self.joint_layers = nn.Sequential(*after)
         self.output = nn.Linear(width, 1)
+        # The same parameters as plain attributes, for the functional passes (see MLP).
+        self.state_tensors = dense_blocks(self.state_layers)
+        self.joint_tensors = dense_blocks(self.joint_layers)
+        self.output_tensors = (self.output.weight, self.output.bias)
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         features = torch.cat([self.state_layers(obs), action], dim=-1)
         return self.output(self.joint_layers(features)).squeeze(-1)
+
+    def fast_forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``forward`` as functional calls on the same tensors."""
+        features = torch.cat([run_blocks(obs, self.state_tensors), action], dim=-1)
+        return F.linear(run_blocks(features, self.joint_tensors), *self.output_tensors).squeeze(-1)
 
     def l2_weights(self) -> list[torch.Tensor]:
         """Weights the L2 term applies to: hidden linear layers, not biases, not the output."""
@@ -76,6 +97,158 @@ def soft_update(target: list[torch.Tensor], online: list[torch.Tensor], tau: flo
     """theta_target <- (1 - tau) theta_target + tau theta (Lillicrap et al. 2015), for the
     parameter lists of a target network and its online network."""
     torch._foreach_lerp_(target, online, tau)
+
+
+class FlatAdam:
+    """Adam over one flat parameter tensor and its flat gradient: what torch.optim.Adam(fused=True)
+    computes (same kernel, same state), as the two calls its step ends in (``_foreach_add_`` on the
+    step count, ``torch._fused_adam_``), without Optimizer.step's Python layers (hooks, grouping by
+    device and dtype, state lookups: ~10x the kernel's time for networks this small). The kernel
+    is a private torch API; tests/test_ddpg.py pins it to torch.optim.Adam. No weight decay here:
+    the critic's L2 goes into its gradient before the step (the same coupled decay)."""
+
+    def __init__(
+        self, param: torch.Tensor, grad: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999)
+    ) -> None:
+        self.param, self.grad, self.lr, self.betas, self.eps = param, grad, lr, betas, 1e-8
+        self.exp_avg = torch.zeros_like(param)
+        self.exp_avg_sq = torch.zeros_like(param)
+        self.step_count = torch.zeros((), dtype=torch.float32)  # as torch's fused Adam keeps it
+
+    def step(self) -> None:
+        # No autograd to switch off: the flat buffers are plain tensors.
+        steps = [self.step_count]
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(
+            [self.param],
+            [self.grad],
+            [self.exp_avg],
+            [self.exp_avg_sq],
+            [],
+            steps,
+            lr=self.lr,
+            beta1=self.betas[0],
+            beta2=self.betas[1],
+            weight_decay=0.0,
+            eps=self.eps,
+            amsgrad=False,
+            maximize=False,
+        )
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "step": float(self.step_count),
+            "exp_avg": self.exp_avg.clone(),
+            "exp_avg_sq": self.exp_avg_sq.clone(),
+            "lr": self.lr,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if "param_groups" in state:  # a torch.optim.Adam state_dict (checkpoints before FlatAdam)
+            state = self.from_torch_state(state)
+        self.step_count.fill_(float(state["step"]))
+        self.exp_avg.copy_(state["exp_avg"])
+        self.exp_avg_sq.copy_(state["exp_avg_sq"])
+        self.lr = float(state["lr"])
+
+    def from_torch_state(self, state: dict[str, Any]) -> dict[str, Any]:
+        """torch.optim.Adam's per-parameter state, its parameters numbered in the order of the
+        flat buffer (true of the optimizers this agent had: the critic's L2 group came first)."""
+        per_param = [state["state"].get(i) for g in state["param_groups"] for i in g["params"]]
+        if not all(per_param):
+            zeros = torch.zeros_like(self.param)
+            return {"step": 0.0, "exp_avg": zeros, "exp_avg_sq": zeros, "lr": state["param_groups"][0]["lr"]}
+        flat = {k: torch.cat([s[k].reshape(-1) for s in per_param]) for k in ("exp_avg", "exp_avg_sq")}
+        return {"step": float(per_param[0]["step"]), "lr": state["param_groups"][0]["lr"], **flat}
+
+
+# --- the hand-written backward passes ------------------------------------------------------------
+
+# The ATen ops autograd runs for these layers (one kernel each).
+_layer_norm_backward = torch.ops.aten.native_layer_norm_backward
+_relu_backward = torch.ops.aten.threshold_backward  # grad where the ReLU's input > 0, else 0
+
+#: What a block's backward needs: its input, linear output, ReLU input, LayerNorm mean and 1/std.
+Saved = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]
+
+
+def forward_saving(x: torch.Tensor, blocks: list[Dense], saved: list[Saved]) -> torch.Tensor:
+    """``run_blocks``, keeping what ``backward_blocks`` needs."""
+    for w, b, gain, shift, eps in blocks:
+        z = F.linear(x, w, b)
+        if gain is None:
+            pre, mean, rstd = z, None, None
+        else:
+            pre, mean, rstd = torch.native_layer_norm(z, (w.shape[0],), gain, shift, eps)
+        saved.append((x, z, pre, mean, rstd))
+        x = torch.relu(pre)
+    return x
+
+
+def backward_blocks(
+    grad: torch.Tensor, blocks: list[Dense], saved: list[Saved], grads: list[Dense] | None
+) -> torch.Tensor:
+    """Back through ``blocks`` from ``grad`` = dL/d(their output). With ``grads`` (the blocks'
+    gradient views), writes every parameter's gradient there; returns dL/d(first linear output),
+    which times the first weight (or the columns of it wanted) is dL/d(input)."""
+    for i in range(len(blocks) - 1, -1, -1):
+        w, _, gain, shift, _ = blocks[i]
+        x, z, pre, mean, rstd = saved[i]
+        grad = _relu_backward(grad, pre, 0.0)
+        if gain is not None:
+            if grads is None:
+                grad = _layer_norm_backward(
+                    grad, z, (w.shape[0],), mean, rstd, gain, shift, [True, False, False]
+                )[0]
+            else:
+                grad, d_gain, d_shift = _layer_norm_backward(
+                    grad, z, (w.shape[0],), mean, rstd, gain, shift, [True, True, True]
+                )
+                grads[i].gain.copy_(d_gain)  # type: ignore[union-attr]
+                grads[i].shift.copy_(d_shift)  # type: ignore[union-attr]
+        if grads is not None:
+            torch.mm(grad.t(), x, out=grads[i].weight)
+            torch.sum(grad, 0, out=grads[i].bias)
+        if i:
+            grad = torch.mm(grad, w)
+    return grad
+
+
+def flat_order(module: nn.Module, first: Sequence[torch.Tensor] = ()) -> list[str]:
+    """Parameter names in flat-buffer order: those of ``first`` leading, then the rest as
+    ``named_parameters`` lists them."""
+    name_of = {id(p): name for name, p in module.named_parameters()}
+    leading = [name_of[id(p)] for p in first]
+    return leading + [name for name in name_of.values() if name not in leading]
+
+
+def bind_flat(module: nn.Module, names: list[str], flat: torch.Tensor, grad: torch.Tensor | None) -> None:
+    """Make the parameters ``names`` of ``module`` views into ``flat`` (in that order), and with
+    ``grad`` their ``.grad`` views into it. Values already in ``flat`` win."""
+    params = dict(module.named_parameters())
+    assert sorted(names) == sorted(params), "every parameter has its place in the flat buffer"
+    offset = 0
+    for name in names:
+        p = params[name]
+        size = p.numel()
+        p.data = flat[offset : offset + size].view_as(p)
+        if grad is not None:
+            p.grad = grad[offset : offset + size].view_as(p)
+        offset += size
+    assert offset == flat.numel()
+
+
+def flat_copy(module: nn.Module, names: list[str]) -> torch.Tensor:
+    params = dict(module.named_parameters())
+    return torch.cat([params[name].detach().reshape(-1) for name in names])
+
+
+def gradient_views(blocks: list[Dense]) -> list[Dense]:
+    """The ``.grad`` of each tensor of ``blocks``, in the same shape."""
+    return [
+        Dense(w.grad, b.grad, None if g is None else g.grad, None if s is None else s.grad, eps)  # type: ignore[arg-type]
+        for w, b, g, s, eps in blocks
+    ]
 
 
 class DDPGAgent(Agent):
@@ -103,24 +276,23 @@ class DDPGAgent(Agent):
         )
         self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=c.actor_learning_rate, fused=True)
-        # The critic's L2 term 0.5 * l2 * sum(w^2) on its hidden weights (the reference's
-        # tf l2_regularizer) has gradient l2 * w: exactly Adam's coupled weight_decay on that group.
-        l2_ids = {id(w) for w in self.critic.l2_weights()}
-        self.critic_optimizer = torch.optim.Adam(
-            [
-                {"params": self.critic.l2_weights(), "weight_decay": c.critic_l2},
-                {"params": [p for p in self.critic.parameters() if id(p) not in l2_ids], "weight_decay": 0.0},
-            ],
-            lr=c.critic_learning_rate,
-            fused=True,
-        )
-        self._actor_params = list(self.actor.parameters())
-        # Parameter lists, built once: soft updates run after every gradient step.
-        self._target_pairs = [
-            (list(self.target_critic.parameters()), list(self.critic.parameters())),
-            (list(self.target_actor.parameters()), list(self.actor.parameters())),
-        ]
+        # Flat buffers, the critic's L2 weights first: the L2 term 0.5 * l2 * sum(w^2) on its hidden
+        # weights (the reference's tf l2_regularizer) has gradient l2 * w, added to the leading
+        # slice of the gradient before Adam's step (what Adam's coupled weight_decay on a param
+        # group of those weights did).
+        self._actor_names = flat_order(self.actor)
+        self._critic_names = flat_order(self.critic, self.critic.l2_weights())
+        self._n_l2 = sum(w.numel() for w in self.critic.l2_weights())
+        self._flat = {
+            "actor": flat_copy(self.actor, self._actor_names),
+            "critic": flat_copy(self.critic, self._critic_names),
+            "target_actor": flat_copy(self.target_actor, self._actor_names),
+            "target_critic": flat_copy(self.target_critic, self._critic_names),
+        }
+        self._grad = {name: torch.zeros_like(self._flat[name]) for name in ("actor", "critic")}
+        self._bind()
+        self.actor_optimizer = FlatAdam(self._flat["actor"], self._grad["actor"], c.actor_learning_rate)
+        self.critic_optimizer = FlatAdam(self._flat["critic"], self._grad["critic"], c.critic_learning_rate)
         self.normalizer = (
             RunningNormalizer((obs_dim,), clip=c.observation_clip)
             if c.normalize_observations
@@ -130,14 +302,43 @@ class DDPGAgent(Agent):
         self.rng = rng
         self.gradient_steps = 0
 
+    def _bind(self) -> None:
+        """Point the four networks' parameters (and the online ones' gradients) at the flat buffers."""
+        for name, names in (
+            ("actor", self._actor_names),
+            ("critic", self._critic_names),
+            ("target_actor", self._actor_names),
+            ("target_critic", self._critic_names),
+        ):
+            bind_flat(getattr(self, name), names, self._flat[name], self._grad.get(name))
+        self._actor_grads = gradient_views(self.actor.body.hidden_tensors)
+        self._actor_output_grads = tuple(p.grad for p in self.actor.body.output_tensors)
+        self._critic_state_grads = gradient_views(self.critic.state_tensors)
+        self._critic_joint_grads = gradient_views(self.critic.joint_tensors)
+        self._critic_output_grads = tuple(p.grad for p in self.critic.output_tensors)
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> DDPGAgent:
+        # nn.Parameter deep-copies into fresh storage: re-point the copy's parameters at its buffers.
+        clone = type(self).__new__(type(self))
+        memo[id(self)] = clone
+        for key, value in self.__dict__.items():
+            setattr(clone, key, copy.deepcopy(value, memo))
+        clone._bind()
+        return clone
+
     @property
     def policy(self) -> nn.Module:
         return self.actor
 
     @torch.no_grad()
     def act_with(self, policy: nn.Module, obs: np.ndarray) -> np.ndarray:
-        obs_t = torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1)
-        return policy(self.normalizer(obs_t))[0].numpy()
+        obs_t = torch.from_numpy(np.asarray(obs, dtype=np.float32)).reshape(1, -1)
+        return self._forward(policy, self.normalizer(obs_t))[0].numpy()
+
+    @staticmethod
+    def _forward(policy: nn.Module, obs: torch.Tensor) -> torch.Tensor:
+        # The actor and its copies (parameter noise) have the functional pass; anything else is called.
+        return policy.fast_forward(obs) if isinstance(policy, Actor) else policy(obs)
 
     def env_action(self, action: np.ndarray) -> np.ndarray:
         """[-1, 1] -> [low, high], the rescaling of thesis 5.3.2."""
@@ -150,7 +351,9 @@ class DDPGAgent(Agent):
     @torch.no_grad()
     def policy_distance(self, perturbed: nn.Module, states: torch.Tensor) -> float:
         normalized = self.normalizer(states)
-        return float(rms_action_distance(self.actor(normalized), perturbed(normalized)))
+        return float(
+            rms_action_distance(self.actor.fast_forward(normalized), self._forward(perturbed, normalized))
+        )
 
     def observe(
         self,
@@ -177,28 +380,81 @@ class DDPGAgent(Agent):
             return {"critic_loss": float(critic_loss), "actor_loss": float(actor_loss)}
         return None
 
+    @torch.no_grad()
     def update(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         """One critic step on eq. 2.11 (+ L2), one actor step on eq. 2.12, then soft target updates."""
         c = self.config
         obs, next_obs = self.normalizer(batch.obs), self.normalizer(batch.next_obs)
-        with torch.no_grad():
-            next_q = self.target_critic(next_obs, self.target_actor(next_obs))
-            target = batch.rewards + c.gamma * (1.0 - batch.dones) * next_q
-        q = self.critic(obs, batch.actions)
-        critic_loss = (q - target).pow(2).mean()  # + the L2 term, applied as the optimizer's weight decay
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
+        next_q = self.target_critic.fast_forward(next_obs, self.target_actor.fast_forward(next_obs))
+        target = batch.rewards + c.gamma * (1.0 - batch.dones) * next_q
+        critic_loss = self._critic_gradients(obs, batch.actions, target)
         self.critic_optimizer.step()
-
-        actor_loss = -self.critic(obs, self.actor(obs)).mean()
-        self.actor_optimizer.zero_grad(set_to_none=True)
-        # Only the actor's gradients: the critic's would be computed for nothing (eq. 2.12 moves theta).
-        actor_loss.backward(inputs=self._actor_params)
+        actor_loss = self._actor_gradients(obs)
         self.actor_optimizer.step()
+        self._flat["target_critic"].lerp_(self._flat["critic"], c.tau)  # soft_update, one tensor each
+        self._flat["target_actor"].lerp_(self._flat["actor"], c.tau)
+        return critic_loss, actor_loss
 
-        for target_params, online_params in self._target_pairs:
-            soft_update(target_params, online_params, c.tau)
-        return critic_loss.detach(), actor_loss.detach()
+    @torch.no_grad()
+    def critic_gradients(
+        self, obs: torch.Tensor, actions: torch.Tensor, target: torch.Tensor
+    ) -> torch.Tensor:
+        """The critic's ``.grad``: of mean((Q(s, a) - y)^2) (eq. 2.11) plus the L2 term; returns the
+        TD loss (without the L2 term)."""
+        return self._critic_gradients(obs, actions, target)
+
+    @torch.no_grad()
+    def actor_gradients(self, obs: torch.Tensor) -> torch.Tensor:
+        """The actor's ``.grad`` of -mean(Q(s, pi(s))) (eq. 2.12), through the critic as it is; the
+        critic's gradients are left alone. Returns the loss."""
+        return self._actor_gradients(obs)
+
+    def _critic_gradients(
+        self, obs: torch.Tensor, actions: torch.Tensor, target: torch.Tensor
+    ) -> torch.Tensor:
+        critic = self.critic
+        state_saved: list[Saved] = []
+        joint_saved: list[Saved] = []
+        features = forward_saving(obs, critic.state_tensors, state_saved)
+        hidden = forward_saving(torch.cat([features, actions], dim=1), critic.joint_tensors, joint_saved)
+        w_out, b_out = critic.output_tensors
+        error = F.linear(hidden, w_out, b_out).squeeze(-1) - target
+        loss = error.square().mean()
+        d_q = (error * (2.0 / error.numel())).unsqueeze(1)  # (B, 1)
+        torch.mm(d_q.t(), hidden, out=self._critic_output_grads[0])
+        torch.sum(d_q, 0, out=self._critic_output_grads[1])
+        grad = backward_blocks(
+            torch.mm(d_q, w_out), critic.joint_tensors, joint_saved, self._critic_joint_grads
+        )
+        if critic.state_tensors:
+            d_features = torch.mm(grad, critic.joint_tensors[0].weight[:, : -self.act_dim])
+            backward_blocks(d_features, critic.state_tensors, state_saved, self._critic_state_grads)
+        n_l2, flat = self._n_l2, self._flat["critic"]
+        self._grad["critic"][:n_l2].add_(flat[:n_l2], alpha=self.config.critic_l2)
+        return loss
+
+    def _actor_gradients(self, obs: torch.Tensor) -> torch.Tensor:
+        actor, critic = self.actor, self.critic
+        actor_saved: list[Saved] = []
+        joint_saved: list[Saved] = []
+        hidden = forward_saving(obs, actor.body.hidden_tensors, actor_saved)
+        w_pi, b_pi = actor.body.output_tensors
+        pi = torch.tanh(F.linear(hidden, w_pi, b_pi))
+        features = torch.cat([run_blocks(obs, critic.state_tensors), pi], dim=1)
+        q_hidden = forward_saving(features, critic.joint_tensors, joint_saved)
+        w_out, b_out = critic.output_tensors
+        loss = -F.linear(q_hidden, w_out, b_out).mean()
+        batch = obs.shape[0]
+        grad = backward_blocks(
+            (w_out * (-1.0 / batch)).expand(batch, -1), critic.joint_tensors, joint_saved, None
+        )
+        d_pi = torch.mm(grad, critic.joint_tensors[0].weight[:, -self.act_dim :])
+        d_pre = d_pi.mul_(1.0 - pi * pi)  # tanh'
+        torch.mm(d_pre.t(), hidden, out=self._actor_output_grads[0])
+        torch.sum(d_pre, 0, out=self._actor_output_grads[1])
+        if actor.body.hidden_tensors:
+            backward_blocks(torch.mm(d_pre, w_pi), actor.body.hidden_tensors, actor_saved, self._actor_grads)
+        return loss
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -213,6 +469,7 @@ class DDPGAgent(Agent):
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        # Module load_state_dict copies into the parameters in place: the flat buffers follow.
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.target_actor.load_state_dict(state["target_actor"])

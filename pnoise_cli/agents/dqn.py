@@ -69,18 +69,23 @@ class DQNAgent(Agent):
     def policy(self) -> nn.Module:
         return self.q_net
 
+    @staticmethod
+    def _forward(net: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        # MLPs (the Q-network and its perturbed copies) have the functional pass: same result, less overhead.
+        return net.fast_forward(x) if isinstance(net, MLP) else net(x)
+
     @torch.no_grad()
     def act_with(self, policy: nn.Module, obs: np.ndarray) -> int:
         # pi(s) = argmax_a Q(s, a) (eq. 2.9): the rollout policy stays deterministic.
-        return int(policy(torch.as_tensor(obs).unsqueeze(0)).argmax())
+        return int(self._forward(policy, torch.as_tensor(obs).unsqueeze(0)).argmax())
 
     @torch.no_grad()
     def action_values(self, obs: np.ndarray) -> np.ndarray:
-        return self.q_net(torch.as_tensor(obs).unsqueeze(0))[0].numpy()
+        return self._forward(self.q_net, torch.as_tensor(obs).unsqueeze(0))[0].numpy()
 
     @torch.no_grad()
     def policy_distance(self, perturbed: nn.Module, states: torch.Tensor) -> float:
-        return float(kl_of_softmax(self.q_net(states), perturbed(states)))
+        return float(kl_of_softmax(self._forward(self.q_net, states), self._forward(perturbed, states)))
 
     def observe(
         self,

@@ -8,6 +8,7 @@ hidden layer of a network that may be perturbed has it. Its gain and bias are ne
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -23,8 +24,46 @@ def hidden_block(in_dim: int, out_dim: int, layer_norm: bool) -> list[nn.Module]
     return layers
 
 
+class Dense(NamedTuple):
+    """A hidden block Linear -> [LayerNorm] -> ReLU as its parameter tensors (the same objects the
+    modules hold, so in-place updates stay visible); ``gain``/``shift`` are None without LayerNorm."""
+
+    weight: torch.Tensor
+    bias: torch.Tensor
+    gain: torch.Tensor | None
+    shift: torch.Tensor | None
+    eps: float
+
+
+def dense_blocks(blocks: nn.Sequential) -> list[Dense]:
+    """The hidden blocks of ``hidden_block`` layers, in order, as ``Dense`` tuples."""
+    out: list[Dense] = []
+    for m in blocks:
+        if isinstance(m, nn.Linear):
+            out.append(Dense(m.weight, m.bias, None, None, 0.0))
+        elif isinstance(m, nn.LayerNorm) and out and out[-1].gain is None:
+            out[-1] = out[-1]._replace(gain=m.weight, shift=m.bias, eps=m.eps)
+        elif not isinstance(m, nn.ReLU):
+            raise TypeError(f"not a hidden block layer: {m}")
+    return out
+
+
+def run_blocks(x: torch.Tensor, blocks: list[Dense]) -> torch.Tensor:
+    """The forward pass of ``blocks`` as straight functional calls (no nn.Module.__call__)."""
+    for w, b, gain, shift, eps in blocks:
+        x = F.linear(x, w, b)
+        if gain is not None:
+            x = F.layer_norm(x, (w.shape[0],), gain, shift, eps)
+        x = torch.relu(x)
+    return x
+
+
 class MLP(nn.Module):
-    """Fully connected network: hidden blocks of eq. 4.5, then a linear output layer."""
+    """Fully connected network: hidden blocks of eq. 4.5, then a linear output layer.
+
+    ``fast_forward`` is ``forward`` as functional calls on the same tensors: the same result without
+    the per-layer module overhead, for the small per-step passes (acting, distances).
+    """
 
     def __init__(
         self, in_dim: int, hidden_sizes: Sequence[int], out_dim: int, layer_norm: bool = True
@@ -37,9 +76,15 @@ class MLP(nn.Module):
             width = size
         layers.append(nn.Linear(width, out_dim))
         self.layers = nn.Sequential(*layers)
+        # Plain attributes holding the parameters themselves: deepcopy maps them to the copy's.
+        self.hidden_tensors = dense_blocks(self.layers[:-1])
+        self.output_tensors = (self.layers[-1].weight, self.layers[-1].bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.layers(x)
+
+    def fast_forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.linear(run_blocks(x, self.hidden_tensors), *self.output_tensors)
 
 
 class MultiHeadLinear(nn.Module):

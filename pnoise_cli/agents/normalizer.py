@@ -10,7 +10,7 @@ import torch
 
 class RunningNormalizer:
     """s_bar = clip((s - mu) / sigma, -clip, clip), with mu and sigma re-estimated from every
-    observation seen so far (parallel-variance update of Chan et al.)."""
+    observation seen so far (parallel-variance update of Chan et al.; Welford's for one row)."""
 
     def __init__(self, shape: tuple[int, ...], clip: float = 5.0, epsilon: float = 1e-2) -> None:
         self.mean = np.zeros(shape, dtype=np.float64)
@@ -21,29 +21,46 @@ class RunningNormalizer:
         self.epsilon = epsilon
         self._mean_t = torch.zeros(shape)
         self._std_t = torch.ones(shape)
+        self._stale = False  # the float32 tensors lag mean / var until the next use
 
     def update(self, batch: np.ndarray) -> None:
-        batch = np.asarray(batch, dtype=np.float64).reshape(-1, *self.mean.shape)
-        batch_mean, batch_var, n = batch.mean(axis=0), batch.var(axis=0), batch.shape[0]
-        total = self.count + n
-        delta = batch_mean - self.mean
-        self.mean = self.mean + delta * n / total
-        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
-        self.var = m2 / total
-        self.count = total
+        batch = np.asarray(batch, dtype=np.float64)
+        if batch.shape == self.mean.shape:  # one observation (every env step): in place
+            self.count += 1.0
+            delta = batch - self.mean
+            self.mean += delta / self.count
+            self.var *= (self.count - 1.0) / self.count  # = the batch formula below with n = 1
+            self.var += delta * (batch - self.mean) / self.count
+        else:
+            batch = batch.reshape(-1, *self.mean.shape)
+            batch_mean, batch_var, n = batch.mean(axis=0), batch.var(axis=0), batch.shape[0]
+            total = self.count + n
+            delta = batch_mean - self.mean
+            self.mean = self.mean + delta * n / total
+            m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
+            self.var = m2 / total
+            self.count = total
+        self._stale = True
+
+    def _refresh(self) -> None:
         self._mean_t = torch.as_tensor(self.mean, dtype=torch.float32)
         self._std_t = torch.as_tensor(np.maximum(np.sqrt(self.var), self.epsilon), dtype=torch.float32)
+        self._stale = False
 
     def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        if self._stale:
+            self._refresh()
         return torch.clamp((obs - self._mean_t) / self._std_t, -self.clip, self.clip)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"mean": self.mean, "var": self.var, "count": self.count}
+        # Copies: mean and var change in place.
+        return {"mean": self.mean.copy(), "var": self.var.copy(), "count": self.count}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.mean, self.var, self.count = np.asarray(state["mean"]), np.asarray(state["var"]), state["count"]
-        self._mean_t = torch.as_tensor(self.mean, dtype=torch.float32)
-        self._std_t = torch.as_tensor(np.maximum(np.sqrt(self.var), self.epsilon), dtype=torch.float32)
+        self.mean = np.array(state["mean"], dtype=np.float64)
+        self.var = np.array(state["var"], dtype=np.float64)
+        self.count = float(state["count"])
+        self._refresh()
 
 
 class IdentityNormalizer(RunningNormalizer):
