@@ -138,8 +138,8 @@ def pnoise_dqn_chain(
 ) -> Callable[[int, int], tuple[int, float]]:
     """pnoise's own path: resolve_config -> Trainer(...).run() against a throwaway SQLite file.
 
-    ``patch(trainer)``, if given, runs after construction and before timing (used by
-    benchmarks/dqn_speedups.py to try speedups without touching pnoise_cli)."""
+    ``patch(trainer)``, if given, runs after construction and before timing (to try speedups
+    without touching pnoise_cli)."""
     from pnoise_cli.registry import resolve_config
     from pnoise_cli.training import Trainer
     from storage.db import open_database
@@ -293,8 +293,8 @@ def pnoise_ddpg(
 ) -> Callable[[int, int], tuple[int, float]]:
     """pnoise's own path for DDPG + Gaussian action noise on HalfCheetah-v5, evaluation off.
 
-    ``patch(trainer)``, if given, runs after construction and before timing (used by
-    benchmarks/ddpg_speedups.py)."""
+    ``patch(trainer)``, if given, runs after construction and before timing (to try speedups
+    without touching pnoise_cli)."""
     from pnoise_cli.registry import resolve_config
     from pnoise_cli.training import Trainer
     from storage.db import open_database

@@ -293,3 +293,54 @@ class AtariDQNConfig:
     # auto: cuda when torch.cuda.is_available(), else cpu. The device changes where the tensors
     # live, not the code path: runs agree across devices up to floating-point differences.
     device: str = "auto"
+
+
+# -- Fetch robotics (thesis 5.4) -----------------------------------------------------------------
+
+#: Replay strategies of the goal replay: HER's "future" (eq. 2.13) and "final" (Andrychowicz et
+#: al. 2017), or "none" (the stored goals only: plain DDPG).
+GOAL_REPLAY_STRATEGIES = ("future", "final", "none")
+VECTOR_ENV_MODES = ("sync", "async")
+
+
+@dataclass
+class GoalDDPGConfig(DDPGConfig):
+    """DDPG on the goal-based Fetch tasks with the setup of thesis 5.4.1.1 / Table 5.4: 3 x 64
+    ReLU layers with LayerNorm, the action at the critic's first layer (as Andrychowicz et al.
+    2017), tau 1e-3, batch 128, lr 1e-3 for both networks, gamma 0.98, 10^5 transitions, T = 50,
+    16 parallel envs. The policy and critic see observation || desired goal, both normalized by
+    running mean/std and clipped to [-5, 5] (separate statistics for observation and goal, as
+    the HER reference code). Table 5.4 lists no critic L2, and the HER reference has none: 0."""
+
+    actor_hidden_sizes: list[int] = field(default_factory=lambda: [64, 64, 64])
+    critic_hidden_sizes: list[int] = field(default_factory=lambda: [64, 64, 64])
+    critic_action_layer: int = 1
+    gamma: float = 0.98
+    actor_learning_rate: float = 1e-3
+    critic_l2: float = 0.0
+    # Goal replay (pnoise_cli/agents/goal_replay.py): "none" for DDPG; the "her" agent uses
+    # "future" with replay_k = 4, i.e. a sampled transition is relabelled with probability
+    # k / (k + 1) = 0.8 (the 4:1 ratio of Table 5.4).
+    replay_strategy: str = "none"
+    replay_k: float = 4.0
+    horizon: int = 50  # T: the episode length the replay's episode slots hold
+    # Rollouts (pnoise_cli/vector_training.py): parallel envs through gymnasium's vector envs.
+    num_envs: int = 16
+    vector_env: str = "sync"  # sync: in this process; async: one process per env
+
+
+@dataclass
+class HERConfig(GoalDDPGConfig):
+    """DDPG + Hindsight Experience Replay (Andrychowicz et al. 2017; thesis 2.3.4, 5.4): the
+    "future" strategy with ratio 4:1, rewards recomputed with the env's ``compute_reward``."""
+
+    replay_strategy: str = "future"
+
+
+@dataclass
+class EpsGaussianConfig:
+    """The action noise of Andrychowicz et al. (2017) used in thesis 5.4: with probability eps a
+    uniformly random action, else pi(s) + N(0, sigma^2 I), in the normalized [-1, 1] space."""
+
+    eps: float = 0.2  # random action probability (Table 5.4)
+    sigma: float = 0.1  # additive Gaussian noise scale (Table 5.4)

@@ -102,7 +102,9 @@ def evaluate_run(
         result = run_episode(
             env, choose, seed=seeds.env if i == 0 else None, trace=trace, explorer_state=state_fn
         )
-        solved = rule is not None and rule.episode_solved(result.episode_return)
+        # Fetch counts success at the final step (thesis 5.4); the sparse tasks any step's.
+        goal = result.final_success if ENVS[config.env.id].family == "fetch" else result.reached_goal
+        solved = rule is not None and rule.episode_solved(result.episode_return, goal)
         rows.append({"return_": result.episode_return, "length": result.length, "solved": solved})
         if trace is not None:
             traces.append(trace)

@@ -16,19 +16,27 @@ import torch
 import envs  # noqa: F401  (registers the pnoise gymnasium ids)
 from envs.atari import THESIS_GAMES, ale_game_of, register_atari
 from envs.chain import MIN_LENGTH, optimal_return
+from envs.fetch import FETCH_TASKS, PICK_AND_PLACE
+from envs.fetch import gym_id as fetch_gym_id
 from pnoise_cli.agents.atari import DEVICES, AtariDQNAgent, PolicyHeadDQNAgent, resolve_device
 from pnoise_cli.agents.base import Agent
 from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
 from pnoise_cli.agents.ddpg import DDPGAgent
 from pnoise_cli.agents.dqn import DQNAgent
+from pnoise_cli.agents.her import GoalDDPGAgent
 from pnoise_cli.config import (
+    GOAL_REPLAY_STRATEGIES,
+    VECTOR_ENV_MODES,
     AtariDQNConfig,
     BoltzmannConfig,
     DDPGConfig,
     DQNConfig,
     EnvConfig,
+    EpsGaussianConfig,
     EpsGreedyConfig,
     GaussianConfig,
+    GoalDDPGConfig,
+    HERConfig,
     NoExplorerConfig,
     OrnsteinUhlenbeckConfig,
     ParamNoiseConfig,
@@ -45,8 +53,10 @@ from pnoise_cli.explorers.action_noise import (
     OrnsteinUhlenbeckNoise,
 )
 from pnoise_cli.explorers.base import Explorer
+from pnoise_cli.explorers.eps_gaussian import EpsGaussianNoise
 from pnoise_cli.explorers.param_noise import AdaptiveParamNoise
 from pnoise_cli.explorers.warmup import RandomWarmup
+from pnoise_cli.goal_metrics import FinalSuccessRule
 from pnoise_cli.solve import GoalReachedRule, OptimalReturnRule, ReturnThresholdRule, SolveRule
 
 
@@ -412,6 +422,8 @@ def protocol_config(family: str) -> ProtocolConfig:
             stop_when_solved=False,
             metrics_every_steps=10_000,
         )
+    if family == "fetch":
+        return fetch_protocol()
     return ProtocolConfig()
 
 
@@ -479,6 +491,8 @@ def validate_agent(agent: Any) -> None:
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
             raise UsageError(f"--set agent.{bad[0]}={getattr(agent, bad[0])!r} is out of range")
+    if isinstance(agent, GoalDDPGConfig):
+        validate_goal_agent(agent)
 
 
 def resolve_config(
@@ -621,9 +635,99 @@ def _build_explorer(config: RunConfig, agent: Agent, seeds: Seeds) -> Explorer:
         return OrnsteinUhlenbeckNoise(agent, seeds.explorer, config.explorer)
     if name in ("param", "param-eps"):
         return AdaptiveParamNoise(agent, seeds.explorer, config.explorer, seeds.noise)
+    if name == "eps-gaussian":
+        return EpsGaussianNoise(agent, seeds.explorer, config.explorer)
     raise UsageError(f"unknown explorer {name!r}")
 
 
 def solve_rule(config: RunConfig) -> SolveRule | None:
     spec = ENVS[config.env.id]
     return spec.solve_rule(config.env.kwargs, config.protocol) if spec.solve_rule else None
+
+
+# -- Fetch robotics (thesis 5.4) -----------------------------------------------------------------
+# The four gymnasium-robotics tasks, goal-conditioned DDPG (`--agent ddpg`) and DDPG + HER
+# (`--agent her`), the eps-uniform + Gaussian action noise of Andrychowicz et al. (2017), and the
+# Table 5.4 defaults. The four configurations of thesis 5.4.1.1 are
+#   --agent ddpg --explore eps-gaussian | --agent ddpg --explore param
+#   --agent her  --explore eps-gaussian | --agent her  --explore param
+# Fetch runs train with K parallel envs (pnoise_cli/vector_training.py; `--set num_envs=K`).
+
+FETCH_KWARGS = {
+    "grasp_start": KwargSpec(
+        float,
+        0.0,
+        0.0,
+        "probability that an episode starts with the block grasped (thesis 5.4.1's single "
+        "demonstration frame; envs/fetch.py); 0 = off",
+        1.0,
+    )
+}
+
+
+def final_success_rule(kwargs: dict[str, Any], protocol: ProtocolConfig) -> SolveRule:
+    return FinalSuccessRule()
+
+
+ENVS.update(
+    {
+        task: EnvSpec(
+            task,
+            "fetch",
+            "continuous",
+            f"Fetch robotics (gymnasium-robotics), T = 50, sparse reward: {summary}",
+            kwargs=FETCH_KWARGS if task == PICK_AND_PLACE else {},
+            solve_rule=final_success_rule,
+            gym_id=fetch_gym_id(task),
+        )
+        for task, summary in FETCH_TASKS.items()
+    }
+)
+AGENTS["her"] = AgentSpec(
+    "her",
+    "DDPG + Hindsight Experience Replay ('future', 4:1), goal-conditioned, 3x64 LayerNorm (thesis 5.4)",
+    "continuous",
+    HERConfig,
+    GoalDDPGAgent,
+    families=("fetch",),
+)
+# On Fetch, `ddpg` is the same goal-conditioned agent without relabelling (thesis 5.4's "DDPG").
+AGENTS["ddpg"] = dataclasses.replace(
+    AGENTS["ddpg"],
+    family_variants={**AGENTS["ddpg"].family_variants, "fetch": (GoalDDPGConfig, GoalDDPGAgent)},
+)
+EXPLORERS["eps-gaussian"] = ExplorerSpec(
+    "eps-gaussian",
+    "uniform random action with prob. eps = 0.2, else Gaussian action noise sigma = 0.1 (thesis 5.4)",
+    ("continuous",),
+    EpsGaussianConfig,
+)
+ACTION_SIGMA["fetch"] = 0.1  # Table 5.4's sigma; parameter noise is adapted to delta = 0.1
+
+
+def fetch_protocol() -> ProtocolConfig:
+    """Table 5.4: 500 000 env steps (over all parallel envs), an epoch of 2500 steps ending in a
+    block of 10 noise-free evaluation episodes (the HER reference's test rollouts per epoch)."""
+    return ProtocolConfig(
+        episodes=None,
+        steps=500_000,
+        eval_every_episodes=0,
+        eval_every_steps=2500,
+        eval_episodes=10,
+        stop_when_solved=False,
+        metrics_every_steps=2500,
+    )
+
+
+def validate_goal_agent(agent: GoalDDPGConfig) -> None:
+    checks = {
+        "replay_strategy": agent.replay_strategy in GOAL_REPLAY_STRATEGIES,
+        "replay_k": agent.replay_k >= 0,
+        "horizon": agent.horizon >= 1,
+        "buffer_size": agent.buffer_size >= max(agent.batch_size, agent.horizon),
+        "num_envs": agent.num_envs >= 1,
+        "vector_env": agent.vector_env in VECTOR_ENV_MODES,
+    }
+    bad = [name for name, ok in checks.items() if not ok]
+    if bad:
+        raise UsageError(f"--set agent.{bad[0]}={getattr(agent, bad[0])!r} is out of range")

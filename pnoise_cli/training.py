@@ -52,6 +52,7 @@ class EpisodeResult:
     length: int
     trace: EpisodeTrace | None
     reached_goal: bool = False  # some step's info["is_success"] was true
+    final_success: bool = False  # the last step's info["is_success"] (the Fetch metric)
 
 
 @dataclass
@@ -81,7 +82,7 @@ def run_episode(
     action to the env's (DDPG's rescaling); the agent's own action is what is stored.
     ``should_stop()`` ends the episode early after a step (the training budget ran out mid-episode)."""
     obs, _ = env.reset(seed=seed)
-    episode_return, length, done, reached_goal = 0.0, 0, False, False
+    episode_return, length, done, reached_goal, success = 0.0, 0, False, False, False
     while not done:
         if trace is not None and trace.frames is not None:
             trace.frames.append(small_frame(env.render()))
@@ -90,7 +91,8 @@ def run_episode(
             action if env_action is None else env_action(action)
         )
         reward = float(reward)
-        reached_goal = reached_goal or bool(info.get("is_success", False))
+        success = bool(info.get("is_success", False))
+        reached_goal = reached_goal or success
         if trace is not None:
             if explorer_state is not None:
                 trace.log_state(length, explorer_state())
@@ -101,7 +103,7 @@ def run_episode(
         length += 1
         obs = next_obs
         done = terminated or truncated or (should_stop is not None and should_stop())
-    return EpisodeResult(episode_return, length, trace, reached_goal)
+    return EpisodeResult(episode_return, length, trace, reached_goal, final_success=success)
 
 
 MAX_FRAME_SIDE = 320  # px: larger renders are subsampled, to keep recordings small
@@ -475,4 +477,10 @@ class Trainer:
 
 
 def train(config: RunConfig, db: Database, **kwargs: Any) -> TrainResult:
+    """Train one run: the Fetch family through the vector-env loop (16 parallel rollouts, HER),
+    everything else through ``Trainer``."""
+    from pnoise_cli.vector_training import train_vector, uses_vector_training  # it imports this module
+
+    if uses_vector_training(config):
+        return train_vector(config, db, **kwargs)
     return Trainer(config, db, **kwargs).run()

@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import copy
+
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
+from torch import nn
 
 from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
+from pnoise_cli.agents.dqn import DQNAgent
+from pnoise_cli.agents.flat import FlatAdam
 from pnoise_cli.agents.networks import MultiHeadMLP
+from pnoise_cli.config import DQNConfig
 from pnoise_cli.explorers.action_noise import Boltzmann, EpsGreedy, linear_schedule
 from pnoise_cli.registry import Seeds, build_agent, build_explorer, make_env
 from tests.conftest import chain_config
@@ -175,3 +183,165 @@ def test_majority_vote_at_evaluation() -> None:
         out_layer.bias[:12, 0, 1] = 1.0  # 12 heads prefer right ...
         out_layer.bias[12:, 0, 0] = 5.0  # ... 8 heads prefer left, strongly
     assert agent.eval_action(obs) == 1  # the vote, not the mean Q-value, decides
+
+
+# --- the flat update against plain autograd ------------------------------------------------------
+
+
+def random_dqn(hidden: tuple[int, ...] = (16, 16), layer_norm: bool = True, **kw: object) -> DQNAgent:
+    """A DQNAgent on a 12-dimensional observation with 3 actions and 300 random transitions, the
+    target moved away from the Q-network, every LayerNorm gain and bias randomized."""
+    config = DQNConfig(hidden_sizes=list(hidden), layer_norm=layer_norm, **kw)  # type: ignore[arg-type]
+    torch.manual_seed(0)
+    agent = DQNAgent(
+        gym.spaces.Box(0.0, 1.0, (12,), np.float32), gym.spaces.Discrete(3), config, np.random.default_rng(0)
+    )
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        obs = rng.normal(0.5, 1.0, 12).astype(np.float32)
+        reward = float(rng.normal(0.0, 3.0))  # big enough for Huber's linear part
+        agent.observe(obs, int(rng.integers(3)), reward, obs[::-1].copy(), bool(rng.random() < 0.1), False)
+    with torch.no_grad():
+        for net in (agent.q_net, agent.target_net):
+            for m in net.modules():
+                if isinstance(m, nn.LayerNorm):
+                    m.weight.uniform_(0.5, 1.5)
+                    m.bias.uniform_(-0.2, 0.2)
+        for p in agent.target_net.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    return agent
+
+
+class ReferenceDQN:
+    """The update written plainly: nn.Module forwards, autograd, torch.optim.Adam(fused)."""
+
+    def __init__(self, agent: DQNAgent) -> None:
+        self.config = agent.config
+        self.q_net, self.target_net = copy.deepcopy(agent.q_net), copy.deepcopy(agent.target_net)
+        self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=agent.config.learning_rate, fused=True)
+
+    def update(self, batch) -> float:
+        q = self.q_net(batch.obs).gather(1, batch.actions.unsqueeze(1)).squeeze(1)
+        with torch.no_grad():
+            next_q = self.target_net(batch.next_obs).max(dim=1).values
+            target = batch.rewards + self.config.gamma * (1.0 - batch.dones) * next_q
+        if self.config.loss == "huber":
+            loss = F.smooth_l1_loss(q, target, reduction="none").mean()
+        else:
+            loss = (q - target).pow(2).mean()
+        self.optimizer.zero_grad()
+        loss.backward()
+        self.optimizer.step()
+        return loss.item()
+
+    def state_dict(self) -> dict:
+        # The checkpoint format before the flat update: a torch.optim.Adam state dict.
+        return {
+            "q_net": self.q_net.state_dict(),
+            "target_net": self.target_net.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "gradient_steps": 0,
+        }
+
+
+def assert_nets_close(agent: DQNAgent, reference: ReferenceDQN, atol: float) -> None:
+    for name in ("q_net", "target_net"):
+        theirs = dict(getattr(reference, name).named_parameters())
+        for key, p in getattr(agent, name).named_parameters():
+            torch.testing.assert_close(p, theirs[key], atol=atol, rtol=0, msg=lambda m, k=key: f"{k}: {m}")
+
+
+DQN_SHAPES = [
+    pytest.param((16, 16), True, id="chain"),
+    pytest.param((16, 16), False, id="no-layer-norm"),
+    pytest.param((32,), True, id="one-layer"),
+    pytest.param((8, 24, 12), True, id="three-layers"),
+    pytest.param((8, 24, 12), False, id="three-layers-no-layer-norm"),
+]
+
+
+@pytest.mark.parametrize("loss", ["mse", "huber"])
+@pytest.mark.parametrize(("hidden", "layer_norm"), DQN_SHAPES)
+def test_hand_written_td_gradients_match_autograd(hidden: tuple, layer_norm: bool, loss: str) -> None:
+    agent = random_dqn(hidden, layer_norm, loss=loss, learning_rate=0.0)
+    assert agent.flat_update and isinstance(agent.optimizer, FlatAdam)
+    reference = ReferenceDQN(agent)
+    for _ in range(3):  # lr 0: the network stays put, so every batch's gradients compare
+        batch = agent.replay.sample(32)
+        assert float(agent.update(batch)) == pytest.approx(reference.update(batch), rel=1e-6)
+        theirs = dict(reference.q_net.named_parameters())
+        for key, p in agent.q_net.named_parameters():
+            torch.testing.assert_close(
+                p.grad, theirs[key].grad, atol=1e-6, rtol=0, msg=lambda m, k=key: f"{k}: {m}"
+            )
+    assert_nets_close(agent, reference, atol=0)
+
+
+@pytest.mark.parametrize("loss", ["mse", "huber"])
+@pytest.mark.parametrize(("hidden", "layer_norm"), DQN_SHAPES[:3])
+def test_dqn_updates_follow_the_autograd_reference(hidden: tuple, layer_norm: bool, loss: str) -> None:
+    agent = random_dqn(hidden, layer_norm, loss=loss)
+    reference = ReferenceDQN(agent)
+    for _ in range(20):
+        batch = agent.replay.sample(32)
+        agent.update(batch)
+        reference.update(batch)
+    assert_nets_close(agent, reference, atol=1e-5)
+    # A checkpoint of the reference (torch.optim.Adam state, the format before) loads and goes on.
+    resumed = random_dqn(hidden, layer_norm, loss=loss)
+    resumed.load_state_dict(reference.state_dict())
+    assert float(resumed.optimizer.step_count) == 20
+    for _ in range(5):
+        batch = agent.replay.sample(32)
+        resumed.update(batch)
+        reference.update(batch)
+    assert_nets_close(resumed, reference, atol=1e-5)
+
+
+def test_dqn_state_dict_round_trip_and_deepcopy() -> None:
+    agent = random_dqn(loss="huber")
+    for _ in range(3):
+        agent.update(agent.replay.sample(32))
+    state = copy.deepcopy(agent.state_dict())
+    twin = copy.deepcopy(agent)
+    fresh = random_dqn(loss="huber")
+    fresh.load_state_dict(state)
+    fresh.replay = copy.deepcopy(agent.replay)
+    before = [p.detach().clone() for p in agent.q_net.parameters()]
+    batches = [agent.replay.sample(32) for _ in range(3)]
+    for batch in batches:
+        for a in (agent, twin, fresh):
+            a.update(batch)
+    for other in (twin, fresh):
+        for name in ("q_net", "target_net"):
+            for p, q in zip(
+                getattr(agent, name).parameters(), getattr(other, name).parameters(), strict=True
+            ):
+                torch.testing.assert_close(p, q, atol=0, rtol=0)
+        assert other.optimizer.state_dict()["step"] == agent.optimizer.state_dict()["step"] == 6
+        assert other.gradient_steps == agent.gradient_steps
+    # The copy has its own buffers: updating it moved nothing of the original.
+    twin.update(batches[0])
+    assert not torch.equal(next(twin.q_net.parameters()), next(agent.q_net.parameters()))
+    assert not torch.equal(before[0], next(agent.q_net.parameters()))
+    # So does a deepcopy of the Q-network alone (what parameter noise perturbs).
+    snapshot = [p.detach().clone() for p in agent.q_net.parameters()]
+    perturbed = copy.deepcopy(agent.q_net).requires_grad_(False)
+    with torch.no_grad():
+        for p in perturbed.parameters():
+            p.add_(1.0)
+    for p, q in zip(agent.q_net.parameters(), snapshot, strict=True):
+        assert torch.equal(p, q)
+    obs = np.zeros(12, dtype=np.float32)
+    assert agent.act_with(perturbed, obs) == int(perturbed(torch.as_tensor(obs).unsqueeze(0)).argmax())
+
+
+def test_target_copy_is_a_hard_copy_of_the_flat_buffer() -> None:
+    agent = random_dqn(learning_starts_episodes=0)
+    agent.learn(99, completed_episodes=0)
+    assert not torch.equal(agent._flat["q_net"], agent._flat["target_net"])
+    agent.learn(100, completed_episodes=0)
+    for a, b in zip(agent.q_net.parameters(), agent.target_net.parameters(), strict=True):
+        assert torch.equal(a, b)
+    agent.update(agent.replay.sample(32))  # the target is a copy, not the same storage
+    assert not torch.equal(next(agent.q_net.parameters()), next(agent.target_net.parameters()))

@@ -1,4 +1,12 @@
-"""DQN (Mnih et al. 2015; thesis 2.3.1, Algorithm 1) with a hard-updated target network."""
+"""DQN (Mnih et al. 2015; thesis 2.3.1, Algorithm 1) with a hard-updated target network.
+
+Speed, for the MLP Q-network (as DDPG, :mod:`pnoise_cli.agents.flat`): the parameters of the
+Q-network and of its target are views into one flat buffer each, the Q-network's gradients views
+into one flat gradient buffer. An update is then straight tensor calls: functional forward passes,
+the TD loss's backward written out (the ops autograd would run, without building a graph), one
+Adam kernel (``FlatAdam``); a target copy is one ``copy_``. Other networks (Bootstrapped DQN's
+heads, the Atari CNNs) keep autograd and torch.optim.Adam.
+"""
 
 from __future__ import annotations
 
@@ -12,6 +20,16 @@ import torch.nn.functional as F
 from torch import nn
 
 from pnoise_cli.agents.base import Agent
+from pnoise_cli.agents.flat import (
+    FlatAdam,
+    Saved,
+    backward_blocks,
+    bind_flat,
+    flat_copy,
+    flat_order,
+    forward_saving,
+    gradient_views,
+)
 from pnoise_cli.agents.networks import MLP
 from pnoise_cli.agents.replay import Batch, ReplayBuffer
 from pnoise_cli.config import DQNConfig
@@ -31,6 +49,8 @@ class DQNAgent(Agent):
     """DQN on a flat observation with an MLP Q-network (chain: 2x16 ReLU with LayerNorm)."""
 
     distance_kind = "kl"
+    #: Whether the Q-network is an MLP on flat buffers with the hand-written update (see module doc).
+    flat_update = False
 
     def __init__(
         self,
@@ -46,8 +66,18 @@ class DQNAgent(Agent):
         obs_dim = int(np.prod(observation_space.shape))
         self.q_net = self.build_network(obs_dim)
         self.target_net = copy.deepcopy(self.q_net).requires_grad_(False)
-        # fused: one kernel for all parameters; ~1.5x faster per update than the default on CPU.
-        self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=config.learning_rate, fused=True)
+        if isinstance(self.q_net, MLP):
+            self.flat_update = True
+            self._names = flat_order(self.q_net)
+            self._flat = {net: flat_copy(getattr(self, net), self._names) for net in ("q_net", "target_net")}
+            self._grad = torch.zeros_like(self._flat["q_net"])
+            self._bind()
+            self.optimizer: FlatAdam | torch.optim.Adam = FlatAdam(
+                self._flat["q_net"], self._grad, config.learning_rate
+            )
+        else:
+            # fused: one kernel for all parameters; ~1.5x faster per update than the default on CPU.
+            self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=config.learning_rate, fused=True)
         self.replay = ReplayBuffer(
             config.buffer_size,
             (obs_dim,),
@@ -58,6 +88,23 @@ class DQNAgent(Agent):
         )
         self.rng = rng
         self.gradient_steps = 0
+
+    def _bind(self) -> None:
+        """Point both networks' parameters (and the Q-network's gradients) at the flat buffers."""
+        bind_flat(self.q_net, self._names, self._flat["q_net"], self._grad)
+        bind_flat(self.target_net, self._names, self._flat["target_net"], None)
+        self._hidden_grads = gradient_views(self.q_net.hidden_tensors)
+        self._output_grads = tuple(p.grad for p in self.q_net.output_tensors)
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> DQNAgent:
+        # nn.Parameter deep-copies into fresh storage: re-point the copy's parameters at its buffers.
+        clone = type(self).__new__(type(self))
+        memo[id(self)] = clone
+        for key, value in self.__dict__.items():
+            setattr(clone, key, copy.deepcopy(value, memo))
+        if clone.flat_update:
+            clone._bind()
+        return clone
 
     def build_network(self, obs_dim: int) -> nn.Module:
         return MLP(obs_dim, self.config.hidden_sizes, self.n_actions, self.config.layer_norm)
@@ -122,7 +169,10 @@ class DQNAgent(Agent):
             self.gradient_steps += 1
         # "update the target network every 100 timesteps" (thesis 5.1.1): counted in env steps.
         if global_step % c.target_update_interval == 0:
-            self.target_net.load_state_dict(self.q_net.state_dict())
+            if self.flat_update:
+                self._flat["target_net"].copy_(self._flat["q_net"])
+            else:
+                self.target_net.load_state_dict(self.q_net.state_dict())
         # Reading the loss out of the graph costs time, so only every 100th is reported.
         if loss is not None and self.gradient_steps % 100 == 0:
             return {"loss": float(loss)}
@@ -135,6 +185,10 @@ class DQNAgent(Agent):
 
     def update(self, batch: Batch) -> torch.Tensor:
         """One gradient step on (r + gamma max_a' Q_target(s', a') - Q(s, a))^2 (eq. 2.10)."""
+        if self.flat_update:
+            loss = self.td_gradients(batch)
+            self.optimizer.step()
+            return loss
         q = self.q_net(batch.obs).gather(1, batch.actions.unsqueeze(1)).squeeze(1)
         with torch.no_grad():
             next_q = self.target_net(batch.next_obs).max(dim=1).values
@@ -145,6 +199,32 @@ class DQNAgent(Agent):
         self.optimizer.step()
         return loss.detach()
 
+    @torch.no_grad()
+    def td_gradients(self, batch: Batch) -> torch.Tensor:
+        """The flat path: the Q-network's ``.grad`` of the TD loss of ``update`` (written by hand:
+        the ops autograd would run), and the loss."""
+        q_net = self.q_net
+        saved: list[Saved] = []
+        hidden = forward_saving(batch.obs, q_net.hidden_tensors, saved)
+        w_out, b_out = q_net.output_tensors
+        actions = batch.actions.unsqueeze(1)
+        q = F.linear(hidden, w_out, b_out).gather(1, actions).squeeze(1)
+        next_q = self.target_net.fast_forward(batch.next_obs).max(dim=1).values
+        target = batch.rewards + self.config.gamma * (1.0 - batch.dones) * next_q
+        error = q - target
+        if self.config.loss == "huber":
+            loss = F.smooth_l1_loss(q, target)
+            d_q = error.clamp(-1.0, 1.0).mul_(1.0 / error.numel())  # smooth_l1' (beta 1), then the mean
+        else:
+            loss = error.square().mean()
+            d_q = error * (2.0 / error.numel())
+        d_out = hidden.new_zeros(hidden.shape[0], w_out.shape[0]).scatter_(1, actions, d_q.unsqueeze(1))
+        torch.mm(d_out.t(), hidden, out=self._output_grads[0])
+        torch.sum(d_out, 0, out=self._output_grads[1])
+        if q_net.hidden_tensors:
+            backward_blocks(torch.mm(d_out, w_out), q_net.hidden_tensors, saved, self._hidden_grads)
+        return loss
+
     def state_dict(self) -> dict[str, Any]:
         return {
             "q_net": self.q_net.state_dict(),
@@ -154,6 +234,8 @@ class DQNAgent(Agent):
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        # Module load_state_dict copies into the parameters in place: the flat buffers follow. A
+        # FlatAdam also loads torch.optim.Adam state (checkpoints from before the flat update).
         self.q_net.load_state_dict(state["q_net"])
         self.target_net.load_state_dict(state["target_net"])
         self.optimizer.load_state_dict(state["optimizer"])

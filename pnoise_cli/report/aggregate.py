@@ -102,7 +102,12 @@ NORMALIZATION_TEXT: dict[str, str] = {
 
 def normalization_of(family: str) -> str:
     """How runs of ``family`` are normalized: RANDOM_OPTIMAL, SUCCESS_RATE or MIN_MAX."""
-    return {"chain": RANDOM_OPTIMAL, "sparse": SUCCESS_RATE, "atari": HUMAN_NORMALIZED}.get(family, MIN_MAX)
+    return {
+        "chain": RANDOM_OPTIMAL,
+        "sparse": SUCCESS_RATE,
+        "fetch": SUCCESS_RATE,
+        "atari": HUMAN_NORMALIZED,
+    }.get(family, MIN_MAX)
 
 
 def run_normalization(family: str, env_id: str) -> str:
@@ -202,7 +207,9 @@ def run_scores(
         *(group_column(name).label(f"by_{i}") for i, name in enumerate(by)),
     ).where(*filter_clauses(filters))
     rows = list(session.execute(stmt))
-    success = final_success_rates(session, filters) if any(r.env_family == "sparse" for r in rows) else {}
+    success: dict[int, float] = {}
+    for family in {r.env_family for r in rows if normalization_of(r.env_family) == SUCCESS_RATE}:
+        success.update(final_success_rates(session, filters, family))
 
     raw: list[tuple[Any, float]] = []
     for row in rows:

@@ -1,0 +1,169 @@
+"""Flat parameter buffers, Adam over one flat tensor, and hand-written backward passes of the
+hidden blocks of :mod:`pnoise_cli.agents.networks`, shared by the agents whose networks are small
+MLPs (DDPG, DQN). For networks this small per-call overhead dominates: with every parameter a view
+into one flat buffer (and every ``.grad`` a view into one flat gradient buffer), an update is
+straight tensor calls, without autograd's graph or Optimizer.step's Python layers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from pnoise_cli.agents.networks import Dense
+
+
+class FlatAdam:
+    """Adam over one flat parameter tensor and its flat gradient: what torch.optim.Adam(fused=True)
+    computes (same kernel, same state), as the two calls its step ends in (``_foreach_add_`` on the
+    step count, ``torch._fused_adam_``), without Optimizer.step's Python layers (hooks, grouping by
+    device and dtype, state lookups: ~10x the kernel's time for networks this small). The kernel
+    is a private torch API; tests/test_ddpg.py pins it to torch.optim.Adam. No weight decay here:
+    the critic's L2 goes into its gradient before the step (the same coupled decay)."""
+
+    def __init__(
+        self, param: torch.Tensor, grad: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999)
+    ) -> None:
+        self.param, self.grad, self.lr, self.betas, self.eps = param, grad, lr, betas, 1e-8
+        self.exp_avg = torch.zeros_like(param)
+        self.exp_avg_sq = torch.zeros_like(param)
+        self.step_count = torch.zeros((), dtype=torch.float32)  # as torch's fused Adam keeps it
+
+    def step(self) -> None:
+        # No autograd to switch off: the flat buffers are plain tensors.
+        steps = [self.step_count]
+        torch._foreach_add_(steps, 1)
+        torch._fused_adam_(
+            [self.param],
+            [self.grad],
+            [self.exp_avg],
+            [self.exp_avg_sq],
+            [],
+            steps,
+            lr=self.lr,
+            beta1=self.betas[0],
+            beta2=self.betas[1],
+            weight_decay=0.0,
+            eps=self.eps,
+            amsgrad=False,
+            maximize=False,
+        )
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "step": float(self.step_count),
+            "exp_avg": self.exp_avg.clone(),
+            "exp_avg_sq": self.exp_avg_sq.clone(),
+            "lr": self.lr,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if "param_groups" in state:  # a torch.optim.Adam state_dict (checkpoints before FlatAdam)
+            state = self.from_torch_state(state)
+        self.step_count.fill_(float(state["step"]))
+        self.exp_avg.copy_(state["exp_avg"])
+        self.exp_avg_sq.copy_(state["exp_avg_sq"])
+        self.lr = float(state["lr"])
+
+    def from_torch_state(self, state: dict[str, Any]) -> dict[str, Any]:
+        """torch.optim.Adam's per-parameter state, its parameters numbered in the order of the
+        flat buffer (true of the optimizers DDPG and DQN had: DDPG's critic L2 group came first)."""
+        per_param = [state["state"].get(i) for g in state["param_groups"] for i in g["params"]]
+        if not all(per_param):
+            zeros = torch.zeros_like(self.param)
+            return {"step": 0.0, "exp_avg": zeros, "exp_avg_sq": zeros, "lr": state["param_groups"][0]["lr"]}
+        flat = {k: torch.cat([s[k].reshape(-1) for s in per_param]) for k in ("exp_avg", "exp_avg_sq")}
+        return {"step": float(per_param[0]["step"]), "lr": state["param_groups"][0]["lr"], **flat}
+
+
+# --- the hand-written backward passes ------------------------------------------------------------
+
+# The ATen ops autograd runs for these layers (one kernel each).
+_layer_norm_backward = torch.ops.aten.native_layer_norm_backward
+_relu_backward = torch.ops.aten.threshold_backward  # grad where the ReLU's input > 0, else 0
+
+#: What a block's backward needs: its input, linear output, ReLU input, LayerNorm mean and 1/std.
+Saved = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]
+
+
+def forward_saving(x: torch.Tensor, blocks: list[Dense], saved: list[Saved]) -> torch.Tensor:
+    """``run_blocks``, keeping what ``backward_blocks`` needs."""
+    for w, b, gain, shift, eps in blocks:
+        z = F.linear(x, w, b)
+        if gain is None:
+            pre, mean, rstd = z, None, None
+        else:
+            pre, mean, rstd = torch.native_layer_norm(z, (w.shape[0],), gain, shift, eps)
+        saved.append((x, z, pre, mean, rstd))
+        x = torch.relu(pre)
+    return x
+
+
+def backward_blocks(
+    grad: torch.Tensor, blocks: list[Dense], saved: list[Saved], grads: list[Dense] | None
+) -> torch.Tensor:
+    """Back through ``blocks`` from ``grad`` = dL/d(their output). With ``grads`` (the blocks'
+    gradient views), writes every parameter's gradient there; returns dL/d(first linear output),
+    which times the first weight (or the columns of it wanted) is dL/d(input)."""
+    for i in range(len(blocks) - 1, -1, -1):
+        w, _, gain, shift, _ = blocks[i]
+        x, z, pre, mean, rstd = saved[i]
+        grad = _relu_backward(grad, pre, 0.0)
+        if gain is not None:
+            if grads is None:
+                grad = _layer_norm_backward(
+                    grad, z, (w.shape[0],), mean, rstd, gain, shift, [True, False, False]
+                )[0]
+            else:
+                grad, d_gain, d_shift = _layer_norm_backward(
+                    grad, z, (w.shape[0],), mean, rstd, gain, shift, [True, True, True]
+                )
+                grads[i].gain.copy_(d_gain)  # type: ignore[union-attr]
+                grads[i].shift.copy_(d_shift)  # type: ignore[union-attr]
+        if grads is not None:
+            torch.mm(grad.t(), x, out=grads[i].weight)
+            torch.sum(grad, 0, out=grads[i].bias)
+        if i:
+            grad = torch.mm(grad, w)
+    return grad
+
+
+def flat_order(module: nn.Module, first: Sequence[torch.Tensor] = ()) -> list[str]:
+    """Parameter names in flat-buffer order: those of ``first`` leading, then the rest as
+    ``named_parameters`` lists them."""
+    name_of = {id(p): name for name, p in module.named_parameters()}
+    leading = [name_of[id(p)] for p in first]
+    return leading + [name for name in name_of.values() if name not in leading]
+
+
+def bind_flat(module: nn.Module, names: list[str], flat: torch.Tensor, grad: torch.Tensor | None) -> None:
+    """Make the parameters ``names`` of ``module`` views into ``flat`` (in that order), and with
+    ``grad`` their ``.grad`` views into it. Values already in ``flat`` win."""
+    params = dict(module.named_parameters())
+    assert sorted(names) == sorted(params), "every parameter has its place in the flat buffer"
+    offset = 0
+    for name in names:
+        p = params[name]
+        size = p.numel()
+        p.data = flat[offset : offset + size].view_as(p)
+        if grad is not None:
+            p.grad = grad[offset : offset + size].view_as(p)
+        offset += size
+    assert offset == flat.numel()
+
+
+def flat_copy(module: nn.Module, names: list[str]) -> torch.Tensor:
+    params = dict(module.named_parameters())
+    return torch.cat([params[name].detach().reshape(-1) for name in names])
+
+
+def gradient_views(blocks: list[Dense]) -> list[Dense]:
+    """The ``.grad`` of each tensor of ``blocks``, in the same shape."""
+    return [
+        Dense(w.grad, b.grad, None if g is None else g.grad, None if s is None else s.grad, eps)  # type: ignore[arg-type]
+        for w, b, g, s, eps in blocks
+    ]

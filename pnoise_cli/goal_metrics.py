@@ -1,0 +1,32 @@
+"""The success metric of the goal-based Fetch tasks (thesis 5.4.2, eq. 5.3).
+
+An episode is successful when the env reports ``info["is_success"]`` at its *final* step (the
+HER reference's success rate; reaching the goal on the way and leaving it again does not count).
+The success rate of an epoch is the fraction of successful episodes in that epoch's noise-free
+evaluation block. A run counts as solved once an evaluation block's success rate reaches 1/2.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from pnoise_cli.solve import MajorityTracker, SolveTracker
+
+
+def step_success(info: Mapping[str, Any]) -> bool:
+    """Whether the goal is achieved after this step (gymnasium-robotics' ``info["is_success"]``)."""
+    return bool(info.get("is_success", False))
+
+
+@dataclass(frozen=True)
+class FinalSuccessRule:
+    """Fetch: an episode is solved when it ends in success; pass the final step's success as
+    ``reached_goal``. A run is solved once half of an evaluation block's episodes are."""
+
+    def episode_solved(self, episode_return: float, reached_goal: bool = False) -> bool:
+        return bool(reached_goal)
+
+    def tracker(self) -> SolveTracker:
+        return MajorityTracker()

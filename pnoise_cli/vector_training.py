@@ -1,0 +1,591 @@
+"""Training with K parallel envs through a gymnasium vector env (thesis 5.4.1.1: "we use an
+implementation that uses 16 simulations in parallel").
+
+The conventions are those of :mod:`pnoise_cli.training`: one run row (``RunStore``), one episode
+row per finished training episode and per evaluation episode, evaluation blocks of noise-free
+rollouts (``agent.eval_action``, never the explorer) in a separate env every
+``protocol.eval_every_steps`` env steps, metrics, checkpoints and MCAP recordings. What differs:
+
+- A vector step advances K envs; ``global_step`` counts env steps over all of them (500 000 in
+  Table 5.4), so an epoch of 2500 steps is ~156 vector steps with K = 16. The agent observes the
+  K transitions one by one and ``learn`` runs after each, so updates per env step are as with
+  one env. Explorers are stepped once per vector step (``after_step(vector_step)``): parameter
+  noise adapts sigma every T_adapt = 50 steps of the parallel rollout.
+- Each env's episode has its own start: the explorer is told which env starts
+  (``on_env_episode_start``), so parameter noise re-samples that env's perturbation only.
+- The vector env resets an env in the same step its episode ends (``AutoresetMode.SAME_STEP``);
+  the real last observation and info come from ``final_obs`` / ``final_info``.
+- Goal-based envs (Dict observations): an episode is solved by the solve rule from
+  ``info["is_success"]`` at its final step (:mod:`pnoise_cli.goal_metrics`), the success rate of
+  each evaluation block is stored as the metric ``eval_success_rate``, and recordings carry the
+  goals on their own channel ``/episode/goal`` (desired and achieved goal of each step's state,
+  and whether the step ended in success); ``/episode/step`` holds the ``observation`` part.
+
+A run stops at the step (or episode) budget; episodes still running then are not stored.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, VectorEnv
+
+from pnoise_cli import provenance
+from pnoise_cli.agents.base import Agent
+from pnoise_cli.agents.her import GoalDDPGAgent
+from pnoise_cli.config import RunConfig
+from pnoise_cli.explorers.vector import PerEnvExplorers, VectorExplorer, VectorParamNoise, env_slice
+from pnoise_cli.goal_metrics import FinalSuccessRule, step_success
+from pnoise_cli.progress import TrainingProgress
+from pnoise_cli.record_policy import RecordPolicy
+from pnoise_cli.registry import ENVS, Seeds, build_agent, build_explorer, env_key, make_env, solve_rule
+from pnoise_cli.solve import SolveRule, SolveTracker
+from pnoise_cli.training import (
+    HEARTBEAT_SECONDS,
+    EpisodeTrace,
+    Recorder,
+    TrainResult,
+    run_episode,
+    save_checkpoint,
+    small_frame,
+)
+from storage.db import Database
+from storage.recording import EpisodeRecorder
+from storage.run_store import RunStore
+
+#: The env families trained by this loop (``training.train`` routes them here).
+VECTOR_FAMILIES = ("fetch",)
+
+GOAL_TOPIC = "/episode/goal"
+GOAL_SCHEMA: dict[str, Any] = {
+    "title": "pnoise.EpisodeGoal",
+    "description": "The goals at step t: the desired goal, the goal the state at t achieves, and "
+    "whether the step ended in success (info.is_success).",
+    "type": "object",
+    "properties": {
+        "t": {"type": "integer", "description": "step index within the episode, from 0"},
+        "desired_goal": {"type": "array", "items": {"type": ["number", "null"]}},
+        "achieved_goal": {"type": "array", "items": {"type": ["number", "null"]}},
+        "is_success": {"type": "boolean"},
+    },
+    "required": ["t", "desired_goal", "achieved_goal", "is_success"],
+}
+
+#: ``(env index, render) -> env``: how the loop makes its K training envs (index 0..K-1) and
+#: its evaluation env (index K). The default is the run's env (``registry.make_env``).
+EnvFactory = Callable[[int, bool], gym.Env]
+
+
+def uses_vector_training(config: RunConfig) -> bool:
+    """Whether ``config`` trains with this loop (the Fetch family)."""
+    return ENVS[config.env.id].family in VECTOR_FAMILIES
+
+
+def num_envs_of(config: RunConfig) -> int:
+    """K: ``agent.num_envs`` where the agent config has it (Fetch: 16), else 1."""
+    return int(getattr(config.agent, "num_envs", 1))
+
+
+# -- goal recordings -----------------------------------------------------------------------------
+
+
+@dataclass
+class GoalEpisodeTrace(EpisodeTrace):
+    """An episode trace with the goals of each step: (desired goal, achieved goal, success)."""
+
+    goals: list[tuple[np.ndarray, np.ndarray, bool]] = field(default_factory=list)
+
+    def add_goals(self, obs: Any, success: bool) -> None:
+        if isinstance(obs, Mapping) and "desired_goal" in obs:
+            self.goals.append((obs["desired_goal"], obs["achieved_goal"], success))
+
+
+def observation_part(obs: Any) -> Any:
+    """What ``/episode/step`` records as the observation: the ``observation`` part of a Dict."""
+    return obs["observation"] if isinstance(obs, Mapping) and "observation" in obs else obs
+
+
+class GoalRecorder(Recorder):
+    """A Recorder whose files also carry ``/episode/goal`` (one message per step)."""
+
+    def new_trace(self, phase: str, index: int) -> GoalEpisodeTrace | None:
+        if not self.policy.records(phase):
+            return None
+        return GoalEpisodeTrace(phase, index, frames=[] if self.frames else None)
+
+    def write(self, trace: EpisodeTrace, episode_id: int | None) -> None:
+        folder = self.db.ensure_data_dir() / "runs" / str(self.store.run_id)
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / f"{self.file_prefix or trace.phase}-{trace.index:06d}.mcap"
+        metadata = {
+            "run_id": str(self.store.run_id),
+            "agent": self.config.agent_name,
+            "explorer": self.config.explorer_name,
+            "env": env_key(self.config.env.id, self.config.env.kwargs),
+            "seed": str(self.config.seed),
+            "phase": trace.phase,
+            "episode_index": str(trace.index),
+            "config": json.dumps(self.config.to_dict(), sort_keys=True),
+        }
+        recorder = EpisodeRecorder(path, metadata)
+        goals = getattr(trace, "goals", [])
+        if goals:
+            recorder.add_channel(GOAL_TOPIC, GOAL_SCHEMA["title"], GOAL_SCHEMA)
+        states = iter(trace.explorer_states)
+        next_state = next(states, None)
+        for t, (obs, action, reward, terminated, truncated) in enumerate(trace.steps):
+            while next_state is not None and next_state[0] <= t:
+                recorder.log_explorer_state(next_state[0], next_state[1])
+                next_state = next(states, None)
+            recorder.log_step(t, observation_part(obs), action, reward, terminated, truncated)
+        for t, (desired, achieved, success) in enumerate(goals):
+            recorder.log(
+                GOAL_TOPIC,
+                t,
+                {"t": t, "desired_goal": desired, "achieved_goal": achieved, "is_success": bool(success)},
+            )
+        for t, frame in enumerate(trace.frames or []):
+            recorder.log_frame(t, frame)
+        info = recorder.close()
+        self.store.add_recording(
+            episode_id=episode_id, phase=trace.phase, episode_index=trace.index, info=info
+        )
+
+
+# -- building ------------------------------------------------------------------------------------
+
+
+def make_vector_env(env_fns: list[Callable[[], gym.Env]], mode: str = "sync") -> VectorEnv:
+    """K envs that reset in the step their episode ends (final obs/info in the step's info)."""
+    if mode == "async":
+        return AsyncVectorEnv(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
+    if mode != "sync":
+        raise ValueError(f"unknown vector env mode {mode!r}; use sync or async")
+    return SyncVectorEnv(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
+
+
+def build_vector_explorer(config: RunConfig, agent: Agent, seeds: Seeds, num_envs: int) -> VectorExplorer:
+    """Parameter noise: one perturbed copy per env and a shared sigma; any other explorer: one
+    instance per env (all on the run's explorer stream)."""
+    if config.explorer_name in ("param", "param-eps"):
+        return VectorParamNoise(agent, seeds.explorer, config.explorer, seeds.noise, num_envs)
+    return PerEnvExplorers([build_explorer(config, agent, seeds) for _ in range(num_envs)])
+
+
+def default_env_factory(config: RunConfig, index: int, render: bool) -> gym.Env:
+    return make_env(config, render=render)
+
+
+def env_info(infos: Mapping[str, Any], k: int) -> dict[str, Any]:
+    """Env ``k``'s entries of a vector env's info dict (keys with a ``_key`` mask set for k)."""
+    out: dict[str, Any] = {}
+    for key, value in infos.items():
+        if key.startswith("_") or key in ("final_obs", "final_info"):
+            continue
+        mask = infos.get(f"_{key}")
+        if mask is None or mask[k]:
+            out[key] = env_info(value, k) if isinstance(value, Mapping) else value[k]
+    return out
+
+
+@dataclass
+class RunningEpisode:
+    """A training episode in progress in one env."""
+
+    index: int
+    trace: GoalEpisodeTrace | None
+    state_at_start: dict[str, float | None]
+    episode_return: float = 0.0
+    length: int = 0
+    reached_goal: bool = False  # some step succeeded
+    final_success: bool = False  # the last step so far succeeded
+
+
+# -- the loop ------------------------------------------------------------------------------------
+
+
+class VectorTrainer:
+    """One run with K parallel envs; ``run()`` returns when the budget is spent."""
+
+    def __init__(
+        self,
+        config: RunConfig,
+        db: Database,
+        *,
+        name: str | None = None,
+        tag: str | None = None,
+        record: RecordPolicy | None = None,
+        record_frames: bool = False,
+        show_progress: bool = True,
+        env_factory: EnvFactory | None = None,
+    ) -> None:
+        self.config = config
+        self.db = db
+        torch.set_num_threads(config.protocol.threads)
+        self.seeds = Seeds.from_seed(config.seed)
+        self.record = record or RecordPolicy()
+        self.num_envs = num_envs_of(config)
+        factory = env_factory or partial(default_env_factory, config)
+        render_train = record_frames and self.record.records("train")
+        self.envs = make_vector_env(
+            [partial(factory, k, render_train) for k in range(self.num_envs)],
+            getattr(config.agent, "vector_env", "sync"),
+        )
+        self.eval_env = factory(self.num_envs, record_frames and self.record.records("eval"))
+        self.agent = build_agent(config, self.eval_env, self.seeds)
+        if isinstance(self.agent, GoalDDPGAgent):
+            # The env's reward function, for HER (compute_reward is stateless in the goal envs).
+            self.agent.set_reward_function(self.eval_env.unwrapped.compute_reward)  # type: ignore[attr-defined]
+        self.explorer = build_vector_explorer(config, self.agent, self.seeds, self.num_envs)
+        self.rule: SolveRule | None = solve_rule(config)
+        self.tracker: SolveTracker | None = self.rule.tracker() if self.rule else None
+        self.show_progress = show_progress
+        spec = ENVS[config.env.id]
+        self.store = RunStore.create(
+            db,
+            name=name,
+            tag=tag,
+            agent=config.agent_name,
+            explorer=config.explorer_name,
+            env_id=config.env.id,
+            env_family=spec.family,
+            env_kwargs=config.env.kwargs,
+            env_key=env_key(config.env.id, config.env.kwargs),
+            seed=config.seed,
+            config=config.to_dict(),
+            config_hash=config.config_hash(),
+            code_version=provenance.code_version(),
+            package_versions=provenance.package_versions(),
+            host=provenance.host(),
+        )
+        self.recorder = GoalRecorder(self.store, db, config, self.record, frames=record_frames)
+        self.global_step = 0
+        self.vector_steps = 0
+        self.train_episodes = 0
+        self.episodes_started = 0
+        self.eval_episodes = 0
+        self.final_eval_return: float | None = None
+        self.final_success_rate: float | None = None
+        self.last_return: float = 0.0
+        self.last_losses: dict[str, float] | None = None
+        self.running: list[RunningEpisode] = []
+        self._metric_time, self._metric_step = time.perf_counter(), 0
+
+    @property
+    def run_id(self) -> int:
+        return self.store.run_id
+
+    @property
+    def solved(self) -> bool:
+        return self.tracker is not None and self.tracker.solved
+
+    @property
+    def episodes_to_solve(self) -> int | None:
+        return None if self.tracker is None else self.tracker.episodes_to_solve
+
+    def episode_solved(self, episode_return: float, reached_goal: bool, final_success: bool) -> bool:
+        """The solve rule's verdict; goal tasks (FinalSuccessRule) judge by the final step."""
+        if self.rule is None:
+            return False
+        success = final_success if isinstance(self.rule, FinalSuccessRule) else reached_goal
+        return self.rule.episode_solved(episode_return, success)
+
+    def budget_left(self) -> bool:
+        p = self.config.protocol
+        if p.episodes is not None and self.train_episodes >= p.episodes:
+            return False
+        if p.steps is not None and self.global_step >= p.steps:
+            return False
+        return not (p.stop_when_solved and self.solved)
+
+    # -- training episodes --------------------------------------------------------------------
+
+    def start_episode(self, k: int) -> None:
+        """Env ``k`` begins a new training episode: the explorer re-samples for that env only."""
+        index = self.episodes_started
+        self.episodes_started += 1
+        self.agent.on_episode_start()
+        self.explorer.on_env_episode_start(k, index)
+        episode = RunningEpisode(index, self.recorder.new_trace("train", index), self.explorer.state())
+        if k < len(self.running):
+            self.running[k] = episode
+        else:
+            self.running.append(episode)
+
+    def finish_episode(self, k: int) -> None:
+        episode = self.running[k]
+        self.train_episodes += 1
+        self.last_return = episode.episode_return
+        solved = self.episode_solved(episode.episode_return, episode.reached_goal, episode.final_success)
+        fields = self.episode_fields("train", episode.index, episode.episode_return, episode.length, solved)
+        fields.update(self.state_fields(episode.state_at_start))
+        self.store_episode(fields, episode.trace)
+        p = self.config.protocol
+        if p.checkpoint_every_episodes and self.train_episodes % p.checkpoint_every_episodes == 0:
+            self.checkpoint()
+
+    def vector_step(self, obs: Any) -> Any:
+        """One step of all K envs; returns the next observations (reset ones where an episode ended)."""
+        self.collect_frames()
+        actions = self.explorer.select_actions(obs)
+        next_obs, rewards, terminated, truncated, infos = self.envs.step(self.agent.env_action(actions))
+        self.vector_steps += 1
+        final_obs = infos.get("final_obs")
+        final_info = infos.get("final_info", {})
+        for k in range(self.num_envs):
+            over = bool(terminated[k] or truncated[k])
+            obs_k = env_slice(obs, k)
+            next_k = final_obs[k] if over else env_slice(next_obs, k)
+            info_k = env_info(final_info, k) if over else env_info(infos, k)
+            self.on_env_step(
+                k,
+                obs_k,
+                actions[k],
+                float(rewards[k]),
+                next_k,
+                bool(terminated[k]),
+                bool(truncated[k]),
+                info_k,
+            )
+            if over:
+                self.finish_episode(k)
+            if not self.budget_left():
+                break
+            if over:
+                self.start_episode(k)
+        self.explorer.after_step(self.vector_steps)
+        return next_obs
+
+    def on_env_step(
+        self,
+        k: int,
+        obs: Any,
+        action: np.ndarray,
+        reward: float,
+        next_obs: Any,
+        terminated: bool,
+        truncated: bool,
+        info: dict[str, Any],
+    ) -> None:
+        episode = self.running[k]
+        success = step_success(info)
+        if episode.trace is not None:
+            episode.trace.log_state(episode.length, self.explorer_numbers())
+            episode.trace.steps.append((obs, action, reward, terminated, truncated))
+            episode.trace.add_goals(obs, success)
+        episode.episode_return += reward
+        episode.length += 1
+        episode.reached_goal = episode.reached_goal or success
+        episode.final_success = success
+        if isinstance(self.agent, GoalDDPGAgent):
+            self.agent.observe(obs, action, reward, next_obs, terminated, truncated, env_index=k, info=info)
+        else:
+            self.agent.observe(obs, action, reward, next_obs, terminated, truncated)
+        self.global_step += 1
+        losses = self.agent.learn(self.global_step, self.train_episodes)
+        if losses:
+            self.last_losses = losses
+        p = self.config.protocol
+        if self.global_step % p.metrics_every_steps == 0:
+            self.log_metrics()
+        if p.eval_every_steps and self.global_step % p.eval_every_steps == 0:
+            self.evaluate()
+
+    def collect_frames(self) -> None:
+        """The rendered frame of each env's current state, for the traces that record frames."""
+        if not any(e.trace is not None and e.trace.frames is not None for e in self.running):
+            return
+        frames = self.envs.call("render")
+        for episode, frame in zip(self.running, frames, strict=True):
+            if episode.trace is not None and episode.trace.frames is not None:
+                episode.trace.frames.append(small_frame(frame))
+
+    # -- evaluation ---------------------------------------------------------------------------
+
+    def evaluate(self) -> list[bool]:
+        """An evaluation block: ``eval_episodes`` noise-free episodes (``agent.eval_action``) in the
+        evaluation env; each solved by its final step's success. Returns the solved flags."""
+        flags, returns = [], []
+        for _ in range(self.config.protocol.eval_episodes):
+            index = self.eval_episodes
+            trace = self.recorder.new_trace("eval", index)
+            last = {"success": False}
+
+            def on_step(
+                obs: Any,
+                a: Any,
+                r: float,
+                nxt: Any,
+                term: bool,
+                trunc: bool,
+                info: dict[str, Any],
+                trace: GoalEpisodeTrace | None = trace,
+                last: dict[str, bool] = last,
+            ) -> None:
+                last["success"] = step_success(info)
+                if trace is not None:
+                    trace.add_goals(obs, last["success"])
+
+            result = run_episode(
+                self.eval_env,
+                self.agent.eval_action,
+                seed=self.seeds.env + self.num_envs if index == 0 else None,
+                trace=trace,
+                on_step=on_step,
+                explorer_state=lambda: {"exploration_on": 0},
+                env_action=self.agent.env_action,
+            )
+            self.eval_episodes += 1
+            solved = self.episode_solved(result.episode_return, result.reached_goal, last["success"])
+            fields = self.episode_fields("eval", index, result.episode_return, result.length, solved)
+            fields.update(self.state_fields(self.explorer.state()))
+            self.store_episode(fields, trace)
+            flags.append(solved)
+            returns.append(result.episode_return)
+        if flags:
+            self.final_eval_return = float(np.mean(returns))
+            self.final_success_rate = float(np.mean(flags))
+            self.store.add_metric(self.global_step, "eval_success_rate", self.final_success_rate)
+            self.store.add_metric(self.global_step, "eval_return", self.final_eval_return)
+            if self.tracker is not None:
+                self.tracker.record_block(flags, returns, self.train_episodes)
+        return flags
+
+    # -- storage ------------------------------------------------------------------------------
+
+    def episode_fields(
+        self, phase: str, index: int, episode_return: float, length: int, solved: bool
+    ) -> dict[str, Any]:
+        return {
+            "phase": phase,
+            "index": index,
+            "global_step": self.global_step,
+            "return_": episode_return,
+            "length": length,
+            "solved": solved,
+        }
+
+    @staticmethod
+    def state_fields(state: dict[str, float | None]) -> dict[str, Any]:
+        return {
+            "epsilon": state.get("epsilon"),
+            "sigma": state.get("sigma"),
+            "distance": state.get("distance"),
+        }
+
+    def store_episode(self, fields: dict[str, Any], trace: EpisodeTrace | None) -> None:
+        """Buffered insert, unless a recording must point at the row: then insert it now."""
+        if trace is not None and (self.record.wants(trace.phase, trace.index) or self.record.wants_last):
+            self.recorder.finish_episode(trace, self.store.add_episode_now(**fields))
+        else:
+            self.store.add_episode(**fields)
+
+    def explorer_numbers(self) -> dict[str, float]:
+        state = {**self.explorer.state(), **self.agent.explorer_state()}
+        return {k: float(v) for k, v in state.items() if v is not None}
+
+    def log_metrics(self) -> None:
+        now = time.perf_counter()
+        steps_per_second = (self.global_step - self._metric_step) / max(now - self._metric_time, 1e-9)
+        self._metric_time, self._metric_step = now, self.global_step
+        self.store.add_metric(self.global_step, "steps_per_second", steps_per_second)
+        for key, value in {**(self.last_losses or {}), **self.explorer_numbers()}.items():
+            self.store.add_metric(self.global_step, key, value)
+
+    def heartbeat(self) -> None:
+        self.store.heartbeat(
+            total_steps=self.global_step,
+            train_episodes=self.train_episodes,
+            solved=self.solved,
+            episodes_to_solve=self.episodes_to_solve,
+            final_eval_return=self.final_eval_return,
+        )
+
+    def checkpoint(self) -> None:
+        save_checkpoint(
+            self.db,
+            self.store,
+            self.agent,
+            self.explorer,  # type: ignore[arg-type]
+            self.config,
+            self.global_step,
+            self.train_episodes,
+        )
+
+    # -- the run ------------------------------------------------------------------------------
+
+    def run(self) -> TrainResult:
+        status, error = "finished", None
+        self._metric_time, self._metric_step = time.perf_counter(), 0
+        last_beat = time.monotonic()
+        progress = TrainingProgress(self.config, enabled=self.show_progress, run_id=self.run_id)
+        try:
+            with progress:
+                obs, _ = self.envs.reset(seed=self.seeds.env)  # env k gets seed + k
+                for k in range(self.num_envs):
+                    self.start_episode(k)
+                while self.budget_left():
+                    obs = self.vector_step(obs)
+                    progress.update(
+                        episodes=self.train_episodes,
+                        steps=self.global_step,
+                        last_return=self.last_return,
+                        eval_return=self.final_eval_return,
+                        explorer=self.explorer_numbers(),
+                        solved=self.solved,
+                    )
+                    if time.monotonic() - last_beat > HEARTBEAT_SECONDS:
+                        self.heartbeat()
+                        last_beat = time.monotonic()
+        except KeyboardInterrupt:
+            status, error = "interrupted", "interrupted by the user (Ctrl-C or SIGTERM)"
+            raise
+        except Exception as exc:
+            status, error = "failed", f"{type(exc).__name__}: {exc}"
+            raise
+        finally:
+            self.close(status, error)
+        return self.result(status)
+
+    def close(self, status: str, error: str | None) -> None:
+        """Store what the run has, whatever the way it ended (as ``Trainer.close``)."""
+        try:
+            if self.train_episodes:
+                self.checkpoint()
+            self.recorder.flush_last()
+        finally:
+            self.store.finish(
+                status,
+                error,
+                total_steps=self.global_step,
+                train_episodes=self.train_episodes,
+                solved=self.solved,
+                episodes_to_solve=self.episodes_to_solve,
+                final_eval_return=self.final_eval_return,
+            )
+            self.envs.close()
+            self.eval_env.close()
+
+    def result(self, status: str) -> TrainResult:
+        return TrainResult(
+            run_id=self.run_id,
+            status=status,
+            train_episodes=self.train_episodes,
+            total_steps=self.global_step,
+            solved=self.solved,
+            episodes_to_solve=self.episodes_to_solve,
+            final_eval_return=self.final_eval_return,
+        )
+
+
+def train_vector(config: RunConfig, db: Database, **kwargs: Any) -> TrainResult:
+    """``training.train`` for the families of ``VECTOR_FAMILIES``."""
+    return VectorTrainer(config, db, **kwargs).run()
