@@ -10,7 +10,7 @@ rollouts (``agent.eval_action``, never the explorer) in a separate env every
   Table 5.4), so an epoch of 2500 steps is ~156 vector steps with K = 16. The agent observes the
   K transitions one by one and ``learn`` runs after each, so updates per env step are as with
   one env. Explorers are stepped once per vector step (``after_step(vector_step)``): parameter
-  noise adapts sigma every T_adapt = 50 steps of the parallel rollout.
+  noise adapts sigma every T_adapt = 50 env steps counted over all envs.
 - Each env's episode has its own start: the explorer is told which env starts
   (``on_env_episode_start``), so parameter noise re-samples that env's perturbation only.
 - The vector env resets an env in the same step its episode ends (``AutoresetMode.SAME_STEP``);

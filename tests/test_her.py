@@ -317,3 +317,23 @@ def test_the_four_thesis_configurations_are_selectable() -> None:
         resolve_config("her", "param", "FetchReach-v4", {}, 0, {"num_envs": 0})
     # Dense DDPG keeps its own defaults.
     assert resolve_config("ddpg", "param", "HalfCheetah-v5", {}, 0).agent.critic_action_layer == 2
+
+
+def test_vector_param_noise_adapts_every_50_env_steps_over_all_envs() -> None:
+    """T_adapt counts transitions: with 16 envs a vector step is 16 env steps, so sigma moves each
+    time the env-step count crosses a multiple of 50 (vector steps 4, 7, 10, 13, 16, ...)."""
+    from pnoise_cli.explorers.vector import VectorParamNoise
+
+    adapted: list[int] = []
+
+    class Counting(VectorParamNoise):
+        def measure_and_adapt(self) -> None:
+            adapted.append(self.current)
+
+    explorer = Counting.__new__(Counting)
+    explorer.num_envs = 16
+    explorer.config = type("C", (), {"adapt_interval": 50})()
+    for step in range(1, 17):
+        explorer.current = step
+        explorer.after_step(step)
+    assert adapted == [4, 7, 10, 13, 16]  # 16 * 16 = 256 env steps: 5 multiples of 50

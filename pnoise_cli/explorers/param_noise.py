@@ -106,8 +106,11 @@ class AdaptiveParamNoise(Explorer):
             self.sigma /= self.config.alpha
 
     def after_step(self, global_step: int) -> None:
-        if global_step % self.config.adapt_interval:
-            return
+        if global_step % self.config.adapt_interval == 0:
+            self.measure_and_adapt()
+
+    def measure_and_adapt(self) -> None:
+        """One adaptation of Algorithm 5: perturb the measuring copy, estimate d, move sigma."""
         states = self.agent.sample_states(self.config.distance_batch_size)
         if states is None:
             return

@@ -8,8 +8,8 @@ episode starts, since the K episodes need not start together.
 - :class:`VectorParamNoise`: adaptive parameter noise with K perturbed copies of the policy, one
   per env, each re-sampled when *that* env's episode starts (so every env's policy stays fixed
   through its episode, thesis 4.1), and one shared sigma adapted on a separate measuring copy
-  every ``adapt_interval`` vector steps (Algorithm 5; with K = 1 that is every T_adapt = 50 env
-  steps exactly as for a single env; with K envs it is every 50 steps of the parallel rollout).
+  every ``adapt_interval`` env steps counted over all K envs (Algorithm 5: T_adapt = 50
+  transitions, as for a single env; with 16 envs, every 3 or 4 vector steps).
 """
 
 from __future__ import annotations
@@ -104,6 +104,15 @@ class VectorParamNoise(AdaptiveParamNoise):
         self.perturbed_policies: list[nn.Module] = [self.perturbed_policy] + [
             copy.deepcopy(self.perturbed_policy) for _ in range(num_envs - 1)
         ]
+
+    def after_step(self, vector_step: int) -> None:
+        """Adapt sigma every T_adapt = 50 *env* steps (transitions), as in the single-env case:
+        a vector step of K envs is K env steps, so an adaptation happens each time the env-step
+        count crosses a multiple of T_adapt (every ceil(50 / K) vector steps)."""
+        interval = self.config.adapt_interval
+        before, after = (vector_step - 1) * self.num_envs, vector_step * self.num_envs
+        for _ in range(after // interval - before // interval):
+            self.measure_and_adapt()
 
     def on_env_episode_start(self, env_index: int, episode: int) -> None:
         """theta~_k <- theta + N(0, sigma^2 I) (eq. 4.4) for env ``env_index`` only."""
