@@ -206,7 +206,57 @@ def save_checkpoint(
     store.add_checkpoint(step=step, episode=episode, path=path)
 
 
-class Trainer:
+class RunOutcome:
+    """What every training loop does at its end (``Trainer``, and ``VectorTrainer`` for Fetch):
+    store what the run has, whatever the way it ended (pending rows, the final checkpoint, the
+    'last' recording, the outcome), and report it. Subclasses provide the attributes used here,
+    ``checkpoint()`` and ``close_envs()``."""
+
+    store: RunStore
+    recorder: Recorder
+    run_id: int
+    global_step: int
+    train_episodes: int
+    final_eval_return: float | None
+    solved: bool
+    episodes_to_solve: int | None
+
+    def checkpoint(self) -> None:
+        raise NotImplementedError
+
+    def close_envs(self) -> None:
+        raise NotImplementedError
+
+    def close(self, status: str, error: str | None) -> None:
+        try:
+            if self.train_episodes:
+                self.checkpoint()
+            self.recorder.flush_last()
+        finally:
+            self.store.finish(
+                status,
+                error,
+                total_steps=self.global_step,
+                train_episodes=self.train_episodes,
+                solved=self.solved,
+                episodes_to_solve=self.episodes_to_solve,
+                final_eval_return=self.final_eval_return,
+            )
+            self.close_envs()
+
+    def result(self, status: str) -> TrainResult:
+        return TrainResult(
+            run_id=self.run_id,
+            status=status,
+            train_episodes=self.train_episodes,
+            total_steps=self.global_step,
+            solved=self.solved,
+            episodes_to_solve=self.episodes_to_solve,
+            final_eval_return=self.final_eval_return,
+        )
+
+
+class Trainer(RunOutcome):
     """One run of the protocol; ``run()`` returns when the budget is spent or the run is solved."""
 
     def __init__(
@@ -444,36 +494,9 @@ class Trainer:
             self.db, self.store, self.agent, self.explorer, self.config, self.global_step, self.train_episodes
         )
 
-    def close(self, status: str, error: str | None) -> None:
-        """Store what the run has, whatever the way it ended: pending rows, the final checkpoint,
-        the 'last' recording, the outcome."""
-        try:
-            if self.train_episodes:
-                self.checkpoint()
-            self.recorder.flush_last()
-        finally:
-            self.store.finish(
-                status,
-                error,
-                total_steps=self.global_step,
-                train_episodes=self.train_episodes,
-                solved=self.solved,
-                episodes_to_solve=self.episodes_to_solve,
-                final_eval_return=self.final_eval_return,
-            )
-            self.env.close()
-            self.eval_env.close()
-
-    def result(self, status: str) -> TrainResult:
-        return TrainResult(
-            run_id=self.run_id,
-            status=status,
-            train_episodes=self.train_episodes,
-            total_steps=self.global_step,
-            solved=self.solved,
-            episodes_to_solve=self.episodes_to_solve,
-            final_eval_return=self.final_eval_return,
-        )
+    def close_envs(self) -> None:
+        self.env.close()
+        self.eval_env.close()
 
 
 def train(config: RunConfig, db: Database, **kwargs: Any) -> TrainResult:

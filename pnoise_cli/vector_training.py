@@ -52,6 +52,7 @@ from pnoise_cli.training import (
     HEARTBEAT_SECONDS,
     EpisodeTrace,
     Recorder,
+    RunOutcome,
     TrainResult,
     run_episode,
     save_checkpoint,
@@ -212,7 +213,7 @@ class RunningEpisode:
 # -- the loop ------------------------------------------------------------------------------------
 
 
-class VectorTrainer:
+class VectorTrainer(RunOutcome):
     """One run with K parallel envs; ``run()`` returns when the budget is spent."""
 
     def __init__(
@@ -555,35 +556,9 @@ class VectorTrainer:
             self.close(status, error)
         return self.result(status)
 
-    def close(self, status: str, error: str | None) -> None:
-        """Store what the run has, whatever the way it ended (as ``Trainer.close``)."""
-        try:
-            if self.train_episodes:
-                self.checkpoint()
-            self.recorder.flush_last()
-        finally:
-            self.store.finish(
-                status,
-                error,
-                total_steps=self.global_step,
-                train_episodes=self.train_episodes,
-                solved=self.solved,
-                episodes_to_solve=self.episodes_to_solve,
-                final_eval_return=self.final_eval_return,
-            )
-            self.envs.close()
-            self.eval_env.close()
-
-    def result(self, status: str) -> TrainResult:
-        return TrainResult(
-            run_id=self.run_id,
-            status=status,
-            train_episodes=self.train_episodes,
-            total_steps=self.global_step,
-            solved=self.solved,
-            episodes_to_solve=self.episodes_to_solve,
-            final_eval_return=self.final_eval_return,
-        )
+    def close_envs(self) -> None:
+        self.envs.close()
+        self.eval_env.close()
 
 
 def train_vector(config: RunConfig, db: Database, **kwargs: Any) -> TrainResult:
