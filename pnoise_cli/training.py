@@ -206,6 +206,28 @@ def save_checkpoint(
     store.add_checkpoint(step=step, episode=episode, path=path)
 
 
+def create_run_store(db: Database, config: RunConfig, *, name: str | None, tag: str | None) -> RunStore:
+    """The run's row, with everything that identifies it: config and its hash, env with its
+    family and key, code version, package versions and host."""
+    return RunStore.create(
+        db,
+        name=name,
+        tag=tag,
+        agent=config.agent_name,
+        explorer=config.explorer_name,
+        env_id=config.env.id,
+        env_family=ENVS[config.env.id].family,
+        env_kwargs=config.env.kwargs,
+        env_key=env_key(config.env.id, config.env.kwargs),
+        seed=config.seed,
+        config=config.to_dict(),
+        config_hash=config.config_hash(),
+        code_version=provenance.code_version(),
+        package_versions=provenance.package_versions(),
+        host=provenance.host(),
+    )
+
+
 class RunOutcome:
     """What every training loop does at its end (``Trainer``, and ``VectorTrainer`` for Fetch):
     store what the run has, whatever the way it ended (pending rows, the final checkpoint, the
@@ -283,24 +305,7 @@ class Trainer(RunOutcome):
         self.rule: SolveRule | None = solve_rule(config)
         self.tracker: SolveTracker | None = self.rule.tracker() if self.rule else None
         self.show_progress = show_progress
-        spec = ENVS[config.env.id]
-        self.store = RunStore.create(
-            db,
-            name=name,
-            tag=tag,
-            agent=config.agent_name,
-            explorer=config.explorer_name,
-            env_id=config.env.id,
-            env_family=spec.family,
-            env_kwargs=config.env.kwargs,
-            env_key=env_key(config.env.id, config.env.kwargs),
-            seed=config.seed,
-            config=config.to_dict(),
-            config_hash=config.config_hash(),
-            code_version=provenance.code_version(),
-            package_versions=provenance.package_versions(),
-            host=provenance.host(),
-        )
+        self.store = create_run_store(db, config, name=name, tag=tag)
         self.recorder = Recorder(self.store, db, config, self.record, frames=record_frames)
         self.global_step = 0
         self.train_episodes = 0

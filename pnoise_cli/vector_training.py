@@ -38,7 +38,6 @@ import numpy as np
 import torch
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, VectorEnv
 
-from pnoise_cli import provenance
 from pnoise_cli.agents.base import Agent
 from pnoise_cli.agents.her import GoalDDPGAgent
 from pnoise_cli.config import RunConfig
@@ -54,13 +53,13 @@ from pnoise_cli.training import (
     Recorder,
     RunOutcome,
     TrainResult,
+    create_run_store,
     run_episode,
     save_checkpoint,
     small_frame,
 )
 from storage.db import Database
 from storage.recording import EpisodeRecorder
-from storage.run_store import RunStore
 
 #: The env families trained by this loop (``training.train`` routes them here).
 VECTOR_FAMILIES = ("fetch",)
@@ -249,24 +248,7 @@ class VectorTrainer(RunOutcome):
         self.rule: SolveRule | None = solve_rule(config)
         self.tracker: SolveTracker | None = self.rule.tracker() if self.rule else None
         self.show_progress = show_progress
-        spec = ENVS[config.env.id]
-        self.store = RunStore.create(
-            db,
-            name=name,
-            tag=tag,
-            agent=config.agent_name,
-            explorer=config.explorer_name,
-            env_id=config.env.id,
-            env_family=spec.family,
-            env_kwargs=config.env.kwargs,
-            env_key=env_key(config.env.id, config.env.kwargs),
-            seed=config.seed,
-            config=config.to_dict(),
-            config_hash=config.config_hash(),
-            code_version=provenance.code_version(),
-            package_versions=provenance.package_versions(),
-            host=provenance.host(),
-        )
+        self.store = create_run_store(db, config, name=name, tag=tag)
         self.recorder = GoalRecorder(self.store, db, config, self.record, frames=record_frames)
         self.global_step = 0
         self.vector_steps = 0
