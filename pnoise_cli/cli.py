@@ -14,6 +14,7 @@ from rich.console import Console
 
 from pnoise_cli.errors import UsageError
 from storage.db import DatabaseError
+from storage.reap import DEFAULT_OLDER_THAN_MINUTES
 
 app = typer.Typer(
     name="pnoise",
@@ -133,7 +134,7 @@ def sweep(
     episodes: Annotated[int | None, typer.Option(help="Cap on training episodes.")] = None,
     steps: Annotated[int | None, typer.Option(help="Cap on training env steps.")] = None,
     set_: Annotated[
-        list[str] | None, typer.Option("--set", help="Override a setting for every cell.")
+        list[str] | None, typer.Option("--set", help="Override a setting in every cell whose config has it.")
     ] = None,
     tag: Annotated[str | None, typer.Option(help="A label for every run of the sweep.")] = None,
     jobs: Annotated[int, typer.Option(help="Runs in parallel (processes).")] = 1,
@@ -242,7 +243,8 @@ def compare(
     format_: Annotated[str, typer.Option("--format", help="table, csv, json or markdown.")] = "table",
     db: DbOption = None,
 ) -> None:
-    """Median final evaluation return [IQR], solved k/n, episodes to solve, per (env, agent, explorer)."""
+    """Median final evaluation return [IQR], solved k/n, episodes to solve, per (env, agent, explorer);
+    on sparse and Fetch envs also the median final success rate [IQR] and successful eval episodes k/n."""
     from pnoise_cli.commands import run_compare
 
     run_compare(
@@ -303,6 +305,26 @@ def report(
     )
     if code:
         raise typer.Exit(code)
+
+
+@app.command()
+@user_errors
+def reap(
+    older_than: Annotated[
+        float,
+        typer.Option(
+            metavar="MINUTES",
+            help="Only runs whose last heartbeat is older than this (runs heartbeat every 5 s).",
+        ),
+    ] = DEFAULT_OLDER_THAN_MINUTES,
+    dry_run: Annotated[bool, typer.Option(help="List the runs it would mark; change nothing.")] = False,
+    db: DbOption = None,
+) -> None:
+    """Mark failed the runs left "running" by a process that is gone (killed hard, machine lost):
+    those without a heartbeat for --older-than minutes. What they stored is kept."""
+    from pnoise_cli.commands import run_reap
+
+    run_reap(older_than=older_than, dry_run=dry_run, db=db)
 
 
 @app.command(name="list")

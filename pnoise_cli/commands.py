@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
+from datetime import timedelta
 from typing import Any
 
 from rich.console import Console
@@ -136,6 +137,30 @@ def run_one_cell(config: RunConfig, db: str | None, tag: str | None) -> tuple[in
     return result.run_id, result.status, result.solved, result.episodes_to_solve
 
 
+def sweep_grid(
+    agent_names: list[str],
+    explorer_names: list[str],
+    env_ids: list[str],
+    kwargs_grid: list[dict[str, Any]],
+    seeds: range,
+    episodes: int | None,
+    steps: int | None,
+) -> tuple[list[RunConfig], list[str]]:
+    """The sweep's cells as configs before any ``--set``, and the combinations that cannot work."""
+    from pnoise_cli.registry import combination_problem, default_config
+
+    cells: list[RunConfig] = []
+    skipped_invalid: list[str] = []
+    for agent, explorer, env in itertools.product(agent_names, explorer_names, env_ids):
+        problem = combination_problem(agent, explorer, env)
+        if problem:
+            skipped_invalid.append(f"{agent} + {explorer} on {env}: {problem}")
+            continue
+        for kwargs, seed in itertools.product(kwargs_grid, seeds):
+            cells.append(default_config(agent, explorer, env, kwargs, seed, episodes, steps))
+    return cells, skipped_invalid
+
+
 def run_sweep(
     *,
     agents: str,
@@ -157,7 +182,8 @@ def run_sweep(
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from pnoise_cli.registry import AGENTS, ENVS, EXPLORERS, combination_problem, env_key, resolve_config
+    from pnoise_cli.registry import AGENTS, ENVS, EXPLORERS, env_key, finish_config
+    from pnoise_cli.sweep_overrides import SweepOverrides, split_overrides
     from storage.db import open_database
     from storage.run_store import find_finished
 
@@ -179,21 +205,25 @@ def run_sweep(
         for item in names:
             if item not in table:
                 raise UsageError(f"unknown {what} {item!r}; choose one of: {', '.join(table)}")
-    configs: list[RunConfig] = []
-    skipped_invalid: list[str] = []
-    for agent, explorer, env in itertools.product(agent_names, explorer_names, env_ids):
-        problem = combination_problem(agent, explorer, env)
-        if problem:
-            skipped_invalid.append(f"{agent} + {explorer} on {env}: {problem}")
-            continue
-        for kwargs, seed in itertools.product(sweep_axes(env_kwargs), range(first_seed, first_seed + seeds)):
-            configs.append(
-                resolve_config(agent, explorer, env, kwargs, seed, set_values, episodes, steps, device=device)
-            )
+    cells, skipped_invalid = sweep_grid(
+        agent_names,
+        explorer_names,
+        env_ids,
+        sweep_axes(env_kwargs),
+        range(first_seed, first_seed + seeds),
+        episodes,
+        steps,
+    )
+    # Every cell is resolved, each with the --set keys its config has, before anything is printed
+    # or stored: a bad value is one error line, never a half-started sweep.
+    split = split_overrides(cells, set_values) if cells else SweepOverrides([], [])
+    configs = [finish_config(c, o, device) for c, o in zip(cells, split.per_cell, strict=True)]
     for line in skipped_invalid:
         stderr.print(f"skipping {line}", highlight=False)
     if not configs:
         raise UsageError("the sweep has no valid cells")
+    for note in split.notes:
+        stderr.print(note, markup=False, highlight=False, soft_wrap=True)
 
     with open_database(db) as database:
         todo = [c for c in configs if find_finished(database, c.config_hash()) is None]
@@ -401,6 +431,59 @@ def run_report(
         except ValueError as exc:
             raise UsageError(str(exc)) from None
     return code
+
+
+def format_age(age: timedelta) -> str:
+    """'40 s', '25 min', '3.5 h', '12 days': how long ago, at the scale that reads best."""
+    seconds = age.total_seconds()
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 120 * 60:
+        return f"{seconds / 60:.0f} min"
+    if seconds < 48 * 3600:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 86400:.0f} days"
+
+
+def run_reap(*, older_than: float, dry_run: bool, db: str | None) -> None:
+    """Mark failed the "running" runs whose heartbeat is older than ``older_than`` minutes."""
+    import math
+
+    from storage.db import open_database
+    from storage.models import utcnow
+    from storage.reap import cutoff_before, format_utc, mark_failed, stale_runs
+
+    if not math.isfinite(older_than) or older_than <= 0:
+        raise UsageError(f"--older-than must be a positive number of minutes, got {older_than:g}")
+    now = utcnow()
+    cutoff = cutoff_before(timedelta(minutes=older_than), now)
+    with open_database(db, create=False) as database:
+        listed = stale_runs(database, cutoff)
+        marked = listed if dry_run else mark_failed(database, listed, cutoff)
+    if not listed:
+        stdout.print(
+            f"no running run without a heartbeat for {older_than:g} minutes", highlight=False, soft_wrap=True
+        )
+        return
+    for run in marked:
+        stdout.print(
+            f"run {run.id} {run.agent} + {run.explorer} {run.env_key} seed {run.seed} on {run.host}: "
+            f"no heartbeat since {format_utc(run.heartbeat)} ({format_age(now - run.heartbeat)} ago)",
+            highlight=False,
+            markup=False,
+            soft_wrap=True,
+        )
+    for run_id in sorted({r.id for r in listed} - {r.id for r in marked}):
+        stdout.print(
+            f"run {run_id} heartbeated or ended since it was listed: left as it is",
+            highlight=False,
+            soft_wrap=True,
+        )
+    runs = f"{len(marked)} run{'' if len(marked) == 1 else 's'}"
+    if dry_run:
+        stdout.print(f"dry run: {runs} would be marked failed", highlight=False, soft_wrap=True)
+    else:
+        stdout.print(f"marked {runs} failed", highlight=False, soft_wrap=True)
 
 
 def run_list() -> None:

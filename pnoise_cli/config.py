@@ -201,28 +201,39 @@ def _field_types(obj: Any) -> dict[str, Any]:
     return {f.name: hints[f.name] for f in dataclasses.fields(obj)}
 
 
-def apply_overrides(config: RunConfig, overrides: dict[str, Any]) -> None:
-    """Apply ``--set`` overrides in place. ``section.key`` or a bare key that is unambiguous."""
-    sections = {name: getattr(config, name) for name in SECTIONS}
-    for key, value in overrides.items():
-        if "." in key:
-            section_name, _, field_name = key.partition(".")
-            if section_name not in sections:
-                raise UsageError(
-                    f"--set {key}: unknown section {section_name!r}; use one of {', '.join(SECTIONS)}"
-                )
-            owners = [section_name] if field_name in _field_types(sections[section_name]) else []
-        else:
-            field_name = key
-            owners = [name for name, obj in sections.items() if field_name in _field_types(obj)]
-        if not owners:
-            known = sorted(f"{n}.{f}" for n, obj in sections.items() for f in _field_types(obj))
-            raise UsageError(f"--set {key}: no such setting for this run; settings are: {', '.join(known)}")
-        if len(owners) > 1:
+def settings_of(config: RunConfig) -> list[str]:
+    """Every ``section.key`` this run's config has, sorted: what ``--set`` may name."""
+    return sorted(f"{name}.{f}" for name in SECTIONS for f in _field_types(getattr(config, name)))
+
+
+def setting_section(config: RunConfig, key: str) -> str | None:
+    """The section of this run's config that ``--set key`` names, or None when it has no such
+    setting. ``section.key`` names its section; a bare key must be in exactly one. An unknown
+    section or an ambiguous bare key is a UsageError: no other config would make them right."""
+    if "." in key:
+        section_name, _, field_name = key.partition(".")
+        if section_name not in SECTIONS:
             raise UsageError(
-                f"--set {key} is ambiguous: write one of {', '.join(f'{o}.{key}' for o in owners)}"
+                f"--set {key}: unknown section {section_name!r}; use one of {', '.join(SECTIONS)}"
             )
-        target = sections[owners[0]]
+        return section_name if field_name in _field_types(getattr(config, section_name)) else None
+    owners = [name for name in SECTIONS if key in _field_types(getattr(config, name))]
+    if len(owners) > 1:
+        raise UsageError(f"--set {key} is ambiguous: write one of {', '.join(f'{o}.{key}' for o in owners)}")
+    return owners[0] if owners else None
+
+
+def apply_overrides(config: RunConfig, overrides: dict[str, Any]) -> None:
+    """Apply ``--set`` overrides in place. ``section.key`` or a bare key that is unambiguous; a key
+    this config does not have is a UsageError listing the ones it has."""
+    for key, value in overrides.items():
+        section_name = setting_section(config, key)
+        if section_name is None:
+            raise UsageError(
+                f"--set {key}: no such setting for this run; settings are: {', '.join(settings_of(config))}"
+            )
+        target = getattr(config, section_name)
+        field_name = key.partition(".")[2] if "." in key else key
         setattr(target, field_name, _coerce(value, _field_types(target)[field_name], key))
 
 

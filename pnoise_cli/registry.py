@@ -508,6 +508,21 @@ def resolve_config(
 ) -> RunConfig:
     """Names, combination, env kwargs, family defaults, then ``--set`` overrides and ``--device``,
     all checked."""
+    config = default_config(agent, explorer, env_id, env_kwargs, seed, episodes, steps)
+    return finish_config(config, overrides or {}, device)
+
+
+def default_config(
+    agent: str,
+    explorer: str,
+    env_id: str,
+    env_kwargs: dict[str, Any],
+    seed: int,
+    episodes: int | None = None,
+    steps: int | None = None,
+) -> RunConfig:
+    """The first half of ``resolve_config``: names, combination, env kwargs, family defaults and
+    the budget, before any ``--set``. A sweep looks at it to see which settings a cell has."""
     _lookup(AGENTS, agent, "agent")
     _lookup(EXPLORERS, explorer, "explorer")
     env_spec: EnvSpec = _lookup(ENVS, env_id, "env")
@@ -529,7 +544,13 @@ def resolve_config(
         config.protocol.episodes = episodes
     if steps is not None:
         config.protocol.steps = steps
-    apply_overrides(config, overrides or {})
+    return config
+
+
+def finish_config(config: RunConfig, overrides: dict[str, Any], device: str | None = None) -> RunConfig:
+    """The second half of ``resolve_config``: apply ``overrides`` (every key must exist in this
+    config) and ``--device`` to ``config`` in place, check the result and return it."""
+    apply_overrides(config, overrides)
     if device is not None:
         apply_device(config, device)
     validate_protocol(config.protocol)

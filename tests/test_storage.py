@@ -382,14 +382,17 @@ def test_context_manager_marks_interrupted(db: Database) -> None:
 # --- several processes on one SQLite file ---------------------------------------------------------
 
 WORKER_EPISODES = 2000
+BARRIER_TIMEOUT_S = 60.0
 
 
 def write_run_in_process(db_path: str, seed: int, barrier: Any) -> None:
     """A training loop's writes, in its own process; the barriers make both processes migrate the
     fresh file together and then write together."""
-    barrier.wait()
+    # Timeouts: if the other process dies, this one fails instead of waiting forever (a child
+    # blocked on a barrier would also block the test process's exit, which joins its children).
+    barrier.wait(timeout=BARRIER_TIMEOUT_S)
     database = open_database(db_path)
-    barrier.wait()
+    barrier.wait(timeout=BARRIER_TIMEOUT_S)
     # Small batches: many interleaved transactions, to make lock contention likely.
     store = RunStore.create(database, **run_fields(seed=seed), flush_rows=25)
     for i in range(WORKER_EPISODES):
@@ -403,11 +406,20 @@ def test_two_processes_write_one_file(tmp_path: Path) -> None:
     db_path = str(tmp_path / "shared.db")
     ctx = multiprocessing.get_context("spawn")
     barrier = ctx.Barrier(2)
-    workers = [ctx.Process(target=write_run_in_process, args=(db_path, seed, barrier)) for seed in (1, 2)]
-    for worker in workers:
-        worker.start()
-    for worker in workers:
-        worker.join(timeout=60)
+    workers = [
+        ctx.Process(target=write_run_in_process, args=(db_path, seed, barrier), daemon=True)
+        for seed in (1, 2)
+    ]
+    try:
+        for worker in workers:
+            worker.start()
+        for worker in workers:
+            worker.join(timeout=120)
+    finally:
+        for worker in workers:  # a stuck worker must not outlive the test
+            if worker.is_alive():
+                worker.kill()
+                worker.join()
     assert [w.exitcode for w in workers] == [0, 0]
 
     with open_database(db_path, create=False) as database, database.session() as session:

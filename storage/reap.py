@@ -1,0 +1,94 @@
+"""Runs whose process is gone. A run killed hard (SIGKILL, a lost machine) never gets to record
+how it ended: it stays "running" with a heartbeat that stopped. ``pnoise reap`` finds such runs
+by their stale heartbeat and marks them failed; their episodes, evaluations, metrics, recordings
+and checkpoints stay as they are.
+
+A live run heartbeats every few seconds (``training.HEARTBEAT_SECONDS``, checked between
+training episodes), so only a heartbeat far older than that says the process is gone. The update
+is conditional on the status and the heartbeat, so a run that heartbeats after it was listed is
+left running. Heartbeats carry the clock of the run's host: with runs on several machines (one
+PostgreSQL database) their clocks must agree to well within the threshold.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session
+
+from storage.db import Database
+from storage.models import Run, utcnow
+
+# Minutes without a heartbeat before a run counts as gone. Runs heartbeat every 5 s, but only
+# between training episodes, and an episode with an evaluation block in it (Atari on a CPU: up
+# to 10 episodes of 27 000 steps) can take many minutes; 30 minutes leaves room for that.
+DEFAULT_OLDER_THAN_MINUTES = 30.0
+
+
+@dataclass(frozen=True)
+class StaleRun:
+    """A "running" run with a stale heartbeat, as listed."""
+
+    id: int
+    agent: str
+    explorer: str
+    env_key: str
+    seed: int
+    host: str
+    heartbeat: datetime  # UTC, as stored
+
+
+def cutoff_before(older_than: timedelta, now: datetime | None = None) -> datetime:
+    """The time a heartbeat must be older than, for ``older_than`` before ``now`` (UTC)."""
+    now = utcnow() if now is None else now
+    try:
+        return now - older_than
+    except OverflowError:
+        return datetime.min  # further back than any date: no heartbeat is older
+
+
+def stale_runs(db: Database, cutoff: datetime) -> list[StaleRun]:
+    """The runs still "running" whose last heartbeat is before ``cutoff``, oldest first."""
+    query = (
+        select(Run.id, Run.agent, Run.explorer, Run.env_key, Run.seed, Run.host, Run.heartbeat)
+        .where(Run.status == "running", Run.heartbeat < cutoff)
+        .order_by(Run.heartbeat, Run.id)
+    )
+    with db.session() as session:
+        return [StaleRun(*row) for row in session.execute(query)]
+
+
+def reap_error(heartbeat: datetime) -> str:
+    return f"no heartbeat since {format_utc(heartbeat)} (process gone?); marked by pnoise reap"
+
+
+def format_utc(moment: datetime) -> str:
+    return f"{moment.isoformat(sep=' ', timespec='seconds')} UTC"
+
+
+def mark_failed(db: Database, runs: list[StaleRun], cutoff: datetime) -> list[StaleRun]:
+    """Mark ``runs`` failed in one transaction and return those marked. Each update holds only
+    while the run is still "running" with the heartbeat it was listed with (so before ``cutoff``):
+    one that heartbeated or ended since it was listed is left alone. ``ended`` becomes the last
+    heartbeat, the last time the run was known to be alive."""
+
+    def work(session: Session) -> list[StaleRun]:
+        marked: list[StaleRun] = []
+        for run in runs:
+            result = session.execute(
+                update(Run)
+                .where(
+                    Run.id == run.id,
+                    Run.status == "running",
+                    Run.heartbeat == run.heartbeat,
+                    Run.heartbeat < cutoff,
+                )
+                .values(status="failed", error=reap_error(run.heartbeat), ended=run.heartbeat)
+            )
+            if result.rowcount == 1:
+                marked.append(run)
+        return marked
+
+    return db.write(work) if runs else []
