@@ -26,11 +26,12 @@ from pnoise_cli.report.compare import (
     format_episodes_to_solve,
     format_number,
     render,
+    shows_success,
     to_records,
 )
 from pnoise_cli.report.summary import database_summary, render_summary
 from pnoise_cli.stats import Summary, iqr, median, summarize
-from storage.models import Base, Episode, Run
+from storage.models import Base, Episode, Evaluation, Run
 
 # -- stats --------------------------------------------------------------------------------------
 
@@ -336,6 +337,157 @@ def test_render_empty(db: Session) -> None:
     assert render(rows, "csv").strip() == ",".join(RECORD_FIELDS)
     with pytest.raises(ValueError, match="unknown format"):
         render(rows, "html")  # type: ignore[arg-type]
+
+
+# -- success rate (sparse and Fetch envs) --------------------------------------------------------
+
+
+def _add_blocks(session: Session, run: Run, blocks: list[int], size: int = 10, every: int = 2500) -> None:
+    """Training-time evaluation blocks of ``size`` episodes, block k at global step (k+1) * every
+    with ``blocks[k]`` successful episodes (the first ones of the block)."""
+    episodes = [
+        Episode(run_id=run.id, phase="eval", index=k * size + i, global_step=(k + 1) * every,
+                return_=-1.0, length=50, solved=i < solved)
+        for k, solved in enumerate(blocks)
+        for i in range(size)
+    ]  # fmt: skip
+    session.add_all(episodes)
+
+
+def _add_later_eval(session: Session, run: Run, solved: int, size: int = 10) -> None:
+    """A `pnoise eval` block (an evaluations row, its episodes linked to it) at a later step than
+    any training block: it must count neither as the final block nor among the eval episodes."""
+    evaluation = Evaluation(
+        run_id=run.id,
+        explorer="none",
+        episodes=size,
+        mean_return=0.0,
+        median_return=0.0,
+        solved_episodes=solved,
+    )
+    session.add(evaluation)
+    session.flush()
+    session.add_all(
+        Episode(run_id=run.id, evaluation_id=evaluation.id, phase="eval", index=i, global_step=99_999,
+                return_=0.0, length=50, solved=i < solved)
+        for i in range(size)
+    )  # fmt: skip
+
+
+@pytest.fixture
+def fetch_db(session: Session) -> Session:
+    """A FetchReach cell of four runs next to a chain cell and a sparse cell.
+
+    Final blocks [2, 6, 9]/10 -> rates [0.2, 0.6, 0.9]; the first blocks [4, 0, 10]/10 (median 0.4)
+    and the per-run averages over both blocks [0.3, 0.3, 0.95] (median 0.3) differ, so a query that
+    took the wrong block, or every block, fails. The fourth run has no evaluation block yet.
+    """
+    fetch = {
+        "env_id": "FetchReach-v4",
+        "family": "fetch",
+        "agent": "her",
+        "explorer": "param",
+        "cap": None,
+        "train_episodes": 100,
+    }
+    for blocks in ([4, 2], [0, 6], [10, 9]):
+        run = _add_run(session, final=-10.0, **fetch)
+        _add_blocks(session, run, blocks)
+    _add_later_eval(session, run, solved=0)  # worse than run 3's final block: must not replace it
+    _add_run(session, **fetch)
+    # A chain run with solved eval episodes: chain "solved" is a return rule, no success rate.
+    _add_run(session, final=11.0, solved_at=150, solved_eval=4)
+    sparse = _add_run(session, env_id="SparseMountainCar-v0", family="sparse", agent="ddpg", cap=None)
+    _add_blocks(session, sparse, [1, 3], size=5, every=10_000)
+    session.commit()
+    return session
+
+
+def test_final_success_rate_uses_each_runs_last_block(fetch_db: Session) -> None:
+    rows = compare_rows(fetch_db, CompareFilters())
+    fetch = _cell(rows, "FetchReach-v4", agent="her", explorer="param")
+    assert fetch.runs == 4
+    # Rates [0.2, 0.6, 0.9]: q25 at position 0.5 = 0.2 + 0.5 * 0.4, q75 = 0.6 + 0.5 * 0.3.
+    assert fetch.final_success_rate == Summary(
+        n=3, median=pytest.approx(0.6), q25=pytest.approx(0.4), q75=pytest.approx(0.75)
+    )
+    # Every training block counts, the `pnoise eval` block does not: 4+2 + 0+6 + 10+9 of 60.
+    assert (fetch.successful_eval_episodes, fetch.eval_episodes) == (31, 60)
+
+    sparse = _cell(rows, "SparseMountainCar-v0", agent="ddpg")
+    assert sparse.final_success_rate == Summary(n=1, median=0.6, q25=0.6, q75=0.6)
+    assert (sparse.successful_eval_episodes, sparse.eval_episodes) == (4, 10)
+
+    chain = _cell(rows, "Chain-v0(n=10)")
+    assert (chain.final_success_rate, chain.successful_eval_episodes, chain.eval_episodes) == (
+        None,
+        None,
+        None,
+    )
+
+
+def test_no_success_columns_for_chain(db: Session) -> None:
+    rows = compare_rows(db, CompareFilters())
+    assert not shows_success(rows)
+    for fmt in ("table", "markdown"):
+        text = _text(render(rows, fmt))  # type: ignore[arg-type]
+        assert "Final success" not in text and "Successful eval episodes" not in text
+
+
+def test_success_columns_with_a_fetch_row(fetch_db: Session) -> None:
+    rows = compare_rows(fetch_db, CompareFilters(env=["FetchReach-v4", "Chain-v0"]))
+    assert shows_success(rows)
+    lines = render(rows, "markdown").splitlines()
+    assert lines[0].endswith("| Final success median [q25, q75] | Successful eval episodes k/n |")
+    assert lines[1].endswith("|---:|---:|")
+    (chain,) = [line for line in lines if line.startswith("| Chain-v0(n=10) ")]
+    assert chain.endswith("| - | - |")  # a chain row in a table with a Fetch row: no success rate
+    (fetch,) = [line for line in lines if line.startswith("| FetchReach-v4 ")]
+    assert fetch == (
+        "| FetchReach-v4 | her | param | 4 | -10 [-10, -10] | 0/4 | >=100 (all at cap) | 0 "
+        "| 0.6 [0.4, 0.75] | 31/60 |"
+    )
+    table = _text(render(rows, "table"))
+    assert "Final success median [q25, q75]" in table and "0.6 [0.4, 0.75]" in table and "31/60" in table
+
+
+def _text(output: str | Table) -> str:
+    if isinstance(output, str):
+        return output
+    console = Console(width=300, record=True, file=io.StringIO())
+    console.print(output)
+    return console.export_text()
+
+
+def test_success_fields_in_csv_and_json(fetch_db: Session) -> None:
+    rows = compare_rows(fetch_db, CompareFilters())
+    records = {r["env_key"]: r for r in json.loads(render(rows, "json"))}
+    assert all(tuple(r) == RECORD_FIELDS for r in records.values())
+    fetch = records["FetchReach-v4"]
+    assert (fetch["final_success_n"], fetch["successful_eval_episodes"], fetch["eval_episodes"]) == (
+        3,
+        31,
+        60,
+    )
+    assert fetch["final_success_median"] == pytest.approx(0.6)
+    assert (fetch["final_success_q25"], fetch["final_success_q75"]) == (
+        pytest.approx(0.4),
+        pytest.approx(0.75),
+    )
+    chain = records["Chain-v0(n=10)"]
+    assert [chain[k] for k in RECORD_FIELDS[-6:]] == [None] * 6
+
+    by_key = {r["env_key"]: r for r in csv.DictReader(io.StringIO(render(rows, "csv")))}
+    assert (
+        by_key["FetchReach-v4"]["successful_eval_episodes"],
+        by_key["FetchReach-v4"]["eval_episodes"],
+    ) == (
+        "31",
+        "60",
+    )
+    assert float(by_key["FetchReach-v4"]["final_success_q75"]) == pytest.approx(0.75)
+    assert float(by_key["SparseMountainCar-v0"]["final_success_median"]) == pytest.approx(0.6)
+    assert [by_key["Chain-v0(n=10)"][k] for k in RECORD_FIELDS[-6:]] == [""] * 6
 
 
 # -- database summary ----------------------------------------------------------------------------

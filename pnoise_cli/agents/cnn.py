@@ -30,7 +30,12 @@ def conv_output_size(size: int) -> int:
 
 class NatureTorso(nn.Module):
     """uint8 frames (B, C, H, W) -> features (B, 64 * 7 * 7). Pixels are scaled to [0, 1] here
-    (thesis 5.2.1), so observations and the replay memory stay uint8."""
+    (thesis 5.2.1), so observations and the replay memory stay uint8.
+
+    The convolutions run in channels-last memory layout (weights and activations): the same
+    maths, but oneDNN's (and cuDNN's) NHWC kernels are faster; a DQN gradient step on a batch of
+    32 took ~20% less time on the CPU (benchmarks/README.md). Inputs may come in either layout.
+    """
 
     def __init__(self, in_channels: int = 4, screen_size: int = 84) -> None:
         super().__init__()
@@ -40,11 +45,12 @@ class NatureTorso(nn.Module):
             layers += [nn.Conv2d(channels, out_channels, kernel, stride), nn.ReLU()]
             channels = out_channels
         layers.append(nn.Flatten())
-        self.layers = nn.Sequential(*layers)
+        self.layers = nn.Sequential(*layers).to(memory_format=torch.channels_last)
         self.out_dim = channels * conv_output_size(screen_size) ** 2
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
-        return self.layers(frames.to(torch.float32) / 255.0)
+        pixels = frames.to(torch.float32).div_(255.0)
+        return self.layers(pixels.contiguous(memory_format=torch.channels_last))
 
 
 def fc_head(in_dim: int, hidden_sizes: Sequence[int], out_dim: int, layer_norm: bool = True) -> MLP:

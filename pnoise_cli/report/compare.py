@@ -5,6 +5,20 @@ training episodes computed in SQL by a correlated subquery (it uses the (run_id,
 index, so a filter to a few runs never scans the whole episodes table). Medians and quartiles are
 then taken in Python over those per-run values, since SQLite has no percentile function.
 
+Success rate (goal-based and sparse-reward envs, SUCCESS_FAMILIES = sparse and fetch): an
+evaluation episode is successful when it met the env's solve rule (fetch: ``info["is_success"]``
+at the final step; sparse: the sparse reward was reached), stored as ``episodes.solved``. A run's
+final success rate is the fraction of successful episodes in its last noise-free evaluation block
+of training time: the ``phase == "eval"`` episodes written by the training loop (evaluation_id
+NULL) at the largest global step that has any, the block ``final_eval_return`` also comes from and
+the one `compare --aggregate` scores. Episodes of a later `pnoise eval` (rows of ``evaluations``)
+are left out: they evaluate a chosen checkpoint, possibly with exploration on, so they are not the
+training protocol's final block. The other families get no success rate: chain and dense "solved"
+is a return rule (the chain's optimal return, a dense return threshold), not a success per episode,
+and Atari has none; their success fields are None and the human tables leave the columns out
+unless a shown row is of a success family. The same correlated-subquery pattern computes these
+values, only for runs of a success family (a CASE skips the subqueries for the others).
+
 Cells are (env, group), where the group is the runs' values of the ``by`` fields: by default
 (agent, explorer); any stored run field (code_version, tag, ...) or a config key such as
 ``agent.learning_rate`` may be used instead, to compare two code versions or two settings.
@@ -22,7 +36,7 @@ from typing import Any, Literal
 
 from rich.table import Table
 from rich.text import Text
-from sqlalchemy import func, or_, select
+from sqlalchemy import case, func, or_, select
 from sqlalchemy.orm import Session
 
 from pnoise_cli.stats import Summary, median, summarize
@@ -55,6 +69,11 @@ class CompareRow:
     Episode counts are training episodes. ``median_episodes_to_solve`` counts each unsolved run at
     its episode cap (``config.protocol.episodes``), so it is a lower bound whenever
     ``unsolved_at_cap`` > 0; ``cap`` is the largest cap among the cell's runs (None if unknown).
+
+    For a SUCCESS_FAMILIES env, ``final_success_rate`` summarizes the runs' final-block success
+    rates (in [0, 1]; over the runs with an evaluation block), and ``successful_eval_episodes`` /
+    ``eval_episodes`` count the successful and all training-time evaluation episodes of the cell's
+    runs, every block included. For other families the three are None (see the module docstring).
     """
 
     env_family: str
@@ -70,6 +89,9 @@ class CompareRow:
     unsolved_at_cap: int
     cap: int | None
     median_solved_train_episodes: float | None
+    final_success_rate: Summary | None = None
+    successful_eval_episodes: int | None = None
+    eval_episodes: int | None = None
     # The cell's (field, value) pairs of the ``by`` fields; with the default by, agent and explorer.
     group: tuple[tuple[str, Any], ...] = ()
 
@@ -165,9 +187,49 @@ def filter_clauses(filters: CompareFilters) -> list[Any]:
     return clauses
 
 
+#: Env families whose evaluation episodes succeed or fail (see the module docstring).
+SUCCESS_FAMILIES = frozenset({"sparse", "fetch"})
+
+
+def _training_eval(episode: Any) -> list[Any]:
+    """Conditions "``episode`` is a training-time evaluation episode of the outer query's run".
+    The evaluation_id test is written as in report.curves.during_training (not imported: curves
+    imports this module), so SQLite reaches the rows by the (run_id, phase, index) index instead
+    of scanning every episode through the evaluation_id index."""
+    return [episode.run_id == Run.id, episode.phase == "eval", func.coalesce(episode.evaluation_id, 0) == 0]
+
+
+def _success_columns() -> list[Any]:
+    """Per-run final-block success rate and successful / all training-time evaluation episodes,
+    as correlated subqueries that a CASE evaluates only for runs of a SUCCESS_FAMILIES env."""
+    # A block's episodes share one global_step (no training steps between them), so the final
+    # block is the first group by descending step. One pass over the run's evaluation rows: a
+    # nested "global_step = (SELECT max ...)" would be evaluated again for every row, since SQLite
+    # does not cache a subquery correlated to the outer run (300 Fetch runs of 2000 evaluation
+    # episodes: 168 s instead of 0.35 s).
+    final_rate = (
+        select(func.avg(case((Episode.solved.is_(True), 1.0), else_=0.0)))
+        .where(*_training_eval(Episode))
+        .group_by(Episode.global_step)
+        .order_by(Episode.global_step.desc())
+        .limit(1)
+    )
+    successful = select(func.count(Episode.id)).where(*_training_eval(Episode), Episode.solved.is_(True))
+    total = select(func.count(Episode.id)).where(*_training_eval(Episode))
+    success_family = Run.env_family.in_(SUCCESS_FAMILIES)
+    return [
+        case((success_family, query.correlate(Run).scalar_subquery()), else_=None).label(name)
+        for name, query in (
+            ("final_success", final_rate),
+            ("eval_successes", successful),
+            ("eval_total", total),
+        )
+    ]
+
+
 def _run_query(filters: CompareFilters, by: Sequence[str] = DEFAULT_BY) -> Any:
-    """The per-run SELECT: outcome columns, episode cap, solved-training-episode count and the
-    ``by`` fields (labelled by_0, by_1, ...)."""
+    """The per-run SELECT: outcome columns, episode cap, solved-training-episode count, the
+    success columns (None outside SUCCESS_FAMILIES) and the ``by`` fields (labelled by_0, by_1, ...)."""
     solved_train = (
         select(func.count(Episode.id))
         .where(Episode.run_id == Run.id, Episode.phase == "train", Episode.solved.is_(True))
@@ -187,6 +249,7 @@ def _run_query(filters: CompareFilters, by: Sequence[str] = DEFAULT_BY) -> Any:
         Run.train_episodes,
         Run.config[("protocol", "episodes")].as_integer().label("cap"),
         solved_train.label("solved_train"),
+        *_success_columns(),
         *(group_column(name).label(f"by_{i}") for i, name in enumerate(by)),
     )
     return stmt.where(*filter_clauses(filters))
@@ -262,6 +325,7 @@ def compare_rows(
             at_cap += 1
         caps = [run.cap for run in runs if run.cap is not None]
         first = runs[0]
+        success = first.env_family in SUCCESS_FAMILIES  # one env per cell, so one family
         rows.append(
             CompareRow(
                 env_family=first.env_family,
@@ -277,6 +341,13 @@ def compare_rows(
                 unsolved_at_cap=at_cap,
                 cap=max(caps) if caps else None,
                 median_solved_train_episodes=median(r.solved_train for r in runs),
+                final_success_rate=(
+                    summarize(r.final_success for r in runs if r.final_success is not None)
+                    if success
+                    else None
+                ),
+                successful_eval_episodes=sum(r.eval_successes or 0 for r in runs) if success else None,
+                eval_episodes=sum(r.eval_total or 0 for r in runs) if success else None,
                 group=tuple(zip(by, groups[key], strict=True)),
             )
         )
@@ -314,8 +385,10 @@ COLUMNS: tuple[str, ...] = (
     "Episodes to solve (median)",
     "Solved train eps (median)",
 )
+#: Appended to COLUMNS when a shown row is of a SUCCESS_FAMILIES env (see shows_success).
+SUCCESS_COLUMNS: tuple[str, ...] = ("Final success median [q25, q75]", "Successful eval episodes k/n")
 # Columns whose cells are numbers, right-aligned in the rich and markdown tables.
-NUMERIC_COLUMNS = frozenset(COLUMNS[3:])
+NUMERIC_COLUMNS = frozenset(COLUMNS[3:] + SUCCESS_COLUMNS)
 
 
 def format_number(value: float | None) -> str:
@@ -337,6 +410,25 @@ def format_final_return(summary: Summary) -> str:
     if summary.n == 0:
         return MISSING
     return f"{format_number(summary.median)} [{format_number(summary.q25)}, {format_number(summary.q75)}]"
+
+
+def format_success_rate(summary: Summary | None) -> str:
+    """The final success rate as 'median [q25, q75]' (fractions in [0, 1]); '-' outside the success
+    families or when no run of the cell has an evaluation block."""
+    return MISSING if summary is None else format_final_return(summary)
+
+
+def format_successful_episodes(row: CompareRow) -> str:
+    """Successful / all training-time evaluation episodes, "245/300"; '-' when there are none."""
+    if row.successful_eval_episodes is None or not row.eval_episodes:
+        return MISSING
+    return f"{row.successful_eval_episodes}/{row.eval_episodes}"
+
+
+def shows_success(rows: Sequence[CompareRow]) -> bool:
+    """Whether the human tables of ``rows`` get the SUCCESS_COLUMNS: only when a row has a success
+    rate, so chain, dense and Atari tables carry no column of dashes."""
+    return any(row.final_success_rate is not None for row in rows)
 
 
 def format_episodes_to_solve(row: CompareRow) -> str:
@@ -368,9 +460,15 @@ def field_header(name: str) -> str:
     return name
 
 
-def columns(by: Sequence[str] = DEFAULT_BY) -> tuple[str, ...]:
-    """The human-readable column headers for a comparison grouped by ``by`` (default: COLUMNS)."""
-    return (COLUMNS[0], *(field_header(name) for name in by), *COLUMNS[3:])
+def columns(by: Sequence[str] = DEFAULT_BY, success: bool = False) -> tuple[str, ...]:
+    """The human-readable column headers for a comparison grouped by ``by`` (default: COLUMNS),
+    followed by SUCCESS_COLUMNS when ``success`` (see shows_success)."""
+    return (
+        COLUMNS[0],
+        *(field_header(name) for name in by),
+        *COLUMNS[3:],
+        *(SUCCESS_COLUMNS if success else ()),
+    )
 
 
 def format_value(value: Any) -> str:
@@ -393,9 +491,9 @@ def _group_values(row: CompareRow, by: Sequence[str]) -> list[Any]:
     return [getattr(row, name) for name in by]
 
 
-def display_cells(row: CompareRow, by: Sequence[str] = DEFAULT_BY) -> list[str]:
-    """The human-readable cells of a row, in the order of ``columns(by)``."""
-    return [
+def display_cells(row: CompareRow, by: Sequence[str] = DEFAULT_BY, success: bool = False) -> list[str]:
+    """The human-readable cells of a row, in the order of ``columns(by, success)``."""
+    cells = [
         row.env_key,
         *(format_value(v) for v in _group_values(row, by)),
         str(row.runs),
@@ -404,6 +502,9 @@ def display_cells(row: CompareRow, by: Sequence[str] = DEFAULT_BY) -> list[str]:
         format_episodes_to_solve(row),
         format_number(row.median_solved_train_episodes),
     ]
+    if success:
+        cells += [format_success_rate(row.final_success_rate), format_successful_episodes(row)]
+    return cells
 
 
 _display_cells = display_cells
@@ -416,7 +517,8 @@ def record_fields(by: Sequence[str] = DEFAULT_BY) -> tuple[str, ...]:
 
 def to_records(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> list[dict[str, Any]]:
     """Flat machine-readable records, one per row: numbers as numbers, None for missing. The
-    group fields sit between env_id and runs (with the default by: agent and explorer)."""
+    group fields sit between env_id and runs (with the default by: agent and explorer). The success
+    fields are always present, None outside SUCCESS_FAMILIES."""
     by = by_of(rows, by)
     return [
         {
@@ -434,9 +536,22 @@ def to_records(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> l
             "unsolved_at_cap": row.unsolved_at_cap,
             "cap": row.cap,
             "solved_train_episodes_median": row.median_solved_train_episodes,
+            **_success_record(row),
         }
         for row in rows
     ]
+
+
+def _success_record(row: CompareRow) -> dict[str, Any]:
+    rate = row.final_success_rate
+    return {
+        "final_success_n": None if rate is None else rate.n,
+        "final_success_median": None if rate is None else rate.median,
+        "final_success_q25": None if rate is None else rate.q25,
+        "final_success_q75": None if rate is None else rate.q75,
+        "successful_eval_episodes": row.successful_eval_episodes,
+        "eval_episodes": row.eval_episodes,
+    }
 
 
 # The keys of to_records with the default by, in order: the csv header.
@@ -456,21 +571,28 @@ RECORD_FIELDS: tuple[str, ...] = (
     "unsolved_at_cap",
     "cap",
     "solved_train_episodes_median",
+    "final_success_n",
+    "final_success_median",
+    "final_success_q25",
+    "final_success_q75",
+    "successful_eval_episodes",
+    "eval_episodes",
 )
 
 
 def render_table(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> Table:
     """A rich Table titled "pnoise compare"."""
     by = by_of(rows, by)
+    success = shows_success(rows)
     table = Table(title="pnoise compare")
     # Text, not str: rich would read "[q25, q75]" (or brackets in an env key) as console markup.
     # The group's names never wrap: a cell is found by them. Numbers may wrap in narrow terminals.
-    for index, name in enumerate(columns(by)):
+    for index, name in enumerate(columns(by, success)):
         table.add_column(
             Text(name), justify="right" if name in NUMERIC_COLUMNS else "left", no_wrap=index <= len(by)
         )
     for row in rows:
-        table.add_row(*(Text(cell) for cell in display_cells(row, by)))
+        table.add_row(*(Text(cell) for cell in display_cells(row, by, success)))
     return table
 
 
@@ -507,11 +629,14 @@ _markdown_cell = markdown_cell
 def render_markdown(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> str:
     """A GitHub pipe table with the same columns and cells as the rich table."""
     by = by_of(rows, by)
-    names = columns(by)
+    success = shows_success(rows)
+    names = columns(by, success)
     header = "| " + " | ".join(markdown_cell(name) for name in names) + " |"
     rule = "|" + "|".join("---:" if name in NUMERIC_COLUMNS else "---" for name in names) + "|"
     lines = [header, rule]
-    lines += ["| " + " | ".join(markdown_cell(c) for c in display_cells(row, by)) + " |" for row in rows]
+    lines += [
+        "| " + " | ".join(markdown_cell(c) for c in display_cells(row, by, success)) + " |" for row in rows
+    ]
     return "\n".join(lines) + "\n"
 
 

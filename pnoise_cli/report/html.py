@@ -44,6 +44,7 @@ from pnoise_cli.report.compare import (
     display_cells,
     filter_clauses,
     format_number,
+    shows_success,
 )
 from pnoise_cli.report.curves import DEFAULT_BINS, binned_panels, noise_panels, selected_runs
 from pnoise_cli.report.summary import database_summary
@@ -89,16 +90,24 @@ def _escaped(cells: Iterable[str]) -> list[str]:
 
 def _compare_section(session: Session, filters: CompareFilters, by: Sequence[str]) -> tuple[str, list[Any]]:
     rows = compare_rows(session, filters, by)
-    names = columns(by)
+    success = shows_success(rows)
+    names = columns(by, success)
     if not rows:
         return "<p>No runs match.</p>", rows
     table = _table(
-        names, (_escaped(display_cells(r, by)) for r in rows), [n in NUMERIC_COLUMNS for n in names]
+        names, (_escaped(display_cells(r, by, success)) for r in rows), [n in NUMERIC_COLUMNS for n in names]
+    )
+    success_note = (
+        " Final success (sparse and Fetch envs): the fraction of the last evaluation block's episodes "
+        "that met the goal, median [25th, 75th percentile] over seeds; successful eval episodes count "
+        "every training-time evaluation block."
+        if success
+        else ""
     )
     note = (
         "<p class=note>Final return: the last evaluation block's mean return (noise off), median "
         "[25th, 75th percentile] over seeds. Episodes to solve: median over seeds, unsolved runs "
-        "counted at the episode cap (a lower bound when flagged).</p>"
+        f"counted at the episode cap (a lower bound when flagged).{success_note}</p>"
     )
     return table + note, rows
 
