@@ -125,12 +125,42 @@ def sweep_axes(env_kwargs: list[str]) -> list[dict[str, Any]]:
     return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*axes.values())]
 
 
-def run_one_cell(config: RunConfig, db: str | None, tag: str | None) -> tuple[int, str, bool, int | None]:
-    """Worker entry point: train one cell quietly in this process."""
+#: Set by the sweep when it is interrupted; a worker checks it before starting a cell (the pool
+#: hands a worker its next cell before the current one ends, so cancelling futures is not enough).
+_sweep_stopped: Any = None
+
+
+def init_sweep_worker(stopped: Any) -> None:
+    global _sweep_stopped
+    _sweep_stopped = stopped
+
+
+def stop_workers(pool: ProcessPoolExecutor, stopped: Any) -> None:
+    """The sweep itself was interrupted. Ctrl-C in a terminal reaches the workers too (one process
+    group), but `kill` of the sweep does not, and leaving the pool would wait for every running
+    cell to end: stop new cells, then SIGTERM the workers, so each marks its run interrupted and
+    exits. The pool's exit then waits for those writes."""
+    stopped.set()
+    # ProcessPoolExecutor has no public handle on its workers; _processes has been there since 3.2
+    # (taken before shutdown, which drops it).
+    workers = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in workers:
+        if process.is_alive():
+            process.terminate()
+
+
+def run_one_cell(
+    config: RunConfig, db: str | None, tag: str | None
+) -> tuple[int, str, bool, int | None] | None:
+    """Worker entry point: train one cell quietly in this process (None: the sweep was stopped
+    before this cell started, so no run was made)."""
     from pnoise_cli.cli import sigterm_as_interrupt
     from pnoise_cli.training import train
     from storage.db import open_database
 
+    if _sweep_stopped is not None and _sweep_stopped.is_set():
+        return None
     sigterm_as_interrupt()
     with open_database(db) as database:
         result = train(config, database, tag=tag, show_progress=False)
@@ -247,22 +277,32 @@ def run_sweep(
         console=stderr,
     )
     context = multiprocessing.get_context("spawn")
-    with progress, ProcessPoolExecutor(max_workers=jobs, mp_context=context) as pool:
+    stopped = context.Event()
+    pool = ProcessPoolExecutor(
+        max_workers=jobs, mp_context=context, initializer=init_sweep_worker, initargs=(stopped,)
+    )
+    with progress, pool:
         task = progress.add_task("sweep", total=len(todo), last="")
         futures = {pool.submit(run_one_cell, c, db, tag): c for c in todo}
-        for future in as_completed(futures):
-            c = futures[future]
-            label = f"{c.agent_name}+{c.explorer_name} {env_key(c.env.id, c.env.kwargs)} seed {c.seed}"
-            try:
-                run_id, status, solved, to_solve = future.result()
-                outcome = f"solved at {to_solve}" if solved else "unsolved"
-                progress.console.print(f"run {run_id} {status}: {label} {outcome}", highlight=False)
-            except Exception as exc:
-                failures += 1
-                progress.console.print(
-                    f"[red]failed[/red]: {label}: {type(exc).__name__}: {exc}", highlight=False
-                )
-            progress.update(task, advance=1, last=label)
+        try:
+            for future in as_completed(futures):
+                c = futures[future]
+                label = f"{c.agent_name}+{c.explorer_name} {env_key(c.env.id, c.env.kwargs)} seed {c.seed}"
+                try:
+                    result = future.result()
+                    assert result is not None  # only a stopped sweep skips cells
+                    run_id, status, solved, to_solve = result
+                    outcome = f"solved at {to_solve}" if solved else "unsolved"
+                    progress.console.print(f"run {run_id} {status}: {label} {outcome}", highlight=False)
+                except Exception as exc:
+                    failures += 1
+                    progress.console.print(
+                        f"[red]failed[/red]: {label}: {type(exc).__name__}: {exc}", highlight=False
+                    )
+                progress.update(task, advance=1, last=label)
+        except KeyboardInterrupt:
+            stop_workers(pool, stopped)
+            raise
     if failures:
         raise UsageError(f"{failures} of {len(todo)} sweep cells failed (marked failed in the database)")
 

@@ -20,6 +20,7 @@ from pnoise_cli import provenance
 from pnoise_cli.agents.base import Agent
 from pnoise_cli.config import RunConfig
 from pnoise_cli.explorers.base import Explorer
+from pnoise_cli.explorers.vector import VectorExplorer
 from pnoise_cli.progress import TrainingProgress
 from pnoise_cli.record_policy import RecordPolicy
 from pnoise_cli.registry import ENVS, Seeds, build_agent, build_explorer, env_key, make_env, solve_rule
@@ -166,13 +167,20 @@ class Recorder:
             "config": json.dumps(self.config.to_dict(), sort_keys=True),
         }
         recorder = EpisodeRecorder(path, metadata)
+        extra = self.extra_channels(trace)
+        # Channels are numbered as they are added: the extra ones come before the steps' own.
+        for topic, schema, _ in extra:
+            recorder.add_channel(topic, schema["title"], schema)
         states = iter(trace.explorer_states)
         next_state = next(states, None)
         for t, (obs, action, reward, terminated, truncated) in enumerate(trace.steps):
             while next_state is not None and next_state[0] <= t:
                 recorder.log_explorer_state(next_state[0], next_state[1])
                 next_state = next(states, None)
-            recorder.log_step(t, obs, action, reward, terminated, truncated)
+            recorder.log_step(t, self.step_observation(obs), action, reward, terminated, truncated)
+        for topic, _, payloads in extra:
+            for t, payload in enumerate(payloads):
+                recorder.log(topic, t, payload)
         for t, frame in enumerate(trace.frames or []):
             recorder.log_frame(t, frame)
         info = recorder.close()
@@ -180,12 +188,21 @@ class Recorder:
             episode_id=episode_id, phase=trace.phase, episode_index=trace.index, info=info
         )
 
+    def step_observation(self, obs: Any) -> Any:
+        """What ``/episode/step`` records as the observation of a step."""
+        return obs
+
+    def extra_channels(self, trace: EpisodeTrace) -> list[tuple[str, dict[str, Any], list[dict[str, Any]]]]:
+        """Topics beyond steps, explorer states and frames: (topic, JSON schema, the payload of
+        each step from t = 0); none here."""
+        return []
+
 
 def save_checkpoint(
     db: Database,
     store: RunStore,
     agent: Agent,
-    explorer: Explorer,
+    explorer: Explorer | VectorExplorer,
     config: RunConfig,
     step: int,
     episode: int,
@@ -278,8 +295,18 @@ class RunOutcome:
         )
 
 
-class Trainer(RunOutcome):
-    """One run of the protocol; ``run()`` returns when the budget is spent or the run is solved."""
+class TrainingLoop(RunOutcome):
+    """What both training loops share (``Trainer``, and ``VectorTrainer`` for Fetch): the run's
+    setup (seeds, record policy, solve rule, run row, recorder), its budget, metrics, episode rows,
+    heartbeats, checkpoints, evaluation rollouts and the frame of ``run()``. Subclasses build the
+    envs, agent and explorer (``build``) and run the loop itself (``loop``)."""
+
+    recorder_type: type[Recorder] = Recorder
+    #: Training envs; the evaluation env comes after them, so its seed is the env seed + this.
+    num_envs: int = 1
+    agent: Agent
+    explorer: Explorer | VectorExplorer
+    eval_env: gym.Env
 
     def __init__(
         self,
@@ -297,28 +324,30 @@ class Trainer(RunOutcome):
         torch.set_num_threads(config.protocol.threads)
         self.seeds = Seeds.from_seed(config.seed)
         self.record = record or RecordPolicy()
-        # Only the env whose episodes are recorded renders: rendering is slow.
-        self.env = make_env(config, render=record_frames and self.record.records("train"))
-        self.eval_env = make_env(config, render=record_frames and self.record.records("eval"))
-        self.agent = build_agent(config, self.env, self.seeds)
-        self.explorer = build_explorer(config, self.agent, self.seeds)
+        self.build(record_frames)
         self.rule: SolveRule | None = solve_rule(config)
         self.tracker: SolveTracker | None = self.rule.tracker() if self.rule else None
         self.show_progress = show_progress
         self.store = create_run_store(db, config, name=name, tag=tag)
-        self.recorder = Recorder(self.store, db, config, self.record, frames=record_frames)
+        self.recorder = self.recorder_type(self.store, db, config, self.record, frames=record_frames)
         self.global_step = 0
         self.train_episodes = 0
         self.eval_episodes = 0
         self.final_eval_return: float | None = None
         self._metric_time, self._metric_step = time.perf_counter(), 0
+        self._last_beat = time.monotonic()
+
+    def build(self, record_frames: bool) -> None:
+        """Make the envs, the agent and the explorer (in that order: the agent needs an env)."""
+        raise NotImplementedError
+
+    def loop(self, progress: TrainingProgress) -> None:
+        """Train until ``budget_left()`` says stop."""
+        raise NotImplementedError
 
     @property
     def run_id(self) -> int:
         return self.store.run_id
-
-    def solved_by_rule(self, result: EpisodeResult) -> bool:
-        return self.rule is not None and self.rule.episode_solved(result.episode_return, result.reached_goal)
 
     @property
     def solved(self) -> bool:
@@ -335,6 +364,135 @@ class Trainer(RunOutcome):
         if p.steps is not None and self.global_step >= p.steps:
             return False
         return not (p.stop_when_solved and self.solved)
+
+    def after_env_step(self, losses: dict[str, float] | None) -> None:
+        """What is due once ``global_step`` has counted an env step: metrics, an evaluation block."""
+        p = self.config.protocol
+        if self.global_step % p.metrics_every_steps == 0:
+            self.log_metrics(losses)
+        if p.eval_every_steps and self.global_step % p.eval_every_steps == 0:
+            # A separate env, so evaluating mid-episode leaves the training episodes as they are.
+            self.evaluate()
+
+    def evaluate(self) -> Any:
+        """An evaluation block in ``eval_env`` (see ``eval_rollout``)."""
+        raise NotImplementedError
+
+    def eval_rollout(self, index: int, trace: EpisodeTrace | None, on_step: Any = None) -> EpisodeResult:
+        """Evaluation episode ``index``: ``agent.eval_action``, never the explorer, so noise is off."""
+        return run_episode(
+            self.eval_env,
+            self.agent.eval_action,
+            seed=self.seeds.env + self.num_envs if index == 0 else None,
+            trace=trace,
+            on_step=on_step,
+            explorer_state=lambda: {"exploration_on": 0},
+            env_action=self.agent.env_action,
+        )
+
+    def log_metrics(self, losses: dict[str, float] | None) -> None:
+        now = time.perf_counter()
+        steps_per_second = (self.global_step - self._metric_step) / max(now - self._metric_time, 1e-9)
+        self._metric_time, self._metric_step = now, self.global_step
+        self.store.add_metric(self.global_step, "steps_per_second", steps_per_second)
+        for key, value in {**(losses or {}), **self.explorer_numbers()}.items():
+            self.store.add_metric(self.global_step, key, value)
+
+    def explorer_numbers(self) -> dict[str, float]:
+        state = {**self.explorer.state(), **self.agent.explorer_state()}
+        return {k: float(v) for k, v in state.items() if v is not None}
+
+    def episode_fields(
+        self,
+        phase: str,
+        index: int,
+        episode_return: float,
+        length: int,
+        solved: bool,
+        state: dict[str, float | None],
+    ) -> dict[str, Any]:
+        """An episode row, with the explorer's ``state`` (training episodes: at their start)."""
+        return {
+            "phase": phase,
+            "index": index,
+            "global_step": self.global_step,
+            "return_": episode_return,
+            "length": length,
+            "solved": solved,
+            "epsilon": state.get("epsilon"),
+            "sigma": state.get("sigma"),
+            "distance": state.get("distance"),
+        }
+
+    def store_episode(self, fields: dict[str, Any], trace: EpisodeTrace | None) -> None:
+        """Buffered insert, unless a recording must point at the row: then insert it now."""
+        if trace is not None and (self.record.wants(trace.phase, trace.index) or self.record.wants_last):
+            self.recorder.finish_episode(trace, self.store.add_episode_now(**fields))
+        else:
+            self.store.add_episode(**fields)
+
+    def checkpoint(self) -> None:
+        save_checkpoint(
+            self.db, self.store, self.agent, self.explorer, self.config, self.global_step, self.train_episodes
+        )
+
+    def heartbeat(self) -> None:
+        self.store.heartbeat(
+            total_steps=self.global_step,
+            train_episodes=self.train_episodes,
+            solved=self.solved,
+            episodes_to_solve=self.episodes_to_solve,
+            final_eval_return=self.final_eval_return,
+        )
+
+    def heartbeat_if_due(self) -> None:
+        if time.monotonic() - self._last_beat > HEARTBEAT_SECONDS:
+            self.heartbeat()
+            self._last_beat = time.monotonic()
+
+    def update_progress(self, progress: TrainingProgress, last_return: float) -> None:
+        progress.update(
+            episodes=self.train_episodes,
+            steps=self.global_step,
+            last_return=last_return,
+            eval_return=self.final_eval_return,
+            explorer=self.explorer_numbers(),
+            solved=self.solved,
+        )
+
+    def run(self) -> TrainResult:
+        status, error = "finished", None
+        self._metric_time, self._metric_step = time.perf_counter(), 0
+        self._last_beat = time.monotonic()
+        progress = TrainingProgress(self.config, enabled=self.show_progress, run_id=self.run_id)
+        try:
+            with progress:
+                self.loop(progress)
+        except KeyboardInterrupt:
+            status, error = "interrupted", "interrupted by the user (Ctrl-C or SIGTERM)"
+            raise
+        except Exception as exc:
+            status, error = "failed", f"{type(exc).__name__}: {exc}"
+            raise
+        finally:
+            self.close(status, error)
+        return self.result(status)
+
+
+class Trainer(TrainingLoop):
+    """One run of the protocol; ``run()`` returns when the budget is spent or the run is solved."""
+
+    explorer: Explorer
+
+    def build(self, record_frames: bool) -> None:
+        # Only the env whose episodes are recorded renders: rendering is slow.
+        self.env = make_env(self.config, render=record_frames and self.record.records("train"))
+        self.eval_env = make_env(self.config, render=record_frames and self.record.records("eval"))
+        self.agent = build_agent(self.config, self.env, self.seeds)
+        self.explorer = build_explorer(self.config, self.agent, self.seeds)
+
+    def solved_by_rule(self, result: EpisodeResult) -> bool:
+        return self.rule is not None and self.rule.episode_solved(result.episode_return, result.reached_goal)
 
     def step_budget_spent(self) -> bool:
         steps = self.config.protocol.steps
@@ -357,24 +515,7 @@ class Trainer(RunOutcome):
         self.global_step += 1
         losses = self.agent.learn(self.global_step, self.train_episodes)
         self.explorer.after_step(self.global_step)
-        p = self.config.protocol
-        if self.global_step % p.metrics_every_steps == 0:
-            self.log_metrics(losses)
-        if p.eval_every_steps and self.global_step % p.eval_every_steps == 0:
-            # A separate env, so evaluating mid-episode leaves the training episode as it is.
-            self.evaluate()
-
-    def log_metrics(self, losses: dict[str, float] | None) -> None:
-        now = time.perf_counter()
-        steps_per_second = (self.global_step - self._metric_step) / max(now - self._metric_time, 1e-9)
-        self._metric_time, self._metric_step = now, self.global_step
-        self.store.add_metric(self.global_step, "steps_per_second", steps_per_second)
-        for key, value in {**(losses or {}), **self.explorer_numbers()}.items():
-            self.store.add_metric(self.global_step, key, value)
-
-    def explorer_numbers(self) -> dict[str, float]:
-        state = {**self.explorer.state(), **self.agent.explorer_state()}
-        return {k: float(v) for k, v in state.items() if v is not None}
+        self.after_env_step(losses)
 
     def train_episode(self) -> EpisodeResult:
         index = self.train_episodes
@@ -393,8 +534,7 @@ class Trainer(RunOutcome):
             should_stop=self.step_budget_spent,
         )
         self.train_episodes += 1
-        fields = self.episode_fields("train", index, result, state_at_start)
-        self.store_episode(fields, trace)
+        self.store_episode(self.result_fields("train", index, result, state_at_start), trace)
         return result
 
     def evaluate(self) -> list[EpisodeResult]:
@@ -403,17 +543,9 @@ class Trainer(RunOutcome):
         for _ in range(self.config.protocol.eval_episodes):
             index = self.eval_episodes
             trace = self.recorder.new_trace("eval", index)
-            result = run_episode(
-                self.eval_env,
-                self.agent.eval_action,
-                seed=self.seeds.env + 1 if index == 0 else None,
-                trace=trace,
-                explorer_state=lambda: {"exploration_on": 0},
-                env_action=self.agent.env_action,
-            )
+            result = self.eval_rollout(index, trace)
             self.eval_episodes += 1
-            fields = self.episode_fields("eval", index, result, self.explorer.state())
-            self.store_episode(fields, trace)
+            self.store_episode(self.result_fields("eval", index, result, self.explorer.state()), trace)
             results.append(result)
         if results:
             returns = [r.episode_return for r in results]
@@ -424,80 +556,23 @@ class Trainer(RunOutcome):
                 )
         return results
 
-    def episode_fields(
+    def result_fields(
         self, phase: str, index: int, result: EpisodeResult, state: dict[str, float | None]
     ) -> dict[str, Any]:
-        return {
-            "phase": phase,
-            "index": index,
-            "global_step": self.global_step,
-            "return_": result.episode_return,
-            "length": result.length,
-            "solved": self.solved_by_rule(result),
-            "epsilon": state.get("epsilon"),
-            "sigma": state.get("sigma"),
-            "distance": state.get("distance"),
-        }
+        """The episode row of a finished rollout, judged by the solve rule."""
+        solved = self.solved_by_rule(result)
+        return self.episode_fields(phase, index, result.episode_return, result.length, solved, state)
 
-    def store_episode(self, fields: dict[str, Any], trace: EpisodeTrace | None) -> None:
-        """Buffered insert, unless a recording must point at the row: then insert it now."""
-        needs_id = trace is not None and (
-            self.record.wants(trace.phase, trace.index) or self.record.wants_last
-        )
-        if needs_id:
-            assert trace is not None
-            self.recorder.finish_episode(trace, self.store.add_episode_now(**fields))
-        else:
-            self.store.add_episode(**fields)
-
-    def heartbeat(self) -> None:
-        self.store.heartbeat(
-            total_steps=self.global_step,
-            train_episodes=self.train_episodes,
-            solved=self.solved,
-            episodes_to_solve=self.episodes_to_solve,
-            final_eval_return=self.final_eval_return,
-        )
-
-    def run(self) -> TrainResult:
+    def loop(self, progress: TrainingProgress) -> None:
         p = self.config.protocol
-        status, error = "finished", None
-        self._metric_time, self._metric_step = time.perf_counter(), 0
-        last_beat = time.monotonic()
-        progress = TrainingProgress(self.config, enabled=self.show_progress, run_id=self.run_id)
-        try:
-            with progress:
-                while self.budget_left():
-                    result = self.train_episode()
-                    if p.eval_every_episodes and self.train_episodes % p.eval_every_episodes == 0:
-                        self.evaluate()
-                    progress.update(
-                        episodes=self.train_episodes,
-                        steps=self.global_step,
-                        last_return=result.episode_return,
-                        eval_return=self.final_eval_return,
-                        explorer=self.explorer_numbers(),
-                        solved=self.solved,
-                    )
-                    if p.checkpoint_every_episodes and self.train_episodes % p.checkpoint_every_episodes == 0:
-                        self.checkpoint()
-                    if time.monotonic() - last_beat > HEARTBEAT_SECONDS:
-                        self.heartbeat()
-                        last_beat = time.monotonic()
-        except KeyboardInterrupt:
-            status, error = "interrupted", "interrupted by the user (Ctrl-C or SIGTERM)"
-            raise
-        except Exception as exc:
-            status, error = "failed", f"{type(exc).__name__}: {exc}"
-            raise
-        finally:
-            self.close(status, error)
-        return self.result(status)
-
-    def checkpoint(self) -> None:
-        save_checkpoint(
-            self.db, self.store, self.agent, self.explorer, self.config, self.global_step, self.train_episodes
-        )
+        while self.budget_left():
+            result = self.train_episode()
+            if p.eval_every_episodes and self.train_episodes % p.eval_every_episodes == 0:
+                self.evaluate()
+            self.update_progress(progress, result.episode_return)
+            if p.checkpoint_every_episodes and self.train_episodes % p.checkpoint_every_episodes == 0:
+                self.checkpoint()
+            self.heartbeat_if_due()
 
     def close_envs(self) -> None:
         self.env.close()

@@ -26,8 +26,6 @@ A run stops at the step (or episode) budget; episodes still running then are not
 
 from __future__ import annotations
 
-import json
-import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from functools import partial
@@ -35,7 +33,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, VectorEnv
 
 from pnoise_cli.agents.base import Agent
@@ -45,21 +42,15 @@ from pnoise_cli.explorers.vector import PerEnvExplorers, VectorExplorer, VectorP
 from pnoise_cli.goal_metrics import FinalSuccessRule, step_success
 from pnoise_cli.progress import TrainingProgress
 from pnoise_cli.record_policy import RecordPolicy
-from pnoise_cli.registry import ENVS, Seeds, build_agent, build_explorer, env_key, make_env, solve_rule
-from pnoise_cli.solve import SolveRule, SolveTracker
+from pnoise_cli.registry import ENVS, Seeds, build_agent, build_explorer, make_env
 from pnoise_cli.training import (
-    HEARTBEAT_SECONDS,
     EpisodeTrace,
     Recorder,
-    RunOutcome,
+    TrainingLoop,
     TrainResult,
-    create_run_store,
-    run_episode,
-    save_checkpoint,
     small_frame,
 )
 from storage.db import Database
-from storage.recording import EpisodeRecorder
 
 #: The env families trained by this loop (``training.train`` routes them here).
 VECTOR_FAMILIES = ("fetch",)
@@ -121,43 +112,18 @@ class GoalRecorder(Recorder):
             return None
         return GoalEpisodeTrace(phase, index, frames=[] if self.frames else None)
 
-    def write(self, trace: EpisodeTrace, episode_id: int | None) -> None:
-        folder = self.db.ensure_data_dir() / "runs" / str(self.store.run_id)
-        folder.mkdir(parents=True, exist_ok=True)
-        path = folder / f"{self.file_prefix or trace.phase}-{trace.index:06d}.mcap"
-        metadata = {
-            "run_id": str(self.store.run_id),
-            "agent": self.config.agent_name,
-            "explorer": self.config.explorer_name,
-            "env": env_key(self.config.env.id, self.config.env.kwargs),
-            "seed": str(self.config.seed),
-            "phase": trace.phase,
-            "episode_index": str(trace.index),
-            "config": json.dumps(self.config.to_dict(), sort_keys=True),
-        }
-        recorder = EpisodeRecorder(path, metadata)
+    def step_observation(self, obs: Any) -> Any:
+        return observation_part(obs)
+
+    def extra_channels(self, trace: EpisodeTrace) -> list[tuple[str, dict[str, Any], list[dict[str, Any]]]]:
         goals = getattr(trace, "goals", [])
-        if goals:
-            recorder.add_channel(GOAL_TOPIC, GOAL_SCHEMA["title"], GOAL_SCHEMA)
-        states = iter(trace.explorer_states)
-        next_state = next(states, None)
-        for t, (obs, action, reward, terminated, truncated) in enumerate(trace.steps):
-            while next_state is not None and next_state[0] <= t:
-                recorder.log_explorer_state(next_state[0], next_state[1])
-                next_state = next(states, None)
-            recorder.log_step(t, observation_part(obs), action, reward, terminated, truncated)
-        for t, (desired, achieved, success) in enumerate(goals):
-            recorder.log(
-                GOAL_TOPIC,
-                t,
-                {"t": t, "desired_goal": desired, "achieved_goal": achieved, "is_success": bool(success)},
-            )
-        for t, frame in enumerate(trace.frames or []):
-            recorder.log_frame(t, frame)
-        info = recorder.close()
-        self.store.add_recording(
-            episode_id=episode_id, phase=trace.phase, episode_index=trace.index, info=info
-        )
+        if not goals:
+            return []
+        payloads = [
+            {"t": t, "desired_goal": desired, "achieved_goal": achieved, "is_success": bool(success)}
+            for t, (desired, achieved, success) in enumerate(goals)
+        ]
+        return [(GOAL_TOPIC, GOAL_SCHEMA, payloads)]
 
 
 # -- building ------------------------------------------------------------------------------------
@@ -212,8 +178,11 @@ class RunningEpisode:
 # -- the loop ------------------------------------------------------------------------------------
 
 
-class VectorTrainer(RunOutcome):
+class VectorTrainer(TrainingLoop):
     """One run with K parallel envs; ``run()`` returns when the budget is spent."""
+
+    recorder_type = GoalRecorder
+    explorer: VectorExplorer
 
     def __init__(
         self,
@@ -227,13 +196,26 @@ class VectorTrainer(RunOutcome):
         show_progress: bool = True,
         env_factory: EnvFactory | None = None,
     ) -> None:
-        self.config = config
-        self.db = db
-        torch.set_num_threads(config.protocol.threads)
-        self.seeds = Seeds.from_seed(config.seed)
-        self.record = record or RecordPolicy()
+        self.env_factory = env_factory or partial(default_env_factory, config)  # for build()
+        super().__init__(
+            config,
+            db,
+            name=name,
+            tag=tag,
+            record=record,
+            record_frames=record_frames,
+            show_progress=show_progress,
+        )
+        self.vector_steps = 0
+        self.episodes_started = 0
+        self.final_success_rate: float | None = None
+        self.last_return: float = 0.0
+        self.last_losses: dict[str, float] | None = None
+        self.running: list[RunningEpisode] = []
+
+    def build(self, record_frames: bool) -> None:
+        config, factory = self.config, self.env_factory
         self.num_envs = num_envs_of(config)
-        factory = env_factory or partial(default_env_factory, config)
         render_train = record_frames and self.record.records("train")
         self.envs = make_vector_env(
             [partial(factory, k, render_train) for k in range(self.num_envs)],
@@ -245,34 +227,6 @@ class VectorTrainer(RunOutcome):
             # The env's reward function, for HER (compute_reward is stateless in the goal envs).
             self.agent.set_reward_function(self.eval_env.unwrapped.compute_reward)  # type: ignore[attr-defined]
         self.explorer = build_vector_explorer(config, self.agent, self.seeds, self.num_envs)
-        self.rule: SolveRule | None = solve_rule(config)
-        self.tracker: SolveTracker | None = self.rule.tracker() if self.rule else None
-        self.show_progress = show_progress
-        self.store = create_run_store(db, config, name=name, tag=tag)
-        self.recorder = GoalRecorder(self.store, db, config, self.record, frames=record_frames)
-        self.global_step = 0
-        self.vector_steps = 0
-        self.train_episodes = 0
-        self.episodes_started = 0
-        self.eval_episodes = 0
-        self.final_eval_return: float | None = None
-        self.final_success_rate: float | None = None
-        self.last_return: float = 0.0
-        self.last_losses: dict[str, float] | None = None
-        self.running: list[RunningEpisode] = []
-        self._metric_time, self._metric_step = time.perf_counter(), 0
-
-    @property
-    def run_id(self) -> int:
-        return self.store.run_id
-
-    @property
-    def solved(self) -> bool:
-        return self.tracker is not None and self.tracker.solved
-
-    @property
-    def episodes_to_solve(self) -> int | None:
-        return None if self.tracker is None else self.tracker.episodes_to_solve
 
     def episode_solved(self, episode_return: float, reached_goal: bool, final_success: bool) -> bool:
         """The solve rule's verdict; goal tasks (FinalSuccessRule) judge by the final step."""
@@ -280,14 +234,6 @@ class VectorTrainer(RunOutcome):
             return False
         success = final_success if isinstance(self.rule, FinalSuccessRule) else reached_goal
         return self.rule.episode_solved(episode_return, success)
-
-    def budget_left(self) -> bool:
-        p = self.config.protocol
-        if p.episodes is not None and self.train_episodes >= p.episodes:
-            return False
-        if p.steps is not None and self.global_step >= p.steps:
-            return False
-        return not (p.stop_when_solved and self.solved)
 
     # -- training episodes --------------------------------------------------------------------
 
@@ -308,8 +254,9 @@ class VectorTrainer(RunOutcome):
         self.train_episodes += 1
         self.last_return = episode.episode_return
         solved = self.episode_solved(episode.episode_return, episode.reached_goal, episode.final_success)
-        fields = self.episode_fields("train", episode.index, episode.episode_return, episode.length, solved)
-        fields.update(self.state_fields(episode.state_at_start))
+        fields = self.episode_fields(
+            "train", episode.index, episode.episode_return, episode.length, solved, episode.state_at_start
+        )
         self.store_episode(fields, episode.trace)
         p = self.config.protocol
         if p.checkpoint_every_episodes and self.train_episodes % p.checkpoint_every_episodes == 0:
@@ -376,11 +323,7 @@ class VectorTrainer(RunOutcome):
         losses = self.agent.learn(self.global_step, self.train_episodes)
         if losses:
             self.last_losses = losses
-        p = self.config.protocol
-        if self.global_step % p.metrics_every_steps == 0:
-            self.log_metrics()
-        if p.eval_every_steps and self.global_step % p.eval_every_steps == 0:
-            self.evaluate()
+        self.after_env_step(self.last_losses)
 
     def collect_frames(self) -> None:
         """The rendered frame of each env's current state, for the traces that record frames."""
@@ -417,20 +360,13 @@ class VectorTrainer(RunOutcome):
                 if trace is not None:
                     trace.add_goals(obs, last["success"])
 
-            result = run_episode(
-                self.eval_env,
-                self.agent.eval_action,
-                seed=self.seeds.env + self.num_envs if index == 0 else None,
-                trace=trace,
-                on_step=on_step,
-                explorer_state=lambda: {"exploration_on": 0},
-                env_action=self.agent.env_action,
-            )
+            result = self.eval_rollout(index, trace, on_step)
             self.eval_episodes += 1
             solved = self.episode_solved(result.episode_return, result.reached_goal, last["success"])
-            fields = self.episode_fields("eval", index, result.episode_return, result.length, solved)
-            fields.update(self.state_fields(self.explorer.state()))
-            self.store_episode(fields, trace)
+            state = self.explorer.state()
+            self.store_episode(
+                self.episode_fields("eval", index, result.episode_return, result.length, solved, state), trace
+            )
             flags.append(solved)
             returns.append(result.episode_return)
         if flags:
@@ -442,101 +378,16 @@ class VectorTrainer(RunOutcome):
                 self.tracker.record_block(flags, returns, self.train_episodes)
         return flags
 
-    # -- storage ------------------------------------------------------------------------------
-
-    def episode_fields(
-        self, phase: str, index: int, episode_return: float, length: int, solved: bool
-    ) -> dict[str, Any]:
-        return {
-            "phase": phase,
-            "index": index,
-            "global_step": self.global_step,
-            "return_": episode_return,
-            "length": length,
-            "solved": solved,
-        }
-
-    @staticmethod
-    def state_fields(state: dict[str, float | None]) -> dict[str, Any]:
-        return {
-            "epsilon": state.get("epsilon"),
-            "sigma": state.get("sigma"),
-            "distance": state.get("distance"),
-        }
-
-    def store_episode(self, fields: dict[str, Any], trace: EpisodeTrace | None) -> None:
-        """Buffered insert, unless a recording must point at the row: then insert it now."""
-        if trace is not None and (self.record.wants(trace.phase, trace.index) or self.record.wants_last):
-            self.recorder.finish_episode(trace, self.store.add_episode_now(**fields))
-        else:
-            self.store.add_episode(**fields)
-
-    def explorer_numbers(self) -> dict[str, float]:
-        state = {**self.explorer.state(), **self.agent.explorer_state()}
-        return {k: float(v) for k, v in state.items() if v is not None}
-
-    def log_metrics(self) -> None:
-        now = time.perf_counter()
-        steps_per_second = (self.global_step - self._metric_step) / max(now - self._metric_time, 1e-9)
-        self._metric_time, self._metric_step = now, self.global_step
-        self.store.add_metric(self.global_step, "steps_per_second", steps_per_second)
-        for key, value in {**(self.last_losses or {}), **self.explorer_numbers()}.items():
-            self.store.add_metric(self.global_step, key, value)
-
-    def heartbeat(self) -> None:
-        self.store.heartbeat(
-            total_steps=self.global_step,
-            train_episodes=self.train_episodes,
-            solved=self.solved,
-            episodes_to_solve=self.episodes_to_solve,
-            final_eval_return=self.final_eval_return,
-        )
-
-    def checkpoint(self) -> None:
-        save_checkpoint(
-            self.db,
-            self.store,
-            self.agent,
-            self.explorer,  # type: ignore[arg-type]
-            self.config,
-            self.global_step,
-            self.train_episodes,
-        )
-
     # -- the run ------------------------------------------------------------------------------
 
-    def run(self) -> TrainResult:
-        status, error = "finished", None
-        self._metric_time, self._metric_step = time.perf_counter(), 0
-        last_beat = time.monotonic()
-        progress = TrainingProgress(self.config, enabled=self.show_progress, run_id=self.run_id)
-        try:
-            with progress:
-                obs, _ = self.envs.reset(seed=self.seeds.env)  # env k gets seed + k
-                for k in range(self.num_envs):
-                    self.start_episode(k)
-                while self.budget_left():
-                    obs = self.vector_step(obs)
-                    progress.update(
-                        episodes=self.train_episodes,
-                        steps=self.global_step,
-                        last_return=self.last_return,
-                        eval_return=self.final_eval_return,
-                        explorer=self.explorer_numbers(),
-                        solved=self.solved,
-                    )
-                    if time.monotonic() - last_beat > HEARTBEAT_SECONDS:
-                        self.heartbeat()
-                        last_beat = time.monotonic()
-        except KeyboardInterrupt:
-            status, error = "interrupted", "interrupted by the user (Ctrl-C or SIGTERM)"
-            raise
-        except Exception as exc:
-            status, error = "failed", f"{type(exc).__name__}: {exc}"
-            raise
-        finally:
-            self.close(status, error)
-        return self.result(status)
+    def loop(self, progress: TrainingProgress) -> None:
+        obs, _ = self.envs.reset(seed=self.seeds.env)  # env k gets seed + k
+        for k in range(self.num_envs):
+            self.start_episode(k)
+        while self.budget_left():
+            obs = self.vector_step(obs)
+            self.update_progress(progress, self.last_return)
+            self.heartbeat_if_due()
 
     def close_envs(self) -> None:
         self.envs.close()

@@ -8,8 +8,8 @@ import csv
 import io
 import json
 from collections.abc import Iterator
-from itertools import count
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -32,52 +32,26 @@ from pnoise_cli.report.aggregate import (
 from pnoise_cli.report.compare import CompareFilters, compare_rows, record_fields, render, to_records
 from storage.db import open_database
 from storage.models import Episode, Evaluation, Run
-
-_ids = count()
+from tests import helpers
 
 
 def add_run(
     session: Session,
     *,
-    env_id: str = "Chain-v0",
-    n: int | None = 10,
-    family: str = "chain",
     agent: str = "dqn",
     explorer: str = "param",
-    final: float | None = 12.0,
-    code_version: str = "v1",
     learning_rate: float = 1e-3,
-    status: str = "finished",
+    **fields: Any,
 ) -> Run:
-    kwargs = {"n": n} if n is not None else {}
-    key = f"{env_id}(n={n})" if n is not None else env_id
-    seed = next(_ids)
-    run = Run(
-        agent=agent,
-        explorer=explorer,
-        env_id=env_id,
-        env_family=family,
-        env_kwargs=kwargs,
-        env_key=key,
-        seed=seed,
-        config={
-            "agent_name": agent,
-            "explorer_name": explorer,
-            "env": {"id": env_id, "kwargs": kwargs},
-            "seed": seed,
-            "agent": {"learning_rate": learning_rate, "hidden_sizes": [16, 16]},
-            "explorer": {},
-            "protocol": {"episodes": 2000},
-        },
-        config_hash=f"{seed:064d}",
-        status=status,
-        code_version=code_version,
-        host="test",
-        final_eval_return=final,
-    )
-    session.add(run)
-    session.flush()
-    return run
+    """A run (``helpers.add_run``) with an agent config to group by (``compare --by``)."""
+    config = {
+        "agent_name": agent,
+        "explorer_name": explorer,
+        "agent": {"learning_rate": learning_rate, "hidden_sizes": [16, 16]},
+        "explorer": {},
+        "protocol": {"episodes": 2000},
+    }
+    return helpers.add_run(session, agent=agent, explorer=explorer, config=config, **fields)
 
 
 @pytest.fixture

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import signal
 import sqlite3
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -271,3 +273,58 @@ def test_console_script_exits_2_without_traceback(tmp_path: Path) -> None:
         "error: unknown agent 'nope'; choose one of: dqn, bootstrapped-dqn, ddpg, dqn-policy-head, her"
     ]
     assert not (tmp_path / "x.db").exists()
+
+
+def test_kill_of_a_sweep_interrupts_its_workers_and_starts_no_more_cells(tmp_path: Path) -> None:
+    """`kill` reaches the sweep process only (unlike Ctrl-C in a terminal): it must stop its
+    workers, mark their runs interrupted, skip the cells not started and exit 130."""
+    db = str(tmp_path / "killed.db")
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "pnoise_cli",
+            "sweep",
+            "--explore",
+            "eps-greedy",
+            "--env-kwarg",
+            "n=50",
+            "--seeds",
+            "3",
+            "--episodes",
+            "100000",
+            "--jobs",
+            "2",
+            "--db",
+            db,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            time.sleep(0.5)
+            if not Path(db).exists():  # (connecting would create it)
+                continue
+            try:  # the file may exist before its tables do, or be locked by a writer
+                writing = query(db, "SELECT count(DISTINCT run_id) FROM episodes") == [(2,)]
+            except sqlite3.OperationalError:
+                continue
+            if writing:
+                break
+        else:
+            raise AssertionError("the sweep's two workers did not start writing episodes within 120 s")
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, err
+    assert (
+        query(db, "SELECT status, error FROM runs ORDER BY id")
+        == [("interrupted", "interrupted by the user (Ctrl-C or SIGTERM)")] * 2
+    )
+    assert query(db, "PRAGMA integrity_check") == [("ok",)]

@@ -8,7 +8,6 @@ import io
 import json
 from collections.abc import Iterator
 from datetime import datetime
-from itertools import count
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +31,7 @@ from pnoise_cli.report.compare import (
 from pnoise_cli.report.summary import database_summary, render_summary
 from pnoise_cli.stats import Summary, iqr, median, summarize
 from storage.models import Base, Episode, Evaluation, Run
+from tests.helpers import add_run
 
 # -- stats --------------------------------------------------------------------------------------
 
@@ -63,18 +63,11 @@ def test_summarize() -> None:
 
 # -- a database with known runs -----------------------------------------------------------------
 
-_seeds = count()
-
 
 def _add_run(
     session: Session,
     *,
-    env_id: str = "Chain-v0",
-    kwargs: dict[str, Any] | None = None,
-    family: str = "chain",
-    agent: str = "dqn",
     explorer: str = "eps-greedy",
-    status: str = "finished",
     final: float | None = None,
     solved_at: int | None = None,
     cap: int | None = 2000,
@@ -82,41 +75,23 @@ def _add_run(
     solved_train: int = 0,
     unsolved_train: int = 0,
     solved_eval: int = 0,
-    tag: str | None = None,
-    ended: datetime | None = None,
+    **fields: Any,
 ) -> Run:
-    """A run with ``solved_train`` solved and ``unsolved_train`` unsolved training episodes and
-    ``solved_eval`` solved evaluation episodes (which must not count as solved training episodes)."""
-    kwargs = {"n": 10} if kwargs is None and env_id == "Chain-v0" else (kwargs or {})
-    key = env_id + ("(" + ",".join(f"{k}={v}" for k, v in sorted(kwargs.items())) + ")" if kwargs else "")
-    seed = next(_seeds)
-    run = Run(
-        tag=tag,
-        agent=agent,
+    """A run (``helpers.add_run``) with ``solved_train`` solved and ``unsolved_train`` unsolved
+    training episodes and ``solved_eval`` solved evaluation episodes (which must not count as solved
+    training episodes)."""
+    run = add_run(
+        session,
         explorer=explorer,
-        env_id=env_id,
-        env_family=family,
-        env_kwargs=kwargs,
-        env_key=key,
-        seed=seed,
-        config={
-            "env": {"id": env_id, "kwargs": kwargs},
-            "protocol": {"episodes": cap, "steps": None, "solve_window": 100, "stop_when_solved": True},
-            "seed": seed,
-        },
-        config_hash=f"{seed:064d}",
-        status=status,
+        final=final,
         code_version="test",
-        host="test",
+        config={"protocol": {"episodes": cap, "steps": None, "solve_window": 100, "stop_when_solved": True}},
         train_episodes=train_episodes,
         total_steps=10 * train_episodes,
         solved=solved_at is not None,
         episodes_to_solve=solved_at,
-        final_eval_return=final,
-        ended=ended,
+        **fields,
     )
-    session.add(run)
-    session.flush()
     flags = [True] * solved_train + [False] * unsolved_train
     episodes = [("train", i, solved) for i, solved in enumerate(flags)]
     episodes += [("eval", i, True) for i in range(solved_eval)]
@@ -140,14 +115,16 @@ def session(tmp_path: Path) -> Iterator[Session]:
 def db(session: Session) -> Session:
     """Cells inserted out of their expected order, so the sort has work to do."""
     # CartPole-v1, step-capped protocol (no episode cap): the unsolved run counts at its 300 episodes.
-    _add_run(session, env_id="CartPole-v1", family="classic", final=500.0, solved_at=80, cap=None)
-    _add_run(session, env_id="CartPole-v1", family="classic", final=20.0, cap=None, train_episodes=300)
+    _add_run(session, env_id="CartPole-v1", n=None, family="classic", final=500.0, solved_at=80, cap=None)
+    _add_run(
+        session, env_id="CartPole-v1", n=None, family="classic", final=20.0, cap=None, train_episodes=300
+    )
     # Chain n=100: nobody solved within the cap of 500.
-    _add_run(session, kwargs={"n": 100}, final=0.001, cap=500, train_episodes=500)
-    _add_run(session, kwargs={"n": 100}, final=0.0, cap=500, train_episodes=500)
+    _add_run(session, n=100, final=0.001, cap=500, train_episodes=500)
+    _add_run(session, n=100, final=0.0, cap=500, train_episodes=500)
     # Chain n=20: two agents, one run each.
-    _add_run(session, kwargs={"n": 20}, agent="dqn", final=21.0, solved_at=400)
-    _add_run(session, kwargs={"n": 20}, agent="a2c", final=0.5, solved_at=900)
+    _add_run(session, n=20, agent="dqn", final=21.0, solved_at=400)
+    _add_run(session, n=20, agent="a2c", final=0.5, solved_at=900)
     # Chain n=10, param-noise: both solved.
     _add_run(session, explorer="param-noise", final=11.0, solved_at=100, solved_train=8, tag="sweep-b")
     _add_run(session, explorer="param-noise", final=11.0, solved_at=120, solved_train=6, tag="sweep-b")
@@ -384,6 +361,7 @@ def fetch_db(session: Session) -> Session:
     """
     fetch = {
         "env_id": "FetchReach-v4",
+        "n": None,
         "family": "fetch",
         "agent": "her",
         "explorer": "param",
@@ -397,7 +375,7 @@ def fetch_db(session: Session) -> Session:
     _add_run(session, **fetch)
     # A chain run with solved eval episodes: chain "solved" is a return rule, no success rate.
     _add_run(session, final=11.0, solved_at=150, solved_eval=4)
-    sparse = _add_run(session, env_id="SparseMountainCar-v0", family="sparse", agent="ddpg", cap=None)
+    sparse = _add_run(session, env_id="SparseMountainCar-v0", n=None, family="sparse", agent="ddpg", cap=None)
     _add_blocks(session, sparse, [1, 3], size=5, every=10_000)
     session.commit()
     return session
@@ -498,9 +476,11 @@ def test_database_summary(session: Session) -> None:
     assert "no runs" in str(render_summary(database_summary(session)))
 
     _add_run(session, train_episodes=100, ended=datetime(2024, 1, 2, 3, 4, 5))
-    _add_run(session, kwargs={"n": 20}, explorer="param-noise", train_episodes=50, status="failed",
+    _add_run(session, n=20, explorer="param-noise", train_episodes=50, status="failed",
              ended=datetime(2024, 1, 3))  # fmt: skip
-    _add_run(session, env_id="CartPole-v1", family="classic", train_episodes=7, ended=datetime(2023, 5, 1))
+    _add_run(
+        session, env_id="CartPole-v1", n=None, family="classic", train_episodes=7, ended=datetime(2023, 5, 1)
+    )
     session.commit()
 
     summary = database_summary(session)

@@ -10,7 +10,6 @@ import subprocess
 import sys
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator
-from itertools import count
 from pathlib import Path
 from typing import Any
 from urllib.parse import unquote
@@ -33,54 +32,34 @@ from pnoise_cli.report.html import write_report
 from storage.db import Database, open_database
 from storage.models import Episode, Metric, Recording, Run
 from storage.recording import EpisodeRecorder
+from tests import helpers
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARTIFACTS = Path(__file__).parent / "artifacts"
 FIGURES = ("learning_curves_train", "learning_curves_eval", "chain_episodes_to_solve", "parameter_noise")
 
-_seeds = count()
-
 
 def add_run(
     session: Session,
     *,
-    env_id: str = "Chain-v0",
     n: int | None = 10,
-    family: str = "chain",
-    agent: str = "dqn",
-    explorer: str = "param",
-    final: float | None = 12.0,
     solved_at: int | None = None,
     episodes: int = 0,
-    code_version: str = "v1",
-    tag: str | None = None,
     cap: int = 30,
+    **fields: Any,
 ) -> Run:
-    kwargs = {"n": n} if n is not None else {}
-    seed = next(_seeds)
-    run = Run(
-        agent=agent,
-        explorer=explorer,
-        env_id=env_id,
-        env_family=family,
-        env_kwargs=kwargs,
-        env_key=f"{env_id}(n={n})" if n is not None else env_id,
-        seed=seed,
-        config={"env": {"id": env_id, "kwargs": kwargs}, "seed": seed, "protocol": {"episodes": cap}},
-        config_hash=f"{seed:064d}",
-        status="finished",
-        code_version=code_version,
-        tag=tag,
-        host="test",
+    """A run (``helpers.add_run``) with ``episodes`` training episodes of ``n + 9`` env steps, solved
+    at episode ``solved_at`` (None: unsolved) under an episode cap of ``cap``."""
+    return helpers.add_run(
+        session,
+        n=n,
+        config={"protocol": {"episodes": cap}},
         train_episodes=episodes,
         total_steps=episodes * ((n or 0) + 9),
         solved=solved_at is not None,
         episodes_to_solve=solved_at,
-        final_eval_return=final,
+        **fields,
     )
-    session.add(run)
-    session.flush()
-    return run
 
 
 def add_episodes(session: Session, run: Run, n: int, returns: list[float], *, noise: bool) -> None:

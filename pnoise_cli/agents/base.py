@@ -8,12 +8,20 @@ a distance between that policy and a perturbed copy on a batch of states. An age
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any
+from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
+
+
+class Stateful(Protocol):
+    """A part of an agent's checkpoint: a network, an optimizer or a normalizer."""
+
+    def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any], /) -> Any: ...
 
 
 class Agent(ABC):
@@ -25,6 +33,8 @@ class Agent(ABC):
     #: (with ``truncation_is_terminal``); every agent here has both.
     replay: Any
     config: Any
+    #: Gradient updates so far; saved with the checkpoint.
+    gradient_steps: int
 
     def __init__(self, observation_space: gym.Space, action_space: gym.Space) -> None:
         self.observation_space = observation_space
@@ -101,8 +111,15 @@ class Agent(ABC):
         return {}
 
     @abstractmethod
+    def checkpoint_parts(self) -> dict[str, Stateful]:
+        """The parts ``state_dict`` saves, by their key in it, in the order they are saved and loaded."""
+
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to act again: network weights (and optimizer state)."""
+        state = {key: part.state_dict() for key, part in self.checkpoint_parts().items()}
+        return {**state, "gradient_steps": self.gradient_steps}
 
-    @abstractmethod
-    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for key, part in self.checkpoint_parts().items():
+            part.load_state_dict(state[key])
+        self.gradient_steps = int(state["gradient_steps"])

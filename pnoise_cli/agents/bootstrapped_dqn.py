@@ -68,19 +68,9 @@ class BootstrappedDQNAgent(DQNAgent):
     def policy_distance(self, perturbed: nn.Module, states: torch.Tensor) -> float:
         raise NotImplementedError("Bootstrapped DQN explores with its heads, not with parameter noise")
 
-    def observe(
-        self,
-        obs: np.ndarray,
-        action: int,
-        reward: float,
-        next_obs: np.ndarray,
-        terminated: bool,
-        truncated: bool,
-    ) -> None:
-        done = self.ends_bootstrap(terminated, truncated)
+    def bootstrap_mask(self) -> np.ndarray:
         # m ~ Bernoulli(p)^K: which heads may train on this transition.
-        mask = (self.rng.random(self.config.heads) < self.config.mask_probability).astype(np.float32)
-        self.replay.add(obs, action, self.learning_reward(reward), next_obs, done, mask)
+        return (self.rng.random(self.config.heads) < self.config.mask_probability).astype(np.float32)
 
     def update(self, batch: Batch) -> torch.Tensor:
         """Every head k takes the DQN step of eq. 2.10 on the transitions its mask admits."""

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Sequence
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -24,9 +23,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pnoise_cli.agents.base import Agent
+from pnoise_cli.agents.base import Agent, Stateful
 from pnoise_cli.agents.flat import (
     FlatAdam,
+    FlatBound,
     Saved,
     backward_blocks,
     bind_flat,
@@ -109,7 +109,7 @@ def soft_update(target: list[torch.Tensor], online: list[torch.Tensor], tau: flo
     torch._foreach_lerp_(target, online, tau)
 
 
-class DDPGAgent(Agent):
+class DDPGAgent(FlatBound, Agent):
     distance_kind = "rms"
 
     def __init__(
@@ -174,15 +174,6 @@ class DDPGAgent(Agent):
         self._critic_state_grads = gradient_views(self.critic.state_tensors)
         self._critic_joint_grads = gradient_views(self.critic.joint_tensors)
         self._critic_output_grads = tuple(p.grad for p in self.critic.output_tensors)
-
-    def __deepcopy__(self, memo: dict[int, Any]) -> DDPGAgent:
-        # nn.Parameter deep-copies into fresh storage: re-point the copy's parameters at its buffers.
-        clone = type(self).__new__(type(self))
-        memo[id(self)] = clone
-        for key, value in self.__dict__.items():
-            setattr(clone, key, copy.deepcopy(value, memo))
-        clone._bind()
-        return clone
 
     @property
     def policy(self) -> nn.Module:
@@ -314,25 +305,14 @@ class DDPGAgent(Agent):
             backward_blocks(torch.mm(d_pre, w_pi), actor.body.hidden_tensors, actor_saved, self._actor_grads)
         return loss
 
-    def state_dict(self) -> dict[str, Any]:
-        return {
-            "actor": self.actor.state_dict(),
-            "critic": self.critic.state_dict(),
-            "target_actor": self.target_actor.state_dict(),
-            "target_critic": self.target_critic.state_dict(),
-            "actor_optimizer": self.actor_optimizer.state_dict(),
-            "critic_optimizer": self.critic_optimizer.state_dict(),
-            "normalizer": self.normalizer.state_dict(),
-            "gradient_steps": self.gradient_steps,
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def checkpoint_parts(self) -> dict[str, Stateful]:
         # Module load_state_dict copies into the parameters in place: the flat buffers follow.
-        self.actor.load_state_dict(state["actor"])
-        self.critic.load_state_dict(state["critic"])
-        self.target_actor.load_state_dict(state["target_actor"])
-        self.target_critic.load_state_dict(state["target_critic"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.critic_optimizer.load_state_dict(state["critic_optimizer"])
-        self.normalizer.load_state_dict(state["normalizer"])
-        self.gradient_steps = int(state["gradient_steps"])
+        return {
+            "actor": self.actor,
+            "critic": self.critic,
+            "target_actor": self.target_actor,
+            "target_critic": self.target_critic,
+            "actor_optimizer": self.actor_optimizer,
+            "critic_optimizer": self.critic_optimizer,
+            "normalizer": self.normalizer,
+        }

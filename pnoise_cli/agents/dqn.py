@@ -11,7 +11,6 @@ heads, the Atari CNNs) keep autograd and torch.optim.Adam.
 from __future__ import annotations
 
 import copy
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -19,9 +18,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pnoise_cli.agents.base import Agent
+from pnoise_cli.agents.base import Agent, Stateful
 from pnoise_cli.agents.flat import (
     FlatAdam,
+    FlatBound,
     Saved,
     backward_blocks,
     bind_flat,
@@ -45,7 +45,7 @@ def kl_of_softmax(q: torch.Tensor, q_perturbed: torch.Tensor) -> torch.Tensor:
     return (log_p.exp() * (log_p - log_p_perturbed)).sum(dim=-1).mean()
 
 
-class DQNAgent(Agent):
+class DQNAgent(FlatBound, Agent):
     """DQN on a flat observation with an MLP Q-network (chain: 2x16 ReLU with LayerNorm)."""
 
     distance_kind = "kl"
@@ -96,16 +96,6 @@ class DQNAgent(Agent):
         self._hidden_grads = gradient_views(self.q_net.hidden_tensors)
         self._output_grads = tuple(p.grad for p in self.q_net.output_tensors)
 
-    def __deepcopy__(self, memo: dict[int, Any]) -> DQNAgent:
-        # nn.Parameter deep-copies into fresh storage: re-point the copy's parameters at its buffers.
-        clone = type(self).__new__(type(self))
-        memo[id(self)] = clone
-        for key, value in self.__dict__.items():
-            setattr(clone, key, copy.deepcopy(value, memo))
-        if clone.flat_update:
-            clone._bind()
-        return clone
-
     def build_network(self, obs_dim: int) -> nn.Module:
         return MLP(obs_dim, self.config.hidden_sizes, self.n_actions, self.config.layer_norm)
 
@@ -144,7 +134,11 @@ class DQNAgent(Agent):
         truncated: bool,
     ) -> None:
         done = self.ends_bootstrap(terminated, truncated)
-        self.replay.add(obs, action, self.learning_reward(reward), next_obs, done)
+        self.replay.add(obs, action, self.learning_reward(reward), next_obs, done, self.bootstrap_mask())
+
+    def bootstrap_mask(self) -> np.ndarray | None:
+        """Which heads may train on the transition being stored; None: one Q-function, no mask."""
+        return None
 
     def learning_reward(self, reward: float) -> float:
         """The reward the TD target sees: clipped where the config asks (Atari), else as is."""
@@ -225,18 +219,7 @@ class DQNAgent(Agent):
             backward_blocks(torch.mm(d_out, w_out), q_net.hidden_tensors, saved, self._hidden_grads)
         return loss
 
-    def state_dict(self) -> dict[str, Any]:
-        return {
-            "q_net": self.q_net.state_dict(),
-            "target_net": self.target_net.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "gradient_steps": self.gradient_steps,
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
+    def checkpoint_parts(self) -> dict[str, Stateful]:
         # Module load_state_dict copies into the parameters in place: the flat buffers follow. A
         # FlatAdam also loads torch.optim.Adam state (checkpoints from before the flat update).
-        self.q_net.load_state_dict(state["q_net"])
-        self.target_net.load_state_dict(state["target_net"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.gradient_steps = int(state["gradient_steps"])
+        return {"q_net": self.q_net, "target_net": self.target_net, "optimizer": self.optimizer}

@@ -7,14 +7,36 @@ straight tensor calls, without autograd's graph or Optimizer.step's Python layer
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Self
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from pnoise_cli.agents.networks import Dense
+
+
+class FlatBound:
+    """A mixin for agents whose networks' parameters are views into flat buffers (``_bind`` points
+    them there): nn.Parameter deep-copies into fresh storage, so a deep copy is re-bound to its own
+    copies of the buffers."""
+
+    #: Whether the parameters are views into flat buffers (DQN's are for an MLP Q-network only).
+    flat_update = True
+
+    def _bind(self) -> None:
+        raise NotImplementedError
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> Self:
+        clone = type(self).__new__(type(self))
+        memo[id(self)] = clone
+        for key, value in self.__dict__.items():
+            setattr(clone, key, copy.deepcopy(value, memo))
+        if clone.flat_update:
+            clone._bind()
+        return clone
 
 
 class FlatAdam:

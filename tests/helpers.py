@@ -1,0 +1,60 @@
+"""Runs inserted by hand into a real SQLite database, for the tests of what reads them back
+(compare, aggregate, report): each test sets the columns its arithmetic needs, the rest are filler."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from itertools import count
+from typing import Any
+
+from sqlalchemy.orm import Session
+
+from storage.models import Run
+
+# Every run its own seed, so that no two share a config hash.
+_seeds = count()
+
+
+def env_key_of(env_id: str, kwargs: Mapping[str, Any]) -> str:
+    """The key the registry gives the env: ``Chain-v0(n=10)``, or the bare id without kwargs."""
+    return env_id + ("(" + ",".join(f"{k}={v}" for k, v in sorted(kwargs.items())) + ")" if kwargs else "")
+
+
+def add_run(
+    session: Session,
+    *,
+    env_id: str = "Chain-v0",
+    n: int | None = 10,
+    family: str = "chain",
+    agent: str = "dqn",
+    explorer: str = "param",
+    final: float | None = 12.0,
+    code_version: str = "v1",
+    status: str = "finished",
+    config: Mapping[str, Any] | None = None,
+    **columns: Any,
+) -> Run:
+    """A run row of ``env_id`` (a chain of ``n`` states; ``n=None``: no env kwargs) whose final
+    evaluation return is ``final``. The stored config has the env and the seed plus ``config``;
+    ``columns`` are further Run columns (tag, train_episodes, solved, ...)."""
+    kwargs = {"n": n} if n is not None else {}
+    seed = next(_seeds)
+    run = Run(
+        agent=agent,
+        explorer=explorer,
+        env_id=env_id,
+        env_family=family,
+        env_kwargs=kwargs,
+        env_key=env_key_of(env_id, kwargs),
+        seed=seed,
+        config={"env": {"id": env_id, "kwargs": kwargs}, "seed": seed, **(config or {})},
+        config_hash=f"{seed:064d}",
+        status=status,
+        code_version=code_version,
+        host="test",
+        final_eval_return=final,
+        **columns,
+    )
+    session.add(run)
+    session.flush()
+    return run
