@@ -12,6 +12,10 @@ The pipeline, innermost first:
 3. :class:`LifeLossInfo`: ``info["life_lost"] = True`` on the step a life is lost. The episode
    goes on: the training loop makes that step terminal for learning only
    (``DQNConfig.terminal_on_life_loss``), so the stored return is the real game score.
+   Optional (``fire=1``, off by default as in Mnih et al.): :class:`FireAtLifeStart` presses
+   FIRE at the start of every life, as baselines' ``FireResetEnv`` (with its EpisodicLifeEnv)
+   does; in games such as Breakout nothing happens until FIRE, so a greedy policy that never
+   fires plays the whole 108 000 frames of an episode scoring 0.
 4. gymnasium's ``FrameStackObservation``: the last 4 frames, shape (4, 84, 84) uint8; at reset
    the first frame is repeated (``padding_type="reset"``).
 
@@ -222,9 +226,49 @@ class LifeLossInfo(gym.Wrapper):
         return obs, reward, terminated, truncated, {**info, "life_lost": lost}
 
 
+@cache
+def fire_action(game: str) -> int | None:
+    """The index of FIRE in ``game``'s minimal action set (ale-py ROM id), or None."""
+    import ale_py
+    from ale_py import roms
+
+    ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Error)  # no banner: errors stay one line
+    ale = ale_py.ALEInterface()
+    ale.loadROM(roms.get_rom_path(game))
+    actions = list(ale.getMinimalActionSet())
+    return actions.index(ale_py.Action.FIRE) if ale_py.Action.FIRE in actions else None
+
+
+class FireAtLifeStart(gym.Wrapper):
+    """Press FIRE after every reset and after every lost life (baselines' FireResetEnv; there a
+    lost life is a reset, EpisodicLifeEnv). The FIRE step is part of the env: after a lost life
+    its reward is added to that step's and the observation is the one after FIRE; after a reset
+    the observation is the one after FIRE (its reward, 0 in Breakout's serve, is not counted)."""
+
+    def __init__(self, env: gym.Env, fire: int) -> None:
+        super().__init__(env)
+        self.fire = fire
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
+        _, reset_info = self.env.reset(seed=seed, options=options)
+        obs, _, terminated, truncated, info = self.env.step(self.fire)
+        if terminated or truncated:  # (not seen in practice) start over without the FIRE
+            return self.env.reset()
+        return obs, {**reset_info, **info, "life_lost": False}
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if info.get("life_lost") and not (terminated or truncated):
+            obs, fire_reward, terminated, truncated, info = self.env.step(self.fire)
+            reward = float(reward) + float(fire_reward)
+            info = {**info, "life_lost": True}
+        return obs, reward, terminated, truncated, info
+
+
 def make_atari_env(
     game: str,
     sticky: float = 0.0,
+    fire: int = 0,
     noop_max: int = NOOP_MAX,
     frame_skip: int = FRAME_SKIP,
     screen_size: int = SCREEN_SIZE,
@@ -249,4 +293,9 @@ def make_atari_env(
     )
     env = DQNPreprocessing(env, noop_max=noop_max, frame_skip=frame_skip, screen_size=screen_size)
     env = LifeLossInfo(env)
+    if fire:
+        fire_index = fire_action(game)
+        if fire_index is None:
+            raise ValueError(f"fire=1: {game} has no FIRE action")
+        env = FireAtLifeStart(env, fire_index)
     return FrameStackObservation(env, frame_stack, padding_type="reset")

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 import envs  # noqa: F401  (registers the pnoise gymnasium ids)
-from envs.atari import THESIS_GAMES, ale_game_of, register_atari
+from envs.atari import THESIS_GAMES, ale_game_of, fire_action, register_atari
 from envs.chain import MIN_LENGTH, optimal_return
 from envs.fetch import FETCH_TASKS, PICK_AND_PLACE
 from envs.fetch import gym_id as fetch_gym_id
@@ -81,6 +81,8 @@ class EnvSpec:
     renders: bool = True  # can render RGB frames for --record-frames
     solve_rule: Callable[[dict[str, Any], ProtocolConfig], SolveRule] | None = None
     gym_id: str | None = None  # the gymnasium id make_env builds, where it is not ``id`` (Atari)
+    # A problem with a combination of resolved kwargs (one line), or None: checked at resolution.
+    kwargs_problem: Callable[[dict[str, Any]], str | None] | None = None
 
 
 @dataclass(frozen=True)
@@ -144,8 +146,20 @@ SPARSE_ENVS = {
 ATARI_KWARGS = {
     "sticky": KwargSpec(
         float, 0.0, 0.0, "sticky-action probability (ALE repeat_action_probability; Machado: 0.25)", 1.0
-    )
+    ),
+    "fire": KwargSpec(
+        int, 0, 0, "1: press FIRE at the start of every life (baselines' FireResetEnv; Breakout)", 1
+    ),
 }
+
+
+def atari_kwargs_problem(rom: str) -> Callable[[dict[str, Any]], str | None]:
+    def problem(kwargs: dict[str, Any]) -> str | None:
+        if kwargs.get("fire") and fire_action(rom) is None:
+            return f"fire=1 needs a FIRE action, and {rom} has none in its minimal action set"
+        return None
+
+    return problem
 
 
 def atari_spec(env_id: str, game: str, rom: str, summary: str) -> EnvSpec:
@@ -156,6 +170,7 @@ def atari_spec(env_id: str, game: str, rom: str, summary: str) -> EnvSpec:
         summary,
         kwargs=ATARI_KWARGS,
         gym_id=register_atari(game, rom),
+        kwargs_problem=atari_kwargs_problem(rom),
     )
 
 
@@ -356,6 +371,9 @@ def resolve_env_kwargs(spec: EnvSpec, given: dict[str, Any]) -> dict[str, Any]:
                 f"--env-kwarg {name}={value} is out of range: {spec.id} needs {name} <= {kwarg.maximum:g}"
             )
         resolved[name] = value
+    problem = spec.kwargs_problem(resolved) if spec.kwargs_problem else None
+    if problem:
+        raise UsageError(f"--env-kwarg: {problem}")
     return resolved
 
 

@@ -160,9 +160,9 @@ def test_life_loss_is_flagged_without_ending_the_episode() -> None:
 
 def test_sticky_actions_are_an_env_kwarg_stored_with_the_run() -> None:
     default = resolve_config("dqn", "eps-greedy", "Pong", {}, 0)
-    assert default.to_dict()["env"]["kwargs"] == {"sticky": 0.0}
+    assert default.to_dict()["env"]["kwargs"] == {"fire": 0, "sticky": 0.0}
     sticky = resolve_config("dqn", "eps-greedy", "Pong", {"sticky": 0.25}, 0)
-    assert sticky.to_dict()["env"]["kwargs"] == {"sticky": 0.25}
+    assert sticky.to_dict()["env"]["kwargs"] == {"fire": 0, "sticky": 0.25}
     assert sticky.config_hash() != default.config_hash()
     for config, p in ((default, 0.0), (sticky, 0.25)):
         env = make_env(config)
@@ -192,3 +192,36 @@ def test_atari_renders_rgb_frames() -> None:
     env.reset(seed=0)
     assert env.render().shape == (210, 160, 3)
     env.close()
+
+
+def noop_play(env: gym.Env, steps: int) -> tuple[int, bool]:
+    """Lives lost, and whether the game ended, when only NOOP is played for ``steps`` steps."""
+    env.reset(seed=1)
+    lost = 0
+    for _ in range(steps):
+        _, _, terminated, truncated, info = env.step(0)
+        lost += info["life_lost"]
+        if terminated or truncated:
+            return lost, True
+    return lost, False
+
+
+def test_breakout_waits_for_fire_unless_fire_is_set() -> None:
+    """Without FIRE the ball is never served: NOOP play loses nothing (and would run to the
+    108 000-frame limit, as a greedy policy that never fires does). With fire=1 the env serves at
+    the start of every life, so NOOP play loses all 5 lives and ends the game."""
+    assert noop_play(make_atari_env("breakout"), 1000) == (0, False)
+    assert noop_play(make_atari_env("breakout", fire=1), 5000) == (5, True)
+
+
+def test_fire_is_an_env_kwarg_checked_against_the_game() -> None:
+    config = resolve_config("dqn", "eps-greedy", "Breakout", {"fire": 1}, 0)
+    assert config.to_dict()["env"]["kwargs"] == {"fire": 1, "sticky": 0.0}
+    assert config.config_hash() != resolve_config("dqn", "eps-greedy", "Breakout", {}, 0).config_hash()
+    env = make_env(config)
+    assert noop_play(env, 5000) == (5, True)
+    env.close()
+    with pytest.raises(UsageError, match="freeway has none"):
+        resolve_config("dqn", "eps-greedy", "Freeway", {"fire": 1}, 0)
+    with pytest.raises(UsageError, match="fire"):
+        resolve_config("dqn", "eps-greedy", "Breakout", {"fire": 2}, 0)
