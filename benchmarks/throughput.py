@@ -111,6 +111,36 @@ def print_table(title: str, variants: list[Variant], repeats: int, sb3_median: f
     Console(width=120).print(table)
 
 
+def time_trainer(config: Any, db_dir: Path, patch: Callable[[Any], None] | None = None) -> tuple[int, float]:
+    """pnoise's own path: ``Trainer(config).run()`` against a throwaway SQLite file; returns the
+    env steps actually taken and the seconds of ``run()`` (which includes the final checkpoint and
+    the last database writes). ``patch(trainer)``, if given, runs after construction and before
+    timing (to try speedups without touching pnoise_cli)."""
+    from pnoise_cli.training import Trainer
+    from storage.db import open_database
+
+    db = open_database(str(db_dir / "bench.db"))
+    try:
+        trainer = Trainer(config, db, show_progress=False)
+        if patch is not None:
+            patch(trainer)
+        start = time.perf_counter()
+        trainer.run()
+        seconds = time.perf_counter() - start
+        return trainer.global_step, seconds
+    finally:
+        db.close()
+
+
+def time_sb3_learn(model: Any, env: Any, steps: int) -> tuple[int, float]:
+    """SB3's ``model.learn(total_timesteps=steps)``, timed; the env is closed afterwards."""
+    start = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    seconds = time.perf_counter() - start
+    env.close()
+    return model.num_timesteps, seconds
+
+
 # --- case dqn-chain -----------------------------------------------------------------------------
 
 # Thesis 5.1.1 chain hyperparameters, shared by both libraries.
@@ -141,8 +171,6 @@ def pnoise_dqn_chain(
     ``patch(trainer)``, if given, runs after construction and before timing (to try speedups
     without touching pnoise_cli)."""
     from pnoise_cli.registry import resolve_config
-    from pnoise_cli.training import Trainer
-    from storage.db import open_database
 
     def run(steps: int, seed: int) -> tuple[int, float]:
         overrides: dict[str, Any] = {
@@ -171,17 +199,7 @@ def pnoise_dqn_chain(
                 "explorer.anneal_length": eps_anneal_steps(n, steps),
             }
         config = resolve_config("dqn", explorer, "Chain-v0", {"n": n}, seed, overrides)
-        db = open_database(str(db_dir / "bench.db"))
-        try:
-            trainer = Trainer(config, db, show_progress=False)
-            if patch is not None:
-                patch(trainer)
-            start = time.perf_counter()
-            trainer.run()  # includes the final checkpoint and the last database writes
-            seconds = time.perf_counter() - start
-            return trainer.global_step, seconds  # the steps actually taken
-        finally:
-            db.close()
+        return time_trainer(config, db_dir, patch)
 
     return run
 
@@ -237,11 +255,7 @@ def sb3_dqn_chain(n: int) -> Callable[[int, int], tuple[int, float]]:
             device="cpu",
             verbose=0,
         )
-        start = time.perf_counter()
-        model.learn(total_timesteps=steps)
-        seconds = time.perf_counter() - start
-        env.close()
-        return model.num_timesteps, seconds
+        return time_sb3_learn(model, env, steps)
 
     return run
 
@@ -296,8 +310,6 @@ def pnoise_ddpg(
     ``patch(trainer)``, if given, runs after construction and before timing (to try speedups
     without touching pnoise_cli)."""
     from pnoise_cli.registry import resolve_config
-    from pnoise_cli.training import Trainer
-    from storage.db import open_database
 
     def run(steps: int, seed: int) -> tuple[int, float]:
         overrides: dict[str, Any] = {
@@ -323,17 +335,7 @@ def pnoise_ddpg(
             "protocol.threads": 1,
         }
         config = resolve_config("ddpg", "gaussian", DDPG_ENV, {}, seed, overrides)
-        db = open_database(str(db_dir / "bench.db"))
-        try:
-            trainer = Trainer(config, db, show_progress=False)
-            if patch is not None:
-                patch(trainer)
-            start = time.perf_counter()
-            trainer.run()
-            seconds = time.perf_counter() - start
-            return trainer.global_step, seconds
-        finally:
-            db.close()
+        return time_trainer(config, db_dir, patch)
 
     return run
 
@@ -470,11 +472,7 @@ def sb3_ddpg(matched: bool) -> Callable[[int, int], tuple[int, float]]:
             device="cpu",
             verbose=0,
         )
-        start = time.perf_counter()
-        model.learn(total_timesteps=steps)
-        seconds = time.perf_counter() - start
-        env.close()
-        return model.num_timesteps, seconds
+        return time_sb3_learn(model, env, steps)
 
     return run
 
@@ -539,8 +537,6 @@ ATARI_EPS_START, ATARI_EPS_END = 1.0, 0.1
 def pnoise_dqn_atari(agent: str, explorer: str, db_dir: Path) -> Callable[[int, int], tuple[int, float]]:
     """pnoise's own path on Atari: resolve_config -> Trainer(...).run(), evaluation off, on the CPU."""
     from pnoise_cli.registry import resolve_config
-    from pnoise_cli.training import Trainer
-    from storage.db import open_database
 
     def run(steps: int, seed: int) -> tuple[int, float]:
         overrides: dict[str, Any] = {
@@ -567,15 +563,7 @@ def pnoise_dqn_atari(agent: str, explorer: str, db_dir: Path) -> Callable[[int, 
                 "explorer.anneal_length": steps,
             }
         config = resolve_config(agent, explorer, ATARI_GAME, {}, seed, overrides)
-        db = open_database(str(db_dir / "bench.db"))
-        try:
-            trainer = Trainer(config, db, show_progress=False)
-            start = time.perf_counter()
-            trainer.run()
-            seconds = time.perf_counter() - start
-            return trainer.global_step, seconds
-        finally:
-            db.close()
+        return time_trainer(config, db_dir)
 
     return run
 
@@ -641,11 +629,7 @@ def sb3_dqn_atari() -> Callable[[int, int], tuple[int, float]]:
             device="cpu",
             verbose=0,
         )
-        start = time.perf_counter()
-        model.learn(total_timesteps=steps)
-        seconds = time.perf_counter() - start
-        env.close()
-        return model.num_timesteps, seconds
+        return time_sb3_learn(model, env, steps)
 
     return run
 
