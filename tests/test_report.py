@@ -26,11 +26,17 @@ from pnoise_cli.report.baseline import (
     missing_cells,
     save_baseline,
 )
-from pnoise_cli.report.compare import CompareFilters
-from pnoise_cli.report.curves import binned_panels, noise_panels, selected_runs
+from pnoise_cli.report.compare import CompareFilters, compare_rows
+from pnoise_cli.report.curves import (
+    binned_panels,
+    block_success_rates,
+    noise_panels,
+    selected_runs,
+    success_panels,
+)
 from pnoise_cli.report.html import write_report
 from storage.db import Database, open_database
-from storage.models import Episode, Metric, Recording, Run
+from storage.models import Episode, Evaluation, Metric, Recording, Run
 from storage.recording import EpisodeRecorder
 from tests import helpers
 
@@ -177,6 +183,125 @@ def test_noise_panels_fall_back_to_episode_columns(database: Database) -> None:
     assert [p.env_key for p in distance] == ["Chain-v0(n=10)", "Chain-v0(n=20)"]
 
 
+# -- success rate (sparse and Fetch envs) --------------------------------------------------------
+
+FETCH = {"env_id": "FetchReach-v4", "n": None, "family": "fetch", "agent": "her", "total_steps": 1000}
+# Successful episodes of 10 per block, blocks at steps 200, 400, ..., 1000: rates A [0, .2, .4, .6,
+# .8], B [.1, .3, .5, .7, .9], C [0, 0, 1, 1, 1]. Per block the three runs' median is [0, .2, .5,
+# .7, .9], their mean [.03, .17, .63, .77, .9].
+FETCH_BLOCKS = {"A": [0, 2, 4, 6, 8], "B": [1, 3, 5, 7, 9], "C": [0, 0, 10, 10, 10]}
+
+
+def add_blocks(session: Session, run: Run, successes: list[int], size: int = 10, every: int = 200) -> None:
+    """Training-time evaluation blocks of ``size`` episodes, block k at global step (k + 1) * every
+    with ``successes[k]`` successful episodes."""
+    session.execute(
+        insert(Episode),
+        [{"run_id": run.id, "phase": "eval", "index": k * size + i, "global_step": (k + 1) * every,
+          "return_": -1.0, "length": 50, "solved": i < solved}
+         for k, solved in enumerate(successes) for i in range(size)],
+    )  # fmt: skip
+
+
+def add_later_eval(session: Session, run: Run, step: int, solved: int, size: int = 10) -> None:
+    """A `pnoise eval` of ``run`` (an evaluations row, its episodes linked to it) at ``step``."""
+    evaluation = Evaluation(run_id=run.id, explorer="none", episodes=size, mean_return=0.0,
+                            median_return=0.0, solved_episodes=solved)  # fmt: skip
+    session.add(evaluation)
+    session.flush()
+    session.execute(
+        insert(Episode),
+        [{"run_id": run.id, "evaluation_id": evaluation.id, "phase": "eval", "index": i, "global_step": step,
+          "return_": 0.0, "length": 50, "solved": i < solved} for i in range(size)],
+    )  # fmt: skip
+
+
+@pytest.fixture
+def fetch_filled(filled: Database) -> Database:
+    """The chain runs of ``filled``, a FetchReach her / param cell of three runs (FETCH_BLOCKS), a
+    her / gaussian cell of two and a sparse run; `pnoise eval` blocks that must not count."""
+    with filled.session() as session:
+        runs = {name: helpers.add_run(session, explorer="param", **FETCH) for name in FETCH_BLOCKS}
+        for name, successes in FETCH_BLOCKS.items():
+            add_blocks(session, runs[name], successes)
+        # Failures at C's final step (counted, C's last block would be 10/20) and successes at a
+        # later step (a sixth bin): both are evaluations of a checkpoint, not training blocks.
+        add_later_eval(session, runs["C"], step=1000, solved=0)
+        add_later_eval(session, runs["A"], step=1200, solved=10)
+        for successes in ([10, 10, 10, 10, 10], [5, 5, 5, 5, 5]):
+            add_blocks(session, helpers.add_run(session, explorer="gaussian", **FETCH), successes)
+        helpers.add_run(session, explorer="gaussian", **FETCH)  # no evaluation block yet
+        sparse = helpers.add_run(session, env_id="SparseMountainCar-v0", n=None, family="sparse",
+                                 agent="ddpg", explorer="param", total_steps=30_000)  # fmt: skip
+        add_blocks(session, sparse, [1, 3, 4], size=5, every=10_000)
+    return filled
+
+
+def test_block_success_rates_per_run(fetch_filled: Database) -> None:
+    with fetch_filled.session() as session:
+        rates = block_success_rates(session, CompareFilters())
+        ids = {r.explorer: r.id for r in session.query(Run).filter(Run.env_family == "sparse")}
+        fetch = [r.id for r in session.query(Run).filter(Run.env_family == "fetch").order_by(Run.id)]
+        rows = compare_rows(session, CompareFilters())
+    # Only the runs of success families with a block; the `pnoise eval` episodes change no rate.
+    assert sorted(rates) == sorted([*fetch[:5], ids["param"]])
+    for run_id, successes in zip(fetch, FETCH_BLOCKS.values(), strict=False):
+        assert rates[run_id] == [(200 * (k + 1), s / 10) for k, s in enumerate(successes)]
+    assert rates[ids["param"]] == [(10_000, 0.2), (20_000, 0.6), (30_000, 0.8)]
+    # The same blocks compare reads: each run's last rate is compare's final success rate.
+    (param,) = [r for r in rows if r.env_id == "FetchReach-v4" and r.explorer == "param"]
+    assert param.final_success_rate is not None and param.final_success_rate.median == pytest.approx(0.9)
+
+
+def test_success_panels_median_and_iqr(fetch_filled: Database) -> None:
+    with fetch_filled.session() as session:
+        filters = CompareFilters()
+        runs = selected_runs(session, filters)
+        panels = success_panels(session, runs, filters, bins=5)
+        coarse = success_panels(session, runs, filters, bins=3)
+    # One panel per sparse / Fetch env, none for the chain envs; groups in compare's order.
+    assert [p.env_key for p in panels] == ["FetchReach-v4", "SparseMountainCar-v0"]
+    gaussian, param = panels[0].bands
+    assert (gaussian.label, gaussian.runs, param.label, param.runs) == ("her / gaussian", 2, "her / param", 3)
+    # Bins of ceil(1001 / 5) = 201 steps: one block per bin, centres at 100.5, 301.5, ...
+    assert param.steps.tolist() == [100.5, 301.5, 502.5, 703.5, 904.5]
+    assert param.median == pytest.approx([0.0, 0.2, 0.5, 0.7, 0.9])
+    # Quartiles of three values: halfway between the lowest (highest) two.
+    assert param.q25 == pytest.approx([0.0, 0.1, 0.45, 0.65, 0.85])
+    assert param.q75 == pytest.approx([0.05, 0.25, 0.75, 0.85, 0.95])
+    assert gaussian.median == pytest.approx([0.75] * 5)
+    (sparse,) = panels[1].bands
+    assert sparse.median == pytest.approx([0.2, 0.6, 0.8])
+    # Bins of 334 steps hold blocks {200}, {400, 600}, {800, 1000}: a run's blocks in one bin are
+    # averaged (A .3 .7, B .4 .8, C .5 1) before the median across runs.
+    param = coarse[0].bands[1]
+    assert param.median == pytest.approx([0.0, 0.4, 0.8])
+
+
+def test_no_success_panels_without_success_envs(filled: Database) -> None:
+    with filled.session() as session:
+        filters = CompareFilters()
+        assert success_panels(session, selected_runs(session, filters), filters) == []
+
+
+def test_report_draws_the_success_rate(fetch_filled: Database, tmp_path: Path) -> None:
+    out = tmp_path / "report"
+    text = _report(fetch_filled, out).read_text()
+    png = (out / "success_rate_eval.png").read_bytes()
+    assert png.startswith(b"\x89PNG\r\n\x1a\n")
+    svg = (out / "success_rate_eval.svg").read_text()
+    assert "success rate" in svg and "FetchReach-v4" in svg and "SparseMountainCar-v0" in svg
+    (figure,) = re.findall(r'<figure id="fig-success_rate_eval">.*?</figure>', text)
+    (data,) = re.findall(r'src="data:image/png;base64,([^"]+)"', figure)
+    assert base64.b64decode(data) == png
+    assert 'href="success_rate_eval.png"' in figure and 'href="success_rate_eval.svg"' in figure
+    assert "info[&quot;is_success&quot;] at the episode&#x27;s final step" in figure
+    # Right after the evaluation returns; the other figures are still there.
+    names = re.findall(r'<figure id="fig-([^"]+)">', text)
+    assert names == ["learning_curves_train", "learning_curves_eval", "success_rate_eval",
+                     "chain_episodes_to_solve", "parameter_noise"]  # fmt: skip
+
+
 # -- the HTML report -----------------------------------------------------------------------------
 
 
@@ -203,6 +328,8 @@ def test_report_is_self_contained(filled: Database, tmp_path: Path) -> None:
     assert "IQM [95% CI]" in text and "P(X &gt; Y) [95% CI]" in text
     assert text.count("<details><summary>config</summary>") == 12
     assert "<code>v1</code>" in text and "<code>v2</code>" in text
+    # Chain envs have no success rate: no such figure, no file.
+    assert "success_rate_eval" not in text and not (out / "success_rate_eval.png").exists()
 
 
 def test_report_links_recordings(filled: Database, tmp_path: Path) -> None:

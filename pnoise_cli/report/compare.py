@@ -199,6 +199,14 @@ def _training_eval(episode: Any) -> list[Any]:
     return [episode.run_id == Run.id, episode.phase == "eval", func.coalesce(episode.evaluation_id, 0) == 0]
 
 
+def episode_success(episode: Any) -> Any:
+    """1.0 for a successful episode of ``episode``'s rows, else 0.0, so that its average over an
+    evaluation block is the block's success rate. A NULL ``solved`` (rows written by other tools)
+    counts as a failure, as it would in a count of successes. Shared with report.curves, so the
+    report's success-rate curve ends at the final rate that compare shows."""
+    return case((episode.solved.is_(True), 1.0), else_=0.0)
+
+
 def _success_columns() -> list[Any]:
     """Per-run final-block success rate and successful / all training-time evaluation episodes,
     as correlated subqueries that a CASE evaluates only for runs of a SUCCESS_FAMILIES env."""
@@ -208,7 +216,7 @@ def _success_columns() -> list[Any]:
     # does not cache a subquery correlated to the outer run (300 Fetch runs of 2000 evaluation
     # episodes: 168 s instead of 0.35 s).
     final_rate = (
-        select(func.avg(case((Episode.solved.is_(True), 1.0), else_=0.0)))
+        select(func.avg(episode_success(Episode)))
         .where(*_training_eval(Episode))
         .group_by(Episode.global_step)
         .order_by(Episode.global_step.desc())

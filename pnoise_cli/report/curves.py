@@ -5,6 +5,10 @@ equal bins. One grouped query per (env, series) averages every run's values insi
 (``GROUP BY run_id, step / width``), so the database returns at most runs x bins rows however many
 episodes it holds; only the median and quartiles across a group's runs, which SQLite cannot
 compute, are taken in numpy on that small (runs x bins) array.
+
+The success rate of the sparse and Fetch envs is a rate per evaluation block, not a value per
+episode, so it is read differently: one query for all selected runs returns each run's block
+success rates (runs x blocks rows), which are averaged into the same bins in numpy.
 """
 
 from __future__ import annotations
@@ -21,9 +25,11 @@ from sqlalchemy.orm import Session
 
 from pnoise_cli.report.compare import (
     DEFAULT_BY,
+    SUCCESS_FAMILIES,
     CompareFilters,
     check_by,
     env_sort_key,
+    episode_success,
     filter_clauses,
     format_value,
     group_column,
@@ -187,17 +193,28 @@ def binned_panels(
             .where(*where, *conditions)
             .group_by(run_id, bin_)
         )
-        rows = session.execute(stmt).all()
-        if not rows:
-            continue
-        index = {r.id: i for i, r in enumerate(env_runs)}
-        rows = [row for row in rows if row[0] in index]  # a run added since selected_runs read
-        n_bins = max(int(b) for _, b, _ in rows) + 1
-        grid = np.full((len(env_runs), n_bins), np.nan)
-        ids, cols, vals = zip(*rows, strict=True)
-        grid[[index[i] for i in ids], np.asarray(cols, dtype=int)] = np.asarray(vals, dtype=float)
-        panels.append(Panel(env_key, _bands(env_runs, grid, width)))
+        grid = _grid(env_runs, session.execute(stmt).all())
+        if grid is not None:
+            panels.append(Panel(env_key, _bands(env_runs, grid, width)))
     return panels
+
+
+def _grid(env_runs: Sequence[SelectedRun], rows: Sequence[Sequence[Any]]) -> np.ndarray | None:
+    """The (run, bin) array of ``rows`` of (run id, bin, value), NaN where a run has no value; the
+    values a run has in one bin are averaged (binned_panels' rows are one per (run, bin) already,
+    averaged in SQL; success_panels' are one per evaluation block). None when no row is of
+    ``env_runs``."""
+    index = {r.id: i for i, r in enumerate(env_runs)}
+    rows = [row for row in rows if row[0] in index]  # a run added since selected_runs read
+    if not rows:
+        return None
+    ids, cols, vals = zip(*rows, strict=True)
+    at = (np.asarray([index[i] for i in ids]), np.asarray(cols, dtype=int))
+    shape = (len(env_runs), int(at[1].max()) + 1)
+    total, count = np.zeros(shape), np.zeros(shape)
+    np.add.at(total, at, np.asarray(vals, dtype=float))  # a NULL average (None) becomes NaN
+    np.add.at(count, at, 1.0)
+    return np.divide(total, count, out=np.full(shape, np.nan), where=count > 0)
 
 
 def _bands(env_runs: Sequence[SelectedRun], grid: np.ndarray, width: int) -> list[Band]:
@@ -240,3 +257,60 @@ def noise_panels(
     )
     order = list(runs_by_env(runs))
     return sorted(from_metrics + from_episodes, key=lambda p: order.index(p.env_key))
+
+
+def block_success_rates(session: Session, filters: CompareFilters) -> dict[int, list[tuple[int, float]]]:
+    """Per run of a SUCCESS_FAMILIES env that passes ``filters``: (global step, success rate) of
+    each of its noise-free evaluation blocks of training time, in step order. One grouped query.
+
+    A block and its success rate are compare's (its docstring; ``final_success``): the ``phase ==
+    "eval"`` episodes without an evaluation_id that share a global step, and the fraction of them
+    with ``solved`` true, so a run's last pair is its final success rate there. Episodes of a later
+    `pnoise eval` are left out. Runs without an evaluation block are not keys.
+    """
+    stmt = (
+        select(Episode.run_id, Episode.global_step, func.avg(episode_success(Episode)))
+        .join(Run, Run.id == Episode.run_id)
+        .where(
+            *filter_clauses(filters),
+            Run.env_family.in_(SUCCESS_FAMILIES),
+            Episode.phase == "eval",
+            during_training(),
+        )
+        .group_by(Episode.run_id, Episode.global_step)
+        .order_by(Episode.run_id, Episode.global_step)
+    )
+    rates: dict[int, list[tuple[int, float]]] = {}
+    for run_id, step, rate in session.execute(stmt):
+        rates.setdefault(int(run_id), []).append((int(step), float(rate)))
+    return rates
+
+
+def success_panels(
+    session: Session,
+    runs: Sequence[SelectedRun],
+    filters: CompareFilters,
+    *,
+    bins: int = DEFAULT_BINS,
+) -> list[Panel]:
+    """Evaluation success rate (in [0, 1]) against env steps, one Panel per SUCCESS_FAMILIES env
+    with an evaluation block: each run's block success rates (block_success_rates) averaged per bin,
+    then the median and IQR across each group's runs. The bins are those of binned_panels for the
+    same runs, so the curve lines up with the evaluation returns. No query when no run in ``runs``
+    is of a success family."""
+    success_runs = [run for run in runs if run.env_family in SUCCESS_FAMILIES]
+    if not success_runs:
+        return []
+    rates = block_success_rates(session, filters)
+    panels = []
+    for env_key, env_runs in runs_by_env(success_runs).items():
+        blocks = [(run.id, step, rate) for run in env_runs for step, rate in rates.get(run.id, [])]
+        if not blocks:
+            continue
+        # As _max_step: the runs' total_steps, or the blocks' own steps for rows without them.
+        max_step = max(run.total_steps for run in env_runs) or max(step for _, step, _ in blocks)
+        width = _bin_width(max_step, bins)
+        grid = _grid(env_runs, [(run_id, step // width, rate) for run_id, step, rate in blocks])
+        if grid is not None:
+            panels.append(Panel(env_key, _bands(env_runs, grid, width)))
+    return panels

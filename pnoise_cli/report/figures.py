@@ -98,9 +98,15 @@ def _steps_axis(ax: Any) -> None:
 
 
 def curve_figure(
-    panels: Sequence[Panel], title: str, ylabel: str, palette: dict[str, Any], legend_title: str
+    panels: Sequence[Panel],
+    title: str,
+    ylabel: str,
+    palette: dict[str, Any],
+    legend_title: str,
+    ylim: tuple[float, float] | None = None,
 ) -> Figure | None:
-    """One panel per env: each group's median over seeds against env steps, IQR shaded."""
+    """One panel per env: each group's median over seeds against env steps, IQR shaded. ``ylim``
+    fixes every panel's y range (a rate's 0..1), else matplotlib fits it to the data."""
     if not panels:
         return None
     with plt.rc_context(STYLE):
@@ -116,6 +122,10 @@ def curve_figure(
             ax.set_title(panel.env_key)
             ax.set_xlabel("env steps")
             ax.set_ylabel(ylabel)
+            if ylim is not None:
+                # A little margin, so a median at exactly 0 or 1 is not drawn on the frame.
+                pad = 0.02 * (ylim[1] - ylim[0])
+                ax.set_ylim(ylim[0] - pad, ylim[1] + pad)
             _steps_axis(ax)
         fig.suptitle(title)
         _legend(fig, handles, legend_title)

@@ -46,7 +46,13 @@ from pnoise_cli.report.compare import (
     format_number,
     shows_success,
 )
-from pnoise_cli.report.curves import DEFAULT_BINS, binned_panels, noise_panels, selected_runs
+from pnoise_cli.report.curves import (
+    DEFAULT_BINS,
+    binned_panels,
+    noise_panels,
+    selected_runs,
+    success_panels,
+)
 from pnoise_cli.report.summary import database_summary
 from storage.models import Recording, Run
 
@@ -166,7 +172,9 @@ def _figures(
     evals = binned_panels(session, runs, filters, "episodes", "eval", bins=bins)
     sigma = noise_panels(session, runs, filters, "sigma", bins=bins)
     distance = noise_panels(session, runs, filters, "distance", bins=bins)
-    labels = [b.label for panels in (train, evals, sigma, distance) for p in panels for b in p.bands]
+    success = success_panels(session, runs, filters, bins=bins)  # [] without a sparse or Fetch env
+    # The success groups come last, so they do not shift the colours of the other figures.
+    labels = [b.label for panels in (train, evals, sigma, distance, success) for p in panels for b in p.bands]
     palette = figures.colours(labels)
     legend = by_header(by)
     what = (
@@ -184,6 +192,18 @@ def _figures(
             "Evaluation returns (noise off)",
             f"Evaluation episode returns with exploration off, against env steps. {what}",
             figures.curve_figure(evals, "Evaluation returns (noise off)", "return", palette, legend),
+        ),
+        (
+            "success_rate_eval",
+            "Evaluation success rate (noise off)",
+            "Success rate of the noise-free evaluation blocks of training (exploration off) against env "
+            "steps, for the sparse-reward and Fetch envs: the fraction of a block's episodes that succeeded. "
+            'Fetch: info["is_success"] at the episode\'s final step; sparse: the sparse goal was reached. '
+            "Evaluations of a later `pnoise eval` are not included. Median over seeds (line) and "
+            "interquartile range (shaded), block success rates averaged per run within each bin.",
+            figures.curve_figure(
+                success, "Evaluation success rate (noise off)", "success rate", palette, legend, (0.0, 1.0)
+            ),
         ),
         (
             "chain_episodes_to_solve",
