@@ -1,0 +1,74 @@
+"""Per-epoch success rates of the noise-free evaluation blocks, as the tables in fetch.md show them.
+
+    python docs/results/scripts/epoch_success.py DB ENV_ID TAG [STEP ...]
+
+For each (agent, explorer) the median over seeds of the block success rate at each STEP (the last
+evaluation block at or before it) with the seeds' minimum and maximum, then one line per run with
+its wall-clock minutes. Reads the same rows as `pnoise compare`'s success columns: training-time
+evaluation episodes (phase "eval", not part of a later `pnoise eval`), one block per global_step.
+"""
+
+from __future__ import annotations
+
+import statistics
+import sys
+from collections import defaultdict
+
+from sqlalchemy import create_engine, func, select
+from sqlalchemy.orm import Session
+
+from pnoise_cli.report.compare import episode_success
+from storage.models import Episode, Run
+
+
+def block_rates(session: Session, run_id: int) -> list[tuple[int, float]]:
+    """(global_step, success rate) of each training-time evaluation block of one run, in order."""
+    rows = session.execute(
+        select(Episode.global_step, func.avg(episode_success(Episode)))
+        .where(Episode.run_id == run_id, Episode.phase == "eval", Episode.evaluation_id.is_(None))
+        .group_by(Episode.global_step)
+        .order_by(Episode.global_step)
+    )
+    return [(int(step), float(rate)) for step, rate in rows]
+
+
+def rate_at(blocks: list[tuple[int, float]], step: int) -> float | None:
+    """The success rate of the last block at or before ``step``; None before the first block."""
+    earlier = [rate for at, rate in blocks if at <= step]
+    return earlier[-1] if earlier else None
+
+
+def main(db: str, env_id: str, tag: str, steps: list[int]) -> None:
+    engine = create_engine(f"sqlite:///{db}")
+    with Session(engine) as session:
+        chosen = select(Run).where(Run.env_id == env_id, Run.tag == tag)
+        runs = session.scalars(chosen.order_by(Run.agent, Run.explorer, Run.seed)).all()
+        by_config: dict[tuple[str, str], list[list[tuple[int, float]]]] = defaultdict(list)
+        print("| run | agent | explorer | seed | status | steps | final success | minutes |")
+        print("|---:|---|---|---:|---|---:|---:|---:|")
+        for run in runs:
+            blocks = block_rates(session, run.id)
+            by_config[(run.agent, run.explorer)].append(blocks)
+            minutes = (run.ended - run.started).total_seconds() / 60 if run.ended else float("nan")
+            final = f"{blocks[-1][1]:.2f}" if blocks else "-"
+            print(
+                f"| {run.id} | {run.agent} | {run.explorer} | {run.seed} | {run.status} | {run.total_steps} "
+                f"| {final} | {minutes:.1f} |"
+            )
+    print()
+    print("| agent | explorer | seeds | " + " | ".join(f"{s / 1000:g}k" for s in steps) + " |")
+    print("|---|---|---:|" + "---:|" * len(steps))
+    for (agent, explorer), runs_blocks in sorted(by_config.items()):
+        cells = []
+        for step in steps:
+            rates = [r for r in (rate_at(b, step) for b in runs_blocks) if r is not None]
+            cells.append(
+                f"{statistics.median(rates):.2f} [{min(rates):.1f}-{max(rates):.1f}]" if rates else "-"
+            )
+        print(f"| {agent} | {explorer} | {len(runs_blocks)} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) < 4:
+        sys.exit(__doc__)
+    main(sys.argv[1], sys.argv[2], sys.argv[3], [int(s) for s in sys.argv[4:]] or [10_000, 20_000, 30_000])
