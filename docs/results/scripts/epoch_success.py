@@ -2,10 +2,12 @@
 
     python docs/results/scripts/epoch_success.py DB ENV_ID TAG [STEP ...]
 
-For each (agent, explorer) the median over seeds of the block success rate at each STEP (the last
-evaluation block at or before it) with the seeds' minimum and maximum, then one line per run with
-its wall-clock minutes. Reads the same rows as `pnoise compare`'s success columns: training-time
-evaluation episodes (phase "eval", not part of a later `pnoise eval`), one block per global_step.
+One line per run with its final block's success rate, the training episodes done before its
+first block with a success rate >= 0.5 (the env's solve rule, as compare counts it) and its
+wall-clock minutes; then, for each (agent, explorer), the median over seeds of the block success
+rate at each STEP (the last evaluation block at or before it) with the seeds' minimum and maximum.
+Reads the same rows as `pnoise compare`'s success columns: training-time evaluation episodes
+(phase "eval", not part of a later `pnoise eval`), one block per global_step.
 """
 
 from __future__ import annotations
@@ -44,16 +46,19 @@ def main(db: str, env_id: str, tag: str, steps: list[int]) -> None:
         chosen = select(Run).where(Run.env_id == env_id, Run.tag == tag)
         runs = session.scalars(chosen.order_by(Run.agent, Run.explorer, Run.seed)).all()
         by_config: dict[tuple[str, str], list[list[tuple[int, float]]]] = defaultdict(list)
-        print("| run | agent | explorer | seed | status | steps | final success | minutes |")
-        print("|---:|---|---|---:|---|---:|---:|---:|")
+        print(
+            "| run | agent | explorer | seed | status | steps | final success | episodes to solve | minutes |"
+        )
+        print("|---:|---|---|---:|---|---:|---:|---:|---:|")
         for run in runs:
             blocks = block_rates(session, run.id)
             by_config[(run.agent, run.explorer)].append(blocks)
             minutes = (run.ended - run.started).total_seconds() / 60 if run.ended else float("nan")
+            to_solve = run.episodes_to_solve
             final = f"{blocks[-1][1]:.2f}" if blocks else "-"
             print(
                 f"| {run.id} | {run.agent} | {run.explorer} | {run.seed} | {run.status} | {run.total_steps} "
-                f"| {final} | {minutes:.1f} |"
+                f"| {final} | {'-' if to_solve is None else to_solve} | {minutes:.1f} |"
             )
     print()
     print("| agent | explorer | seeds | " + " | ".join(f"{s / 1000:g}k" for s in steps) + " |")
