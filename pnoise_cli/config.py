@@ -140,6 +140,10 @@ class RunConfig:
 
 SECTIONS = ("agent", "explorer", "protocol")
 
+#: Other names ``--set`` accepts for a setting: the parallel-env settings of the goal-based agents
+#: live in their agent section (they size the agent's rollout), but read naturally as ``envs.*``.
+SETTING_ALIASES = {"envs.num": "agent.num_envs", "envs.mode": "agent.vector_env"}
+
 
 def parse_literal(text: str) -> Any:
     """Parse a command-line value: JSON where it parses (numbers, true/false, null, lists),
@@ -210,6 +214,7 @@ def setting_section(config: RunConfig, key: str) -> str | None:
     """The section of this run's config that ``--set key`` names, or None when it has no such
     setting. ``section.key`` names its section; a bare key must be in exactly one. An unknown
     section or an ambiguous bare key is a UsageError: no other config would make them right."""
+    key = SETTING_ALIASES.get(key, key)
     if "." in key:
         section_name, _, field_name = key.partition(".")
         if section_name not in SECTIONS:
@@ -226,15 +231,16 @@ def setting_section(config: RunConfig, key: str) -> str | None:
 def apply_overrides(config: RunConfig, overrides: dict[str, Any]) -> None:
     """Apply ``--set`` overrides in place. ``section.key`` or a bare key that is unambiguous; a key
     this config does not have is a UsageError listing the ones it has."""
-    for key, value in overrides.items():
+    for given, value in overrides.items():
+        key = SETTING_ALIASES.get(given, given)
         section_name = setting_section(config, key)
         if section_name is None:
             raise UsageError(
-                f"--set {key}: no such setting for this run; settings are: {', '.join(settings_of(config))}"
+                f"--set {given}: no such setting for this run; settings are: {', '.join(settings_of(config))}"
             )
         target = getattr(config, section_name)
         field_name = key.partition(".")[2] if "." in key else key
-        setattr(target, field_name, _coerce(value, _field_types(target)[field_name], key))
+        setattr(target, field_name, _coerce(value, _field_types(target)[field_name], given))
 
 
 @dataclass

@@ -319,6 +319,15 @@ def test_the_four_thesis_configurations_are_selectable() -> None:
     assert resolve_config("ddpg", "param", "HalfCheetah-v5", {}, 0).agent.critic_action_layer == 2
 
 
+def test_envs_num_and_envs_mode_name_the_parallel_env_settings() -> None:
+    """``--set envs.num=K`` and ``envs.mode`` are the agent's num_envs and vector_env; a run
+    without parallel envs (the chain's DQN) refuses them with the name the user typed."""
+    config = resolve_config("her", "param", "FetchReach-v4", {}, 0, {"envs.num": 1, "envs.mode": "async"})
+    assert (config.agent.num_envs, config.agent.vector_env) == (1, "async")
+    with pytest.raises(UsageError, match=r"--set envs\.num: no such setting"):
+        resolve_config("dqn", "param", "Chain-v0", {}, 0, {"envs.num": 2})
+
+
 def test_vector_param_noise_adapts_every_50_env_steps_over_all_envs() -> None:
     """T_adapt counts transitions: with 16 envs a vector step is 16 env steps, so sigma moves each
     time the env-step count crosses a multiple of 50 (vector steps 4, 7, 10, 13, 16, ...)."""
