@@ -19,6 +19,7 @@ import pytest
 from sqlalchemy import insert
 from sqlalchemy.orm import Session
 
+from pnoise_cli.report import figures
 from pnoise_cli.report.baseline import (
     Regression,
     check_against_baseline,
@@ -28,6 +29,8 @@ from pnoise_cli.report.baseline import (
 )
 from pnoise_cli.report.compare import CompareFilters, compare_rows
 from pnoise_cli.report.curves import (
+    Band,
+    Panel,
     binned_panels,
     block_success_rates,
     noise_panels,
@@ -159,6 +162,44 @@ def test_binned_panels_by_hand(database: Database) -> None:
     # q25 a quarter of the way from a to b.
     assert band.median == pytest.approx([2.0, 2.0, 2.5, 3.0, 3.0])
     assert band.q25 == pytest.approx([1.5, 1.5, 1.75, 2.0, 2.0])
+
+
+def test_noise_panels_leave_out_action_noise_runs(database: Database) -> None:
+    """An action-noise run stores its fixed action std as episodes.sigma; the parameter-noise
+    figure must not draw it as if it were an adapted parameter-space sigma."""
+    with database.session() as session:
+        for explorer, sigma in (("param", 0.05), ("gaussian", 0.2)):
+            run = add_run(session, n=10, episodes=4, explorer=explorer)
+            session.execute(
+                insert(Episode),
+                [{"run_id": run.id, "phase": "train", "index": i, "global_step": 19 * (i + 1), "return_": 0.0,
+                  "length": 19, "sigma": sigma, "distance": 0.1 if explorer == "param" else None}
+                 for i in range(4)],
+            )  # fmt: skip
+        session.flush()
+        filters = CompareFilters()
+        runs = selected_runs(session, filters)
+        sigma = noise_panels(session, runs, filters, "sigma", bins=2)
+    assert len(runs) == 2
+    assert [band.label for band in sigma[0].bands] == ["dqn / param"]
+    assert sigma[0].bands[0].median == pytest.approx([0.05, 0.05])
+
+
+def test_a_one_panel_figure_keeps_its_legend_inside_the_figure() -> None:
+    """Four long group labels under one narrow panel: the legend wraps into rows instead of
+    running past the figure's left and right edges (where the PNG would cut it off)."""
+    labels = ["ddpg / eps-gaussian", "ddpg / param", "her / eps-gaussian", "her / param"]
+    steps = np.array([1.0, 2.0])
+    bands = [Band(label, (label,), steps, steps, steps, steps, 3) for label in labels]
+    palette = figures.colours(labels)
+    fig = figures.curve_figure(
+        [Panel("FetchReach-v4", bands)], "t", "success rate", palette, "Agent / Explorer"
+    )
+    assert fig is not None
+    fig.canvas.draw()
+    box = fig.legends[0].get_window_extent()
+    assert box.x0 >= 0 and box.x1 <= fig.bbox.x1 and box.y0 >= 0
+    figures.plt.close(fig)
 
 
 def test_noise_panels_fall_back_to_episode_columns(database: Database) -> None:

@@ -25,6 +25,7 @@ from sqlalchemy.orm import Session
 
 from pnoise_cli.report.compare import (
     DEFAULT_BY,
+    PARAMETER_NOISE_EXPLORERS,
     SUCCESS_FAMILIES,
     CompareFilters,
     check_by,
@@ -70,6 +71,7 @@ class Panel:
 @dataclass(frozen=True)
 class SelectedRun:
     id: int
+    explorer: str
     env_key: str
     env_family: str
     env_id: str
@@ -91,6 +93,7 @@ def selected_runs(
     by = check_by(by)
     stmt = select(
         Run.id,
+        Run.explorer,
         Run.env_key,
         Run.env_family,
         Run.env_id,
@@ -101,6 +104,7 @@ def selected_runs(
     return [
         SelectedRun(
             id=int(r.id),
+            explorer=r.explorer,
             env_key=r.env_key,
             env_family=r.env_family,
             env_id=r.env_id,
@@ -247,8 +251,11 @@ def noise_panels(
     *,
     bins: int = DEFAULT_BINS,
 ) -> list[Panel]:
-    """Sigma or measured distance (``key`` in NOISE_KEYS) of the runs that log it: from the metrics
-    table, or for an env without such metrics from the training episodes' column of that name."""
+    """Sigma or measured distance (``key`` in NOISE_KEYS) of the parameter-noise runs: from the
+    metrics table, or for an env without such metrics from the training episodes' column of that
+    name. Action-noise runs are left out: they store their fixed action std as ``sigma``, which is
+    not the parameter-space sigma of this figure."""
+    runs = [r for r in runs if r.explorer in PARAMETER_NOISE_EXPLORERS]
     from_metrics = binned_panels(session, runs, filters, "metric", key, bins=bins)
     have = {p.env_key for p in from_metrics}
     rest = [r for r in runs if r.env_key not in have]

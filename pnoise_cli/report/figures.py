@@ -41,6 +41,9 @@ IQR_ALPHA = 0.25
 PANEL_SIZE = (3.6, 2.7)  # inches per panel
 MAX_COLUMNS = 3
 LEGEND_COLUMNS = 4
+# Inches a legend entry takes at legend.fontsize 8: the handle and padding, and per character.
+LEGEND_HANDLE_WIDTH = 0.75
+LEGEND_CHAR_WIDTH = 0.065
 DPI = 110
 SOLVED_COLOUR = "tab:green"
 UNSOLVED_COLOUR = "tab:blue"
@@ -53,14 +56,18 @@ def colours(labels: Sequence[str]) -> dict[str, Any]:
     return {label: cmap(i % cmap.N) for i, label in enumerate(unique)}
 
 
-def _grid(count: int, columns: int = MAX_COLUMNS, legend_rows: int = 1) -> tuple[Figure, list[Any]]:
+def _grid(
+    count: int, columns: int = MAX_COLUMNS, legend_labels: Sequence[str] = ()
+) -> tuple[Figure, list[Any]]:
     """A figure of ``count`` panels, ``columns`` per row, with room for a suptitle on top and a
-    legend of ``legend_rows`` rows below. Margins are fixed in inches rather than found by
+    legend of ``legend_labels`` below. Margins are fixed in inches rather than found by
     tight_layout, which measures every tick label and took most of a report's time."""
     cols = min(columns, count)
     rows = math.ceil(count / cols)
+    width = PANEL_SIZE[0] * cols
+    legend_rows = _legend_layout(legend_labels, width)[1]
     top, bottom = 0.8, 0.5 + (0.22 * legend_rows + 0.3 if legend_rows else 0.0)
-    width, height = PANEL_SIZE[0] * cols, PANEL_SIZE[1] * rows + top + bottom - 0.5
+    height = PANEL_SIZE[1] * rows + top + bottom - 0.5
     fig, axes = plt.subplots(rows, cols, figsize=(width, height), squeeze=False)
     fig.subplots_adjust(
         left=0.85 / width,
@@ -76,8 +83,15 @@ def _grid(count: int, columns: int = MAX_COLUMNS, legend_rows: int = 1) -> tuple
     return fig, flat[:count]
 
 
-def _legend_rows(labels: int) -> int:
-    return math.ceil(labels / LEGEND_COLUMNS) if labels else 0
+def _legend_layout(labels: Sequence[str], width: float) -> tuple[int, int]:
+    """(columns, rows) of a legend of ``labels`` under a figure ``width`` inches wide: as many
+    columns (up to LEGEND_COLUMNS) as entries of the longest label fit side by side, so a
+    one-panel figure's legend is not cut off at the figure's edges."""
+    if not labels:
+        return 0, 0
+    entry = LEGEND_HANDLE_WIDTH + LEGEND_CHAR_WIDTH * max(len(label) for label in labels)
+    columns = max(1, min(LEGEND_COLUMNS, len(labels), int(width // entry)))
+    return columns, math.ceil(len(labels) / columns)
 
 
 def _legend(fig: Figure, handles: dict[str, Any], title: str | None = None) -> None:
@@ -86,7 +100,7 @@ def _legend(fig: Figure, handles: dict[str, Any], title: str | None = None) -> N
             list(handles.values()),
             list(handles),
             loc="lower center",
-            ncol=min(LEGEND_COLUMNS, len(handles)),
+            ncol=_legend_layout(list(handles), fig.get_figwidth())[0],
             frameon=False,
             title=title,
             bbox_to_anchor=(0.5, 0.0),
@@ -110,8 +124,8 @@ def curve_figure(
     if not panels:
         return None
     with plt.rc_context(STYLE):
-        labels = {b.label for p in panels for b in p.bands}
-        fig, axes = _grid(len(panels), legend_rows=_legend_rows(len(labels)))
+        labels = sorted({b.label for p in panels for b in p.bands})
+        fig, axes = _grid(len(panels), legend_labels=labels)
         handles: dict[str, Any] = {}
         for ax, panel in zip(axes, panels, strict=True):
             for band in panel.bands:
@@ -141,12 +155,10 @@ def noise_figure(
     if not envs:
         return None
     series = {"sigma": {p.env_key: p for p in sigma}, "distance": {p.env_key: p for p in distance}}
-    labels = {b.label for panels in (sigma, distance) for p in panels for b in p.bands}
+    labels = sorted({b.label for panels in (sigma, distance) for p in panels for b in p.bands})
     with plt.rc_context(STYLE):
         # Each env gets a (sigma, distance) pair of panels side by side, two envs per row.
-        fig, axes = _grid(
-            2 * len(envs), columns=4 if len(envs) > 1 else 2, legend_rows=_legend_rows(len(labels))
-        )
+        fig, axes = _grid(2 * len(envs), columns=4 if len(envs) > 1 else 2, legend_labels=labels)
         handles: dict[str, Any] = {}
         for k, env in enumerate(envs):
             for j, (name, ylabel) in enumerate(
@@ -184,9 +196,19 @@ def chain_figure(rows: Sequence[CompareRow]) -> Figure | None:
         groups.setdefault(
             group_label(row.group_values) if row.group else f"{row.agent} / {row.explorer}", []
         ).append(row)
+    caps = [r.cap for r in chain if r.cap is not None]
+    handles = {
+        "solved (median over seeds)": Line2D(
+            [], [], marker="o", linestyle="none", color=SOLVED_COLOUR, markerfacecolor=SOLVED_COLOUR
+        ),
+        "not solved within the cap (median >= cap)": Line2D(
+            [], [], marker="o", linestyle="none", color=UNSOLVED_COLOUR, markerfacecolor="none"
+        ),
+    }
+    if caps:
+        handles["episode cap"] = Line2D([], [], color="grey", linestyle=":")
     with plt.rc_context(STYLE):
-        fig, axes = _grid(len(groups), legend_rows=1)
-        caps = [r.cap for r in chain if r.cap is not None]
+        fig, axes = _grid(len(groups), legend_labels=list(handles))
         for ax, (label, cells) in zip(axes, groups.items(), strict=True):
             cells = sorted(cells, key=lambda r: r.env_kwargs["n"])
             for cell in cells:
@@ -209,16 +231,6 @@ def chain_figure(rows: Sequence[CompareRow]) -> Figure | None:
             ax.set_ylabel("episodes to solve (median)")
             if caps:
                 ax.set_ylim(0, max(caps) * 1.08)
-        handles = {
-            "solved (median over seeds)": Line2D(
-                [], [], marker="o", linestyle="none", color=SOLVED_COLOUR, markerfacecolor=SOLVED_COLOUR
-            ),
-            "not solved within the cap (median >= cap)": Line2D(
-                [], [], marker="o", linestyle="none", color=UNSOLVED_COLOUR, markerfacecolor="none"
-            ),
-        }
-        if caps:
-            handles["episode cap"] = Line2D([], [], color="grey", linestyle=":")
         fig.suptitle("Chain: median episodes until solved")
         _legend(fig, handles)
     return fig
