@@ -97,7 +97,10 @@ def train(
     ] = None,
     record_frames: Annotated[
         bool,
-        typer.Option("--record-frames", help="Also record rendered frames (MuJoCo; MUJOCO_GL=egl|osmesa)."),
+        typer.Option(
+            "--record-frames",
+            help="Also record rendered frames (MuJoCo; MUJOCO_GL=egl|osmesa); Atari always has them.",
+        ),
     ] = False,
     quiet: Annotated[
         bool, typer.Option("--quiet", "-q", help="No progress bar; print only the run id.")
@@ -187,7 +190,11 @@ def eval_(
         bool, typer.Option("--record", help="Record every evaluation episode as MCAP.")
     ] = False,
     record_frames: Annotated[
-        bool, typer.Option("--record-frames", help="Record the episodes with rendered frames (MuJoCo envs).")
+        bool,
+        typer.Option(
+            "--record-frames",
+            help="Record the episodes with rendered frames (MuJoCo; Atari always has them).",
+        ),
     ] = False,
     seed: Annotated[
         int | None, typer.Option(help="Evaluation seed (default: derived from the run's).")

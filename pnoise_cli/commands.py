@@ -55,7 +55,7 @@ def run_train(
 ) -> None:
     if record_frames:
         use_software_rendering_by_default()
-    from pnoise_cli.registry import ENVS, resolve_config
+    from pnoise_cli.registry import ENVS, records_frames, resolve_config
     from pnoise_cli.training import train
     from storage.db import open_database
 
@@ -78,6 +78,7 @@ def run_train(
             raise UsageError(
                 "--record-frames records the episodes --record chooses; add e.g. --record first-last"
             )
+    record_frames = policy.active and records_frames(config.env.id, record_frames)
     with open_database(db) as database:
         result = train(
             config,

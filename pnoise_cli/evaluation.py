@@ -26,6 +26,7 @@ from pnoise_cli.registry import (
     config_from_dict,
     explorer_config,
     make_env,
+    records_frames,
     solve_rule,
 )
 from pnoise_cli.training import EpisodeTrace, Recorder, run_episode
@@ -74,6 +75,7 @@ def evaluate_run(
     if problem:
         raise UsageError(f"cannot evaluate run {run_id} with --explore {explore}: {problem}")
 
+    record_frames = record and records_frames(config.env.id, record_frames)
     state = torch.load(path, map_location="cpu", weights_only=False)
     eval_seed = config.seed + EVAL_SEED_OFFSET if seed is None else seed
     seeds = Seeds.from_seed(eval_seed)

@@ -634,6 +634,13 @@ class Seeds:
         )
 
 
+def records_frames(env_id: str, asked: bool) -> bool:
+    """Whether recorded episodes carry rendered frames: on Atari always, since the game screen is
+    what a user watches in Foxglove (and the emulator renders it for free); elsewhere only with
+    --record-frames (MuJoCo rendering costs time and needs a GL backend)."""
+    return asked or ENVS[env_id].family == "atari"
+
+
 def make_env(config: RunConfig, render: bool = False) -> gym.Env:
     """The run's env; ``render`` makes it render RGB frames (MuJoCo: MUJOCO_GL=egl or osmesa)."""
     spec = ENVS[config.env.id]

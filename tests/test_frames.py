@@ -119,3 +119,22 @@ def test_record_frames_refused_for_the_chain(tmp_path: Path) -> None:
     assert proc.returncode == 2
     assert proc.stderr.strip() == "error: Chain-v0 renders no frames; --record-frames needs a MuJoCo env"
     assert not (tmp_path / "x.db").exists()
+
+
+def test_atari_recordings_carry_the_game_screen_without_record_frames(tmp_path: Path) -> None:
+    """On Atari `--record` alone stores every recorded step's screen as foxglove.CompressedImage
+    (the issue's "watch a game in Foxglove"); no GL backend is involved, the emulator renders."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "pnoise_cli", "train", "--agent", "dqn", "--explore", "param", "--env", "Pong",
+         "--steps", "40", "--set", "agent.buffer_size=1000", "--record", "train:all",
+         "--db", str(tmp_path / "atari.db"), "--quiet"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    (path,) = sorted((tmp_path / "atari-data" / "runs" / "1").glob("train-*.mcap"))
+    counts = read_summary(path).message_counts
+    assert counts[IMAGE_TOPIC] == counts["/episode/step"] == 40
+    _, message = next(iter_messages(path, IMAGE_TOPIC))
+    assert message["format"] == "png"
+    image = decode_png(base64.b64decode(message["data"]))
+    assert image.shape == (210, 160, 3) and image.std() > 0  # the full ALE screen, in colour
