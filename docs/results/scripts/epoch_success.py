@@ -16,22 +16,12 @@ import statistics
 import sys
 from collections import defaultdict
 
-from sqlalchemy import create_engine, func, select
+from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 
-from pnoise_cli.report.compare import episode_success
-from storage.models import Episode, Run
-
-
-def block_rates(session: Session, run_id: int) -> list[tuple[int, float]]:
-    """(global_step, success rate) of each training-time evaluation block of one run, in order."""
-    rows = session.execute(
-        select(Episode.global_step, func.avg(episode_success(Episode)))
-        .where(Episode.run_id == run_id, Episode.phase == "eval", Episode.evaluation_id.is_(None))
-        .group_by(Episode.global_step)
-        .order_by(Episode.global_step)
-    )
-    return [(int(step), float(rate)) for step, rate in rows]
+from pnoise_cli.report.compare import CompareFilters, filter_clauses
+from pnoise_cli.report.curves import block_success_rates
+from storage.models import Run
 
 
 def rate_at(blocks: list[tuple[int, float]], step: int) -> float | None:
@@ -43,15 +33,18 @@ def rate_at(blocks: list[tuple[int, float]], step: int) -> float | None:
 def main(db: str, env_id: str, tag: str, steps: list[int]) -> None:
     engine = create_engine(f"sqlite:///{db}")
     with Session(engine) as session:
-        chosen = select(Run).where(Run.env_id == env_id, Run.tag == tag)
+        # Any status, so a sweep can be watched while it runs (the table shows each run's status).
+        filters = CompareFilters(env=[env_id], tag=[tag], status=None)
+        chosen = select(Run).where(*filter_clauses(filters))
         runs = session.scalars(chosen.order_by(Run.agent, Run.explorer, Run.seed)).all()
+        rates = block_success_rates(session, filters)
         by_config: dict[tuple[str, str], list[list[tuple[int, float]]]] = defaultdict(list)
         print(
             "| run | agent | explorer | seed | status | steps | final success | episodes to solve | minutes |"
         )
         print("|---:|---|---|---:|---|---:|---:|---:|---:|")
         for run in runs:
-            blocks = block_rates(session, run.id)
+            blocks = rates.get(run.id, [])
             by_config[(run.agent, run.explorer)].append(blocks)
             minutes = (run.ended - run.started).total_seconds() / 60 if run.ended else float("nan")
             to_solve = run.episodes_to_solve
