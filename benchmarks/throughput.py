@@ -116,7 +116,7 @@ def time_trainer(config: Any, db_dir: Path, patch: Callable[[Any], None] | None 
     env steps actually taken and the seconds of ``run()`` (which includes the final checkpoint and
     the last database writes). ``patch(trainer)``, if given, runs after construction and before
     timing (to try speedups without touching pnoise_cli)."""
-    from pnoise_cli.training import Trainer
+    from pnoise_cli.training.loop import Trainer
     from storage.db import open_database
 
     db = open_database(str(db_dir / "bench.db"))
@@ -170,7 +170,7 @@ def pnoise_dqn_chain(
 
     ``patch(trainer)``, if given, runs after construction and before timing (to try speedups
     without touching pnoise_cli)."""
-    from pnoise_cli.registry import resolve_config
+    from pnoise_cli.registry.tables import resolve_config
 
     def run(steps: int, seed: int) -> tuple[int, float]:
         overrides: dict[str, Any] = {
@@ -309,7 +309,7 @@ def pnoise_ddpg(
 
     ``patch(trainer)``, if given, runs after construction and before timing (to try speedups
     without touching pnoise_cli)."""
-    from pnoise_cli.registry import resolve_config
+    from pnoise_cli.registry.tables import resolve_config
 
     def run(steps: int, seed: int) -> tuple[int, float]:
         overrides: dict[str, Any] = {
@@ -484,7 +484,7 @@ def ddpg_parameter_counts() -> dict[str, tuple[int, int]]:
     from stable_baselines3 import DDPG
 
     from pnoise_cli.agents.ddpg import DDPGAgent
-    from pnoise_cli.config import DDPGConfig
+    from pnoise_cli.config.run_config import DDPGConfig
 
     def count(module: torch.nn.Module) -> int:
         return sum(p.numel() for p in module.parameters())
@@ -536,7 +536,7 @@ ATARI_EPS_START, ATARI_EPS_END = 1.0, 0.1
 
 def pnoise_dqn_atari(agent: str, explorer: str, db_dir: Path) -> Callable[[int, int], tuple[int, float]]:
     """pnoise's own path on Atari: resolve_config -> Trainer(...).run(), evaluation off, on the CPU."""
-    from pnoise_cli.registry import resolve_config
+    from pnoise_cli.registry.tables import resolve_config
 
     def run(steps: int, seed: int) -> tuple[int, float]:
         overrides: dict[str, Any] = {
@@ -603,7 +603,7 @@ def sb3_dqn_atari() -> Callable[[int, int], tuple[int, float]]:
     import gymnasium as gym
     from stable_baselines3 import DQN
 
-    from pnoise_cli.registry import ENVS
+    from pnoise_cli.registry.tables import ENVS
 
     def run(steps: int, seed: int) -> tuple[int, float]:
         torch.set_num_threads(1)
@@ -640,7 +640,7 @@ def atari_parameter_counts() -> dict[str, int]:
     from stable_baselines3 import DQN
 
     from pnoise_cli.agents.cnn import CNNQNetwork
-    from pnoise_cli.registry import ENVS
+    from pnoise_cli.registry.tables import ENVS
 
     gym_id = ENVS[ATARI_GAME].gym_id
     assert gym_id is not None

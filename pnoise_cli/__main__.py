@@ -1,5 +1,5 @@
 """`python -m pnoise_cli` runs the pnoise command line."""
 
-from pnoise_cli.cli import main
+from pnoise_cli.cli.app import main
 
 main()

@@ -15,9 +15,9 @@ from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
 from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.agents.flat import FlatAdam
 from pnoise_cli.agents.networks import MultiHeadMLP
-from pnoise_cli.config import DQNConfig
+from pnoise_cli.config.run_config import DQNConfig
 from pnoise_cli.explorers.action_noise import Boltzmann, EpsGreedy, linear_schedule
-from pnoise_cli.registry import Seeds, build_agent, build_explorer, make_env
+from pnoise_cli.registry.tables import Seeds, build_agent, build_explorer, make_env
 from tests.conftest import chain_config
 
 

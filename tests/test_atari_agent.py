@@ -19,12 +19,12 @@ from pnoise_cli.agents.atari import AtariDQNAgent, PolicyHeadDQNAgent, resolve_d
 from pnoise_cli.agents.cnn import CNNQNetwork, NatureTorso
 from pnoise_cli.agents.frame_replay import FrameReplay
 from pnoise_cli.agents.replay import Batch
-from pnoise_cli.config import AtariDQNConfig, DQNConfig
+from pnoise_cli.config.run_config import AtariDQNConfig, DQNConfig
 from pnoise_cli.errors import UsageError
 from pnoise_cli.explorers.base import Explorer
 from pnoise_cli.explorers.param_noise import AdaptiveParamNoise, kl_threshold_from_eps
 from pnoise_cli.explorers.warmup import RandomWarmup
-from pnoise_cli.registry import (
+from pnoise_cli.registry.tables import (
     Seeds,
     build_agent,
     build_explorer,
@@ -33,7 +33,7 @@ from pnoise_cli.registry import (
     make_env,
     resolve_config,
 )
-from pnoise_cli.training import Trainer
+from pnoise_cli.training.loop import Trainer
 from storage.models import Episode
 
 OBS_SPACE = gym.spaces.Box(0, 255, (4, 84, 84), np.uint8)

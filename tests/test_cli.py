@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from pnoise_cli.cli import app
+from pnoise_cli.cli.app import app
 from storage.db import open_database
 from storage.run_store import RunStore
 from tests.conftest import chain_config

@@ -28,8 +28,8 @@ from pnoise_cli.report.compare import (
     shows_success,
     to_records,
 )
+from pnoise_cli.report.stats import Summary, iqr, median, summarize
 from pnoise_cli.report.summary import database_summary, render_summary
-from pnoise_cli.stats import Summary, iqr, median, summarize
 from storage.models import Base, Episode, Evaluation, Run
 from tests.helpers import add_run
 

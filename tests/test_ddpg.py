@@ -12,11 +12,11 @@ from torch import nn
 
 from pnoise_cli.agents.ddpg import Critic, DDPGAgent, FlatAdam, rms_action_distance, soft_update
 from pnoise_cli.agents.normalizer import RunningNormalizer
-from pnoise_cli.config import DDPGConfig
+from pnoise_cli.config.run_config import DDPGConfig
 from pnoise_cli.errors import UsageError
 from pnoise_cli.explorers.action_noise import GaussianActionNoise, OrnsteinUhlenbeckNoise
 from pnoise_cli.explorers.param_noise import AdaptiveParamNoise
-from pnoise_cli.registry import Seeds, build_agent, build_explorer, make_env, resolve_config
+from pnoise_cli.registry.tables import Seeds, build_agent, build_explorer, make_env, resolve_config
 
 
 def build(explorer: str = "param", env: str = "HalfCheetah-v5", **overrides: object):
@@ -149,7 +149,7 @@ def test_ou_noise_is_correlated_and_reset_each_episode() -> None:
 
 
 def agent_config_ou(sigma: float):
-    from pnoise_cli.config import OrnsteinUhlenbeckConfig
+    from pnoise_cli.config.run_config import OrnsteinUhlenbeckConfig
 
     return OrnsteinUhlenbeckConfig(sigma=sigma)
 

@@ -16,9 +16,14 @@ from envs.fetch import FETCH_TASKS, GraspStart
 from pnoise_cli.agents.her import GoalDDPGAgent
 from pnoise_cli.errors import UsageError
 from pnoise_cli.explorers.vector import PerEnvExplorers, VectorParamNoise
-from pnoise_cli.record_policy import RecordPolicy
-from pnoise_cli.registry import ENVS, Seeds, build_agent, make_env, resolve_config
-from pnoise_cli.vector_training import GOAL_TOPIC, VectorTrainer, build_vector_explorer, uses_vector_training
+from pnoise_cli.registry.tables import ENVS, Seeds, build_agent, make_env, resolve_config
+from pnoise_cli.training.record_policy import RecordPolicy
+from pnoise_cli.training.vector_loop import (
+    GOAL_TOPIC,
+    VectorTrainer,
+    build_vector_explorer,
+    uses_vector_training,
+)
 from storage.db import Database
 from storage.recording import iter_messages, iter_steps, read_summary
 

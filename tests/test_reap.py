@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import update
 
-from pnoise_cli.training import HEARTBEAT_SECONDS
+from pnoise_cli.training.loop import HEARTBEAT_SECONDS
 from storage.db import Database, open_database
 from storage.models import Run, utcnow
 from storage.reap import DEFAULT_OLDER_THAN_MINUTES, cutoff_before, mark_failed, stale_runs

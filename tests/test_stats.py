@@ -1,4 +1,4 @@
-"""The aggregate estimators of pnoise_cli.stats against cases computed by hand (Agarwal et al. 2021:
+"""The aggregate estimators of pnoise_cli.report.stats against cases computed by hand (Agarwal et al. 2021:
 IQM, stratified bootstrap, probability of improvement) and the exact Mann-Whitney test against a
 brute-force enumeration of every permutation."""
 
@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from pnoise_cli.stats import (
+from pnoise_cli.report.stats import (
     EXACT_MAX_VALUES,
     Interval,
     _exact_rank_sum_cdf,

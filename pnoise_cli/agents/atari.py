@@ -23,7 +23,7 @@ from pnoise_cli.agents.cnn import CNNQNetwork, fc_head
 from pnoise_cli.agents.dqn import DQNAgent, kl_of_softmax
 from pnoise_cli.agents.frame_replay import FrameReplay
 from pnoise_cli.agents.replay import Batch
-from pnoise_cli.config import AtariDQNConfig
+from pnoise_cli.config.run_config import AtariDQNConfig
 from pnoise_cli.errors import UsageError
 
 DEVICES = ("auto", "cpu", "cuda")

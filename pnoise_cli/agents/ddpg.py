@@ -38,7 +38,7 @@ from pnoise_cli.agents.flat import (
 from pnoise_cli.agents.networks import MLP, dense_blocks, hidden_block, run_blocks
 from pnoise_cli.agents.normalizer import IdentityNormalizer, RunningNormalizer
 from pnoise_cli.agents.replay import Batch, ReplayBuffer
-from pnoise_cli.config import DDPGConfig
+from pnoise_cli.config.run_config import DDPGConfig
 
 
 class Actor(nn.Module):

@@ -32,7 +32,7 @@ from pnoise_cli.agents.flat import (
 )
 from pnoise_cli.agents.networks import MLP
 from pnoise_cli.agents.replay import Batch, ReplayBuffer
-from pnoise_cli.config import DQNConfig
+from pnoise_cli.config.run_config import DQNConfig
 
 
 def kl_of_softmax(q: torch.Tensor, q_perturbed: torch.Tensor) -> torch.Tensor:

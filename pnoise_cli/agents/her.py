@@ -30,7 +30,7 @@ from torch import nn
 from pnoise_cli.agents.ddpg import DDPGAgent
 from pnoise_cli.agents.goal_replay import EpisodeGoalReplay, RewardFunction, relabel_probability
 from pnoise_cli.agents.normalizer import IdentityNormalizer, RunningNormalizer
-from pnoise_cli.config import GoalDDPGConfig
+from pnoise_cli.config.run_config import GoalDDPGConfig
 
 GOAL_OBSERVATION_KEYS = ("observation", "achieved_goal", "desired_goal")
 

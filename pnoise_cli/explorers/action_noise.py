@@ -8,7 +8,12 @@ from typing import Any
 import numpy as np
 
 from pnoise_cli.agents.base import Agent
-from pnoise_cli.config import BoltzmannConfig, EpsGreedyConfig, GaussianConfig, OrnsteinUhlenbeckConfig
+from pnoise_cli.config.run_config import (
+    BoltzmannConfig,
+    EpsGreedyConfig,
+    GaussianConfig,
+    OrnsteinUhlenbeckConfig,
+)
 from pnoise_cli.explorers.base import Explorer
 
 

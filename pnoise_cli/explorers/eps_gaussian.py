@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from pnoise_cli.agents.base import Agent
-from pnoise_cli.config import EpsGaussianConfig
+from pnoise_cli.config.run_config import EpsGaussianConfig
 from pnoise_cli.explorers.base import Explorer
 
 

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from pnoise_cli.agents.base import Agent
-from pnoise_cli.config import ParamNoiseConfig
+from pnoise_cli.config.run_config import ParamNoiseConfig
 from pnoise_cli.explorers.base import Explorer
 
 

@@ -20,7 +20,7 @@ Normalization, per family (stated in the output):
 - dense and any other family: min-max per env over the runs in the comparison. The project stores
   no published random/reference MuJoCo scores to cite, so these scores depend on the selection.
 
-All bootstrap resampling uses a fixed seed (``pnoise_cli.stats.BOOTSTRAP_SEED``), so one database
+All bootstrap resampling uses a fixed seed (``pnoise_cli.report.stats.BOOTSTRAP_SEED``), so one database
 gives one set of numbers.
 """
 
@@ -62,7 +62,7 @@ from pnoise_cli.report.compare import (
     markdown_cell,
 )
 from pnoise_cli.report.curves import during_training
-from pnoise_cli.stats import (
+from pnoise_cli.report.stats import (
     BOOTSTRAP_REPS,
     BOOTSTRAP_SEED,
     CONFIDENCE,

@@ -7,7 +7,7 @@ evaluation returns of its runs. A cell counts as a regression when
 2. a one-sided Mann-Whitney U test of "current runs tend to score lower than baseline runs" gives
    p <= alpha (default 0.05).
 
-The p-value is the exact permutation p-value given ties (``pnoise_cli.stats.mann_whitney_less``),
+The p-value is the exact permutation p-value given ties (``pnoise_cli.report.stats.mann_whitney_less``),
 which is valid for the few seeds of a benchmark; "<=" rather than "<" keeps the test at level alpha
 (exact p-values take discrete values: with 3 seeds against 3 the smallest is 1/20 = 0.05, reached
 only when every current run is below every baseline run). Rule 1 keeps a cell whose median did not
@@ -38,7 +38,7 @@ from pnoise_cli.report.compare import (
     group_column,
     hashable,
 )
-from pnoise_cli.stats import holm, mann_whitney_less, median
+from pnoise_cli.report.stats import holm, mann_whitney_less, median
 from storage.models import Run
 
 BASELINE_VERSION = 1

@@ -39,7 +39,7 @@ from rich.text import Text
 from sqlalchemy import case, func, or_, select
 from sqlalchemy.orm import Session
 
-from pnoise_cli.stats import Summary, median, summarize
+from pnoise_cli.report.stats import Summary, median, summarize
 from storage.models import Episode, Run
 
 Format = Literal["table", "csv", "json", "markdown"]

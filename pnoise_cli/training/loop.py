@@ -16,15 +16,15 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from pnoise_cli import provenance
 from pnoise_cli.agents.base import Agent
-from pnoise_cli.config import RunConfig
+from pnoise_cli.config.run_config import RunConfig
+from pnoise_cli.evaluation.solve import SolveRule, SolveTracker
 from pnoise_cli.explorers.base import Explorer
 from pnoise_cli.explorers.vector import VectorExplorer
-from pnoise_cli.progress import TrainingProgress
-from pnoise_cli.record_policy import RecordPolicy
-from pnoise_cli.registry import ENVS, Seeds, build_agent, build_explorer, env_key, make_env, solve_rule
-from pnoise_cli.solve import SolveRule, SolveTracker
+from pnoise_cli.registry.tables import ENVS, Seeds, build_agent, build_explorer, env_key, make_env, solve_rule
+from pnoise_cli.training import provenance
+from pnoise_cli.training.progress import TrainingProgress
+from pnoise_cli.training.record_policy import RecordPolicy
 from storage.db import Database
 from storage.recording import EpisodeRecorder
 from storage.run_store import RunStore
@@ -582,7 +582,7 @@ class Trainer(TrainingLoop):
 def train(config: RunConfig, db: Database, **kwargs: Any) -> TrainResult:
     """Train one run: the Fetch family through the vector-env loop (16 parallel rollouts, HER),
     everything else through ``Trainer``."""
-    from pnoise_cli.vector_training import train_vector, uses_vector_training  # it imports this module
+    from pnoise_cli.training.vector_loop import train_vector, uses_vector_training  # it imports this module
 
     if uses_vector_training(config):
         return train_vector(config, db, **kwargs)

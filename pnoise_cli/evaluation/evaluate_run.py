@@ -12,10 +12,9 @@ import numpy as np
 import torch
 from sqlalchemy import select
 
-from pnoise_cli.config import RunConfig
+from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.errors import UsageError
-from pnoise_cli.record_policy import RecordPolicy
-from pnoise_cli.registry import (
+from pnoise_cli.registry.tables import (
     ENVS,
     EXPLORERS,
     Seeds,
@@ -29,7 +28,8 @@ from pnoise_cli.registry import (
     records_frames,
     solve_rule,
 )
-from pnoise_cli.training import EpisodeTrace, Recorder, run_episode
+from pnoise_cli.training.loop import EpisodeTrace, Recorder, run_episode
+from pnoise_cli.training.record_policy import RecordPolicy
 from storage.db import Database
 from storage.models import Episode
 from storage.run_store import RunStore, add_evaluation, get_run, latest_checkpoint

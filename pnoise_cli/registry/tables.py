@@ -24,7 +24,7 @@ from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
 from pnoise_cli.agents.ddpg import DDPGAgent
 from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.agents.her import GoalDDPGAgent
-from pnoise_cli.config import (
+from pnoise_cli.config.run_config import (
     GOAL_REPLAY_STRATEGIES,
     VECTOR_ENV_MODES,
     AtariDQNConfig,
@@ -45,6 +45,8 @@ from pnoise_cli.config import (
     apply_overrides,
 )
 from pnoise_cli.errors import UsageError
+from pnoise_cli.evaluation.solve import GoalReachedRule, OptimalReturnRule, ReturnThresholdRule, SolveRule
+from pnoise_cli.evaluation.success import FinalSuccessRule
 from pnoise_cli.explorers.action_noise import (
     Boltzmann,
     EpsGreedy,
@@ -56,8 +58,6 @@ from pnoise_cli.explorers.base import Explorer
 from pnoise_cli.explorers.eps_gaussian import EpsGaussianNoise
 from pnoise_cli.explorers.param_noise import AdaptiveParamNoise
 from pnoise_cli.explorers.warmup import RandomWarmup
-from pnoise_cli.goal_metrics import FinalSuccessRule
-from pnoise_cli.solve import GoalReachedRule, OptimalReturnRule, ReturnThresholdRule, SolveRule
 
 
 @dataclass(frozen=True)

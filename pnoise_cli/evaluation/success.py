@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from pnoise_cli.solve import MajorityTracker, SolveTracker
+from pnoise_cli.evaluation.solve import MajorityTracker, SolveTracker
 
 
 def step_success(info: Mapping[str, Any]) -> bool:

@@ -1,7 +1,7 @@
 """Training with K parallel envs through a gymnasium vector env (thesis 5.4.1.1: "we use an
 implementation that uses 16 simulations in parallel").
 
-The conventions are those of :mod:`pnoise_cli.training`: one run row (``RunStore``), one episode
+The conventions are those of :mod:`pnoise_cli.training.loop`: one run row (``RunStore``), one episode
 row per finished training episode and per evaluation episode, evaluation blocks of noise-free
 rollouts (``agent.eval_action``, never the explorer) in a separate env every
 ``protocol.eval_every_steps`` env steps, metrics, checkpoints and MCAP recordings. What differs:
@@ -16,7 +16,7 @@ rollouts (``agent.eval_action``, never the explorer) in a separate env every
 - The vector env resets an env in the same step its episode ends (``AutoresetMode.SAME_STEP``);
   the real last observation and info come from ``final_obs`` / ``final_info``.
 - Goal-based envs (Dict observations): an episode is solved by the solve rule from
-  ``info["is_success"]`` at its final step (:mod:`pnoise_cli.goal_metrics`), the success rate of
+  ``info["is_success"]`` at its final step (:mod:`pnoise_cli.evaluation.success`), the success rate of
   each evaluation block is stored as the metric ``eval_success_rate``, and recordings carry the
   goals on their own channel ``/episode/goal`` (desired and achieved goal of each step's state,
   and whether the step ended in success); ``/episode/step`` holds the ``observation`` part.
@@ -37,19 +37,19 @@ from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, Vecto
 
 from pnoise_cli.agents.base import Agent
 from pnoise_cli.agents.her import GoalDDPGAgent
-from pnoise_cli.config import RunConfig
+from pnoise_cli.config.run_config import RunConfig
+from pnoise_cli.evaluation.success import FinalSuccessRule, step_success
 from pnoise_cli.explorers.vector import PerEnvExplorers, VectorExplorer, VectorParamNoise, env_slice
-from pnoise_cli.goal_metrics import FinalSuccessRule, step_success
-from pnoise_cli.progress import TrainingProgress
-from pnoise_cli.record_policy import RecordPolicy
-from pnoise_cli.registry import ENVS, Seeds, build_agent, build_explorer, make_env
-from pnoise_cli.training import (
+from pnoise_cli.registry.tables import ENVS, Seeds, build_agent, build_explorer, make_env
+from pnoise_cli.training.loop import (
     EpisodeTrace,
     Recorder,
     TrainingLoop,
     TrainResult,
     small_frame,
 )
+from pnoise_cli.training.progress import TrainingProgress
+from pnoise_cli.training.record_policy import RecordPolicy
 from storage.db import Database
 
 #: The env families trained by this loop (``training.train`` routes them here).

@@ -8,8 +8,8 @@ from types import TracebackType
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from pnoise_cli.config import RunConfig
-from pnoise_cli.registry import env_key
+from pnoise_cli.config.run_config import RunConfig
+from pnoise_cli.registry.tables import env_key
 
 REFRESH_SECONDS = 0.2
 

@@ -3,7 +3,6 @@ elsewhere. Bad input is one line on stderr and exit code 2, before anything is s
 
 from __future__ import annotations
 
-import signal
 import sys
 from collections.abc import Callable
 from functools import wraps
@@ -12,6 +11,7 @@ from typing import Annotated, Any, TypeVar
 import typer
 from rich.console import Console
 
+from pnoise_cli.cli.signals import sigterm_as_interrupt
 from pnoise_cli.errors import UsageError
 from storage.db import DatabaseError
 from storage.reap import DEFAULT_OLDER_THAN_MINUTES
@@ -50,23 +50,6 @@ def user_errors(command: F) -> F:
             raise typer.Exit(2) from None
 
     return wrapper  # type: ignore[return-value]
-
-
-def sigterm_as_interrupt() -> None:
-    """Let `kill` end a run the way Ctrl-C does: marked interrupted, with what it wrote kept.
-
-    Only the first signal interrupts: later SIGTERMs and SIGINTs (a sweep that signals its
-    workers after the terminal's Ctrl-C already reached them) are ignored, so they cannot cut
-    short the write that marks the run interrupted. Each call installs the handler afresh (a
-    sweep worker calls it per cell)."""
-
-    def handler(signum: int, frame: Any) -> None:
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @app.command()
@@ -110,7 +93,7 @@ def train(
 
     With no options: DQN with adaptive parameter noise on the chain of length 10 (about a minute).
     """
-    from pnoise_cli.commands import run_train
+    from pnoise_cli.cli.commands import run_train
 
     run_train(
         agent=agent,
@@ -160,7 +143,7 @@ def sweep(
 ) -> None:
     """Run a grid of agents x explorers x env kwargs x seeds; cells already finished are skipped,
     so running the same sweep again fills in only what is missing."""
-    from pnoise_cli.commands import run_sweep
+    from pnoise_cli.cli.commands import run_sweep
 
     run_sweep(
         agents=agent,
@@ -205,7 +188,7 @@ def eval_(
     db: DbOption = None,
 ) -> None:
     """Evaluate a run's final policy, exploration off by default, and store the evaluation."""
-    from pnoise_cli.commands import run_eval
+    from pnoise_cli.cli.commands import run_eval
 
     run_eval(
         run_id=run_id,
@@ -260,7 +243,7 @@ def compare(
 ) -> None:
     """Median final evaluation return [IQR], solved k/n, episodes to solve, per (env, agent, explorer);
     on sparse and Fetch envs also the median final success rate [IQR] and successful eval episodes k/n."""
-    from pnoise_cli.commands import run_compare
+    from pnoise_cli.cli.commands import run_compare
 
     run_compare(
         env=env,
@@ -302,7 +285,7 @@ def report(
     db: DbOption = None,
 ) -> None:
     """What the database holds; with --out, a self-contained HTML report with the thesis' figures."""
-    from pnoise_cli.commands import run_report
+    from pnoise_cli.cli.commands import run_report
 
     code = run_report(
         db=db,
@@ -337,7 +320,7 @@ def reap(
 ) -> None:
     """Mark failed the runs left "running" by a process that is gone (killed hard, machine lost):
     those without a heartbeat for --older-than minutes. What they stored is kept."""
-    from pnoise_cli.commands import run_reap
+    from pnoise_cli.cli.commands import run_reap
 
     run_reap(older_than=older_than, dry_run=dry_run, db=db)
 
@@ -346,7 +329,7 @@ def reap(
 @user_errors
 def list_() -> None:
     """The registry: agents, explorers, environments, and which combinations work."""
-    from pnoise_cli.commands import run_list
+    from pnoise_cli.cli.commands import run_list
 
     run_list()
 

@@ -10,7 +10,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from pnoise_cli.config import RunConfig, setting_section, settings_of
+from pnoise_cli.config.run_config import RunConfig, setting_section, settings_of
 from pnoise_cli.errors import UsageError
 
 # What tells cells apart for a setting: which sections a config has depends on the agent (with the

@@ -12,9 +12,9 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from pnoise_cli.config import RunConfig, parse_assignments, parse_literal
+from pnoise_cli.config.run_config import RunConfig, parse_assignments, parse_literal
 from pnoise_cli.errors import UsageError
-from pnoise_cli.record_policy import RecordPolicy
+from pnoise_cli.training.record_policy import RecordPolicy
 
 stdout = Console()
 stderr = Console(stderr=True)
@@ -55,8 +55,8 @@ def run_train(
 ) -> None:
     if record_frames:
         use_software_rendering_by_default()
-    from pnoise_cli.registry import ENVS, records_frames, resolve_config
-    from pnoise_cli.training import train
+    from pnoise_cli.registry.tables import ENVS, records_frames, resolve_config
+    from pnoise_cli.training.loop import train
     from storage.db import open_database
 
     config = resolve_config(
@@ -156,8 +156,8 @@ def run_one_cell(
 ) -> tuple[int, str, bool, int | None] | None:
     """Worker entry point: train one cell quietly in this process (None: the sweep was stopped
     before this cell started, so no run was made)."""
-    from pnoise_cli.cli import sigterm_as_interrupt
-    from pnoise_cli.training import train
+    from pnoise_cli.cli.signals import sigterm_as_interrupt
+    from pnoise_cli.training.loop import train
     from storage.db import open_database
 
     if _sweep_stopped is not None and _sweep_stopped.is_set():
@@ -178,7 +178,7 @@ def sweep_grid(
     steps: int | None,
 ) -> tuple[list[RunConfig], list[str]]:
     """The sweep's cells as configs before any ``--set``, and the combinations that cannot work."""
-    from pnoise_cli.registry import combination_problem, default_config
+    from pnoise_cli.registry.tables import combination_problem, default_config
 
     cells: list[RunConfig] = []
     skipped_invalid: list[str] = []
@@ -213,8 +213,8 @@ def run_sweep(
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from pnoise_cli.registry import AGENTS, ENVS, EXPLORERS, env_key, finish_config
-    from pnoise_cli.sweep_overrides import SweepOverrides, split_overrides
+    from pnoise_cli.config.sweep_overrides import SweepOverrides, split_overrides
+    from pnoise_cli.registry.tables import AGENTS, ENVS, EXPLORERS, env_key, finish_config
     from storage.db import open_database
     from storage.run_store import find_finished
 
@@ -321,7 +321,7 @@ def run_eval(
 ) -> None:
     if record_frames:
         use_software_rendering_by_default()
-    from pnoise_cli.evaluation import evaluate_run
+    from pnoise_cli.evaluation.evaluate_run import evaluate_run
     from storage.db import open_database
 
     if episodes < 1:
@@ -528,7 +528,7 @@ def run_reap(*, older_than: float, dry_run: bool, db: str | None) -> None:
 
 
 def run_list() -> None:
-    from pnoise_cli.registry import AGENTS, ENVS, EXPLORERS, combination_problem
+    from pnoise_cli.registry.tables import AGENTS, ENVS, EXPLORERS, combination_problem
 
     agents = Table(title="agents")
     agents.add_column("name")

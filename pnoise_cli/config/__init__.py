@@ -1,0 +1,1 @@
+"""Run configurations: the config dataclasses, ``--set`` overrides, and how a sweep applies them."""

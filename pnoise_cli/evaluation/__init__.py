@@ -1,0 +1,1 @@
+"""Evaluation: solve rules, the success metric, and ``pnoise eval``."""

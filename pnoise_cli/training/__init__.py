@@ -1,0 +1,1 @@
+"""Training: the loop, its recordings, progress display, provenance and seeding."""
