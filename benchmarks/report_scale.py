@@ -26,7 +26,7 @@ from sqlalchemy import insert
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pnoise_cli.registry.tables import env_key, resolve_config
+from pnoise_cli.registry import env_key, resolve_config
 from pnoise_cli.report.aggregate import aggregate_rows
 from pnoise_cli.report.compare import CompareFilters, compare_rows
 from pnoise_cli.report.html import write_report

@@ -170,7 +170,7 @@ def pnoise_dqn_chain(
 
     ``patch(trainer)``, if given, runs after construction and before timing (to try speedups
     without touching pnoise_cli)."""
-    from pnoise_cli.registry.tables import resolve_config
+    from pnoise_cli.registry import resolve_config
 
     def run(steps: int, seed: int) -> tuple[int, float]:
         overrides: dict[str, Any] = {
@@ -309,7 +309,7 @@ def pnoise_ddpg(
 
     ``patch(trainer)``, if given, runs after construction and before timing (to try speedups
     without touching pnoise_cli)."""
-    from pnoise_cli.registry.tables import resolve_config
+    from pnoise_cli.registry import resolve_config
 
     def run(steps: int, seed: int) -> tuple[int, float]:
         overrides: dict[str, Any] = {
@@ -536,7 +536,7 @@ ATARI_EPS_START, ATARI_EPS_END = 1.0, 0.1
 
 def pnoise_dqn_atari(agent: str, explorer: str, db_dir: Path) -> Callable[[int, int], tuple[int, float]]:
     """pnoise's own path on Atari: resolve_config -> Trainer(...).run(), evaluation off, on the CPU."""
-    from pnoise_cli.registry.tables import resolve_config
+    from pnoise_cli.registry import resolve_config
 
     def run(steps: int, seed: int) -> tuple[int, float]:
         overrides: dict[str, Any] = {
@@ -603,7 +603,7 @@ def sb3_dqn_atari() -> Callable[[int, int], tuple[int, float]]:
     import gymnasium as gym
     from stable_baselines3 import DQN
 
-    from pnoise_cli.registry.tables import ENVS
+    from pnoise_cli.registry import ENVS
 
     def run(steps: int, seed: int) -> tuple[int, float]:
         torch.set_num_threads(1)
@@ -640,7 +640,7 @@ def atari_parameter_counts() -> dict[str, int]:
     from stable_baselines3 import DQN
 
     from pnoise_cli.agents.cnn import CNNQNetwork
-    from pnoise_cli.registry.tables import ENVS
+    from pnoise_cli.registry import ENVS
 
     gym_id = ENVS[ATARI_GAME].gym_id
     assert gym_id is not None

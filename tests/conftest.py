@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from pnoise_cli.config.run_config import RunConfig
-from pnoise_cli.registry.tables import resolve_config
+from pnoise_cli.registry import resolve_config
 from storage.db import Database, open_database
 
 # Small networks run fastest, and reproducibly, on one thread (as training does).

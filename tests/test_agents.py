@@ -17,7 +17,7 @@ from pnoise_cli.agents.flat import FlatAdam
 from pnoise_cli.agents.networks import MultiHeadMLP
 from pnoise_cli.config.run_config import DQNConfig
 from pnoise_cli.explorers.action_noise import Boltzmann, EpsGreedy, linear_schedule
-from pnoise_cli.registry.tables import Seeds, build_agent, build_explorer, make_env
+from pnoise_cli.registry import Seeds, build_agent, build_explorer, make_env
 from tests.conftest import chain_config
 
 

@@ -24,7 +24,7 @@ from pnoise_cli.errors import UsageError
 from pnoise_cli.explorers.base import Explorer
 from pnoise_cli.explorers.param_noise import AdaptiveParamNoise, kl_threshold_from_eps
 from pnoise_cli.explorers.warmup import RandomWarmup
-from pnoise_cli.registry.tables import (
+from pnoise_cli.registry import (
     Seeds,
     build_agent,
     build_explorer,

@@ -11,7 +11,7 @@ from ale_py.env import AtariEnv
 
 from envs.atari import MAX_FRAMES, THESIS_GAMES, DQNPreprocessing, make_atari_env
 from pnoise_cli.errors import UsageError
-from pnoise_cli.registry.tables import ENVS, make_env, resolve_config
+from pnoise_cli.registry import ENVS, make_env, resolve_config
 
 
 def raw_env(game: str) -> AtariEnv:

@@ -16,7 +16,7 @@ from pnoise_cli.config.run_config import DDPGConfig
 from pnoise_cli.errors import UsageError
 from pnoise_cli.explorers.action_noise import GaussianActionNoise, OrnsteinUhlenbeckNoise
 from pnoise_cli.explorers.param_noise import AdaptiveParamNoise
-from pnoise_cli.registry.tables import Seeds, build_agent, build_explorer, make_env, resolve_config
+from pnoise_cli.registry import Seeds, build_agent, build_explorer, make_env, resolve_config
 
 
 def build(explorer: str = "param", env: str = "HalfCheetah-v5", **overrides: object):

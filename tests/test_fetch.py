@@ -16,7 +16,7 @@ from envs.fetch import FETCH_TASKS, GraspStart
 from pnoise_cli.agents.her import GoalDDPGAgent
 from pnoise_cli.errors import UsageError
 from pnoise_cli.explorers.vector import PerEnvExplorers, VectorParamNoise
-from pnoise_cli.registry.tables import ENVS, Seeds, build_agent, make_env, resolve_config
+from pnoise_cli.registry import ENVS, Seeds, build_agent, make_env, resolve_config
 from pnoise_cli.training.record_policy import RecordPolicy
 from pnoise_cli.training.vector_loop import (
     GOAL_TOPIC,

@@ -15,7 +15,7 @@ from pnoise_cli.agents.her import GoalDDPGAgent, GoalNormalizer, policy_input
 from pnoise_cli.config.run_config import EpsGaussianConfig, GoalDDPGConfig, HERConfig
 from pnoise_cli.errors import UsageError
 from pnoise_cli.explorers.eps_gaussian import EpsGaussianNoise
-from pnoise_cli.registry.tables import resolve_config
+from pnoise_cli.registry import resolve_config
 
 OBS_DIM, GOAL_DIM, ACT_DIM = 2, 3, 2
 

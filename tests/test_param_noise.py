@@ -13,7 +13,7 @@ from torch import nn
 
 from pnoise_cli.agents.dqn import kl_of_softmax
 from pnoise_cli.explorers.param_noise import AdaptiveParamNoise, kl_threshold_from_eps, perturbable_mask
-from pnoise_cli.registry.tables import Seeds, build_agent, build_explorer, make_env
+from pnoise_cli.registry import Seeds, build_agent, build_explorer, make_env
 from tests.conftest import chain_config
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from pnoise_cli.config.sweep_overrides import describe
-from pnoise_cli.registry.tables import default_config, resolve_config
+from pnoise_cli.registry import default_config, resolve_config
 from tests.test_cli import invoke, query
 
 ATARI_MIXED = ["sweep", "--agent", "dqn-policy-head", "--explore", "param-eps,eps-greedy", "--env", "Pong"]

@@ -55,7 +55,7 @@ def run_train(
 ) -> None:
     if record_frames:
         use_software_rendering_by_default()
-    from pnoise_cli.registry.tables import ENVS, records_frames, resolve_config
+    from pnoise_cli.registry import ENVS, records_frames, resolve_config
     from pnoise_cli.training.loop import train
     from storage.db import open_database
 
@@ -178,7 +178,7 @@ def sweep_grid(
     steps: int | None,
 ) -> tuple[list[RunConfig], list[str]]:
     """The sweep's cells as configs before any ``--set``, and the combinations that cannot work."""
-    from pnoise_cli.registry.tables import combination_problem, default_config
+    from pnoise_cli.registry import combination_problem, default_config
 
     cells: list[RunConfig] = []
     skipped_invalid: list[str] = []
@@ -214,7 +214,7 @@ def run_sweep(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from pnoise_cli.config.sweep_overrides import SweepOverrides, split_overrides
-    from pnoise_cli.registry.tables import AGENTS, ENVS, EXPLORERS, env_key, finish_config
+    from pnoise_cli.registry import AGENTS, ENVS, EXPLORERS, env_key, finish_config
     from storage.db import open_database
     from storage.run_store import find_finished
 
@@ -528,7 +528,7 @@ def run_reap(*, older_than: float, dry_run: bool, db: str | None) -> None:
 
 
 def run_list() -> None:
-    from pnoise_cli.registry.tables import AGENTS, ENVS, EXPLORERS, combination_problem
+    from pnoise_cli.registry import AGENTS, ENVS, EXPLORERS, combination_problem
 
     agents = Table(title="agents")
     agents.add_column("name")

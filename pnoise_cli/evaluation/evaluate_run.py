@@ -14,7 +14,7 @@ from sqlalchemy import select
 
 from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.errors import UsageError
-from pnoise_cli.registry.tables import (
+from pnoise_cli.registry import (
     ENVS,
     EXPLORERS,
     Seeds,

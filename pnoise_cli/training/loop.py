@@ -21,7 +21,7 @@ from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.evaluation.solve import SolveRule, SolveTracker
 from pnoise_cli.explorers.base import Explorer
 from pnoise_cli.explorers.vector import VectorExplorer
-from pnoise_cli.registry.tables import ENVS, Seeds, build_agent, build_explorer, env_key, make_env, solve_rule
+from pnoise_cli.registry import ENVS, Seeds, build_agent, build_explorer, env_key, make_env, solve_rule
 from pnoise_cli.training import provenance
 from pnoise_cli.training.progress import TrainingProgress
 from pnoise_cli.training.record_policy import RecordPolicy

@@ -9,7 +9,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from pnoise_cli.config.run_config import RunConfig
-from pnoise_cli.registry.tables import env_key
+from pnoise_cli.registry import env_key
 
 REFRESH_SECONDS = 0.2
 

@@ -40,7 +40,7 @@ from pnoise_cli.agents.her import GoalDDPGAgent
 from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.evaluation.success import FinalSuccessRule, step_success
 from pnoise_cli.explorers.vector import PerEnvExplorers, VectorExplorer, VectorParamNoise, env_slice
-from pnoise_cli.registry.tables import ENVS, Seeds, build_agent, build_explorer, make_env
+from pnoise_cli.registry import ENVS, Seeds, build_agent, build_explorer, make_env
 from pnoise_cli.training.loop import (
     EpisodeTrace,
     Recorder,
