@@ -484,7 +484,7 @@ def ddpg_parameter_counts() -> dict[str, tuple[int, int]]:
     from stable_baselines3 import DDPG
 
     from pnoise_cli.agents.ddpg import DDPGAgent
-    from pnoise_cli.config.run_config import DDPGConfig
+    from pnoise_cli.config.agents import DDPGConfig
 
     def count(module: torch.nn.Module) -> int:
         return sum(p.numel() for p in module.parameters())

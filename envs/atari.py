@@ -29,11 +29,14 @@ ones, ends the episode on a lost life when asked for life-loss terminals, and ne
 from __future__ import annotations
 
 from functools import cache
-from typing import Any, SupportsFloat
+from typing import TYPE_CHECKING, Any, Literal, SupportsFloat, cast
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import FrameStackObservation
+
+if TYPE_CHECKING:
+    from ale_py.env import AtariEnv
 
 #: The 21 games of thesis 5.2.1: short name -> (ale-py ROM id, |A| of the minimal action set).
 THESIS_GAMES: dict[str, tuple[str, int]] = {
@@ -133,6 +136,12 @@ def area_taps(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray]:
     return index, weight
 
 
+def ale_env(env: gym.Env) -> AtariEnv:
+    """The ale-py ``AtariEnv`` under the wrappers of ``env``, one of this module's pipelines."""
+    # Cast: gymnasium types ``unwrapped`` as a plain Env whatever it wraps.
+    return cast("AtariEnv", env.unwrapped)
+
+
 def to_uint8(x: np.ndarray) -> np.ndarray:
     """Round to the nearest integer (halves to even) and saturate to [0, 255]."""
     return np.clip(np.rint(x), 0, 255).astype(np.uint8)
@@ -160,11 +169,14 @@ class DQNPreprocessing(gym.Wrapper):
         super().__init__(env)
         if noop_max < 0 or frame_skip < 1 or screen_size < 1:
             raise ValueError("DQNPreprocessing needs noop_max >= 0, frame_skip >= 1 and screen_size >= 1")
-        if env.unwrapped.get_action_meanings()[NOOP] != "NOOP":
+        if ale_env(env).get_action_meanings()[NOOP] != "NOOP":
             raise ValueError("action 0 of this game is not NOOP")
         self.noop_max = noop_max
         self.frame_skip = frame_skip
-        height, width = env.observation_space.shape[:2]
+        shape = env.observation_space.shape
+        if shape is None:
+            raise ValueError("DQNPreprocessing needs an image observation space")
+        height, width = shape[:2]
         self.row_index, self.row_weight = area_taps(height, screen_size)
         self.col_index, self.col_weight = area_taps(width, screen_size)
         self.observation_space = gym.spaces.Box(0, 255, (screen_size, screen_size), np.uint8)
@@ -215,12 +227,12 @@ class LifeLossInfo(gym.Wrapper):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         obs, info = self.env.reset(seed=seed, options=options)
-        self.lives = self.env.unwrapped.ale.lives()
+        self.lives = ale_env(self.env).ale.lives()
         return obs, {**info, "life_lost": False}
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict]:
         obs, reward, terminated, truncated, info = self.env.step(action)
-        lives = self.env.unwrapped.ale.lives()
+        lives = ale_env(self.env).ale.lives()
         lost = lives < self.lives
         self.lives = lives
         return obs, reward, terminated, truncated, {**info, "life_lost": lost}
@@ -234,7 +246,10 @@ def fire_action(game: str) -> int | None:
 
     ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Error)  # no banner: errors stay one line
     ale = ale_py.ALEInterface()
-    ale.loadROM(roms.get_rom_path(game))
+    rom_path = roms.get_rom_path(game)
+    if rom_path is None:
+        raise ValueError(f"ale-py has no ROM {game!r}")
+    ale.loadROM(rom_path)
     actions = list(ale.getMinimalActionSet())
     return actions.index(ale_py.Action.FIRE) if ale_py.Action.FIRE in actions else None
 
@@ -274,7 +289,7 @@ def make_atari_env(
     screen_size: int = SCREEN_SIZE,
     frame_stack: int = FRAME_STACK,
     max_frames: int = MAX_FRAMES,
-    render_mode: str | None = None,
+    render_mode: Literal["human", "rgb_array"] | None = None,
 ) -> gym.Env:
     """``game`` (an ale-py ROM id, e.g. 'pong') with the DQN preprocessing; observations
     (frame_stack, screen_size, screen_size) uint8; rewards are the true game score."""

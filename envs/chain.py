@@ -8,7 +8,7 @@ The observation is the thermometer code phi(s_n) = (1{x <= n})_{x=1..N} of thesi
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -20,10 +20,11 @@ REWARD_RIGHT_END = 1.0
 MIN_LENGTH = 4  # thesis 5.1: N > 3
 
 
-class ChainEnv(gym.Env[np.ndarray, int]):
+class ChainEnv(gym.Env[np.ndarray, int | np.integer]):
     """Chain of length ``n`` with horizon ``n + 9``; the episode ends truncated at the horizon."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["ansi"]}
+    # gym.Env declares metadata as an instance attribute: ClassVar would be an incompatible override.
+    metadata: dict[str, Any] = {"render_modes": ["ansi"]}  # noqa: RUF012
 
     def __init__(self, n: int = 10, render_mode: str | None = None) -> None:
         if not isinstance(n, int | np.integer) or isinstance(n, bool):
@@ -56,7 +57,7 @@ class ChainEnv(gym.Env[np.ndarray, int]):
         self._t = 0
         return self._observation(), {"state": self._state}
 
-    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+    def step(self, action: int | np.integer) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if action == RIGHT:
             self._state = min(self._state + 1, self.n)
         elif action == LEFT:

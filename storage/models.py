@@ -118,6 +118,11 @@ class Episode(Base):
     sigma: Mapped[float | None] = mapped_column(Float)
     distance: Mapped[float | None] = mapped_column(Float)
     created: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    # Everything the explorer reported for the episode (its ``state()``: training episodes at
+    # their start), as {name: number or null}; epsilon, sigma and distance are also in their own
+    # columns above. A new explorer's numbers land here without a schema change. SQL NULL (not
+    # JSON null, hence none_as_null): rows written before this column existed, or without one.
+    explorer_state: Mapped[dict[str, Any] | None] = mapped_column(JSON(none_as_null=True))
 
     run: Mapped[Run] = relationship(back_populates="episodes")
 

@@ -14,8 +14,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from datetime import datetime, timedelta
+from typing import Any, cast
 
 from sqlalchemy import select, update
+from sqlalchemy.engine import CursorResult
 from sqlalchemy.orm import Session
 
 from storage.db import Database
@@ -77,7 +79,7 @@ def mark_failed(db: Database, runs: list[StaleRun], cutoff: datetime) -> list[St
     def work(session: Session) -> list[StaleRun]:
         marked: list[StaleRun] = []
         for run in runs:
-            result = session.execute(
+            statement = (
                 update(Run)
                 .where(
                     Run.id == run.id,
@@ -87,6 +89,9 @@ def mark_failed(db: Database, runs: list[StaleRun], cutoff: datetime) -> list[St
                 )
                 .values(status="failed", error=reap_error(run.heartbeat), ended=run.heartbeat)
             )
+            # Cast: Session.execute is typed as returning Result, but an UPDATE gives a
+            # CursorResult, whose rowcount says whether the row still matched.
+            result = cast("CursorResult[Any]", session.execute(statement))
             if result.rowcount == 1:
                 marked.append(run)
         return marked

@@ -30,10 +30,29 @@ FLUSH_ROWS = 500  # ... or when this many rows are pending
 
 FINAL_STATUSES = ("finished", "failed", "interrupted")
 
-# Columns a caller may set, with the Python type each value is converted to. Converting at add
-# time matters: training loops pass numpy scalars, which sqlite3 cannot bind, and a row that fails
-# at flush time would stay in the buffer and fail every later flush, finish() included.
-EPISODE_TYPES: dict[str, type] = {
+
+def explorer_state_json(state: Mapping[str, Any]) -> dict[str, float | None]:
+    """An explorer's ``state()`` as the ``explorer_state`` column stores it: names to floats
+    (numpy scalars, ints and bools converted), None kept. A non-finite number is stored as
+    None: JSON has no NaN or infinity (PostgreSQL refuses them), and "not measured" is what a
+    NaN distance means."""
+    out: dict[str, float | None] = {}
+    for key, value in state.items():
+        if value is None:
+            out[str(key)] = None
+            continue
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            raise TypeError(f"explorer_state[{key!r}] must be a number or None, got {value!r}") from None
+        out[str(key)] = number if math.isfinite(number) else None
+    return out
+
+
+# Columns a caller may set, with the conversion each value goes through. Converting at add time
+# matters: training loops pass numpy scalars, which sqlite3 cannot bind, and a row that fails at
+# flush time would stay in the buffer and fail every later flush, finish() included.
+EPISODE_TYPES: dict[str, Callable[[Any], Any]] = {
     "evaluation_id": int,
     "phase": str,
     "index": int,
@@ -44,11 +63,12 @@ EPISODE_TYPES: dict[str, type] = {
     "epsilon": float,
     "sigma": float,
     "distance": float,
+    "explorer_state": explorer_state_json,
 }
 # Episode fields without which the row cannot be stored (evaluations fill index and global_step).
 REQUIRED_EPISODE_FIELDS = frozenset({"phase", "index", "global_step", "return_", "length"})
 # Run columns a heartbeat or finish may set: progress and outcome, nothing that identifies the run.
-PROGRESS_TYPES: dict[str, type] = {
+PROGRESS_TYPES: dict[str, Callable[[Any], Any]] = {
     "total_steps": int,
     "train_episodes": int,
     "solved": bool,
@@ -57,7 +77,9 @@ PROGRESS_TYPES: dict[str, type] = {
 }
 
 
-def _convert(fields: Mapping[str, Any], types: Mapping[str, type], what: str) -> dict[str, Any]:
+def _convert(
+    fields: Mapping[str, Any], types: Mapping[str, Callable[[Any], Any]], what: str
+) -> dict[str, Any]:
     unknown = set(fields) - set(types)
     if unknown:
         raise TypeError(f"unknown {what}: {sorted(unknown)}")
@@ -193,9 +215,10 @@ class RunStore:
 
     # --- buffered rows ----------------------------------------------------------------------------
 
-    def add_episode(self, **fields: Any) -> None:
-        """Buffer one episode row (``models.Episode`` fields except ``run_id``)."""
-        row = _episode_row(fields)
+    def add_episode(self, *, explorer_state: dict[str, float | None] | None = None, **fields: Any) -> None:
+        """Buffer one episode row (``models.Episode`` fields except ``run_id``); ``explorer_state``
+        is the explorer's ``state()`` for the episode, stored as JSON."""
+        row = _episode_row({**fields, "explorer_state": explorer_state})
         row["run_id"] = self._run_id
         # Set here, not at flush: "created" is when the episode ended.
         row.setdefault("created", utcnow())
@@ -242,9 +265,10 @@ class RunStore:
         values = {"heartbeat": utcnow(), **_progress(progress)}
         self._write(lambda session: session.execute(update(Run).where(Run.id == self._run_id).values(values)))
 
-    def add_episode_now(self, **fields: Any) -> int:
-        """Insert one episode at once (with anything buffered) and return its id, e.g. for a recording."""
-        row = _episode_row(fields)
+    def add_episode_now(self, *, explorer_state: dict[str, float | None] | None = None, **fields: Any) -> int:
+        """Insert one episode at once (with anything buffered) and return its id, e.g. for a
+        recording. ``explorer_state`` as for ``add_episode``."""
+        row = _episode_row({**fields, "explorer_state": explorer_state})
 
         def work(session: Session) -> int:
             episode = Episode(run_id=self._run_id, **row)

@@ -15,9 +15,10 @@ from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
 from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.agents.flat import FlatAdam
 from pnoise_cli.agents.networks import MultiHeadMLP
-from pnoise_cli.config.run_config import DQNConfig
-from pnoise_cli.explorers.action_noise import Boltzmann, EpsGreedy, linear_schedule
-from pnoise_cli.registry import Seeds, build_agent, build_explorer, make_env
+from pnoise_cli.config.agents import DQNConfig
+from pnoise_cli.explorers.boltzmann import Boltzmann
+from pnoise_cli.explorers.eps_greedy import EpsGreedy, linear_schedule
+from pnoise_cli.registry import Seeds, build_agent, build_single_explorer, make_env
 from tests.conftest import chain_config
 
 
@@ -26,7 +27,7 @@ def build(agent: str = "dqn", explorer: str = "eps-greedy", **overrides: object)
     seeds = Seeds.from_seed(0)
     env = make_env(config)
     a = build_agent(config, env, seeds)
-    return config, env, a, build_explorer(config, a, seeds)
+    return config, env, a, build_single_explorer(config, a, seeds)
 
 
 def test_chain_defaults_are_thesis_5_1_1() -> None:

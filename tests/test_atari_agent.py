@@ -19,7 +19,7 @@ from pnoise_cli.agents.atari import AtariDQNAgent, PolicyHeadDQNAgent, resolve_d
 from pnoise_cli.agents.cnn import CNNQNetwork, NatureTorso
 from pnoise_cli.agents.frame_replay import FrameReplay
 from pnoise_cli.agents.replay import Batch
-from pnoise_cli.config.run_config import AtariDQNConfig, DQNConfig
+from pnoise_cli.config.agents import AtariDQNConfig, DQNConfig
 from pnoise_cli.errors import UsageError
 from pnoise_cli.explorers.base import Explorer
 from pnoise_cli.explorers.param_noise import AdaptiveParamNoise, kl_threshold_from_eps
@@ -27,7 +27,7 @@ from pnoise_cli.explorers.warmup import RandomWarmup
 from pnoise_cli.registry import (
     Seeds,
     build_agent,
-    build_explorer,
+    build_single_explorer,
     combination_problem,
     config_from_dict,
     make_env,
@@ -174,7 +174,7 @@ def test_parameter_noise_perturbs_only_the_fully_connected_part(agent_name: str)
     env = make_env(config)
     seeds = Seeds.from_seed(0)
     agent = build_agent(config, env, seeds)
-    explorer = build_explorer(config, agent, seeds)
+    explorer = build_single_explorer(config, agent, seeds)
     assert isinstance(explorer, RandomWarmup) and isinstance(explorer.inner, AdaptiveParamNoise)
     noise = explorer.inner
     assert noise.delta == pytest.approx(kl_threshold_from_eps(0.1, 6))  # eq. 4.11 with Pong's |A|
@@ -301,21 +301,22 @@ def test_life_loss_ends_the_td_target_but_not_the_episode(db) -> None:
     )
     trainer = Trainer(config, db, show_progress=False)
     seen: list[tuple[bool, bool, float]] = []
-    step = trainer.env.step
+    env = trainer.envs.envs[0]  # the one training env inside the vector env
+    step = env.step
 
     def spy(action: int) -> Any:
         result = step(action)
         seen.append((result[4]["life_lost"], result[2], float(result[1])))
         return result
 
-    trainer.env.step = spy
+    env.step = spy
     trainer.run()
     first_end = next(t for t, (_, terminated, _) in enumerate(seen) if terminated)
     lost = [t for t, (life_lost, _, _) in enumerate(seen[: first_end + 1]) if life_lost]
     assert len(lost) == 5 and lost[-1] == first_end  # the 5th life is the game
     replay = trainer.agent.replay
     assert len(replay) == len(seen) == 600
-    # Trainer.on_train_step: a lost life is a terminal transition for learning.
+    # DQNAgent.observe: a lost life is a terminal transition for learning.
     assert int(replay.dones[replay.valid].sum()) == sum(lost or end for lost, end, _ in seen)
     with db.session() as session:
         first = session.scalars(
@@ -350,8 +351,8 @@ def test_smoke_train_on_pong(db, agent_name: str, explorer: str) -> None:
     stored = config_from_dict(config.to_dict())
     assert stored.agent == config.agent and isinstance(stored.agent, AtariDQNConfig)
     seeds = Seeds.from_seed(0)
-    rebuilt = build_agent(stored, trainer.env, seeds)
+    rebuilt = build_agent(stored, trainer.eval_env, seeds)
     rebuilt.load_state_dict(agent.state_dict())
     assert not rebuilt.warming_up
-    obs, _ = trainer.env.reset(seed=0)
+    obs, _ = trainer.eval_env.reset(seed=0)
     assert rebuilt.eval_action(obs) == agent.eval_action(obs)

@@ -100,7 +100,16 @@ BAD_INPUTS = [
     (["eval", "1", "--episodes", "0"], "--episodes must be >= 1"),
     (["eval", "1", "--explore", "wild"], "unknown explorer 'wild'"),
     (["compare", "--format", "xml"], "unknown --format 'xml'"),
+    (["compare", "--format=xml"], "unknown --format 'xml'; choose one of: table, csv, json, markdown"),
     (["compare", "--status", "done"], "unknown --status 'done'"),
+    (["report", "--status", "finished", "--status", "done"], "unknown --status 'done'"),
+    (["train", "--device", "gpu"], "unknown --device 'gpu'; choose one of: auto, cpu, cuda"),
+    (["eval", "1", "--device", "tpu"], "unknown --device 'tpu'"),
+    # User text is never read as rich markup: it is printed as it was given.
+    (["train", "--set", "[/red]=1"], "--set [/red]: no such setting"),
+    (["train", "--env-kwarg", "[bold]=1"], "Chain-v0 has no env kwarg '[bold]'"),
+    (["eval", "1", "--explore", "[/x]"], "unknown explorer '[/x]'"),
+    (["report", "--check", "[/x]/b.json"], "no baseline file at [/x]/b.json"),
 ]
 
 
@@ -121,6 +130,43 @@ def test_sweep_with_only_invalid_cells_is_refused(stored: Path) -> None:
     result = invoke("sweep", "--agent", "bootstrapped-dqn", "--explore", "param", "--db", str(stored))
     assert result.exit_code == 2
     assert "the sweep has no valid cells" in result.stderr
+
+
+def test_a_database_path_is_not_read_as_markup(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    for command in (["train", "--episodes", "1"], ["compare"], ["reap"]):
+        result = invoke(*command, "--db", "[/x]/p.db")
+        assert result.exit_code == 2, result.output
+        lines = result.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error:") and "[/x]" in lines[0], result.stderr
+        assert "Traceback" not in result.output
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_choice_options_match_what_they_choose_from() -> None:
+    from pnoise_cli.cli.app import CHOICE_OPTIONS, RunStatus
+    from pnoise_cli.cli.compare import OutputFormat
+    from pnoise_cli.report.compare import FORMATS
+    from storage.models import RUN_STATUSES
+
+    assert tuple(RunStatus) == RUN_STATUSES
+    assert tuple(OutputFormat) == FORMATS
+    assert set(CHOICE_OPTIONS) == {"--device", "--format", "--status"}
+
+
+def test_the_cli_imports_no_heavy_module_until_a_command_runs() -> None:
+    """`pnoise --help` stays fast: the command modules import torch, the registry and the training
+    loop inside the commands; and importing the app registers every command."""
+    code = (
+        "import sys\n"
+        "from pnoise_cli.cli.app import app\n"
+        "print(' '.join(c.name or c.callback.__name__ for c in app.registered_commands))\n"
+        "print(' '.join(m for m in ('torch', 'pnoise_cli.registry', 'pnoise_cli.training.loop') "
+        "if m in sys.modules))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines() == ["train sweep eval compare report reap list", ""]
 
 
 def test_a_file_that_is_not_a_pnoise_database(tmp_path: Path) -> None:

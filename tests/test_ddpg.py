@@ -12,11 +12,12 @@ from torch import nn
 
 from pnoise_cli.agents.ddpg import Critic, DDPGAgent, FlatAdam, rms_action_distance, soft_update
 from pnoise_cli.agents.normalizer import RunningNormalizer
-from pnoise_cli.config.run_config import DDPGConfig
+from pnoise_cli.config.agents import DDPGConfig
 from pnoise_cli.errors import UsageError
-from pnoise_cli.explorers.action_noise import GaussianActionNoise, OrnsteinUhlenbeckNoise
+from pnoise_cli.explorers.gaussian import GaussianActionNoise
+from pnoise_cli.explorers.ornstein_uhlenbeck import OrnsteinUhlenbeckNoise
 from pnoise_cli.explorers.param_noise import AdaptiveParamNoise
-from pnoise_cli.registry import Seeds, build_agent, build_explorer, make_env, resolve_config
+from pnoise_cli.registry import Seeds, build_agent, build_single_explorer, make_env, resolve_config
 
 
 def build(explorer: str = "param", env: str = "HalfCheetah-v5", **overrides: object):
@@ -24,7 +25,7 @@ def build(explorer: str = "param", env: str = "HalfCheetah-v5", **overrides: obj
     seeds = Seeds.from_seed(0)
     e = make_env(config)
     agent = build_agent(config, e, seeds)
-    return config, e, agent, build_explorer(config, agent, seeds)
+    return config, e, agent, build_single_explorer(config, agent, seeds)
 
 
 def test_thesis_hyperparameters_are_the_defaults() -> None:
@@ -124,7 +125,7 @@ def test_param_noise_distance_is_measured_in_normalized_action_space() -> None:
 
 def test_gaussian_noise_has_sigma_and_stays_in_bounds() -> None:
     _, env, agent, _ = build("gaussian")
-    explorer = build_explorer(
+    explorer = build_single_explorer(
         resolve_config("ddpg", "gaussian", "HalfCheetah-v5", {}, 0), agent, Seeds.from_seed(3)
     )
     assert isinstance(explorer, GaussianActionNoise)
@@ -149,7 +150,7 @@ def test_ou_noise_is_correlated_and_reset_each_episode() -> None:
 
 
 def agent_config_ou(sigma: float):
-    from pnoise_cli.config.run_config import OrnsteinUhlenbeckConfig
+    from pnoise_cli.explorers.ornstein_uhlenbeck import OrnsteinUhlenbeckConfig
 
     return OrnsteinUhlenbeckConfig(sigma=sigma)
 

@@ -1,5 +1,5 @@
 """The Fetch tasks (gymnasium-robotics, thesis 5.4), the Pick & Place grasp start, parameter noise
-over parallel envs, the vector training loop, its success metric and its storage."""
+over parallel envs, the training loop with K envs, its success metric and its storage."""
 
 from __future__ import annotations
 
@@ -15,15 +15,12 @@ import torch
 from envs.fetch import FETCH_TASKS, GraspStart
 from pnoise_cli.agents.her import GoalDDPGAgent
 from pnoise_cli.errors import UsageError
-from pnoise_cli.explorers.vector import PerEnvExplorers, VectorParamNoise
-from pnoise_cli.registry import ENVS, Seeds, build_agent, make_env, resolve_config
+from pnoise_cli.explorers.param_noise import VectorParamNoise
+from pnoise_cli.explorers.vector import PerEnvExplorers
+from pnoise_cli.registry import ENVS, Seeds, build_agent, build_explorer, make_env, resolve_config
+from pnoise_cli.training.loop import Trainer, num_envs_of
 from pnoise_cli.training.record_policy import RecordPolicy
-from pnoise_cli.training.vector_loop import (
-    GOAL_TOPIC,
-    VectorTrainer,
-    build_vector_explorer,
-    uses_vector_training,
-)
+from pnoise_cli.training.recording import GOAL_TOPIC
 from storage.db import Database
 from storage.recording import iter_messages, iter_steps, read_summary
 
@@ -38,7 +35,7 @@ def test_fetch_v4_tasks_make_and_step(task: str) -> None:
     spec = ENVS[task]
     assert spec.family == "fetch" and spec.action_kind == "continuous"
     config = fetch_config(env=task)
-    assert uses_vector_training(config)
+    assert num_envs_of(config) == 16  # thesis 5.4.1.1: 16 simulations in parallel
     env = make_env(config)
     obs, _ = env.reset(seed=0)
     assert set(obs) == {"observation", "achieved_goal", "desired_goal"} and obs["desired_goal"].shape == (3,)
@@ -87,7 +84,7 @@ def test_param_noise_one_perturbation_per_env_resampled_at_that_envs_start_only(
     env = make_env(config)
     seeds = Seeds.from_seed(0)
     agent = build_agent(config, env, seeds)
-    explorer = build_vector_explorer(config, agent, seeds, 3)
+    explorer = build_explorer(config, agent, seeds, 3)
     assert isinstance(explorer, VectorParamNoise)
     copies = explorer.perturbed_policies
     assert len({id(p) for p in [*copies, explorer.measuring_policy, agent.actor]}) == 5
@@ -120,7 +117,7 @@ def test_action_noise_gets_one_explorer_per_env() -> None:
     config = fetch_config(explorer="eps-gaussian", num_envs=2)
     env = make_env(config)
     seeds = Seeds.from_seed(0)
-    explorer = build_vector_explorer(config, build_agent(config, env, seeds), seeds, 2)
+    explorer = build_explorer(config, build_agent(config, env, seeds), seeds, 2)
     assert isinstance(explorer, PerEnvExplorers) and len(explorer.explorers) == 2
     obs, _ = env.reset(seed=0)
     actions = explorer.select_actions({key: np.stack([value] * 2) for key, value in obs.items()})
@@ -171,9 +168,7 @@ class LineGoalEnv(gym.Env):
 
 def test_vector_loop_resamples_each_envs_perturbation_at_its_own_episode_start(db: Database) -> None:
     config = fetch_config(num_envs=2, steps=40, eval_every_steps=0, horizon=7, batch_size=8)
-    trainer = VectorTrainer(
-        config, db, show_progress=False, env_factory=lambda k, render: LineGoalEnv(3 + 2 * k)
-    )
+    trainer = Trainer(config, db, show_progress=False, env_factory=lambda k, render: LineGoalEnv(3 + 2 * k))
     starts: list[tuple[int, int]] = []
     snapshots: list[list[torch.Tensor]] = []
     explorer = trainer.explorer
@@ -211,7 +206,7 @@ def test_success_is_the_final_steps_is_success(db: Database) -> None:
         return LineGoalEnv(4, success_at=((2,), (4,), (3, 4))[k])
 
     config = fetch_config(num_envs=2, steps=16, eval_every_steps=8, eval_episodes=2, horizon=4, batch_size=4)
-    result = VectorTrainer(config, db, show_progress=False, env_factory=factory).run()
+    result = Trainer(config, db, show_progress=False, env_factory=factory).run()
     assert result.total_steps == 16 and result.train_episodes == 4
     path = db.url.removeprefix("sqlite:///")
     with sqlite3.connect(path) as con:
@@ -240,9 +235,7 @@ def test_smoke_train_fetch_reach_with_two_envs_through_the_real_storage(tmp_path
         metrics_every_steps=100,
     )
     with open_database(str(path)) as database:
-        trainer = VectorTrainer(
-            config, database, show_progress=False, record=RecordPolicy.parse("first-last")
-        )
+        trainer = Trainer(config, database, show_progress=False, record=RecordPolicy.parse("first-last"))
         assert isinstance(trainer.agent, GoalDDPGAgent)
         assert trainer.agent.replay.compute_reward is not None  # the env's, for HER
         result = trainer.run()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import base64
 import os
+import sqlite3
 import subprocess
 import sys
 import zlib
@@ -125,15 +126,18 @@ def test_atari_recordings_carry_the_game_screen_without_record_frames(tmp_path: 
     """On Atari `--record` alone stores every recorded step's screen as foxglove.CompressedImage
     (the issue's "watch a game in Foxglove"); no GL backend is involved, the emulator renders."""
     proc = subprocess.run(
-        [sys.executable, "-m", "pnoise_cli", "train", "--agent", "dqn", "--explore", "param", "--env", "Pong",
-         "--steps", "40", "--set", "agent.buffer_size=1000", "--record", "train:all",
+        [sys.executable, "-m", "pnoise_cli", "train", "--agent", "dqn", "--explore", "param",
+         "--env", "Breakout", "--episodes", "1", "--set", "agent.buffer_size=1000", "--record", "train:all",
          "--db", str(tmp_path / "atari.db"), "--quiet"],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     (path,) = sorted((tmp_path / "atari-data" / "runs" / "1").glob("train-*.mcap"))
     counts = read_summary(path).message_counts
-    assert counts[IMAGE_TOPIC] == counts["/episode/step"] == 40
+    # One whole game (episodes the budget cuts short are not stored, so a step budget would record none).
+    with sqlite3.connect(tmp_path / "atari.db") as con:
+        (length,) = con.execute("SELECT length FROM episodes WHERE phase = 'train'").fetchone()
+    assert counts[IMAGE_TOPIC] == counts["/episode/step"] == length > 100
     _, message = next(iter_messages(path, IMAGE_TOPIC))
     assert message["format"] == "png"
     image = decode_png(base64.b64decode(message["data"]))

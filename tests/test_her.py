@@ -12,9 +12,9 @@ import torch
 
 from pnoise_cli.agents.goal_replay import EpisodeGoalReplay, relabel_probability
 from pnoise_cli.agents.her import GoalDDPGAgent, GoalNormalizer, policy_input
-from pnoise_cli.config.run_config import EpsGaussianConfig, GoalDDPGConfig, HERConfig
+from pnoise_cli.config.agents import GoalDDPGConfig, HERConfig
 from pnoise_cli.errors import UsageError
-from pnoise_cli.explorers.eps_gaussian import EpsGaussianNoise
+from pnoise_cli.explorers.eps_gaussian import EpsGaussianConfig, EpsGaussianNoise
 from pnoise_cli.registry import resolve_config
 
 OBS_DIM, GOAL_DIM, ACT_DIM = 2, 3, 2
@@ -331,7 +331,7 @@ def test_envs_num_and_envs_mode_name_the_parallel_env_settings() -> None:
 def test_vector_param_noise_adapts_every_50_env_steps_over_all_envs() -> None:
     """T_adapt counts transitions: with 16 envs a vector step is 16 env steps, so sigma moves each
     time the env-step count crosses a multiple of 50 (vector steps 4, 7, 10, 13, 16, ...)."""
-    from pnoise_cli.explorers.vector import VectorParamNoise
+    from pnoise_cli.explorers.param_noise import VectorParamNoise
 
     adapted: list[int] = []
 

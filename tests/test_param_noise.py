@@ -13,7 +13,7 @@ from torch import nn
 
 from pnoise_cli.agents.dqn import kl_of_softmax
 from pnoise_cli.explorers.param_noise import AdaptiveParamNoise, kl_threshold_from_eps, perturbable_mask
-from pnoise_cli.registry import Seeds, build_agent, build_explorer, make_env
+from pnoise_cli.registry import Seeds, build_agent, build_single_explorer, make_env
 from tests.conftest import chain_config
 
 
@@ -22,7 +22,7 @@ def build(n: int = 10, seed: int = 0, **overrides: object):
     seeds = Seeds.from_seed(seed)
     env = make_env(config)
     agent = build_agent(config, env, seeds)
-    explorer = build_explorer(config, agent, seeds)
+    explorer = build_single_explorer(config, agent, seeds)
     assert isinstance(explorer, AdaptiveParamNoise)
     return env, agent, explorer
 
@@ -204,7 +204,7 @@ def test_param_eps_keeps_a_small_eps_greedy() -> None:
     seeds = Seeds.from_seed(0)
     env = make_env(config)
     agent = build_agent(config, env, seeds)
-    explorer = build_explorer(config, agent, seeds)
+    explorer = build_single_explorer(config, agent, seeds)
     explorer.config.eps = 1.0  # all random: both actions must appear
     explorer.on_episode_start(0)
     obs, _ = env.reset(seed=0)

@@ -1,14 +1,20 @@
 """The aggregate estimators of pnoise_cli.report.stats against cases computed by hand (Agarwal et al. 2021:
 IQM, stratified bootstrap, probability of improvement) and the exact Mann-Whitney test against a
-brute-force enumeration of every permutation."""
+brute-force enumeration of every permutation; and each hand-written function against the library
+that does the same job (scipy, rliable) on the same data: the module's docstring says why it does not
+call them."""
 
 from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
+import scipy.stats
+from rliable import library as rly
+from rliable import metrics
 
 from pnoise_cli.report.stats import (
     EXACT_MAX_VALUES,
@@ -40,6 +46,22 @@ def test_iqm_rows_matches_iqm() -> None:
     rng = np.random.default_rng(3)
     matrix = rng.normal(size=(5, 11))
     assert iqm_rows(matrix) == pytest.approx([iqm(row) for row in matrix])
+
+
+def test_iqm_equals_scipy_trim_mean_and_rliable() -> None:
+    # scipy.stats.trim_mean(x, 0.25) cuts int(0.25 n) = floor(n / 4) values at each end, as iqm does;
+    # rliable's aggregate_iqm is trim_mean over the whole (runs, tasks) matrix. The sums run in another
+    # order (trim_mean partitions, iqm sorts), so equal to rounding.
+    rng = np.random.default_rng(8)
+    for n in range(1, 41):
+        x = np.round(rng.normal(size=n), 1)  # with ties
+        assert iqm(x) == pytest.approx(scipy.stats.trim_mean(x, 0.25), rel=1e-12, abs=1e-12)
+    matrix = rng.normal(size=(300, 23))
+    assert iqm_rows(matrix) == pytest.approx(
+        scipy.stats.trim_mean(matrix, 0.25, axis=1), rel=1e-12, abs=1e-12
+    )
+    scores = rng.random((7, 5))  # rliable's layout: runs x tasks
+    assert iqm(scores.ravel()) == pytest.approx(metrics.aggregate_iqm(scores), rel=1e-12)
 
 
 # -- stratified bootstrap ---------------------------------------------------------------------------
@@ -89,6 +111,35 @@ def test_bootstrap_coverage() -> None:
     assert 0.88 <= hits / trials <= 0.99
 
 
+@pytest.fixture
+def global_numpy_seed() -> Iterator[None]:
+    """rliable's bootstraps draw from numpy's global generator (np.random.choice in update_indices),
+    not from their ``random_state``: seed it for the test, and restore it after."""
+    state = np.random.get_state()
+    np.random.seed(0)
+    yield
+    np.random.set_state(state)
+
+
+def test_bootstrap_matches_rliable(global_numpy_seed: None) -> None:
+    # The same algorithm as rliable's StratifiedBootstrap with percentile intervals, from other random
+    # draws, so the endpoints differ by Monte Carlo error only. The 2.5th percentile of B resamples has
+    # a standard error of sqrt(0.025 * 0.975 / B) / density, about 0.027 sd * sqrt(10^4 / B) for a
+    # normal bootstrap distribution, whose 95% interval is 3.92 sd wide: 1% of the width for rliable's
+    # 5000 resamples (a second, as it calls the statistic once per resample), 0.2% for our 10^5.
+    # 5% of the width is about 5 standard errors of the difference.
+    rng = np.random.default_rng(2)
+    scores = rng.normal(size=(8, 3))  # runs x tasks
+    ours = stratified_bootstrap(list(scores.T), reps=100_000)
+    iqm_of = lambda s: np.array([metrics.aggregate_iqm(s)])  # noqa: E731
+    estimates, intervals = rly.get_interval_estimates({"x": scores}, iqm_of, reps=5000)
+    assert ours is not None
+    assert ours.estimate == pytest.approx(estimates["x"][0], rel=1e-12)
+    width = ours.high - ours.low
+    assert ours.low == pytest.approx(intervals["x"][0, 0], abs=0.05 * width)
+    assert ours.high == pytest.approx(intervals["x"][1, 0], abs=0.05 * width)
+
+
 # -- probability of improvement ---------------------------------------------------------------------
 
 
@@ -130,6 +181,47 @@ def test_probability_of_improvement_interval() -> None:
 def test_probability_of_improvement_separated() -> None:
     interval = probability_of_improvement_interval([[5, 6, 7]], [[1, 2, 3]])
     assert interval == Interval(1.0, 1.0, 1.0)
+
+
+def test_probability_of_improvement_equals_rliable() -> None:
+    # rliable takes (runs, tasks) matrices and computes each task's P(X > Y) as scipy's Mann-Whitney U
+    # over n m (0.5 where the two columns are equal): the same numbers, exactly.
+    rng = np.random.default_rng(4)
+    for _ in range(60):
+        tasks = int(rng.integers(1, 5))
+        x = np.round(rng.normal(size=(int(rng.integers(1, 9)), tasks)))  # rounded: ties
+        y = np.round(rng.normal(0.3, size=(int(rng.integers(1, 9)), tasks)))
+        if rng.random() < 0.2:
+            y = x.copy()
+        assert probability_of_improvement(list(x.T), list(y.T)) == metrics.probability_of_improvement(x, y)
+    # Tasks with different numbers of runs, which rliable's matrices cannot hold: its per-task values,
+    # one column at a time, averaged.
+    x_tasks = [rng.normal(size=n) for n in (3, 5, 2)]
+    y_tasks = [rng.normal(size=n) for n in (4, 1, 6)]
+    per_task = [
+        metrics.probability_of_improvement(a[:, None], b[:, None])
+        for a, b in zip(x_tasks, y_tasks, strict=True)
+    ]
+    assert probability_of_improvement(x_tasks, y_tasks) == np.mean(per_task)
+
+
+def test_probability_of_improvement_interval_matches_rliable(global_numpy_seed: None) -> None:
+    # rliable's StratifiedIndependentBootstrap (X and Y resampled independently within each task) with
+    # percentile intervals; other random draws. rliable calls scipy once per task and resample (about
+    # 0.7 ms), so it gets 2000 resamples: a standard error of 1.5% of the width (see
+    # test_bootstrap_matches_rliable); P(X > Y) moves in steps of 1/200 here, 1.4% of the width.
+    # 6% of the width is 4 such errors.
+    rng = np.random.default_rng(2)
+    x, y = rng.normal(size=(10, 2)), rng.normal(0.3, size=(10, 2))
+    ours = probability_of_improvement_interval(list(x.T), list(y.T), reps=100_000)
+    estimates, intervals = rly.get_interval_estimates(
+        {"xy": [x, y]}, metrics.probability_of_improvement, reps=2000
+    )
+    assert ours is not None
+    assert ours.estimate == estimates["xy"]
+    width = ours.high - ours.low
+    assert ours.low == pytest.approx(intervals["xy"][0, 0], abs=0.06 * width)
+    assert ours.high == pytest.approx(intervals["xy"][1, 0], abs=0.06 * width)
 
 
 # -- Mann-Whitney --------------------------------------------------------------------------------
@@ -181,8 +273,71 @@ def test_mann_whitney_normal_approximation_is_close() -> None:
     assert approx < 0.05
 
 
+def test_mann_whitney_equals_scipy_exact_without_ties() -> None:
+    rng = np.random.default_rng(6)
+    for _ in range(60):
+        n, m = (int(k) for k in rng.integers(1, 31, size=2))
+        x, y = rng.normal(size=n), rng.normal(0.5, size=m)
+        expected = scipy.stats.mannwhitneyu(x, y, alternative="less", method="exact").pvalue
+        assert mann_whitney_less(x, y) == pytest.approx(expected, rel=1e-12, abs=1e-15)
+
+
+def test_mann_whitney_equals_scipy_permutations_with_ties() -> None:
+    # scipy's exact permutation test (every split of the pooled values enumerated) keeps the ties.
+    every_split = scipy.stats.PermutationMethod(n_resamples=np.inf)
+    rng = np.random.default_rng(7)
+    for _ in range(30):
+        n, m = (int(k) for k in rng.integers(2, 7, size=2))  # permutation_test needs 2 values a side
+        x, y = np.round(rng.normal(size=n)), np.round(rng.normal(0.5, size=m))
+        expected = scipy.stats.mannwhitneyu(x, y, alternative="less", method=every_split).pvalue
+        assert mann_whitney_less(x, y) == pytest.approx(expected, rel=1e-12)
+
+
+def test_scipy_exact_ignores_ties() -> None:
+    # Why the exact p-value is hand-written: chain returns are mostly 0 or 12, and scipy's "exact"
+    # method counts splits as if there were no ties (its default falls back to the normal approximation).
+    x, y = [0.0, 0.0, 0.0, 12.0], [12.0, 12.0, 12.0, 0.0]
+    assert mann_whitney_less(x, y) == pytest.approx(17 / 70)  # 0.243, as scipy's permutation test above
+    assert scipy.stats.mannwhitneyu(x, y, alternative="less", method="exact").pvalue == pytest.approx(12 / 70)
+    assert scipy.stats.mannwhitneyu(x, y, alternative="less").pvalue == pytest.approx(0.1235, abs=1e-4)
+
+
+def test_mann_whitney_normal_approximation_equals_scipy() -> None:
+    # Above EXACT_MAX_VALUES: scipy's asymptotic method, with the same tie and continuity corrections.
+    rng = np.random.default_rng(9)
+    for _ in range(20):
+        n, m = (int(k) for k in rng.integers(31, 60, size=2))
+        x, y = np.round(rng.normal(size=n), 1), np.round(rng.normal(0.3, size=m), 1)
+        assert n + m > EXACT_MAX_VALUES
+        expected = scipy.stats.mannwhitneyu(x, y, alternative="less", method="asymptotic").pvalue
+        assert mann_whitney_less(x, y) == pytest.approx(expected, rel=1e-12)
+
+
 def test_holm() -> None:
     assert holm([0.01, 0.04, 0.03]) == pytest.approx([0.03, 0.06, 0.06])
     assert holm([0.5]) == [0.5]
     assert holm([]) == []
     assert all(math.isclose(a, 1.0) for a in holm([0.6, 0.9]))
+
+
+def _holm_rejects(pvalues: list[float], alpha: float) -> set[int]:
+    """Holm's step-down procedure itself: with p_(1) <= ... <= p_(m), reject H_(1), H_(2), ... while
+    p_(k) <= alpha / (m - k + 1), and stop at the first that is not."""
+    rejected: set[int] = set()
+    for k, i in enumerate(sorted(range(len(pvalues)), key=lambda i: pvalues[i]), start=1):
+        if pvalues[i] > alpha / (len(pvalues) - k + 1):
+            break
+        rejected.add(i)
+    return rejected
+
+
+def test_holm_is_the_step_down_procedure() -> None:
+    # An adjusted p-value is the smallest level at which Holm's procedure rejects that hypothesis.
+    rng = np.random.default_rng(10)
+    for _ in range(200):
+        pvalues = (rng.random(int(rng.integers(1, 13))) ** 3).tolist()  # many small ones
+        if len(pvalues) > 2:
+            pvalues[1] = pvalues[2]  # a tie
+        adjusted = holm(pvalues)
+        for alpha in (0.001, 0.01, 0.05, 0.1, 0.25, 0.5):
+            assert {i for i, a in enumerate(adjusted) if a <= alpha} == _holm_rejects(pvalues, alpha)

@@ -108,7 +108,7 @@ def test_open_fresh_file_creates_schema(tmp_path: Path) -> None:
     try:
         assert path.read_bytes()[:16] == b"SQLite format 3\x00"
         with database.engine.connect() as conn:
-            assert migrate.current_revisions(conn) == ["pnoise_0001"]
+            assert migrate.current_revisions(conn) == ["pnoise_0002"]
             assert {"runs", "episodes", "metrics", "recordings", "checkpoints", "evaluations"} <= set(
                 conn.exec_driver_sql("SELECT name FROM sqlite_master WHERE type='table'").scalars()
             )
@@ -178,7 +178,7 @@ def test_empty_file_becomes_a_database(tmp_path: Path) -> None:
     path = tmp_path / "touched.db"
     path.touch()
     with open_database(str(path)) as database, database.engine.connect() as conn:
-        assert migrate.current_revisions(conn) == ["pnoise_0001"]
+        assert migrate.current_revisions(conn) == ["pnoise_0002"]
 
 
 def test_bad_paths_are_refused(tmp_path: Path) -> None:
@@ -352,7 +352,7 @@ def test_schema_made_by_create_all_is_adopted(tmp_path: Path) -> None:
     Base.metadata.create_all(engine)
     engine.dispose()
     with open_database(str(path)) as database, database.engine.connect() as conn:
-        assert migrate.current_revisions(conn) == ["pnoise_0001"]
+        assert migrate.current_revisions(conn) == ["pnoise_0002"]
 
 
 def test_finish_after_exception_keeps_episodes(db: Database) -> None:
@@ -464,7 +464,7 @@ def postgres_url() -> Any:
 def test_postgres_roundtrip(postgres_url: str) -> None:
     with open_database(postgres_url) as database:
         with database.engine.connect() as conn:
-            assert migrate.current_revisions(conn) == ["pnoise_0001"]
+            assert migrate.current_revisions(conn) == ["pnoise_0002"]
             assert migrate.schema_differences(conn) == []
         store = RunStore.create(database, **run_fields(config_hash="p" * 64))
         for i in range(600):

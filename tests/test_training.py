@@ -64,7 +64,7 @@ def test_one_eval_rollout_after_each_training_episode(db) -> None:
 def test_evaluation_acts_with_the_unperturbed_greedy_policy(db) -> None:
     trainer = Trainer(chain_config("param", n=10, episodes=3), db, show_progress=False)
     trainer.explorer.sigma = 5.0  # a wildly different behaviour policy
-    trainer.explorer.on_episode_start(0)
+    trainer.explorer.on_env_episode_start(0, 0)
     seen = []
     original = trainer.agent.eval_action
 
@@ -89,27 +89,26 @@ def test_stored_actions_are_the_perturbed_policys(db) -> None:
         db,
         show_progress=False,
     )
-    trainer.explorer.sigma = 3.0
-    trainer.run_id  # noqa: B018
-    trainer.explorer.on_episode_start(0)
-    chosen = []
-    select_action = trainer.explorer.select_action
+    explorer = trainer.explorer
+    explorer.sigma = 3.0
+    explorer.on_env_episode_start(0, 0)
+    chosen: list[int] = []
+    select_actions = explorer.select_actions
 
     def record(obs):
-        action = select_action(obs)
-        chosen.append(action)
-        return action
+        actions = select_actions(obs)
+        chosen.extend(int(a) for a in actions)
+        return actions
 
-    trainer.explorer.select_action = record
-    trainer.explorer.on_episode_start = lambda episode: None  # keep the perturbation drawn above
-    trainer.train_episode()
+    explorer.select_actions = record
+    explorer.on_env_episode_start = lambda k, episode: None  # keep the perturbation drawn above
+    perturbed = explorer.perturbed_policies[0]
+    trainer.run()
     assert trainer.agent.replay.actions[: len(chosen)].tolist() == chosen
-    perturbed = trainer.explorer.perturbed_policy
     obs = trainer.agent.replay.obs[: len(chosen)]
     with torch.no_grad():
         expected = perturbed(torch.from_numpy(obs)).argmax(1).tolist()
     assert chosen == expected
-    trainer.close("finished", None)
 
 
 def test_stops_when_solved_and_records_episodes_to_solve(db) -> None:
@@ -148,14 +147,14 @@ def test_run_stores_config_versions_and_checkpoint(db) -> None:
 
 def test_interrupted_run_is_marked_and_keeps_its_episodes(db) -> None:
     trainer = Trainer(chain_config("eps-greedy", n=6, episodes=1000), db, show_progress=False)
-    original = trainer.train_episode
+    original = trainer.start_episode
 
-    def interrupt_after_ten():
+    def interrupt_after_ten(k: int) -> None:
         if trainer.train_episodes == 10:
             raise KeyboardInterrupt
-        return original()
+        original(k)
 
-    trainer.train_episode = interrupt_after_ten
+    trainer.start_episode = interrupt_after_ten
     with pytest.raises(KeyboardInterrupt):
         trainer.run()
     with db.session() as s:

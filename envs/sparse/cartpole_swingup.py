@@ -15,7 +15,7 @@ and its box2d model ``cartpole.xml.mako``; MJCF rebuild in ``assets/cartpole_swi
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -29,13 +29,20 @@ COS_THRESHOLD = 0.8
 FRAME_SKIP = 5  # 5 x 0.01 s = rllab's 0.05 s box2d step
 RESET_CENTER = np.array([0.0, 0.0, np.pi, 0.0])  # x, x_dot, theta, theta_dot
 RESET_HALF_WIDTH = np.array([1.0, 2.0, 1.0, 3.0])
-CAMERA = {"distance": 9.0, "elevation": -5.0, "azimuth": 90.0, "lookat": np.array([0.0, 0.0, 0.8])}
+# Any: MujocoEnv annotates default_camera_config as dict[str, float], but its renderer takes arrays too.
+CAMERA: dict[str, Any] = {
+    "distance": 9.0,
+    "elevation": -5.0,
+    "azimuth": 90.0,
+    "lookat": np.array([0.0, 0.0, 0.8]),
+}
 
 
 class SparseCartpoleSwingupEnv(MujocoEnv, utils.EzPickle):
     """Cart-pole swing-up paying 1 while cos(theta) > 0.8 (and |x| <= 3); ends when |x| > 3."""
 
-    metadata: ClassVar[dict[str, Any]] = {
+    # gym.Env declares metadata as an instance attribute: ClassVar would be an incompatible override.
+    metadata: dict[str, Any] = {  # noqa: RUF012
         "render_modes": ["human", "rgb_array", "depth_array"],
         "render_fps": 20,
     }
@@ -58,7 +65,9 @@ class SparseCartpoleSwingupEnv(MujocoEnv, utils.EzPickle):
         qpos, qvel = self.data.qpos, self.data.qvel
         return np.array([qpos[0], qvel[0], qpos[1], qvel[1]], dtype=np.float64)
 
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+    # MujocoEnv.step is annotated with an np.float64 reward; gym.Env.step's contract is a
+    # SupportsFloat reward, which the float returned here is.
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:  # type: ignore[override]
         self.do_simulation(action, self.frame_skip)
         mujoco.mj_forward(self.model, self.data)
         x, theta = float(self.data.qpos[0]), float(self.data.qpos[1])

@@ -19,7 +19,7 @@ two 1 m links of 0.5 kg under a fixed pivot, gravity 10, 0.02 s control period.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, Literal
+from typing import Any, Literal
 
 import mujoco
 import numpy as np
@@ -32,13 +32,20 @@ LINK_LENGTH = 1.0
 TIP_DISTANCE = 1.0
 FRAME_SKIP = 2  # rllab: frame_skip 2 of 0.01 s box2d steps
 RESET_STD = np.array([0.1, 0.1, 0.01, 0.01])  # a1, a2, w1, w2
-CAMERA = {"distance": 7.0, "elevation": 0.0, "azimuth": 90.0, "lookat": np.array([0.0, 0.0, 0.0])}
+# Any: MujocoEnv annotates default_camera_config as dict[str, float], but its renderer takes arrays too.
+CAMERA: dict[str, Any] = {
+    "distance": 7.0,
+    "elevation": 0.0,
+    "azimuth": 90.0,
+    "lookat": np.array([0.0, 0.0, 0.0]),
+}
 
 
 class SparseDoublePendulumEnv(MujocoEnv, utils.EzPickle):
     """Double pendulum paying 1 while its tip is within 1 of the upright tip position."""
 
-    metadata: ClassVar[dict[str, Any]] = {
+    # gym.Env declares metadata as an instance attribute: ClassVar would be an incompatible override.
+    metadata: dict[str, Any] = {  # noqa: RUF012
         "render_modes": ["human", "rgb_array", "depth_array"],
         "render_fps": 50,
     }
@@ -78,7 +85,9 @@ class SparseDoublePendulumEnv(MujocoEnv, utils.EzPickle):
         """The (x, z) position of the tip of link 2, relative to the pivot."""
         return self.data.site_xpos[self._tip_site][[0, 2]].copy()
 
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+    # MujocoEnv.step is annotated with an np.float64 reward; gym.Env.step's contract is a
+    # SupportsFloat reward, which the float returned here is.
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:  # type: ignore[override]
         self.do_simulation(action, self.frame_skip)
         mujoco.mj_forward(self.model, self.data)
         dist = float(np.linalg.norm(self.tip_position() - self._target))

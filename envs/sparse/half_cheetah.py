@@ -27,7 +27,9 @@ class SparseHalfCheetahEnv(HalfCheetahEnv):
         utils.EzPickle.__init__(self, goal_x, **kwargs)
         self.goal_x = float(goal_x)
 
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+    # MujocoEnv.step is annotated with an np.float64 reward; gym.Env.step's contract is a
+    # SupportsFloat reward, which the float returned here is.
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:  # type: ignore[override]
         obs, _, terminated, truncated, info = super().step(action)
         success = float(self.data.qpos[0]) > self.goal_x
         info = {**info, "is_success": bool(success)}

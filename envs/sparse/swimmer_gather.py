@@ -23,7 +23,7 @@ sensor_span pi.
 from __future__ import annotations
 
 import math
-from typing import Any, ClassVar
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -37,7 +37,13 @@ FRAME_SKIP = 50  # rllab's swimmer.xml: frame_skip 50 of 0.001 s
 N_MARKERS = 8  # apple and bomb marker bodies in the MJCF (rendering only)
 SELF_OBS_DIM = 13
 HIDDEN_Z = -10.0  # collected objects' markers are sunk below the floor
-CAMERA = {"distance": 24.0, "elevation": -90.0, "azimuth": 90.0, "lookat": np.array([0.0, 0.0, 0.0])}
+# Any: MujocoEnv annotates default_camera_config as dict[str, float], but its renderer takes arrays too.
+CAMERA: dict[str, Any] = {
+    "distance": 24.0,
+    "elevation": -90.0,
+    "azimuth": 90.0,
+    "lookat": np.array([0.0, 0.0, 0.0]),
+}
 
 Object = tuple[float, float, int]  # x, y, APPLE or BOMB
 
@@ -45,7 +51,8 @@ Object = tuple[float, float, int]  # x, y, APPLE or BOMB
 class SparseSwimmerGatherEnv(MujocoEnv, utils.EzPickle):
     """rllab's SwimmerGather: +1 per apple, -1 per bomb caught, 0 otherwise; 33-dim observation."""
 
-    metadata: ClassVar[dict[str, Any]] = {
+    # gym.Env declares metadata as an instance attribute: ClassVar would be an incompatible override.
+    metadata: dict[str, Any] = {  # noqa: RUF012
         "render_modes": ["human", "rgb_array", "depth_array"],
         "render_fps": 20,
     }
@@ -175,7 +182,9 @@ class SparseSwimmerGatherEnv(MujocoEnv, utils.EzPickle):
         return np.concatenate([self.data.qpos, self.data.qvel, self.com(), apple, bomb]).astype(np.float64)
 
     # -- dynamics ---------------------------------------------------------------------------
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+    # MujocoEnv.step is annotated with an np.float64 reward; gym.Env.step's contract is a
+    # SupportsFloat reward, which the float returned here is.
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:  # type: ignore[override]
         self.do_simulation(action, self.frame_skip)
         mujoco.mj_forward(self.model, self.data)
         x, y = self.com()[:2]

@@ -10,6 +10,7 @@ once, :mod:`pnoise_cli.agents.frame_replay`) and the device the tensors live on.
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -23,7 +24,7 @@ from pnoise_cli.agents.cnn import CNNQNetwork, fc_head
 from pnoise_cli.agents.dqn import DQNAgent, kl_of_softmax
 from pnoise_cli.agents.frame_replay import FrameReplay
 from pnoise_cli.agents.replay import Batch
-from pnoise_cli.config.run_config import AtariDQNConfig
+from pnoise_cli.config.agents import AtariDQNConfig
 from pnoise_cli.errors import UsageError
 
 DEVICES = ("auto", "cpu", "cuda")
@@ -45,6 +46,8 @@ class AtariDQNAgent(DQNAgent):
     parameter noise perturbs its FC part only (convs are not ``nn.Linear``)."""
 
     config: AtariDQNConfig
+    q_net: CNNQNetwork  # narrows DQNAgent's nn.Module: the torso and head are reached by name
+    target_net: CNNQNetwork
 
     def __init__(
         self,
@@ -116,9 +119,12 @@ class AtariDQNAgent(DQNAgent):
         next_obs: np.ndarray,
         terminated: bool,
         truncated: bool,
+        *,
+        env_index: int = 0,
+        info: Mapping[str, Any] | None = None,
     ) -> None:
         self.transitions_seen += 1
-        super().observe(obs, action, reward, next_obs, terminated, truncated)
+        super().observe(obs, action, reward, next_obs, terminated, truncated, env_index=env_index, info=info)
 
     def state_dict(self) -> dict[str, Any]:
         return {**super().state_dict(), "transitions_seen": self.transitions_seen, "device": str(self.device)}
@@ -180,7 +186,7 @@ class PolicyHeadDQNAgent(AtariDQNAgent):
         td_loss = self.td_loss(q, target).mean()
         labels = q_all.detach().argmax(dim=1)
         policy_loss = F.cross_entropy(self.policy_head(features.detach()), labels)
-        self.optimizer.zero_grad(set_to_none=True)
+        self.torch_optimizer.zero_grad(set_to_none=True)
         (td_loss + policy_loss).backward()
         self.optimizer.step()
         self.last_policy_loss = policy_loss.detach()

@@ -8,6 +8,7 @@ a distance between that policy and a perturbed copy on a batch of states. An age
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Mapping
 from typing import Any, Protocol
 
 import gymnasium as gym
@@ -79,17 +80,25 @@ class Agent(ABC):
     def on_episode_start(self) -> None:
         """Called before each training episode (Bootstrapped DQN picks its head here)."""
 
+    def bind_env(self, env: gym.Env) -> None:
+        """Called once by the training loop with an env like the training envs: agents that need
+        the env's own functions take them here (HER: the goal env's ``compute_reward``)."""
+
     @abstractmethod
     def observe(
         self,
-        obs: np.ndarray,
+        obs: Any,
         action: Any,
         reward: float,
-        next_obs: np.ndarray,
+        next_obs: Any,
         terminated: bool,
         truncated: bool,
+        *,
+        env_index: int = 0,
+        info: Mapping[str, Any] | None = None,
     ) -> None:
-        """Store one transition."""
+        """Store one transition of training env ``env_index`` (the loop runs K envs); ``info`` is
+        the env's info of the step (Atari: ``life_lost``; goal envs: ``is_success``)."""
 
     @abstractmethod
     def learn(self, global_step: int, completed_episodes: int) -> dict[str, float] | None:

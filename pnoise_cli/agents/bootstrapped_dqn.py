@@ -84,7 +84,7 @@ class BootstrappedDQNAgent(DQNAgent):
         masks = batch.masks.T  # (K, B)
         # Sum over heads, mean over the batch: a head's gradient equals a DQN step on its samples.
         loss = (masks * self.td_loss(q, target)).sum() / q.shape[1]
-        self.optimizer.zero_grad(set_to_none=True)
+        self.torch_optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
         return loss.detach()

@@ -45,7 +45,8 @@ class NatureTorso(nn.Module):
             layers += [nn.Conv2d(channels, out_channels, kernel, stride), nn.ReLU()]
             channels = out_channels
         layers.append(nn.Flatten())
-        self.layers = nn.Sequential(*layers).to(memory_format=torch.channels_last)
+        # Module.to takes memory_format (documented, and at runtime); torch's overloads of it omit it.
+        self.layers = nn.Sequential(*layers).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
         self.out_dim = channels * conv_output_size(screen_size) ** 2
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:

@@ -15,7 +15,8 @@ modules keep their ordinary ``forward``: it is the reference the tests hold the 
 from __future__ import annotations
 
 import copy
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -38,7 +39,7 @@ from pnoise_cli.agents.flat import (
 from pnoise_cli.agents.networks import MLP, dense_blocks, hidden_block, run_blocks
 from pnoise_cli.agents.normalizer import IdentityNormalizer, RunningNormalizer
 from pnoise_cli.agents.replay import Batch, ReplayBuffer
-from pnoise_cli.config.run_config import DDPGConfig
+from pnoise_cli.config.agents import DDPGConfig
 
 
 class Actor(nn.Module):
@@ -123,6 +124,7 @@ class DDPGAgent(FlatBound, Agent):
         if not isinstance(action_space, gym.spaces.Box) or not np.all(np.isfinite(action_space.low)):
             raise ValueError("DDPG needs a bounded continuous (Box) action space")
         self.config = config
+        assert observation_space.shape is not None, "DDPG needs an observation space with a shape"
         obs_dim = int(np.prod(observation_space.shape))
         self.act_dim = int(np.prod(action_space.shape))
         self.low = action_space.low.astype(np.float64)
@@ -212,6 +214,9 @@ class DDPGAgent(FlatBound, Agent):
         next_obs: np.ndarray,
         terminated: bool,
         truncated: bool,
+        *,
+        env_index: int = 0,
+        info: Mapping[str, Any] | None = None,
     ) -> None:
         done = self.ends_bootstrap(terminated, truncated)
         self.replay.add(obs, np.clip(action, -1.0, 1.0), reward, next_obs, done)

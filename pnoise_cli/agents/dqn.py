@@ -11,6 +11,8 @@ heads, the Atari CNNs) keep autograd and torch.optim.Adam.
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -32,7 +34,7 @@ from pnoise_cli.agents.flat import (
 )
 from pnoise_cli.agents.networks import MLP
 from pnoise_cli.agents.replay import Batch, ReplayBuffer
-from pnoise_cli.config.run_config import DQNConfig
+from pnoise_cli.config.agents import DQNConfig
 
 
 def kl_of_softmax(q: torch.Tensor, q_perturbed: torch.Tensor) -> torch.Tensor:
@@ -63,6 +65,7 @@ class DQNAgent(FlatBound, Agent):
         assert isinstance(action_space, gym.spaces.Discrete)
         self.config = config
         self.n_actions = int(action_space.n)
+        assert observation_space.shape is not None, "DQN needs an observation space with a shape"
         obs_dim = int(np.prod(observation_space.shape))
         self.q_net = self.build_network(obs_dim)
         self.target_net = copy.deepcopy(self.q_net).requires_grad_(False)
@@ -93,11 +96,24 @@ class DQNAgent(FlatBound, Agent):
         """Point both networks' parameters (and the Q-network's gradients) at the flat buffers."""
         bind_flat(self.q_net, self._names, self._flat["q_net"], self._grad)
         bind_flat(self.target_net, self._names, self._flat["target_net"], None)
-        self._hidden_grads = gradient_views(self.q_net.hidden_tensors)
-        self._output_grads = tuple(p.grad for p in self.q_net.output_tensors)
+        q_net = self.flat_q_net
+        self._hidden_grads = gradient_views(q_net.hidden_tensors)
+        self._output_grads = tuple(p.grad for p in q_net.output_tensors)
 
     def build_network(self, obs_dim: int) -> nn.Module:
         return MLP(obs_dim, self.config.hidden_sizes, self.n_actions, self.config.layer_norm)
+
+    @property
+    def flat_q_net(self) -> MLP:
+        """The Q-network on the flat path (``flat_update``), where it is an MLP."""
+        assert isinstance(self.q_net, MLP), "the flat update is for an MLP Q-network"
+        return self.q_net
+
+    @property
+    def torch_optimizer(self) -> torch.optim.Adam:
+        """The optimizer off the flat path (networks other than an MLP keep torch.optim.Adam)."""
+        assert isinstance(self.optimizer, torch.optim.Adam), "the flat update has FlatAdam"
+        return self.optimizer
 
     def mask_heads(self) -> int:
         return 0
@@ -132,7 +148,13 @@ class DQNAgent(FlatBound, Agent):
         next_obs: np.ndarray,
         terminated: bool,
         truncated: bool,
+        *,
+        env_index: int = 0,
+        info: Mapping[str, Any] | None = None,
     ) -> None:
+        # A lost life is terminal for learning only (Atari, Mnih et al. 2015): the episode goes on.
+        if info is not None and info.get("life_lost") and self.config.terminal_on_life_loss:
+            terminated = True
         done = self.ends_bootstrap(terminated, truncated)
         self.replay.add(obs, action, self.learning_reward(reward), next_obs, done, self.bootstrap_mask())
 
@@ -188,7 +210,7 @@ class DQNAgent(FlatBound, Agent):
             next_q = self.target_net(batch.next_obs).max(dim=1).values
             target = batch.rewards + self.config.gamma * (1.0 - batch.dones) * next_q
         loss = self.td_loss(q, target).mean()
-        self.optimizer.zero_grad(set_to_none=True)
+        self.torch_optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
         return loss.detach()
@@ -197,13 +219,15 @@ class DQNAgent(FlatBound, Agent):
     def td_gradients(self, batch: Batch) -> torch.Tensor:
         """The flat path: the Q-network's ``.grad`` of the TD loss of ``update`` (written by hand:
         the ops autograd would run), and the loss."""
-        q_net = self.q_net
+        q_net = self.flat_q_net
+        target_net = self.target_net
+        assert isinstance(target_net, MLP)  # a deep copy of the Q-network
         saved: list[Saved] = []
         hidden = forward_saving(batch.obs, q_net.hidden_tensors, saved)
         w_out, b_out = q_net.output_tensors
         actions = batch.actions.unsqueeze(1)
         q = F.linear(hidden, w_out, b_out).gather(1, actions).squeeze(1)
-        next_q = self.target_net.fast_forward(batch.next_obs).max(dim=1).values
+        next_q = target_net.fast_forward(batch.next_obs).max(dim=1).values
         target = batch.rewards + self.config.gamma * (1.0 - batch.dones) * next_q
         error = q - target
         if self.config.loss == "huber":

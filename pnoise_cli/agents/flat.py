@@ -144,8 +144,10 @@ def backward_blocks(
                 grad, d_gain, d_shift = _layer_norm_backward(
                     grad, z, (w.shape[0],), mean, rstd, gain, shift, [True, True, True]
                 )
-                grads[i].gain.copy_(d_gain)  # type: ignore[union-attr]
-                grads[i].shift.copy_(d_shift)  # type: ignore[union-attr]
+                block_grads = grads[i]
+                assert block_grads.gain is not None and block_grads.shift is not None, "a LayerNorm block"
+                block_grads.gain.copy_(d_gain)
+                block_grads.shift.copy_(d_shift)
         if grads is not None:
             torch.mm(grad.t(), x, out=grads[i].weight)
             torch.sum(grad, 0, out=grads[i].bias)
@@ -183,9 +185,20 @@ def flat_copy(module: nn.Module, names: list[str]) -> torch.Tensor:
     return torch.cat([params[name].detach().reshape(-1) for name in names])
 
 
+def _grad_view(param: torch.Tensor) -> torch.Tensor:
+    assert param.grad is not None, "bind_flat gives the parameters their gradient views first"
+    return param.grad
+
+
 def gradient_views(blocks: list[Dense]) -> list[Dense]:
     """The ``.grad`` of each tensor of ``blocks``, in the same shape."""
     return [
-        Dense(w.grad, b.grad, None if g is None else g.grad, None if s is None else s.grad, eps)  # type: ignore[arg-type]
+        Dense(
+            _grad_view(w),
+            _grad_view(b),
+            None if g is None else _grad_view(g),
+            None if s is None else _grad_view(s),
+            eps,
+        )
         for w, b, g, s, eps in blocks
     ]

@@ -94,8 +94,10 @@ class FrameReplay:
             )
         if not np.array_equal(next_obs[:-1], obs[1:]):
             raise ValueError("next_obs is not obs shifted by one frame: the env does not stack frames")
-        continues = self.newest is not None and (
-            obs is self.last_next_obs or np.array_equal(obs, self.last_next_obs)
+        continues = (
+            self.newest is not None
+            and self.last_next_obs is not None
+            and (obs is self.last_next_obs or np.array_equal(obs, self.last_next_obs))
         )
         if continues:
             assert self.newest is not None

@@ -30,7 +30,7 @@ from torch import nn
 from pnoise_cli.agents.ddpg import DDPGAgent
 from pnoise_cli.agents.goal_replay import EpisodeGoalReplay, RewardFunction, relabel_probability
 from pnoise_cli.agents.normalizer import IdentityNormalizer, RunningNormalizer
-from pnoise_cli.config.run_config import GoalDDPGConfig
+from pnoise_cli.config.agents import GoalDDPGConfig
 
 GOAL_OBSERVATION_KEYS = ("observation", "achieved_goal", "desired_goal")
 
@@ -65,15 +65,20 @@ class GoalNormalizer:
         self.goal.load_state_dict(state["goal"])
 
 
+def flat_size(space: gym.Space) -> int:
+    """The number of entries of a Box-like space's values."""
+    assert space.shape is not None, f"{space} has no shape"
+    return int(np.prod(space.shape))
+
+
 def goal_parts(space: gym.Space) -> tuple[int, int]:
     """(observation dim, goal dim) of a goal-based Dict observation space."""
     if not isinstance(space, gym.spaces.Dict) or set(space.spaces) != set(GOAL_OBSERVATION_KEYS):
         raise ValueError(
             f"a goal-conditioned agent needs a Dict observation space with {', '.join(GOAL_OBSERVATION_KEYS)}"
         )
-    obs_dim = int(np.prod(space["observation"].shape))
-    goal_dim = int(np.prod(space["desired_goal"].shape))
-    if int(np.prod(space["achieved_goal"].shape)) != goal_dim:
+    obs_dim, goal_dim = flat_size(space["observation"]), flat_size(space["desired_goal"])
+    if flat_size(space["achieved_goal"]) != goal_dim:
         raise ValueError("achieved_goal and desired_goal must have the same size")
     return obs_dim, goal_dim
 
@@ -106,9 +111,11 @@ class GoalDDPGAgent(DDPGAgent):
         super().__init__(flat, action_space, config, rng)
         self.observation_space = observation_space
         self.obs_dim, self.goal_dim = obs_dim, goal_dim
-        self.normalizer = GoalNormalizer(  # type: ignore[assignment]
+        # DDPG's update reads ``self.normalizer``; here it normalizes the two parts apart.
+        self.goal_normalizer = GoalNormalizer(
             obs_dim, goal_dim, config.observation_clip, config.normalize_observations
         )
+        self.normalizer = self.goal_normalizer  # type: ignore[assignment]
         self.replay = EpisodeGoalReplay(  # type: ignore[assignment]
             config.buffer_size,
             config.horizon,
@@ -124,6 +131,10 @@ class GoalDDPGAgent(DDPGAgent):
     def set_reward_function(self, compute_reward: RewardFunction) -> None:
         """The env's ``compute_reward``, for HER's relabelling."""
         self.replay.compute_reward = compute_reward
+
+    def bind_env(self, env: gym.Env) -> None:
+        """HER relabels with the env's reward function (stateless in the goal envs)."""
+        self.set_reward_function(env.unwrapped.compute_reward)  # type: ignore[attr-defined]
 
     @torch.no_grad()
     def act_with(self, policy: nn.Module, obs: Any) -> np.ndarray:
@@ -161,4 +172,4 @@ class GoalDDPGAgent(DDPGAgent):
         )
         if slot is not None:
             sample = self.replay.episode_transitions(slot)
-            self.normalizer.update_parts(sample.obs, sample.goals)
+            self.goal_normalizer.update_parts(sample.obs, sample.goals)

@@ -8,7 +8,7 @@ hidden layer of a network that may be perturbed has it. Its gain and bias are ne
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import torch
 import torch.nn.functional as F
@@ -74,11 +74,13 @@ class MLP(nn.Module):
         for size in hidden_sizes:
             layers += hidden_block(width, size, layer_norm)
             width = size
-        layers.append(nn.Linear(width, out_dim))
+        output = nn.Linear(width, out_dim)
+        layers.append(output)
         self.layers = nn.Sequential(*layers)
         # Plain attributes holding the parameters themselves: deepcopy maps them to the copy's.
-        self.hidden_tensors = dense_blocks(self.layers[:-1])
-        self.output_tensors = (self.layers[-1].weight, self.layers[-1].bias)
+        # Cast: torch types Sequential[slice] as a Module, but a slice of a Sequential is one.
+        self.hidden_tensors = dense_blocks(cast(nn.Sequential, self.layers[:-1]))
+        self.output_tensors: tuple[torch.Tensor, torch.Tensor] = (output.weight, output.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.layers(x)

@@ -1,1 +1,13 @@
-"""The command line: the Typer app, its shared options, and one module per command."""
+"""The command line: the Typer app and its shared options (``app``), one module per command, and
+the helpers they share (``common``, ``signals``).
+
+Importing this package registers every command on ``app.app``: each command module registers its
+command when imported, and they are all imported here, in the order ``pnoise --help`` lists them
+(hence not sorted). ``app`` imports none of them (they import it), so there is no import cycle."""
+
+# isort: off
+from pnoise_cli.cli import app
+from pnoise_cli.cli import train, sweep, evaluate, compare, report, reap, listing
+# isort: on
+
+__all__ = ["app", "compare", "evaluate", "listing", "reap", "report", "sweep", "train"]

@@ -1,32 +1,126 @@
-"""The `pnoise` command line. Each command parses and checks its input, then calls one function
-elsewhere. Bad input is one line on stderr and exit code 2, before anything is stored."""
+"""The `pnoise` Typer app: its consoles, the options several commands share, how a user's mistake
+is reported, and `main()`. Each command lives in a module of its own (``pnoise_cli.cli.train``,
+...) that registers it on ``app`` when imported; ``pnoise_cli.cli`` imports them all, so they are
+registered whenever this module is. This module imports none of them: they import it.
+
+Bad input is one line on stderr and exit code 2, before anything is stored. User text (names,
+paths, values) is never read as rich markup."""
 
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from enum import StrEnum
 from functools import wraps
-from typing import Annotated, Any, TypeVar
+from typing import Annotated, Any, ParamSpec, TypeVar
 
 import typer
 from rich.console import Console
+from rich.text import Text
+from typer.core import TyperGroup
 
 from pnoise_cli.cli.signals import sigterm_as_interrupt
 from pnoise_cli.errors import UsageError
 from storage.db import DatabaseError
-from storage.reap import DEFAULT_OLDER_THAN_MINUTES
 
-app = typer.Typer(
-    name="pnoise",
-    help="A benchmark for exploration in deep RL built around adaptive parameter space noise.",
-    add_completion=False,
-    pretty_exceptions_enable=False,
-    no_args_is_help=True,
-)
 stdout = Console()
 stderr = Console(stderr=True)
 
-F = TypeVar("F", bound=Callable[..., Any])
+P = ParamSpec("P")
+R = TypeVar("R")
+
+
+def print_error(message: str) -> None:
+    """``error: message`` on stderr, one line; the message is plain text, never markup."""
+    stderr.print(Text.assemble(("error:", "bold red"), " ", message), highlight=False, soft_wrap=True)
+
+
+# -- options with a fixed set of values ---------------------------------------------------------
+
+#: Each option whose value is one of an enum's, by its name (e.g. "--format"), so that a bad value
+#: is reported in one line like every other mistake (see PnoiseGroup), not as Typer's usage box.
+CHOICE_OPTIONS: dict[str, type[StrEnum]] = {}
+
+
+def choice_option(enum_type: type[StrEnum], name: str, *, help: str, metavar: str | None = None) -> Any:
+    """``typer.Option(name, ...)`` for an option typed ``enum_type``: Typer checks the value."""
+    registered = CHOICE_OPTIONS.setdefault(name, enum_type)
+    if registered is not enum_type:
+        raise ValueError(f"{name} is already an option of {registered.__name__}, not {enum_type.__name__}")
+    return typer.Option(name, help=help, metavar=metavar)
+
+
+def given_value(args: Sequence[str], names: Sequence[str], valid: set[str]) -> str | None:
+    """The first value in ``args`` given to one of the option ``names`` that is not in ``valid``
+    (``--format xml`` or ``--format=xml``), or None."""
+    for index, arg in enumerate(args):
+        if arg == "--":
+            break
+        for name in names:
+            if arg == name and index + 1 < len(args):
+                value = args[index + 1]
+            elif arg.startswith(f"{name}="):
+                value = arg[len(name) + 1 :]
+            else:
+                continue
+            if value not in valid:
+                return value
+    return None
+
+
+def choice_error(exc: typer.BadParameter, args: Sequence[str]) -> str | None:
+    """The one-line message for a bad value of a choice option (None: ``exc`` is about another)."""
+    names = list(getattr(exc.param, "opts", None) or [])
+    name = next((n for n in names if n in CHOICE_OPTIONS), None)
+    if name is None:
+        return None
+    values = [member.value for member in CHOICE_OPTIONS[name]]
+    value = given_value(args, names, set(values))
+    what = name if value is None else f"{name} {value!r}"
+    return f"unknown {what}; choose one of: {', '.join(values)}"
+
+
+class PnoiseGroup(TyperGroup):
+    """Typer's group, with a bad value of a choice option reported as one line and exit code 2.
+    The command's arguments are kept (``resolve_command``) to name the value: Typer's error does
+    not carry it."""
+
+    ARGS_KEY = "pnoise.command_args"
+
+    def resolve_command(self, ctx: Any, args: list[str]) -> Any:
+        name, command, command_args = super().resolve_command(ctx, args)
+        ctx.meta[self.ARGS_KEY] = list(command_args)
+        return name, command, command_args
+
+    def invoke(self, ctx: Any) -> Any:
+        try:
+            return super().invoke(ctx)
+        except typer.BadParameter as exc:
+            message = choice_error(exc, ctx.meta.get(self.ARGS_KEY, []))
+            if message is None:
+                raise
+            print_error(message)
+            raise typer.Exit(2) from None
+
+
+class Device(StrEnum):
+    """``--device``: where the Atari agents' networks live (auto: a GPU if present)."""
+
+    auto = "auto"
+    cpu = "cpu"
+    cuda = "cuda"
+
+
+class RunStatus(StrEnum):
+    """``--status``: the statuses of storage.models.RUN_STATUSES."""
+
+    running = "running"
+    finished = "finished"
+    failed = "failed"
+    interrupted = "interrupted"
+
+
+# -- shared options ------------------------------------------------------------------------------
 
 DbOption = Annotated[
     str | None,
@@ -36,172 +130,12 @@ DbOption = Annotated[
         help="Database: an SQLite file path or an SQLAlchemy URL (default ./pnoise.db; env PNOISE_DB).",
     ),
 ]
-
-
-def user_errors(command: F) -> F:
-    """Turn the errors a user can fix into one line on stderr and exit code 2."""
-
-    @wraps(command)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        try:
-            return command(*args, **kwargs)
-        except (UsageError, DatabaseError) as exc:
-            stderr.print(f"[bold red]error:[/bold red] {exc}", highlight=False, soft_wrap=True)
-            raise typer.Exit(2) from None
-
-    return wrapper  # type: ignore[return-value]
-
-
-@app.command()
-@user_errors
-def train(
-    agent: Annotated[str, typer.Option(help="Agent (see `pnoise list`).")] = "dqn",
-    explore: Annotated[str, typer.Option(help="Explorer (see `pnoise list`).")] = "param",
-    env: Annotated[str, typer.Option(help="Environment id.")] = "Chain-v0",
-    env_kwarg: Annotated[
-        list[str] | None, typer.Option(help="Env keyword argument key=value; repeatable.")
-    ] = None,
-    seed: Annotated[int, typer.Option(help="Run seed: everything random derives from it.")] = 0,
-    episodes: Annotated[int | None, typer.Option(help="Cap on training episodes (chain: 2000).")] = None,
-    steps: Annotated[int | None, typer.Option(help="Cap on training env steps.")] = None,
-    set_: Annotated[
-        list[str] | None, typer.Option("--set", help="Override a setting: section.key=value or key=value.")
-    ] = None,
-    tag: Annotated[str | None, typer.Option(help="A label to group and filter runs by.")] = None,
-    name: Annotated[str | None, typer.Option(help="A name for the run.")] = None,
-    device: Annotated[
-        str | None,
-        typer.Option(help="auto|cpu|cuda: where the Atari agents run (default auto: a GPU if present)."),
-    ] = None,
-    db: DbOption = None,
-    record: Annotated[
-        str | None,
-        typer.Option(help="Episodes to record as MCAP: none, all, every:N, first-last; prefix train:."),
-    ] = None,
-    record_frames: Annotated[
-        bool,
-        typer.Option(
-            "--record-frames",
-            help="Also record rendered frames (MuJoCo; MUJOCO_GL=egl|osmesa); Atari always has them.",
-        ),
-    ] = False,
-    quiet: Annotated[
-        bool, typer.Option("--quiet", "-q", help="No progress bar; print only the run id.")
-    ] = False,
-) -> None:
-    """Train one agent with one explorer on one environment and store everything.
-
-    With no options: DQN with adaptive parameter noise on the chain of length 10 (about a minute).
-    """
-    from pnoise_cli.cli.commands import run_train
-
-    run_train(
-        agent=agent,
-        explore=explore,
-        env=env,
-        env_kwargs=env_kwarg or [],
-        seed=seed,
-        episodes=episodes,
-        steps=steps,
-        overrides=set_ or [],
-        tag=tag,
-        name=name,
-        db=db,
-        record=record,
-        record_frames=record_frames,
-        device=device,
-        quiet=quiet,
-    )
-
-
-@app.command()
-@user_errors
-def sweep(
-    agent: Annotated[str, typer.Option(help="Comma-separated agents.")] = "dqn",
-    explore: Annotated[str, typer.Option(help="Comma-separated explorers.")] = "param",
-    env: Annotated[str, typer.Option(help="Comma-separated environment ids.")] = "Chain-v0",
-    env_kwarg: Annotated[
-        list[str] | None, typer.Option(help="key=v1,v2,...: one grid axis per kwarg; repeatable.")
-    ] = None,
-    seeds: Annotated[int, typer.Option(help="Seeds 0..K-1 per cell.")] = 3,
-    first_seed: Annotated[int, typer.Option(help="Start the seeds here.")] = 0,
-    episodes: Annotated[int | None, typer.Option(help="Cap on training episodes.")] = None,
-    steps: Annotated[int | None, typer.Option(help="Cap on training env steps.")] = None,
-    set_: Annotated[
-        list[str] | None, typer.Option("--set", help="Override a setting in every cell whose config has it.")
-    ] = None,
-    tag: Annotated[str | None, typer.Option(help="A label for every run of the sweep.")] = None,
-    jobs: Annotated[int, typer.Option(help="Runs in parallel (processes).")] = 1,
-    device: Annotated[
-        str | None,
-        typer.Option(help="auto|cpu|cuda: where the Atari agents run (default auto: a GPU if present)."),
-    ] = None,
-    db: DbOption = None,
-    dry_run: Annotated[
-        bool, typer.Option(help="List the cells and what would be skipped; run nothing.")
-    ] = False,
-) -> None:
-    """Run a grid of agents x explorers x env kwargs x seeds; cells already finished are skipped,
-    so running the same sweep again fills in only what is missing."""
-    from pnoise_cli.cli.commands import run_sweep
-
-    run_sweep(
-        agents=agent,
-        explorers=explore,
-        envs=env,
-        env_kwargs=env_kwarg or [],
-        seeds=seeds,
-        first_seed=first_seed,
-        episodes=episodes,
-        steps=steps,
-        overrides=set_ or [],
-        tag=tag,
-        jobs=jobs,
-        db=db,
-        dry_run=dry_run,
-        device=device,
-    )
-
-
-@app.command(name="eval")
-@user_errors
-def eval_(
-    run_id: Annotated[int, typer.Argument(help="The run to evaluate (its final checkpoint).")],
-    episodes: Annotated[int, typer.Option(help="Evaluation episodes.")] = 10,
-    explore: Annotated[str, typer.Option(help="Explorer during evaluation; 'none' = noise off.")] = "none",
-    record: Annotated[
-        bool, typer.Option("--record", help="Record every evaluation episode as MCAP.")
-    ] = False,
-    record_frames: Annotated[
-        bool,
-        typer.Option(
-            "--record-frames",
-            help="Record the episodes with rendered frames (MuJoCo; Atari always has them).",
-        ),
-    ] = False,
-    seed: Annotated[
-        int | None, typer.Option(help="Evaluation seed (default: derived from the run's).")
-    ] = None,
-    device: Annotated[
-        str | None, typer.Option(help="auto|cpu|cuda: where to evaluate an Atari run (default auto).")
-    ] = None,
-    db: DbOption = None,
-) -> None:
-    """Evaluate a run's final policy, exploration off by default, and store the evaluation."""
-    from pnoise_cli.cli.commands import run_eval
-
-    run_eval(
-        run_id=run_id,
-        episodes=episodes,
-        explore=explore,
-        record=record or record_frames,
-        record_frames=record_frames,
-        seed=seed,
-        db=db,
-        device=device,
-    )
-
-
+DeviceOption = Annotated[
+    Device | None,
+    choice_option(
+        Device, "--device", help="auto|cpu|cuda: where the Atari agents run (default auto: a GPU if present)."
+    ),
+]
 EnvFilter = Annotated[
     list[str] | None, typer.Option("--env", help="Env id or env key (e.g. 'Chain-v0(n=20)'); repeatable.")
 ]
@@ -209,7 +143,13 @@ AgentFilter = Annotated[list[str] | None, typer.Option("--agent", help="Agent; r
 ExploreFilter = Annotated[list[str] | None, typer.Option("--explore", help="Explorer; repeatable.")]
 TagFilter = Annotated[list[str] | None, typer.Option("--tag", help="Tag; repeatable.")]
 StatusFilter = Annotated[
-    list[str] | None, typer.Option("--status", help="Run status to include (default finished).")
+    list[RunStatus] | None,
+    choice_option(
+        RunStatus,
+        "--status",
+        metavar="STATUS",
+        help="Run status to include: running, finished, failed or interrupted (default finished).",
+    ),
 ]
 ByOption = Annotated[
     str | None,
@@ -220,118 +160,28 @@ ByOption = Annotated[
     ),
 ]
 
-
-@app.command()
-@user_errors
-def compare(
-    env: EnvFilter = None,
-    agent: AgentFilter = None,
-    explore: ExploreFilter = None,
-    tag: TagFilter = None,
-    status: StatusFilter = None,
-    by: ByOption = None,
-    aggregate: Annotated[
-        bool,
-        typer.Option(
-            "--aggregate",
-            help="Across the envs of each family: normalized scores, IQM with stratified-bootstrap 95% CIs, "
-            "and the probability that one group improves on another (Agarwal et al. 2021).",
-        ),
-    ] = False,
-    format_: Annotated[str, typer.Option("--format", help="table, csv, json or markdown.")] = "table",
-    db: DbOption = None,
-) -> None:
-    """Median final evaluation return [IQR], solved k/n, episodes to solve, per (env, agent, explorer);
-    on sparse and Fetch envs also the median final success rate [IQR] and successful eval episodes k/n."""
-    from pnoise_cli.cli.commands import run_compare
-
-    run_compare(
-        env=env,
-        agent=agent,
-        explore=explore,
-        tag=tag,
-        status=status,
-        by=by,
-        aggregate=aggregate,
-        fmt=format_,
-        db=db,
-    )
+app = typer.Typer(
+    name="pnoise",
+    cls=PnoiseGroup,
+    help="A benchmark for exploration in deep RL built around adaptive parameter space noise.",
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    no_args_is_help=True,
+)
 
 
-@app.command()
-@user_errors
-def report(
-    html: Annotated[
-        str | None,
-        typer.Option("--out", "--html", help="Write the HTML report and its figures to this folder."),
-    ] = None,
-    save_baseline: Annotated[
-        str | None, typer.Option(help="Save the per-cell final returns as a baseline JSON file.")
-    ] = None,
-    check: Annotated[
-        str | None,
-        typer.Option(help="Compare with a saved baseline; exit 1 when a cell got significantly worse."),
-    ] = None,
-    alpha: Annotated[
-        float, typer.Option(help="Significance level of --check (one-sided Mann-Whitney).")
-    ] = 0.05,
-    holm: Annotated[bool, typer.Option("--holm", help="Holm-correct --check across cells.")] = False,
-    env: EnvFilter = None,
-    agent: AgentFilter = None,
-    explore: ExploreFilter = None,
-    tag: TagFilter = None,
-    status: StatusFilter = None,
-    by: ByOption = None,
-    db: DbOption = None,
-) -> None:
-    """What the database holds; with --out, a self-contained HTML report with the thesis' figures."""
-    from pnoise_cli.cli.commands import run_report
+def user_errors(command: Callable[P, R]) -> Callable[P, R]:
+    """Turn the errors a user can fix into one line on stderr and exit code 2."""
 
-    code = run_report(
-        db=db,
-        html=html,
-        save_baseline=save_baseline,
-        check=check,
-        alpha=alpha,
-        holm=holm,
-        env=env,
-        agent=agent,
-        explore=explore,
-        tag=tag,
-        status=status,
-        by=by,
-    )
-    if code:
-        raise typer.Exit(code)
+    @wraps(command)
+    def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
+        try:
+            return command(*args, **kwargs)
+        except (UsageError, DatabaseError) as exc:
+            print_error(str(exc))
+            raise typer.Exit(2) from None
 
-
-@app.command()
-@user_errors
-def reap(
-    older_than: Annotated[
-        float,
-        typer.Option(
-            metavar="MINUTES",
-            help="Only runs whose last heartbeat is older than this (runs heartbeat every 5 s).",
-        ),
-    ] = DEFAULT_OLDER_THAN_MINUTES,
-    dry_run: Annotated[bool, typer.Option(help="List the runs it would mark; change nothing.")] = False,
-    db: DbOption = None,
-) -> None:
-    """Mark failed the runs left "running" by a process that is gone (killed hard, machine lost):
-    those without a heartbeat for --older-than minutes. What they stored is kept."""
-    from pnoise_cli.cli.commands import run_reap
-
-    run_reap(older_than=older_than, dry_run=dry_run, db=db)
-
-
-@app.command(name="list")
-@user_errors
-def list_() -> None:
-    """The registry: agents, explorers, environments, and which combinations work."""
-    from pnoise_cli.cli.commands import run_list
-
-    run_list()
+    return wrapper
 
 
 def main() -> None:

@@ -2,11 +2,16 @@
 
 Exploration is off by default (``agent.eval_action``); ``--explore X`` evaluates the behaviour
 policy of explorer X instead (parameter noise re-perturbs at each episode start, as in training).
+Episodes roll out through the same ``rollout`` as training's evaluation blocks, and are judged by
+the run's solve rule alone.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
+from functools import partial
+from typing import Any
 
 import numpy as np
 import torch
@@ -14,6 +19,8 @@ from sqlalchemy import select
 
 from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.errors import UsageError
+from pnoise_cli.evaluation.rollout import EXPLORATION_OFF, rollout
+from pnoise_cli.explorers.vector import VectorExplorer
 from pnoise_cli.registry import (
     ENVS,
     EXPLORERS,
@@ -28,8 +35,9 @@ from pnoise_cli.registry import (
     records_frames,
     solve_rule,
 )
-from pnoise_cli.training.loop import EpisodeTrace, Recorder, run_episode
 from pnoise_cli.training.record_policy import RecordPolicy
+from pnoise_cli.training.recording import EpisodeTrace, Recorder
+from pnoise_cli.training.vector_env import env_slice
 from storage.db import Database
 from storage.models import Episode
 from storage.run_store import RunStore, add_evaluation, get_run, latest_checkpoint
@@ -85,29 +93,33 @@ def evaluate_run(
     explorer = None
     if explore != "none":
         if explore == config.explorer_name:
-            explorer = build_explorer(config, agent, seeds)
+            explorer = build_explorer(config, agent, seeds, 1)
             explorer.load_state_dict(state["explorer"])  # e.g. the adapted sigma
         else:
             other = explorer_config(explore, ENVS[config.env.id].family)
-            explorer = build_explorer(replace(config, explorer_name=explore, explorer=other), agent, seeds)
+            explorer = build_explorer(replace(config, explorer_name=explore, explorer=other), agent, seeds, 1)
     rule = solve_rule(config)
     traces: list[EpisodeTrace] = []
-    rows = []
+    rows: list[dict[str, Any]] = []
     for i in range(episodes):
         trace = EpisodeTrace("eval", i, frames=[] if record_frames else None) if record else None
         if explorer is not None:
             agent.on_episode_start()
-            explorer.on_episode_start(i)
-            choose, state_fn = explorer.select_action, explorer.state
+            explorer.on_env_episode_start(0, i)
+            act: Callable[[Any], Any] = partial(explorer_action, explorer)
+            state_fn: Callable[[], dict[str, Any]] = explorer.state
         else:
-            choose, state_fn = agent.eval_action, (lambda: {"exploration_on": 0})
-        result = run_episode(
-            env, choose, seed=seeds.env if i == 0 else None, trace=trace, explorer_state=state_fn
+            act, state_fn = agent.eval_action, (lambda: EXPLORATION_OFF)
+        outcome = rollout(
+            env,
+            act,
+            agent.env_action,
+            seed=seeds.env if i == 0 else None,
+            trace=trace,
+            explorer_state=state_fn,
         )
-        # Fetch counts success at the final step (thesis 5.4); the sparse tasks any step's.
-        goal = result.final_success if ENVS[config.env.id].family == "fetch" else result.reached_goal
-        solved = rule is not None and rule.episode_solved(result.episode_return, goal)
-        rows.append({"return_": result.episode_return, "length": result.length, "solved": solved})
+        solved = rule is not None and rule.episode_solved(outcome)
+        rows.append({"return_": outcome.episode_return, "length": outcome.length, "solved": solved})
         if trace is not None:
             traces.append(trace)
     env.close()
@@ -120,8 +132,16 @@ def evaluate_run(
         episodes=[(r["return_"], r["length"], r["solved"]) for r in rows],
         mean_return=float(np.mean(returns)),
         median_return=float(np.median(returns)),
-        solved=sum(r["solved"] for r in rows),
+        solved=sum(bool(r["solved"]) for r in rows),
     )
+
+
+def explorer_action(explorer: VectorExplorer, obs: Any) -> Any:
+    """The explorer's action in one env's ``obs`` (a vector explorer of one env)."""
+    batch = (
+        {k: np.asarray(v)[None] for k, v in obs.items()} if isinstance(obs, dict) else np.asarray(obs)[None]
+    )
+    return env_slice(explorer.select_actions(batch), 0)
 
 
 def write_recordings(

@@ -1,8 +1,16 @@
 """Solve rules: when an episode, and when a whole run, counts as solved.
 
-Each env family has its own (DESIGN.md): the chain needs 100 consecutive optimal evaluation
-returns (thesis 5.1.1); sparse tasks count episodes that reached the goal; dense tasks count
-episodes at or above gymnasium's reward threshold where one is defined.
+Each env family has its own rule, and the rule alone decides (the training loop, evaluation blocks
+and ``pnoise eval`` all ask ``rule.episode_solved(outcome)``):
+
+- the chain: an episode is solved when it earns the optimal return; a run once 100 consecutive
+  evaluation rollouts were (thesis 5.1.1);
+- the sparse tasks: an episode is solved when it reached the goal at some step (the env's
+  ``info["is_success"]``); a run once half of an evaluation block's episodes were;
+- the Fetch tasks: an episode is solved when its *final* step is a success (thesis 5.4.2, eq. 5.3;
+  :mod:`pnoise_cli.evaluation.success`); a run once half of a block's episodes were;
+- the dense tasks: an episode is solved at or above gymnasium's reward threshold, where one is
+  defined; a run once an evaluation block's mean return reaches it.
 """
 
 from __future__ import annotations
@@ -12,12 +20,25 @@ from dataclasses import dataclass
 from typing import Protocol
 
 
+@dataclass(frozen=True)
+class EpisodeOutcome:
+    """What a rule may judge an episode by: its return and length, whether some step's
+    ``info["is_success"]`` was true, and whether the last step's was."""
+
+    episode_return: float
+    length: int
+    reached_goal: bool = False
+    final_success: bool = False
+
+
 class SolveRule(Protocol):
-    def episode_solved(self, episode_return: float, reached_goal: bool) -> bool:
+    def episode_solved(self, outcome: EpisodeOutcome) -> bool:
         """Whether one episode met the env's rule."""
+        ...
 
     def tracker(self) -> SolveTracker:
         """A fresh run-level tracker fed with evaluation blocks."""
+        ...
 
 
 class SolveTracker:
@@ -82,8 +103,8 @@ class OptimalReturnRule:
     optimal_return: float
     window: int
 
-    def episode_solved(self, episode_return: float, reached_goal: bool = False) -> bool:
-        return math.isclose(episode_return, self.optimal_return, rel_tol=1e-6, abs_tol=1e-9)
+    def episode_solved(self, outcome: EpisodeOutcome) -> bool:
+        return math.isclose(outcome.episode_return, self.optimal_return, rel_tol=1e-6, abs_tol=1e-9)
 
     def tracker(self) -> SolveTracker:
         return StreakTracker(self.window)
@@ -94,8 +115,8 @@ class GoalReachedRule:
     """Sparse tasks: an episode is solved when it reached the goal (the env's info["is_success"]
     on some step); a run once half of an evaluation block's episodes reach it."""
 
-    def episode_solved(self, episode_return: float, reached_goal: bool) -> bool:
-        return reached_goal
+    def episode_solved(self, outcome: EpisodeOutcome) -> bool:
+        return outcome.reached_goal
 
     def tracker(self) -> SolveTracker:
         return MajorityTracker()
@@ -108,8 +129,8 @@ class ReturnThresholdRule:
 
     threshold: float
 
-    def episode_solved(self, episode_return: float, reached_goal: bool = False) -> bool:
-        return episode_return >= self.threshold
+    def episode_solved(self, outcome: EpisodeOutcome) -> bool:
+        return outcome.episode_return >= self.threshold
 
     def tracker(self) -> SolveTracker:
         return MeanReturnTracker(self.threshold)

@@ -12,21 +12,22 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from pnoise_cli.evaluation.solve import MajorityTracker, SolveTracker
+from pnoise_cli.evaluation.solve import EpisodeOutcome, MajorityTracker, SolveTracker
 
 
 def step_success(info: Mapping[str, Any]) -> bool:
-    """Whether the goal is achieved after this step (gymnasium-robotics' ``info["is_success"]``)."""
+    """Whether the goal is achieved after this step (``info["is_success"]``: gymnasium-robotics'
+    Fetch tasks and pnoise's sparse tasks report it)."""
     return bool(info.get("is_success", False))
 
 
 @dataclass(frozen=True)
 class FinalSuccessRule:
-    """Fetch: an episode is solved when it ends in success; pass the final step's success as
-    ``reached_goal``. A run is solved once half of an evaluation block's episodes are."""
+    """Fetch: an episode is solved when it ends in success. A run is solved once half of an
+    evaluation block's episodes are."""
 
-    def episode_solved(self, episode_return: float, reached_goal: bool = False) -> bool:
-        return bool(reached_goal)
+    def episode_solved(self, outcome: EpisodeOutcome) -> bool:
+        return outcome.final_success
 
     def tracker(self) -> SolveTracker:
         return MajorityTracker()

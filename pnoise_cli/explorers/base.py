@@ -29,7 +29,8 @@ class Explorer(ABC):
         """Called after each training env step (``global_step`` counts from 1)."""
 
     def state(self) -> dict[str, float | None]:
-        """What to log with each episode: epsilon, sigma, distance (None where not applicable)."""
+        """What to store with each episode (its ``explorer_state``; ``epsilon``, ``sigma`` and
+        ``distance`` also fill the episode columns of those names). None: not applicable."""
         return {}
 
     def state_dict(self) -> dict[str, Any]:

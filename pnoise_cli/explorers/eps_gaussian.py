@@ -5,11 +5,34 @@ predicted by the policy plus the additive Gaussian noise" (eps = 0.2, sigma = 0.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
 
 from pnoise_cli.agents.base import Agent
-from pnoise_cli.config.run_config import EpsGaussianConfig
+from pnoise_cli.config.checks import check_settings
 from pnoise_cli.explorers.base import Explorer
+from pnoise_cli.explorers.spec import ExplorerSpec
+
+
+@dataclass
+class EpsGaussianConfig:
+    """The action noise of Andrychowicz et al. (2017) used in thesis 5.4: with probability eps a
+    uniformly random action, else pi(s) + N(0, sigma^2 I), in the normalized [-1, 1] space."""
+
+    eps: float = 0.2  # random action probability (Table 5.4)
+    sigma: float = 0.1  # additive Gaussian noise scale (Table 5.4)
+
+    def check(self) -> None:
+        check_settings(
+            "explorer",
+            self,
+            {
+                "eps": (0.0 <= self.eps <= 1.0, "the random-action probability must be in [0, 1]"),
+                "sigma": (self.sigma >= 0, "the Gaussian noise's std must be >= 0"),
+            },
+        )
 
 
 class EpsGaussianNoise(Explorer):
@@ -18,13 +41,10 @@ class EpsGaussianNoise(Explorer):
 
     def __init__(self, agent: Agent, rng: np.random.Generator, config: EpsGaussianConfig) -> None:
         super().__init__(agent, rng)
-        if not 0.0 <= config.eps <= 1.0 or config.sigma < 0:
-            raise ValueError(
-                f"eps-gaussian needs 0 <= eps <= 1, sigma >= 0; got {config.eps}, {config.sigma}"
-            )
+        assert 0.0 <= config.eps <= 1.0 and config.sigma >= 0  # EpsGaussianConfig.check
         self.config = config
 
-    def select_action(self, obs: object) -> np.ndarray:
+    def select_action(self, obs: Any) -> np.ndarray:
         if self.rng.random() < self.config.eps:
             return np.asarray(self.agent.random_action(self.rng), dtype=np.float32)
         action = self.agent.behaviour_action(obs)
@@ -33,3 +53,13 @@ class EpsGaussianNoise(Explorer):
 
     def state(self) -> dict[str, float | None]:
         return {"epsilon": self.config.eps, "sigma": self.config.sigma}
+
+
+SPEC: ExplorerSpec[EpsGaussianConfig] = ExplorerSpec(
+    name="eps-gaussian",
+    summary="uniform random action with prob. eps = 0.2, else Gaussian action noise sigma = 0.1 (thesis 5.4)",
+    action_kinds=("continuous",),
+    config_type=EpsGaussianConfig,
+    # Table 5.4's eps = 0.2 and sigma = 0.1 are the class defaults, on every family.
+    factory=lambda agent, config, seeds: EpsGaussianNoise(agent, seeds.explorer, config),
+)

@@ -8,21 +8,70 @@ batch (eq. 4.8), and sigma moves by the factor alpha towards the threshold delta
 Only weights and biases of linear layers are perturbed; layer-norm gains and biases are copied
 (thesis 4.2). What the distance is belongs to the agent (KL for DQN, eq. 4.9; RMS for DDPG,
 eq. 4.12), so every agent shares this code.
+
+With K parallel envs (:class:`VectorParamNoise`) each env acts with its own perturbed copy,
+re-drawn when *that* env's episode starts (so every env's policy stays fixed through its
+episode, thesis 4.1), and one shared sigma is adapted on the measuring copy every
+``adapt_interval`` env steps counted over all K envs (Algorithm 5: T_adapt = 50 transitions, as
+for a single env; with 16 envs, every 3 or 4 vector steps).
+
+Two explorers share this module: ``param`` (pure parameter noise) and ``param-eps`` (with the
+eps = 0.01 of thesis 5.2.2 on top, "to avoid getting stuck").
 """
 
 from __future__ import annotations
 
 import copy
 import math
-from typing import Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
 
 from pnoise_cli.agents.base import Agent
-from pnoise_cli.config.run_config import ParamNoiseConfig
+from pnoise_cli.config.agents import DDPGConfig
+from pnoise_cli.config.checks import check_settings
 from pnoise_cli.explorers.base import Explorer
+from pnoise_cli.explorers.spec import ExplorerSpec
+from pnoise_cli.explorers.vector import env_slice
+
+if TYPE_CHECKING:
+    from pnoise_cli.training.seeding import Seeds
+
+
+@dataclass
+class ParamNoiseConfig:
+    """Adaptive parameter space noise (thesis ch. 4, Algorithm 5)."""
+
+    sigma_init: float = 0.01  # initial perturbation scale (DQN reference); DDPG uses 0.1
+    adapt_interval: int = 50  # T_adapt: env steps between distance measurements
+    alpha: float = 1.01  # eq. 4.7 adaptation factor
+    # delta: the distance threshold. None derives it: KL distances from eq. 4.11 with
+    # eps = delta_eps, RMS distances take delta = action_sigma (thesis 4.3.2).
+    delta: float | None = None
+    delta_eps: float = 0.1  # eq. 4.11: |A| = 2 gives delta = 0.0513 (thesis 5.1.1: "delta ~ 0.05")
+    action_sigma: float = 0.2  # the Gaussian action noise this is matched with (DDPG)
+    distance_batch_size: int = 32  # replay states per distance estimate (eq. 4.8)
+    eps: float = 0.0  # eps-greedy kept alongside the perturbed policy (Atari: 0.01)
+
+    def check(self) -> None:
+        check_settings(
+            "explorer",
+            self,
+            {
+                "sigma_init": (self.sigma_init > 0, "the initial perturbation scale must be > 0"),
+                "adapt_interval": (self.adapt_interval >= 1, "T_adapt must be >= 1 env step"),
+                "alpha": (self.alpha > 0, "the adaptation factor alpha (eq. 4.7) must be > 0"),
+                "delta": (self.delta is None or self.delta > 0, "the distance threshold must be > 0 or null"),
+                "delta_eps": (0 < self.delta_eps <= 1, "the eps of eq. 4.11 must be in (0, 1]"),
+                "action_sigma": (self.action_sigma > 0, "the matched action-noise std must be > 0"),
+                "distance_batch_size": (self.distance_batch_size >= 1, "must be >= 1"),
+                "eps": (0 <= self.eps <= 1, "eps is a probability, in [0, 1]"),
+            },
+        )
 
 
 def kl_threshold_from_eps(eps: float, n_actions: int) -> float:
@@ -56,8 +105,7 @@ class AdaptiveParamNoise(Explorer):
         noise_generator: torch.Generator,
     ) -> None:
         super().__init__(agent, rng)
-        if config.sigma_init <= 0 or config.alpha <= 0 or config.adapt_interval < 1:
-            raise ValueError("parameter noise needs sigma_init > 0, alpha > 0 and adapt_interval >= 1")
+        assert config.sigma_init > 0 and config.alpha > 0 and config.adapt_interval >= 1  # config.check
         self.config = config
         self.noise_generator = noise_generator
         self.sigma = config.sigma_init
@@ -73,7 +121,9 @@ class AdaptiveParamNoise(Explorer):
         if c.delta is not None:
             return c.delta
         if self.agent.distance_kind == "kl":
-            return kl_threshold_from_eps(c.delta_eps, int(self.agent.action_space.n))
+            space = self.agent.action_space
+            assert isinstance(space, gym.spaces.Discrete), "a KL distance (eq. 4.9) needs discrete actions"
+            return kl_threshold_from_eps(c.delta_eps, int(space.n))
         return c.action_sigma  # thesis 4.3.2: delta := sigma of the matched Gaussian action noise
 
     @torch.no_grad()
@@ -87,8 +137,8 @@ class AdaptiveParamNoise(Explorer):
                 # Drawn on the CPU generator (the same draws on every device), then moved.
                 noise = torch.randn(source.shape, generator=self.noise_generator)
                 dest.add_(noise.to(dest.device), alpha=self.sigma)
-        for source, dest in zip(self.agent.policy.buffers(), target.buffers(), strict=True):
-            dest.copy_(source)
+        for source_buffer, dest_buffer in zip(self.agent.policy.buffers(), target.buffers(), strict=True):
+            dest_buffer.copy_(source_buffer)
 
     def on_episode_start(self, episode: int) -> None:
         self.perturb(self.perturbed_policy)
@@ -130,3 +180,104 @@ class AdaptiveParamNoise(Explorer):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.sigma = float(state["sigma"])
         self.last_distance = state["last_distance"]
+
+
+class VectorParamNoise(AdaptiveParamNoise):
+    """Adaptive parameter noise over K envs: ``perturbed_policies[k]`` acts in env k. With K = 1
+    it draws exactly what :class:`AdaptiveParamNoise` draws."""
+
+    def __init__(
+        self,
+        agent: Agent,
+        rng: np.random.Generator,
+        config: ParamNoiseConfig,
+        noise_generator: torch.Generator,
+        num_envs: int,
+    ) -> None:
+        super().__init__(agent, rng, config, noise_generator)
+        assert num_envs >= 1, num_envs
+        self.num_envs = num_envs
+        # Separate objects from each other and from the measuring copy (AdaptiveParamNoise's).
+        self.perturbed_policies: list[nn.Module] = [self.perturbed_policy] + [
+            copy.deepcopy(self.perturbed_policy) for _ in range(num_envs - 1)
+        ]
+
+    def after_step(self, vector_step: int) -> None:
+        """Adapt sigma every T_adapt = 50 *env* steps (transitions), as in the single-env case:
+        a vector step of K envs is K env steps, so an adaptation happens each time the env-step
+        count crosses a multiple of T_adapt (every ceil(50 / K) vector steps)."""
+        interval = self.config.adapt_interval
+        before, after = (vector_step - 1) * self.num_envs, vector_step * self.num_envs
+        for _ in range(after // interval - before // interval):
+            self.measure_and_adapt()
+
+    def on_env_episode_start(self, env_index: int, episode: int) -> None:
+        """theta~_k <- theta + N(0, sigma^2 I) (eq. 4.4) for env ``env_index`` only."""
+        self.perturb(self.perturbed_policies[env_index])
+
+    def on_episode_start(self, episode: int) -> None:
+        self.on_env_episode_start(0, episode)
+
+    def select_actions(self, obs: Any) -> np.ndarray:
+        actions = []
+        for k, policy in enumerate(self.perturbed_policies):
+            if self.config.eps > 0 and self.rng.random() < self.config.eps:
+                # The agent's own random action: an int for discrete actions, float32 for DDPG's.
+                actions.append(np.asarray(self.agent.random_action(self.rng)))
+            else:
+                actions.append(self.agent.act_with(policy, env_slice(obs, k)))
+        return np.stack(actions)
+
+
+def param_family_defaults(config: ParamNoiseConfig, family: str, action_sigma: float | None) -> None:
+    if action_sigma is not None:  # continuous control (dense, sparse, Fetch): DDPG's setup
+        config.sigma_init = 0.1  # the DDPG reference's initial scale
+        config.action_sigma = action_sigma  # delta := sigma (thesis 4.3.2)
+        config.distance_batch_size = DDPGConfig().batch_size
+    if family == "atari":
+        # Thesis 5.2.2: sigma adapted every 50 steps against the KL of eps = 0.1 (eq. 4.11, with
+        # the game's |A|). `param-eps` adds the eps = 0.01 the thesis keeps; `param` stays pure.
+        config.sigma_init, config.adapt_interval, config.delta_eps = 0.01, 50, 0.1
+
+
+def param_eps_family_defaults(config: ParamNoiseConfig, family: str, action_sigma: float | None) -> None:
+    config.eps = 0.01  # thesis 5.2.2: "to avoid getting stuck"
+    param_family_defaults(config, family, action_sigma)
+
+
+def single(agent: Agent, config: ParamNoiseConfig, seeds: Seeds) -> AdaptiveParamNoise:
+    return AdaptiveParamNoise(agent, seeds.explorer, config, seeds.noise)
+
+
+def vector(agent: Agent, config: ParamNoiseConfig, seeds: Seeds, num_envs: int) -> VectorParamNoise:
+    return VectorParamNoise(agent, seeds.explorer, config, seeds.noise, num_envs)
+
+
+_ONE_POLICY_ONLY = {
+    "bootstrapped-dqn": "parameter noise perturbs one policy network, while Bootstrapped DQN acts with "
+    "one of K heads that already explore; use --agent bootstrapped-dqn --explore none, or "
+    "--agent dqn --explore param"
+}
+
+SPEC: ExplorerSpec[ParamNoiseConfig] = ExplorerSpec(
+    name="param",
+    summary="adaptive parameter space noise (thesis ch. 4, Algorithm 5)",
+    action_kinds=("discrete", "continuous"),
+    config_type=ParamNoiseConfig,
+    factory=single,
+    vector_factory=vector,
+    perturbs_policy=True,
+    family_defaults=param_family_defaults,
+    refuses=_ONE_POLICY_ONLY,
+)
+EPS_SPEC: ExplorerSpec[ParamNoiseConfig] = ExplorerSpec(
+    name="param-eps",
+    summary="adaptive parameter noise plus a small eps-greedy (eps = 0.01)",
+    action_kinds=("discrete",),
+    config_type=ParamNoiseConfig,
+    factory=single,
+    vector_factory=vector,
+    perturbs_policy=True,
+    family_defaults=param_eps_family_defaults,
+    refuses=_ONE_POLICY_ONLY,
+)

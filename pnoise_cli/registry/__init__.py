@@ -1,34 +1,58 @@
 """The registry: agents, explorers and env families, which combinations work, and how to build a
-run from its config. Import from here; the modules inside are its parts."""
+run from its config. Import from here; the modules inside are its parts:
 
-from pnoise_cli.registry.tables import (
-    AGENTS,
-    ENVS,
-    EXPLORERS,
-    Seeds,
-    apply_device,
+- ``specs``: the spec types (EnvEntry, EnvFamily, AgentSpec, KwargSpec; ExplorerSpec lives with
+  the explorers, ``pnoise_cli.explorers.spec``);
+- ``envs/``: the env table, one module per env family;
+- ``agents``: the agent table; ``explorers``: the explorer table, one line per explorer;
+- ``resolve``: names -> a checked RunConfig; ``build``: a RunConfig -> env, agent, explorer.
+"""
+
+from pnoise_cli.explorers.spec import ExplorerSpec
+from pnoise_cli.registry.agents import AGENTS
+from pnoise_cli.registry.build import (
     build_agent,
     build_explorer,
+    build_single_explorer,
+    make_env,
+    records_frames,
+    solve_rule,
+)
+from pnoise_cli.registry.envs import ENVS, FAMILIES
+from pnoise_cli.registry.explorers import (
+    EXPLORERS,
+    parameter_noise_explorers,
+    register_explorer,
+    unregister_explorer,
+)
+from pnoise_cli.registry.resolve import (
+    apply_device,
     combination_problem,
     config_from_dict,
     default_config,
     env_key,
     explorer_config,
     finish_config,
-    make_env,
-    records_frames,
     resolve_config,
-    solve_rule,
 )
+from pnoise_cli.registry.specs import AgentSpec, EnvEntry, EnvFamily, KwargSpec
+from pnoise_cli.training.seeding import Seeds
 
 __all__ = [
     "AGENTS",
     "ENVS",
     "EXPLORERS",
+    "FAMILIES",
+    "AgentSpec",
+    "EnvEntry",
+    "EnvFamily",
+    "ExplorerSpec",
+    "KwargSpec",
     "Seeds",
     "apply_device",
     "build_agent",
     "build_explorer",
+    "build_single_explorer",
     "combination_problem",
     "config_from_dict",
     "default_config",
@@ -36,7 +60,10 @@ __all__ = [
     "explorer_config",
     "finish_config",
     "make_env",
+    "parameter_noise_explorers",
     "records_frames",
+    "register_explorer",
     "resolve_config",
     "solve_rule",
+    "unregister_explorer",
 ]

@@ -229,7 +229,9 @@ def run_scores(
     for row, value in raw:
         method = run_normalization(row.env_family, row.env_id)
         if method == HUMAN_NORMALIZED:
-            score = human_normalized(row.env_id, value)
+            normalized = human_normalized(row.env_id, value)
+            assert normalized is not None, "run_normalization gives HUMAN_NORMALIZED only for scored games"
+            score = normalized
         elif method == RANDOM_OPTIMAL:
             score = chain_score(value, int((row.env_kwargs or {}).get("n", 10)))
         elif method == SUCCESS_RATE:
@@ -479,8 +481,8 @@ def render_aggregate_table(agg: Aggregate) -> RenderableType:
             improvements.add_column(
                 Text(name), justify="right" if _is_numeric(i, IMPROVEMENT_COLUMNS) else "left"
             )
-        for row in agg.improvements:
-            improvements.add_row(*(Text(c) for c in improvement_cells(row)))
+        for pair in agg.improvements:
+            improvements.add_row(*(Text(c) for c in improvement_cells(pair)))
         parts.append(improvements)
     parts += [Text(f"note: {note}") for note in agg.notes]
     return Group(*parts)
@@ -567,18 +569,18 @@ def render_aggregate_csv(agg: Aggregate) -> str:
                 "normalization": r.normalization,
             }
         )
-    for r in agg.improvements:
+    for pair in agg.improvements:
         writer.writerow(
             {
-                "env_family": r.env_family,
+                "env_family": pair.env_family,
                 "statistic": "p_improvement",
-                "group": group_label(r.x),
-                "versus": group_label(r.y),
-                "envs": r.tasks,
-                "estimate": r.probability.estimate,
-                "ci_low": r.probability.low,
-                "ci_high": r.probability.high,
-                "normalization": normalization_of(r.env_family),
+                "group": group_label(pair.x),
+                "versus": group_label(pair.y),
+                "envs": pair.tasks,
+                "estimate": pair.probability.estimate,
+                "ci_low": pair.probability.low,
+                "ci_high": pair.probability.high,
+                "normalization": normalization_of(pair.env_family),
             }
         )
     return buffer.getvalue()

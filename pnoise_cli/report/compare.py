@@ -190,10 +190,6 @@ def filter_clauses(filters: CompareFilters) -> list[Any]:
 #: Env families whose evaluation episodes succeed or fail (see the module docstring).
 SUCCESS_FAMILIES = frozenset({"sparse", "fetch"})
 
-#: Explorers whose ``sigma`` is the adapted parameter-space scale (registry.EXPLORERS), the ones
-#: the report's parameter-noise figure shows.
-PARAMETER_NOISE_EXPLORERS = frozenset({"param", "param-eps"})
-
 
 def _training_eval(episode: Any) -> list[Any]:
     """Conditions "``episode`` is a training-time evaluation episode of the outer query's run".

@@ -25,7 +25,6 @@ from sqlalchemy.orm import Session
 
 from pnoise_cli.report.compare import (
     DEFAULT_BY,
-    PARAMETER_NOISE_EXPLORERS,
     SUCCESS_FAMILIES,
     CompareFilters,
     check_by,
@@ -255,7 +254,12 @@ def noise_panels(
     metrics table, or for an env without such metrics from the training episodes' column of that
     name. Action-noise runs are left out: they store their fixed action std as ``sigma``, which is
     not the parameter-space sigma of this figure."""
-    runs = [r for r in runs if r.explorer in PARAMETER_NOISE_EXPLORERS]
+    # The registry says which explorers perturb the policy (ExplorerSpec.perturbs_policy). Imported
+    # here, not at the top: it loads torch, which the rest of the report does without.
+    from pnoise_cli.registry import parameter_noise_explorers
+
+    perturbing = parameter_noise_explorers()
+    runs = [r for r in runs if r.explorer in perturbing]
     from_metrics = binned_panels(session, runs, filters, "metric", key, bins=bins)
     have = {p.env_key for p in from_metrics}
     rest = [r for r in runs if r.env_key not in have]

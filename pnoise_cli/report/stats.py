@@ -1,8 +1,41 @@
-"""Robust summary statistics for comparing runs: median and interquartile range.
+"""Robust summary statistics for comparing runs, and the aggregate estimators and tests built on them.
 
 Seeds of an RL benchmark are few and their outcomes heavy-tailed (a cell either solves or it does
 not), so comparisons use the median and the 25th/75th percentiles rather than mean and std.
 Percentiles use numpy's default linear interpolation between order statistics.
+
+Across tasks, the interquartile mean, the stratified bootstrap and the probability of improvement
+follow Agarwal et al. (2021), "Deep Reinforcement Learning at the Edge of the Statistical Precipice"
+(NeurIPS), and its reference library rliable. Every function here is hand-written in numpy: scipy
+and rliable are test dependencies only, and tests/test_stats.py asserts that each function gives
+their numbers on the same data. Why none is called (times from ``python benchmarks/stats_speed.py``,
+10 tasks x 50 runs, 2000 resamples, on two shared cores):
+
+- ``iqm``, ``iqm_rows``: ``scipy.stats.trim_mean(x, 0.25)``, which rliable's ``aggregate_iqm``
+  calls, gives the same numbers (to rounding), but is 5.6x slower on the bootstrap's
+  (resamples, runs) matrix, and importing scipy.stats takes 0.9-1 s, about twice what importing
+  the whole ``compare --aggregate`` stack takes now, for a three-line function.
+- ``stratified_bootstrap``, ``probability_of_improvement_interval``: rliable's
+  ``get_interval_estimates`` (StratifiedBootstrap, StratifiedIndependentBootstrap, percentile
+  method) takes a rectangular runs x tasks matrix, but tasks here have different numbers of runs;
+  it draws from numpy's global generator (its ``random_state`` is not used for the draws), so a
+  fixed seed would mean reseeding global state; and it calls the statistic once per resample:
+  20-34x slower for the IQM interval, 100-500x for P(X > Y), 9-17 s for each pair of groups.
+- ``probability_of_improvement``: equal to ``rliable.metrics.probability_of_improvement``, which
+  needs the same rectangular matrices and would make rliable (with arch, statsmodels and pandas)
+  a runtime dependency.
+- ``mann_whitney_less``: ``scipy.stats.mannwhitneyu(method="exact")`` assumes no ties, and its
+  default falls back to the normal approximation when there are ties; final chain returns are
+  mostly 0 or 12, so ties are the rule. On x = [0, 0, 0, 12], y = [12, 12, 12, 0] the p-value
+  given the ties is 0.243; scipy's exact method gives 0.171 and its default 0.124. Exact
+  permutations with ties (``method=PermutationMethod(n_resamples=inf)``) give 0.243 but enumerate
+  every split: 1800-2100x slower at 8 + 8 values, infeasible at 30 + 30. Tie-free, it equals
+  scipy's exact method (which is faster there: 0.4 ms against 2.3 ms at 30 + 30); above
+  EXACT_MAX_VALUES, scipy's asymptotic one, which is not called either, as scipy's only runtime use
+  would then be that rarely reached branch.
+- ``holm``: scipy has no Holm correction (``false_discovery_control`` is Benjamini-Hochberg /
+  Benjamini-Yekutieli) and statsmodels is not a dependency; tested against the step-down
+  procedure itself.
 """
 
 from __future__ import annotations

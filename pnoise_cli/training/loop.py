@@ -1,15 +1,34 @@
 """The training loop: act, step, store, learn, adapt, evaluate, checkpoint, log.
 
-The chain protocol of thesis 5.1.1: after every training episode, one evaluation rollout with all
-exploration off; the run is solved after ``solve_window`` consecutive optimal evaluation returns,
-and stops there unless ``protocol.stop_when_solved`` is false.
+Every run trains here, over a gymnasium vector env of K copies of its env (K = 1 for one env;
+the Fetch tasks use 16, thesis 5.4.1.1), as stable-baselines3 and cleanrl do:
+
+- A vector step advances K envs; ``global_step`` counts env steps over all of them (500 000 in
+  Table 5.4), so an epoch of 2500 steps is ~156 vector steps with K = 16. The agent observes the
+  K transitions one by one and ``learn`` runs after each, so updates per env step do not depend
+  on K. The explorer acts on the K observations at once and is stepped once per vector step,
+  right after the last env's transition is learned from (parameter noise adapts sigma every
+  T_adapt = 50 env steps counted over all envs, Algorithm 5).
+- Each env's episode has its own start: the explorer is told which env starts
+  (``on_env_episode_start``), so parameter noise re-samples that env's perturbation only and
+  every env's policy stays fixed through its episode (thesis 4.1).
+- Evaluation runs in a separate env (so evaluating mid-episode leaves the training episodes as
+  they are) with ``agent.eval_action``, never the explorer, so noise is off: after every
+  ``protocol.eval_every_episodes`` training episodes (the chain protocol of thesis 5.1.1: one
+  rollout after each) and/or every ``protocol.eval_every_steps`` env steps (a block of
+  ``eval_episodes``, continuous control and Fetch).
+- Whether an episode is solved is the solve rule's verdict alone (``rule.episode_solved``); the
+  run is solved when its tracker says so (the chain: ``solve_window`` consecutive optimal
+  evaluation returns) and stops there unless ``protocol.stop_when_solved`` is false.
+- The budget (``protocol.episodes``, ``protocol.steps``) is checked after every env step; an
+  episode the budget cuts short is not stored.
 """
 
 from __future__ import annotations
 
-import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import gymnasium as gym
@@ -18,42 +37,21 @@ import torch
 
 from pnoise_cli.agents.base import Agent
 from pnoise_cli.config.run_config import RunConfig
-from pnoise_cli.evaluation.solve import SolveRule, SolveTracker
-from pnoise_cli.explorers.base import Explorer
-from pnoise_cli.explorers.vector import VectorExplorer
-from pnoise_cli.registry import ENVS, Seeds, build_agent, build_explorer, env_key, make_env, solve_rule
-from pnoise_cli.training import provenance
+from pnoise_cli.evaluation.rollout import rollout
+from pnoise_cli.evaluation.solve import EpisodeOutcome, SolveRule, SolveTracker
+from pnoise_cli.evaluation.success import step_success
+from pnoise_cli.registry import Seeds, build_agent, build_explorer, make_env, solve_rule
+from pnoise_cli.training.checkpoint import save_checkpoint
 from pnoise_cli.training.progress import TrainingProgress
 from pnoise_cli.training.record_policy import RecordPolicy
+from pnoise_cli.training.recording import EpisodeTrace, Recorder, small_frame
+from pnoise_cli.training.run_row import create_run_store
+from pnoise_cli.training.vector_env import EnvFactory, env_info, env_slice, make_vector_env
 from storage.db import Database
-from storage.recording import EpisodeRecorder
-from storage.run_store import RunStore
 
 HEARTBEAT_SECONDS = 5.0
-
-
-@dataclass
-class EpisodeTrace:
-    """The steps of one episode, kept in memory until it is known whether to record it."""
-
-    phase: str
-    index: int
-    steps: list[tuple[np.ndarray, Any, float, bool, bool]] = field(default_factory=list)
-    explorer_states: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
-    frames: list[np.ndarray] | None = None  # rendered frame of each step's state, with --record-frames
-
-    def log_state(self, t: int, state: dict[str, Any]) -> None:
-        if not self.explorer_states or self.explorer_states[-1][1] != state:
-            self.explorer_states.append((t, dict(state)))
-
-
-@dataclass
-class EpisodeResult:
-    episode_return: float
-    length: int
-    trace: EpisodeTrace | None
-    reached_goal: bool = False  # some step's info["is_success"] was true
-    final_success: bool = False  # the last step's info["is_success"] (the Fetch metric)
+#: Vector steps between progress-bar updates (and after every finished episode).
+PROGRESS_EVERY_VECTOR_STEPS = 64
 
 
 @dataclass
@@ -67,246 +65,33 @@ class TrainResult:
     final_eval_return: float | None
 
 
-def run_episode(
-    env: gym.Env,
-    choose_action: Any,
-    *,
-    seed: int | None,
-    trace: EpisodeTrace | None,
-    on_step: Any = None,
-    explorer_state: Any = None,
-    env_action: Any = None,
-    should_stop: Any = None,
-) -> EpisodeResult:
-    """Roll out one episode with ``choose_action(obs)``; ``on_step(obs, a, r, next_obs, term, trunc, info)``
-    is called after each step (the training loop learns there). ``env_action`` maps the agent's
-    action to the env's (DDPG's rescaling); the agent's own action is what is stored.
-    ``should_stop()`` ends the episode early after a step (the training budget ran out mid-episode)."""
-    obs, _ = env.reset(seed=seed)
-    episode_return, length, done, reached_goal, success = 0.0, 0, False, False, False
-    while not done:
-        if trace is not None and trace.frames is not None:
-            trace.frames.append(small_frame(env.render()))
-        action = choose_action(obs)
-        next_obs, reward, terminated, truncated, info = env.step(
-            action if env_action is None else env_action(action)
-        )
-        reward = float(reward)
-        success = bool(info.get("is_success", False))
-        reached_goal = reached_goal or success
-        if trace is not None:
-            if explorer_state is not None:
-                trace.log_state(length, explorer_state())
-            trace.steps.append((obs, action, reward, terminated, truncated))
-        if on_step is not None:
-            on_step(obs, action, reward, next_obs, terminated, truncated, info)
-        episode_return += reward
-        length += 1
-        obs = next_obs
-        done = terminated or truncated or (should_stop is not None and should_stop())
-    return EpisodeResult(episode_return, length, trace, reached_goal, final_success=success)
+@dataclass
+class RunningEpisode:
+    """A training episode in progress in one env."""
+
+    index: int
+    trace: EpisodeTrace | None
+    state_at_start: dict[str, float | None]
+    episode_return: float = 0.0
+    length: int = 0
+    reached_goal: bool = False  # some step succeeded
+    final_success: bool = False  # the last step so far succeeded
+
+    def outcome(self) -> EpisodeOutcome:
+        return EpisodeOutcome(self.episode_return, self.length, self.reached_goal, self.final_success)
 
 
-MAX_FRAME_SIDE = 320  # px: larger renders are subsampled, to keep recordings small
+def num_envs_of(config: RunConfig) -> int:
+    """K: ``agent.num_envs`` where the agent config has it (Fetch: 16), else 1."""
+    return int(getattr(config.agent, "num_envs", 1))
 
 
-def small_frame(frame: np.ndarray) -> np.ndarray:
-    """The rendered RGB frame, subsampled by an integer factor until it fits MAX_FRAME_SIDE."""
-    factor = max(1, -(-max(frame.shape[:2]) // MAX_FRAME_SIDE))
-    return np.ascontiguousarray(frame[::factor, ::factor, :3])
+def default_env_factory(config: RunConfig, index: int, render: bool) -> gym.Env:
+    return make_env(config, render=render)
 
 
-class Recorder:
-    """Writes chosen episode traces as MCAP files and registers them with the run."""
-
-    def __init__(
-        self,
-        store: RunStore,
-        db: Database,
-        config: RunConfig,
-        policy: RecordPolicy,
-        file_prefix: str = "",
-        frames: bool = False,
-    ) -> None:
-        self.store, self.db, self.config, self.policy = store, db, config, policy
-        self.file_prefix = file_prefix
-        self.frames = frames
-        self.last_unwritten: tuple[EpisodeTrace, int] | None = None
-
-    def new_trace(self, phase: str, index: int) -> EpisodeTrace | None:
-        """A trace for this episode if the policy may record it, collecting frames if asked."""
-        if not self.policy.records(phase):
-            return None
-        return EpisodeTrace(phase, index, frames=[] if self.frames else None)
-
-    def finish_episode(self, trace: EpisodeTrace, episode_id: int) -> None:
-        """Record ``trace`` now if the policy wants it, else keep it as the possible 'last'."""
-        if self.policy.wants(trace.phase, trace.index):
-            self.write(trace, episode_id)
-            self.last_unwritten = None
-        elif self.policy.wants_last:
-            self.last_unwritten = (trace, episode_id)
-
-    def flush_last(self) -> None:
-        if self.last_unwritten is not None:
-            self.write(*self.last_unwritten)
-            self.last_unwritten = None
-
-    def write(self, trace: EpisodeTrace, episode_id: int | None) -> None:
-        folder = self.db.ensure_data_dir() / "runs" / str(self.store.run_id)
-        folder.mkdir(parents=True, exist_ok=True)
-        path = folder / f"{self.file_prefix or trace.phase}-{trace.index:06d}.mcap"
-        metadata = {
-            "run_id": str(self.store.run_id),
-            "agent": self.config.agent_name,
-            "explorer": self.config.explorer_name,
-            "env": env_key(self.config.env.id, self.config.env.kwargs),
-            "seed": str(self.config.seed),
-            "phase": trace.phase,
-            "episode_index": str(trace.index),
-            "config": json.dumps(self.config.to_dict(), sort_keys=True),
-        }
-        recorder = EpisodeRecorder(path, metadata)
-        extra = self.extra_channels(trace)
-        # Channels are numbered as they are added: the extra ones come before the steps' own.
-        for topic, schema, _ in extra:
-            recorder.add_channel(topic, schema["title"], schema)
-        states = iter(trace.explorer_states)
-        next_state = next(states, None)
-        for t, (obs, action, reward, terminated, truncated) in enumerate(trace.steps):
-            while next_state is not None and next_state[0] <= t:
-                recorder.log_explorer_state(next_state[0], next_state[1])
-                next_state = next(states, None)
-            recorder.log_step(t, self.step_observation(obs), action, reward, terminated, truncated)
-        for topic, _, payloads in extra:
-            for t, payload in enumerate(payloads):
-                recorder.log(topic, t, payload)
-        for t, frame in enumerate(trace.frames or []):
-            recorder.log_frame(t, frame)
-        info = recorder.close()
-        self.store.add_recording(
-            episode_id=episode_id, phase=trace.phase, episode_index=trace.index, info=info
-        )
-
-    def step_observation(self, obs: Any) -> Any:
-        """What ``/episode/step`` records as the observation of a step."""
-        return obs
-
-    def extra_channels(self, trace: EpisodeTrace) -> list[tuple[str, dict[str, Any], list[dict[str, Any]]]]:
-        """Topics beyond steps, explorer states and frames: (topic, JSON schema, the payload of
-        each step from t = 0); none here."""
-        return []
-
-
-def save_checkpoint(
-    db: Database,
-    store: RunStore,
-    agent: Agent,
-    explorer: Explorer | VectorExplorer,
-    config: RunConfig,
-    step: int,
-    episode: int,
-) -> None:
-    folder = db.ensure_data_dir() / "runs" / str(store.run_id)
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"checkpoint-{step:09d}.pt"
-    torch.save(
-        {
-            "agent": agent.state_dict(),
-            "explorer": explorer.state_dict(),
-            "global_step": step,
-            "episode": episode,
-            "config": config.to_dict(),
-        },
-        path,
-    )
-    store.add_checkpoint(step=step, episode=episode, path=path)
-
-
-def create_run_store(db: Database, config: RunConfig, *, name: str | None, tag: str | None) -> RunStore:
-    """The run's row, with everything that identifies it: config and its hash, env with its
-    family and key, code version, package versions and host."""
-    return RunStore.create(
-        db,
-        name=name,
-        tag=tag,
-        agent=config.agent_name,
-        explorer=config.explorer_name,
-        env_id=config.env.id,
-        env_family=ENVS[config.env.id].family,
-        env_kwargs=config.env.kwargs,
-        env_key=env_key(config.env.id, config.env.kwargs),
-        seed=config.seed,
-        config=config.to_dict(),
-        config_hash=config.config_hash(),
-        code_version=provenance.code_version(),
-        package_versions=provenance.package_versions(),
-        host=provenance.host(),
-    )
-
-
-class RunOutcome:
-    """What every training loop does at its end (``Trainer``, and ``VectorTrainer`` for Fetch):
-    store what the run has, whatever the way it ended (pending rows, the final checkpoint, the
-    'last' recording, the outcome), and report it. Subclasses provide the attributes used here,
-    ``checkpoint()`` and ``close_envs()``."""
-
-    store: RunStore
-    recorder: Recorder
-    run_id: int
-    global_step: int
-    train_episodes: int
-    final_eval_return: float | None
-    solved: bool
-    episodes_to_solve: int | None
-
-    def checkpoint(self) -> None:
-        raise NotImplementedError
-
-    def close_envs(self) -> None:
-        raise NotImplementedError
-
-    def close(self, status: str, error: str | None) -> None:
-        try:
-            if self.train_episodes:
-                self.checkpoint()
-            self.recorder.flush_last()
-        finally:
-            self.store.finish(
-                status,
-                error,
-                total_steps=self.global_step,
-                train_episodes=self.train_episodes,
-                solved=self.solved,
-                episodes_to_solve=self.episodes_to_solve,
-                final_eval_return=self.final_eval_return,
-            )
-            self.close_envs()
-
-    def result(self, status: str) -> TrainResult:
-        return TrainResult(
-            run_id=self.run_id,
-            status=status,
-            train_episodes=self.train_episodes,
-            total_steps=self.global_step,
-            solved=self.solved,
-            episodes_to_solve=self.episodes_to_solve,
-            final_eval_return=self.final_eval_return,
-        )
-
-
-class TrainingLoop(RunOutcome):
-    """What both training loops share (``Trainer``, and ``VectorTrainer`` for Fetch): the run's
-    setup (seeds, record policy, solve rule, run row, recorder), its budget, metrics, episode rows,
-    heartbeats, checkpoints, evaluation rollouts and the frame of ``run()``. Subclasses build the
-    envs, agent and explorer (``build``) and run the loop itself (``loop``)."""
-
-    recorder_type: type[Recorder] = Recorder
-    #: Training envs; the evaluation env comes after them, so its seed is the env seed + this.
-    num_envs: int = 1
-    agent: Agent
-    explorer: Explorer | VectorExplorer
-    eval_env: gym.Env
+class Trainer:
+    """One run of the protocol; ``run()`` returns when the budget is spent or the run is solved."""
 
     def __init__(
         self,
@@ -318,32 +103,44 @@ class TrainingLoop(RunOutcome):
         record: RecordPolicy | None = None,
         record_frames: bool = False,
         show_progress: bool = True,
+        env_factory: EnvFactory | None = None,
     ) -> None:
         self.config = config
         self.db = db
         torch.set_num_threads(config.protocol.threads)
         self.seeds = Seeds.from_seed(config.seed)
         self.record = record or RecordPolicy()
-        self.build(record_frames)
+        self.num_envs = num_envs_of(config)
+        factory = env_factory or partial(default_env_factory, config)
+        # Only the envs whose episodes are recorded render: rendering is slow.
+        render_train = record_frames and self.record.records("train")
+        self.envs = make_vector_env(
+            [partial(factory, k, render_train) for k in range(self.num_envs)],
+            getattr(config.agent, "vector_env", "sync"),
+        )
+        # The evaluation env comes after the training envs: its seed is the env seed + K.
+        self.eval_env = factory(self.num_envs, record_frames and self.record.records("eval"))
+        self.agent: Agent = build_agent(config, self.eval_env, self.seeds)
+        self.agent.bind_env(self.eval_env)
+        self.explorer = build_explorer(config, self.agent, self.seeds, self.num_envs)
         self.rule: SolveRule | None = solve_rule(config)
         self.tracker: SolveTracker | None = self.rule.tracker() if self.rule else None
         self.show_progress = show_progress
         self.store = create_run_store(db, config, name=name, tag=tag)
-        self.recorder = self.recorder_type(self.store, db, config, self.record, frames=record_frames)
+        self.recorder = Recorder(self.store, db, config, self.record, frames=record_frames)
         self.global_step = 0
+        self.vector_steps = 0
         self.train_episodes = 0
+        self.episodes_started = 0
         self.eval_episodes = 0
         self.final_eval_return: float | None = None
+        self.last_return = 0.0
+        self.last_losses: dict[str, float] | None = None
+        self.running: list[RunningEpisode] = []
         self._metric_time, self._metric_step = time.perf_counter(), 0
         self._last_beat = time.monotonic()
 
-    def build(self, record_frames: bool) -> None:
-        """Make the envs, the agent and the explorer (in that order: the agent needs an env)."""
-        raise NotImplementedError
-
-    def loop(self, progress: TrainingProgress) -> None:
-        """Train until ``budget_left()`` says stop."""
-        raise NotImplementedError
+    # -- the run's state ----------------------------------------------------------------------
 
     @property
     def run_id(self) -> int:
@@ -365,49 +162,171 @@ class TrainingLoop(RunOutcome):
             return False
         return not (p.stop_when_solved and self.solved)
 
-    def after_env_step(self, losses: dict[str, float] | None) -> None:
-        """What is due once ``global_step`` has counted an env step: metrics, an evaluation block."""
-        p = self.config.protocol
-        if self.global_step % p.metrics_every_steps == 0:
-            self.log_metrics(losses)
-        if p.eval_every_steps and self.global_step % p.eval_every_steps == 0:
-            # A separate env, so evaluating mid-episode leaves the training episodes as they are.
-            self.evaluate()
-
-    def evaluate(self) -> Any:
-        """An evaluation block in ``eval_env`` (see ``eval_rollout``)."""
-        raise NotImplementedError
-
-    def eval_rollout(self, index: int, trace: EpisodeTrace | None, on_step: Any = None) -> EpisodeResult:
-        """Evaluation episode ``index``: ``agent.eval_action``, never the explorer, so noise is off."""
-        return run_episode(
-            self.eval_env,
-            self.agent.eval_action,
-            seed=self.seeds.env + self.num_envs if index == 0 else None,
-            trace=trace,
-            on_step=on_step,
-            explorer_state=lambda: {"exploration_on": 0},
-            env_action=self.agent.env_action,
-        )
-
-    def log_metrics(self, losses: dict[str, float] | None) -> None:
-        now = time.perf_counter()
-        steps_per_second = (self.global_step - self._metric_step) / max(now - self._metric_time, 1e-9)
-        self._metric_time, self._metric_step = now, self.global_step
-        self.store.add_metric(self.global_step, "steps_per_second", steps_per_second)
-        for key, value in {**(losses or {}), **self.explorer_numbers()}.items():
-            self.store.add_metric(self.global_step, key, value)
+    def episode_solved(self, outcome: EpisodeOutcome) -> bool:
+        return self.rule is not None and self.rule.episode_solved(outcome)
 
     def explorer_numbers(self) -> dict[str, float]:
         state = {**self.explorer.state(), **self.agent.explorer_state()}
         return {k: float(v) for k, v in state.items() if v is not None}
 
+    # -- training episodes --------------------------------------------------------------------
+
+    def start_episode(self, k: int) -> None:
+        """Env ``k`` begins a new training episode: the explorer re-samples for that env only."""
+        index = self.episodes_started
+        self.episodes_started += 1
+        self.agent.on_episode_start()
+        self.explorer.on_env_episode_start(k, index)
+        trace = self.recorder.new_trace("train", index)
+        episode = RunningEpisode(index, trace, self.explorer.state())
+        if k < len(self.running):
+            self.running[k] = episode
+        else:
+            self.running.append(episode)
+
+    def finish_episode(self, k: int) -> None:
+        """Store env ``k``'s finished episode (with the explorer's state at its start), then
+        whatever is due after a training episode: an evaluation, a checkpoint."""
+        episode = self.running[k]
+        self.train_episodes += 1
+        self.last_return = episode.episode_return
+        solved = self.episode_solved(episode.outcome())
+        fields = self.episode_fields(
+            "train", episode.index, episode.outcome(), solved, episode.state_at_start
+        )
+        self.store_episode(fields, episode.trace)
+        p = self.config.protocol
+        if p.eval_every_episodes and self.train_episodes % p.eval_every_episodes == 0:
+            self.evaluate()
+        if p.checkpoint_every_episodes and self.train_episodes % p.checkpoint_every_episodes == 0:
+            self.checkpoint()
+
+    def vector_step(self, obs: Any) -> Any:
+        """One step of all K envs; returns the next observations (reset ones where an episode ended)."""
+        self.collect_frames()
+        actions = self.explorer.select_actions(obs)
+        next_obs, rewards, terminated, truncated, infos = self.envs.step(self.agent.env_action(actions))
+        self.vector_steps += 1
+        # Where an episode ended, the step's observation is the reset one: the real last
+        # observation and info are ``final_obs`` / ``final_info`` (AutoresetMode.SAME_STEP).
+        final_obs = infos.get("final_obs", [])
+        final_info = infos.get("final_info", {})
+        explorer_stepped = False
+        for k in range(self.num_envs):
+            over = bool(terminated[k] or truncated[k])
+            self.learn_from(
+                k,
+                env_slice(obs, k),
+                actions[k],
+                float(rewards[k]),
+                final_obs[k] if over else env_slice(next_obs, k),
+                bool(terminated[k]),
+                bool(truncated[k]),
+                env_info(final_info, k) if over else env_info(infos, k),
+            )
+            if k == self.num_envs - 1:
+                # After the vector step's last transition, before what is due at its env step:
+                # with one env, an evaluation at step t sees the explorer as adapted at t.
+                self.explorer.after_step(self.vector_steps)
+                explorer_stepped = True
+            self.after_env_step()
+            if over:
+                self.finish_episode(k)
+            if not self.budget_left():
+                break
+            if over:
+                self.start_episode(k)
+        if not explorer_stepped:
+            self.explorer.after_step(self.vector_steps)
+        return next_obs
+
+    def learn_from(
+        self,
+        k: int,
+        obs: Any,
+        action: Any,
+        reward: float,
+        next_obs: Any,
+        terminated: bool,
+        truncated: bool,
+        info: dict[str, Any],
+    ) -> None:
+        """Env ``k``'s transition: into its episode (and trace), to the agent, one env step."""
+        episode = self.running[k]
+        success = step_success(info)
+        if episode.trace is not None:
+            episode.trace.add_step(self.explorer_numbers, obs, action, reward, terminated, truncated, success)
+        episode.episode_return += reward
+        episode.length += 1
+        episode.reached_goal = episode.reached_goal or success
+        episode.final_success = success
+        self.agent.observe(obs, action, reward, next_obs, terminated, truncated, env_index=k, info=info)
+        self.global_step += 1
+        losses = self.agent.learn(self.global_step, self.train_episodes)
+        if losses:
+            self.last_losses = losses
+
+    def after_env_step(self) -> None:
+        """What is due once ``global_step`` has counted an env step: metrics, an evaluation block."""
+        p = self.config.protocol
+        if self.global_step % p.metrics_every_steps == 0:
+            self.log_metrics()
+        if p.eval_every_steps and self.global_step % p.eval_every_steps == 0:
+            self.store_block_metrics(self.evaluate())
+
+    def collect_frames(self) -> None:
+        """The rendered frame of each env's current state, for the traces that record frames."""
+        if not any(e.trace is not None and e.trace.frames is not None for e in self.running):
+            return
+        frames = self.envs.call("render")
+        for episode, frame in zip(self.running, frames, strict=True):
+            if episode.trace is not None and episode.trace.frames is not None:
+                episode.trace.frames.append(small_frame(frame))
+
+    # -- evaluation ---------------------------------------------------------------------------
+
+    def evaluate(self) -> list[bool]:
+        """``eval_episodes`` noise-free rollouts in the evaluation env, each stored and judged by
+        the solve rule; the tracker sees them as one block. Returns the solved flags."""
+        flags, returns = [], []
+        for _ in range(self.config.protocol.eval_episodes):
+            index = self.eval_episodes
+            trace = self.recorder.new_trace("eval", index)
+            outcome = rollout(
+                self.eval_env,
+                self.agent.eval_action,
+                self.agent.env_action,
+                seed=self.seeds.env + self.num_envs if index == 0 else None,
+                trace=trace,
+            )
+            self.eval_episodes += 1
+            solved = self.episode_solved(outcome)
+            fields = self.episode_fields("eval", index, outcome, solved, self.explorer.state())
+            self.store_episode(fields, trace)
+            flags.append(solved)
+            returns.append(outcome.episode_return)
+        if flags:
+            self.final_eval_return = float(np.mean(returns))
+            if self.tracker is not None:
+                self.tracker.record_block(flags, returns, self.train_episodes)
+        return flags
+
+    def store_block_metrics(self, flags: list[bool]) -> None:
+        """A block scheduled by env steps (continuous control, Fetch: an epoch) stores its mean
+        return, and its success rate where the env has a solve rule, as metrics at that step."""
+        if not flags or self.final_eval_return is None:
+            return
+        self.store.add_metric(self.global_step, "eval_return", self.final_eval_return)
+        if self.rule is not None:
+            self.store.add_metric(self.global_step, "eval_success_rate", float(np.mean(flags)))
+
+    # -- storing ------------------------------------------------------------------------------
+
     def episode_fields(
         self,
         phase: str,
         index: int,
-        episode_return: float,
-        length: int,
+        outcome: EpisodeOutcome,
         solved: bool,
         state: dict[str, float | None],
     ) -> dict[str, Any]:
@@ -416,12 +335,13 @@ class TrainingLoop(RunOutcome):
             "phase": phase,
             "index": index,
             "global_step": self.global_step,
-            "return_": episode_return,
-            "length": length,
+            "return_": outcome.episode_return,
+            "length": outcome.length,
             "solved": solved,
             "epsilon": state.get("epsilon"),
             "sigma": state.get("sigma"),
             "distance": state.get("distance"),
+            "explorer_state": dict(state),
         }
 
     def store_episode(self, fields: dict[str, Any], trace: EpisodeTrace | None) -> None:
@@ -431,34 +351,74 @@ class TrainingLoop(RunOutcome):
         else:
             self.store.add_episode(**fields)
 
+    def log_metrics(self) -> None:
+        now = time.perf_counter()
+        steps_per_second = (self.global_step - self._metric_step) / max(now - self._metric_time, 1e-9)
+        self._metric_time, self._metric_step = now, self.global_step
+        self.store.add_metric(self.global_step, "steps_per_second", steps_per_second)
+        for key, value in {**(self.last_losses or {}), **self.explorer_numbers()}.items():
+            self.store.add_metric(self.global_step, key, value)
+
     def checkpoint(self) -> None:
         save_checkpoint(
             self.db, self.store, self.agent, self.explorer, self.config, self.global_step, self.train_episodes
         )
 
-    def heartbeat(self) -> None:
-        self.store.heartbeat(
-            total_steps=self.global_step,
-            train_episodes=self.train_episodes,
-            solved=self.solved,
-            episodes_to_solve=self.episodes_to_solve,
-            final_eval_return=self.final_eval_return,
-        )
-
     def heartbeat_if_due(self) -> None:
         if time.monotonic() - self._last_beat > HEARTBEAT_SECONDS:
-            self.heartbeat()
+            self.store.heartbeat(
+                total_steps=self.global_step,
+                train_episodes=self.train_episodes,
+                solved=self.solved,
+                episodes_to_solve=self.episodes_to_solve,
+                final_eval_return=self.final_eval_return,
+            )
             self._last_beat = time.monotonic()
 
-    def update_progress(self, progress: TrainingProgress, last_return: float) -> None:
+    def update_progress(self, progress: TrainingProgress) -> None:
         progress.update(
             episodes=self.train_episodes,
             steps=self.global_step,
-            last_return=last_return,
+            last_return=self.last_return,
             eval_return=self.final_eval_return,
             explorer=self.explorer_numbers(),
             solved=self.solved,
         )
+
+    # -- the run ------------------------------------------------------------------------------
+
+    def loop(self, progress: TrainingProgress) -> None:
+        obs, _ = self.envs.reset(seed=self.seeds.env)  # env k gets seed + k
+        for k in range(self.num_envs):
+            self.start_episode(k)
+        while self.budget_left():
+            episodes_before = self.train_episodes
+            obs = self.vector_step(obs)
+            if progress.enabled and (
+                self.train_episodes != episodes_before or self.vector_steps % PROGRESS_EVERY_VECTOR_STEPS == 0
+            ):
+                self.update_progress(progress)
+            self.heartbeat_if_due()
+
+    def close(self, status: str, error: str | None) -> None:
+        """Store what the run has, whatever the way it ended: pending rows, the final checkpoint,
+        the 'last' recording, the outcome."""
+        try:
+            if self.train_episodes:
+                self.checkpoint()
+            self.recorder.flush_last()
+        finally:
+            self.store.finish(
+                status,
+                error,
+                total_steps=self.global_step,
+                train_episodes=self.train_episodes,
+                solved=self.solved,
+                episodes_to_solve=self.episodes_to_solve,
+                final_eval_return=self.final_eval_return,
+            )
+            self.envs.close()
+            self.eval_env.close()
 
     def run(self) -> TrainResult:
         status, error = "finished", None
@@ -468,6 +428,7 @@ class TrainingLoop(RunOutcome):
         try:
             with progress:
                 self.loop(progress)
+                self.update_progress(progress)
         except KeyboardInterrupt:
             status, error = "interrupted", "interrupted by the user (Ctrl-C or SIGTERM)"
             raise
@@ -476,114 +437,17 @@ class TrainingLoop(RunOutcome):
             raise
         finally:
             self.close(status, error)
-        return self.result(status)
-
-
-class Trainer(TrainingLoop):
-    """One run of the protocol; ``run()`` returns when the budget is spent or the run is solved."""
-
-    explorer: Explorer
-
-    def build(self, record_frames: bool) -> None:
-        # Only the env whose episodes are recorded renders: rendering is slow.
-        self.env = make_env(self.config, render=record_frames and self.record.records("train"))
-        self.eval_env = make_env(self.config, render=record_frames and self.record.records("eval"))
-        self.agent = build_agent(self.config, self.env, self.seeds)
-        self.explorer = build_explorer(self.config, self.agent, self.seeds)
-
-    def solved_by_rule(self, result: EpisodeResult) -> bool:
-        return self.rule is not None and self.rule.episode_solved(result.episode_return, result.reached_goal)
-
-    def step_budget_spent(self) -> bool:
-        steps = self.config.protocol.steps
-        return steps is not None and self.global_step >= steps
-
-    def on_train_step(
-        self,
-        obs: np.ndarray,
-        action: Any,
-        reward: float,
-        next_obs: np.ndarray,
-        terminated: bool,
-        truncated: bool,
-        info: dict[str, Any],
-    ) -> None:
-        # A lost life is terminal for learning only (Atari): the episode itself goes on.
-        if info.get("life_lost") and getattr(self.config.agent, "terminal_on_life_loss", False):
-            terminated = True
-        self.agent.observe(obs, action, reward, next_obs, terminated, truncated)
-        self.global_step += 1
-        losses = self.agent.learn(self.global_step, self.train_episodes)
-        self.explorer.after_step(self.global_step)
-        self.after_env_step(losses)
-
-    def train_episode(self) -> EpisodeResult:
-        index = self.train_episodes
-        self.agent.on_episode_start()
-        self.explorer.on_episode_start(index)
-        trace = self.recorder.new_trace("train", index)
-        state_at_start = self.explorer.state()
-        result = run_episode(
-            self.env,
-            self.explorer.select_action,
-            seed=self.seeds.env if index == 0 else None,
-            trace=trace,
-            on_step=self.on_train_step,
-            explorer_state=self.explorer_numbers,
-            env_action=self.agent.env_action,
-            should_stop=self.step_budget_spent,
+        return TrainResult(
+            run_id=self.run_id,
+            status=status,
+            train_episodes=self.train_episodes,
+            total_steps=self.global_step,
+            solved=self.solved,
+            episodes_to_solve=self.episodes_to_solve,
+            final_eval_return=self.final_eval_return,
         )
-        self.train_episodes += 1
-        self.store_episode(self.result_fields("train", index, result, state_at_start), trace)
-        return result
-
-    def evaluate(self) -> list[EpisodeResult]:
-        """Evaluation rollouts: ``agent.eval_action``, never the explorer, so noise is off."""
-        results = []
-        for _ in range(self.config.protocol.eval_episodes):
-            index = self.eval_episodes
-            trace = self.recorder.new_trace("eval", index)
-            result = self.eval_rollout(index, trace)
-            self.eval_episodes += 1
-            self.store_episode(self.result_fields("eval", index, result, self.explorer.state()), trace)
-            results.append(result)
-        if results:
-            returns = [r.episode_return for r in results]
-            self.final_eval_return = float(np.mean(returns))
-            if self.tracker is not None:
-                self.tracker.record_block(
-                    [self.solved_by_rule(r) for r in results], returns, self.train_episodes
-                )
-        return results
-
-    def result_fields(
-        self, phase: str, index: int, result: EpisodeResult, state: dict[str, float | None]
-    ) -> dict[str, Any]:
-        """The episode row of a finished rollout, judged by the solve rule."""
-        solved = self.solved_by_rule(result)
-        return self.episode_fields(phase, index, result.episode_return, result.length, solved, state)
-
-    def loop(self, progress: TrainingProgress) -> None:
-        p = self.config.protocol
-        while self.budget_left():
-            result = self.train_episode()
-            if p.eval_every_episodes and self.train_episodes % p.eval_every_episodes == 0:
-                self.evaluate()
-            self.update_progress(progress, result.episode_return)
-            if p.checkpoint_every_episodes and self.train_episodes % p.checkpoint_every_episodes == 0:
-                self.checkpoint()
-            self.heartbeat_if_due()
-
-    def close_envs(self) -> None:
-        self.env.close()
-        self.eval_env.close()
 
 
 def train(config: RunConfig, db: Database, **kwargs: Any) -> TrainResult:
-    """Train one run: the Fetch family through the vector-env loop (16 parallel rollouts, HER),
-    everything else through ``Trainer``."""
-    from pnoise_cli.training.vector_loop import train_vector, uses_vector_training  # it imports this module
-
-    if uses_vector_training(config):
-        return train_vector(config, db, **kwargs)
+    """Train one run (see ``Trainer``)."""
     return Trainer(config, db, **kwargs).run()

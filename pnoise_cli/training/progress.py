@@ -63,7 +63,8 @@ class TrainingProgress:
             return
         now = time.perf_counter()
         done = steps if self.by_steps else episodes
-        if now - self.last_refresh < REFRESH_SECONDS and done < self.total:
+        finished = self.total is not None and done >= self.total
+        if now - self.last_refresh < REFRESH_SECONDS and not finished:
             return
         self.last_refresh = now
         parts = [f"return {last_return:.3g}"]

@@ -14,7 +14,7 @@ import sys
 
 from sqlalchemy import create_engine, text
 
-FIELDS = ("phase", "idx", "global_step", "return_", "length", "solved", "epsilon", "sigma", "distance")
+FIELDS = ("phase", "index", "global_step", "return", "length", "solved", "epsilon", "sigma", "distance")
 
 
 def episodes(url: str) -> dict[str, tuple[str, list[tuple]]]:
@@ -26,7 +26,7 @@ def episodes(url: str) -> dict[str, tuple[str, list[tuple]]]:
         ):
             rows = conn.execute(
                 text(
-                    'SELECT phase, "index" AS idx, global_step, return_, length, solved, '
+                    'SELECT phase, "index" AS idx, global_step, "return", length, solved, '
                     "epsilon, sigma, distance "
                     "FROM episodes WHERE run_id = :r AND evaluation_id IS NULL "
                     'ORDER BY phase, "index"'

@@ -4,8 +4,8 @@
   VIME's envs/double_pendulum_env_x.py). Physical parameters from that model: gravity 10
   (pybox2d's default world), two links of 1 m x 0.1 m at density 5 (0.5 kg each), hinged end to
   end under a fixed pivot at the origin, simulation step 0.01 s with frame_skip 2, torque limit
-  [-50, 50] N m. The motor sits on the base joint (pivot to link 1), as thesis 5.3.1.2 and the
-  project's REFERENCE.md describe; rllab's model puts it on the joint between the links, which
+  [-50, 50] N m. The motor sits on the base joint (pivot to link 1), the only actuated joint in
+  thesis 5.3.1.2's description; rllab's model puts it on the joint between the links, which
   the environment can select with actuated_joint="elbow". Hinges turn about -y so that, as in
   box2d, a positive angle turns a link counter-clockwise in the x-z plane; angle 0 hangs down.
 -->

@@ -1,0 +1,71 @@
+"""`pnoise eval`: evaluate a stored run's final policy and store the evaluation."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+from rich.markup import escape
+from rich.table import Table
+
+from pnoise_cli.cli.app import DbOption, Device, app, choice_option, stdout, user_errors
+from pnoise_cli.cli.common import use_software_rendering_by_default
+from pnoise_cli.errors import UsageError
+
+
+@app.command(name="eval")
+@user_errors
+def eval_(
+    run_id: Annotated[int, typer.Argument(help="The run to evaluate (its final checkpoint).")],
+    episodes: Annotated[int, typer.Option(help="Evaluation episodes.")] = 10,
+    explore: Annotated[str, typer.Option(help="Explorer during evaluation; 'none' = noise off.")] = "none",
+    record: Annotated[
+        bool, typer.Option("--record", help="Record every evaluation episode as MCAP.")
+    ] = False,
+    record_frames: Annotated[
+        bool,
+        typer.Option(
+            "--record-frames",
+            help="Record the episodes with rendered frames (MuJoCo; Atari always has them).",
+        ),
+    ] = False,
+    seed: Annotated[
+        int | None, typer.Option(help="Evaluation seed (default: derived from the run's).")
+    ] = None,
+    device: Annotated[
+        Device | None,
+        choice_option(
+            Device, "--device", help="auto|cpu|cuda: where to evaluate an Atari run (default auto)."
+        ),
+    ] = None,
+    db: DbOption = None,
+) -> None:
+    """Evaluate a run's final policy, exploration off by default, and store the evaluation."""
+    if record_frames:
+        use_software_rendering_by_default()
+    from pnoise_cli.evaluation.evaluate_run import evaluate_run
+    from storage.db import open_database
+
+    if episodes < 1:
+        raise UsageError(f"--episodes must be >= 1, got {episodes}")
+    with open_database(db, create=False) as database:
+        result = evaluate_run(
+            database,
+            run_id,
+            episodes=episodes,
+            explore=explore,
+            record=record or record_frames,
+            seed=seed,
+            record_frames=record_frames,
+            device=None if device is None else device.value,
+        )
+    table = Table(title=escape(f"evaluation {result.evaluation_id} of run {run_id} (explore {explore})"))
+    for column in ("Episode", "Return", "Length", "Solved"):
+        table.add_column(column, justify="right")
+    for i, (ret, length, solved) in enumerate(result.episodes):
+        table.add_row(str(i), f"{ret:.4g}", str(length), "yes" if solved else "no")
+    stdout.print(table)
+    stdout.print(
+        f"mean return {result.mean_return:.4g}, median {result.median_return:.4g}, "
+        f"solved {result.solved}/{len(result.episodes)}"
+    )

@@ -1,0 +1,118 @@
+"""`pnoise train`: one agent, one explorer, one environment; everything is stored."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+
+from pnoise_cli.cli.app import DbOption, DeviceOption, app, stdout, user_errors
+from pnoise_cli.cli.common import use_software_rendering_by_default
+from pnoise_cli.errors import UsageError
+
+if TYPE_CHECKING:
+    from pnoise_cli.training.loop import TrainResult
+    from pnoise_cli.training.record_policy import RecordPolicy
+
+
+@app.command()
+@user_errors
+def train(
+    agent: Annotated[str, typer.Option(help="Agent (see `pnoise list`).")] = "dqn",
+    explore: Annotated[str, typer.Option(help="Explorer (see `pnoise list`).")] = "param",
+    env: Annotated[str, typer.Option(help="Environment id.")] = "Chain-v0",
+    env_kwarg: Annotated[
+        list[str] | None, typer.Option(help="Env keyword argument key=value; repeatable.")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Run seed: everything random derives from it.")] = 0,
+    episodes: Annotated[int | None, typer.Option(help="Cap on training episodes (chain: 2000).")] = None,
+    steps: Annotated[int | None, typer.Option(help="Cap on training env steps.")] = None,
+    set_: Annotated[
+        list[str] | None, typer.Option("--set", help="Override a setting: section.key=value or key=value.")
+    ] = None,
+    tag: Annotated[str | None, typer.Option(help="A label to group and filter runs by.")] = None,
+    name: Annotated[str | None, typer.Option(help="A name for the run.")] = None,
+    device: DeviceOption = None,
+    db: DbOption = None,
+    record: Annotated[
+        str | None,
+        typer.Option(help="Episodes to record as MCAP: none, all, every:N, first-last; prefix train:."),
+    ] = None,
+    record_frames: Annotated[
+        bool,
+        typer.Option(
+            "--record-frames",
+            help="Also record rendered frames (MuJoCo; MUJOCO_GL=egl|osmesa); Atari always has them.",
+        ),
+    ] = False,
+    quiet: Annotated[
+        bool, typer.Option("--quiet", "-q", help="No progress bar; print only the run id.")
+    ] = False,
+) -> None:
+    """Train one agent with one explorer on one environment and store everything.
+
+    With no options: DQN with adaptive parameter noise on the chain of length 10 (about a minute).
+    """
+    if record_frames:
+        use_software_rendering_by_default()
+    from pnoise_cli.config.run_config import parse_assignments
+    from pnoise_cli.registry import records_frames, resolve_config
+    from pnoise_cli.training.loop import train as train_run
+    from storage.db import open_database
+
+    config = resolve_config(
+        agent,
+        explore,
+        env,
+        parse_assignments(env_kwarg or [], "--env-kwarg"),
+        seed,
+        parse_assignments(set_ or [], "--set"),
+        episodes,
+        steps,
+        device=None if device is None else device.value,
+    )
+    policy = record_policy(record, record_frames, env)
+    with open_database(db) as database:
+        result = train_run(
+            config,
+            database,
+            name=name,
+            tag=tag,
+            record=policy,
+            record_frames=policy.active and records_frames(config.env.id, record_frames),
+            show_progress=not quiet,
+        )
+    if quiet:
+        print(result.run_id)
+    else:
+        print_result(result)
+
+
+def record_policy(record: str | None, record_frames: bool, env: str) -> RecordPolicy:
+    """``--record``, checked with ``--record-frames`` (which needs a rendering env and --record)."""
+    from pnoise_cli.registry import ENVS
+    from pnoise_cli.training.record_policy import RecordPolicy
+
+    policy = RecordPolicy.parse(record)
+    if record_frames:
+        if not ENVS[env].renders:
+            raise UsageError(f"{env} renders no frames; --record-frames needs a MuJoCo env")
+        if not policy.active:
+            raise UsageError(
+                "--record-frames records the episodes --record chooses; add e.g. --record first-last"
+            )
+    return policy
+
+
+def print_result(result: TrainResult) -> None:
+    outcome = (
+        f"solved after {result.episodes_to_solve} episodes"
+        if result.solved
+        else f"not solved in {result.train_episodes} episodes"
+    )
+    final = "n/a" if result.final_eval_return is None else f"{result.final_eval_return:.4g}"
+    stdout.print(
+        f"run {result.run_id} {result.status}: {outcome}, {result.total_steps} steps, "
+        f"final eval return {final}"
+    )
+    stdout.print(f"run id: {result.run_id}")

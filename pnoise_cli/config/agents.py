@@ -1,0 +1,244 @@
+"""The agents' configs: every hyperparameter with the thesis defaults, and ``check()``, which
+refuses a value no run could use with one line naming the setting.
+
+Field names and defaults are part of every stored run (the config hash is taken over them):
+renaming a field or changing a default changes what a stored config means.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from pnoise_cli.config.checks import check_settings
+
+LOSSES = ("mse", "huber")
+
+
+@dataclass
+class DQNConfig:
+    """DQN (thesis 2.3.1) with the chain hyperparameters of thesis 5.1.1 as defaults."""
+
+    hidden_sizes: list[int] = field(default_factory=lambda: [16, 16])
+    layer_norm: bool = True  # before each non-linearity (eq. 4.5); on for every explorer, for fairness
+    gamma: float = 0.999
+    learning_rate: float = 1e-3  # Adam
+    batch_size: int = 32
+    buffer_size: int = 100_000
+    target_update_interval: int = 100  # env steps between hard target-network copies
+    learning_starts_episodes: int = 5  # "training starts after the first five episodes"
+    learning_starts_steps: int = 0  # and/or after this many env steps (Atari: 50 000)
+    train_frequency: int = 1  # env steps per gradient step
+    loss: str = "mse"  # "mse": the squared TD error of eq. 2.10; "huber" as in baselines
+    # The chain's horizon N + 9 is a time limit, and the state does not show the time left, so
+    # the TD target bootstraps through it (the gymnasium reading of `truncated`; Pardo et al.
+    # 2018). True cuts the target there as the reference code's `done` did: on the chain that
+    # aliases states across time and keeps the greedy policy from staying optimal for 100
+    # evaluations at large N (docs/results/chain.md).
+    truncation_is_terminal: bool = False
+    reward_clip: float | None = None  # Atari: rewards clipped to [-1, 1] for learning only
+    # Atari: a lost life ends the TD target (info["life_lost"]); the episode, and the score
+    # that is stored, go on until the game is over (Mnih et al. 2015).
+    terminal_on_life_loss: bool = False
+    # Bootstrapped DQN (Osband et al. 2016); ignored by plain DQN.
+    heads: int = 20
+    mask_probability: float = 0.5
+    shared_layers: int = 1  # hidden blocks in the shared torso; the rest belong to each head
+
+    def check(self) -> None:
+        check_settings(
+            "agent",
+            self,
+            {
+                "gamma": (0 <= self.gamma <= 1, "the discount must be in [0, 1]"),
+                "learning_rate": (self.learning_rate > 0, "must be > 0"),
+                "batch_size": (self.batch_size >= 1, "must be >= 1"),
+                "buffer_size": (self.buffer_size >= self.batch_size, "must be >= agent.batch_size"),
+                "target_update_interval": (self.target_update_interval >= 1, "must be >= 1"),
+                "train_frequency": (self.train_frequency >= 1, "must be >= 1"),
+                "heads": (self.heads >= 1, "Bootstrapped DQN needs >= 1 head"),
+                "mask_probability": (0 < self.mask_probability <= 1, "must be in (0, 1]"),
+                "hidden_sizes": (all(size >= 1 for size in self.hidden_sizes), "every layer needs >= 1 unit"),
+                "loss": (self.loss in LOSSES, f"use one of {', '.join(LOSSES)}"),
+            },
+        )
+
+
+@dataclass
+class DDPGConfig:
+    """DDPG (Lillicrap et al. 2015) as thesis 5.3.2 / Table 5.3 sets it up."""
+
+    actor_hidden_sizes: list[int] = field(default_factory=lambda: [64, 64])
+    critic_hidden_sizes: list[int] = field(default_factory=lambda: [64, 64])
+    layer_norm: bool = True  # between all layers, for every explorer (thesis 5.3.2)
+    # 1-based hidden layer whose input gets the action concatenated: 2 = "not until the second
+    # layer" (thesis 5.3.2, Lillicrap et al.); 1 = at the critic's input (the Fetch setup, 5.4).
+    critic_action_layer: int = 2
+    gamma: float = 0.99
+    tau: float = 0.001  # soft target updates; the baselines default is 0.01
+    actor_learning_rate: float = 1e-4
+    critic_learning_rate: float = 1e-3
+    critic_l2: float = 1e-2  # L2 on the critic's hidden-layer weights (not biases, not the output layer)
+    batch_size: int = 128
+    buffer_size: int = 100_000
+    learning_starts_steps: int = 0  # the reference trains as soon as a batch is in the buffer
+    train_frequency: int = 1  # env steps per gradient step
+    normalize_observations: bool = True  # running mean/std, eq. 5.1
+    observation_clip: float = 5.0  # normalized observations are clipped to [-5, 5]
+    truncation_is_terminal: bool = False  # time limits are not terminal states: bootstrap through them
+
+    def check(self) -> None:
+        layers = len(self.critic_hidden_sizes)
+        check_settings(
+            "agent",
+            self,
+            {
+                "gamma": (0 <= self.gamma <= 1, "the discount must be in [0, 1]"),
+                "tau": (0 < self.tau <= 1, "the soft target update rate must be in (0, 1]"),
+                "actor_learning_rate": (self.actor_learning_rate > 0, "must be > 0"),
+                "critic_learning_rate": (self.critic_learning_rate > 0, "must be > 0"),
+                "critic_l2": (self.critic_l2 >= 0, "must be >= 0"),
+                "batch_size": (self.batch_size >= 1, "must be >= 1"),
+                "buffer_size": (self.buffer_size >= self.batch_size, "must be >= agent.batch_size"),
+                "train_frequency": (self.train_frequency >= 1, "must be >= 1"),
+                "critic_action_layer": (
+                    1 <= self.critic_action_layer <= layers,
+                    f"must name one of the critic's {layers} hidden layers (1..{layers})",
+                ),
+                "observation_clip": (self.observation_clip > 0, "must be > 0"),
+            },
+        )
+
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def device_problem(name: str) -> str | None:
+    """Why ``name`` is no device this machine can train on, or None. The same rule as
+    ``agents.atari.resolve_device``, which turns the name into a torch device."""
+    if name != "auto" and name != "cpu" and name != "cuda" and not name.startswith("cuda:"):
+        return f"use one of {', '.join(DEVICES)} (or cuda:N)"
+    if name.startswith("cuda"):
+        import torch  # only here: configs are read (and checked) without loading torch otherwise
+
+        if not torch.cuda.is_available():
+            return "torch.cuda.is_available() is False here; use auto or cpu"
+    return None
+
+
+@dataclass
+class AtariDQNConfig:
+    """DQN on Atari pixels (thesis 5.2.2, Table 5.1; Mnih et al. 2015): the Nature CNN, the fully
+    connected part with LayerNorm, a replay memory storing each frame once. The defaults are
+    Table 5.1's; what the table leaves open follows Mnih et al. and the baselines deepq reference.
+    """
+
+    hidden_sizes: list[int] = field(default_factory=lambda: [512])  # the FC part after the convs
+    layer_norm: bool = True  # in the FC part, "since we wish to perturb the Q-network" (5.2.2)
+    gamma: float = 0.99
+    learning_rate: float = 1e-4  # Adam
+    batch_size: int = 32
+    buffer_size: int = 1_000_000  # frame slots: ~1M transitions (4 slots per episode go to its edges)
+    target_update_interval: int = 10_000  # env (agent) steps between hard target-network copies
+    learning_starts_episodes: int = 0
+    learning_starts_steps: int = 50_000  # "we perform 50 000 random actions ... before training starts"
+    random_warmup: bool = True  # act uniformly at random until learning starts (explorer bypassed)
+    # Table 5.1 does not say; Mnih et al. (2015) and baselines' deepq update every 4 agent steps.
+    train_frequency: int = 4
+    loss: str = "huber"  # = the output layer's gradient clipped to [-1, 1] (Table 5.1)
+    # The 108 000-frame limit is a time limit, not a terminal state: bootstrap through it.
+    truncation_is_terminal: bool = False
+    reward_clip: float | None = 1.0  # r in [-1, 1] for learning; the env returns the true score
+    terminal_on_life_loss: bool = True  # for learning only, via info["life_lost"]
+    # auto: cuda when torch.cuda.is_available(), else cpu. The device changes where the tensors
+    # live, not the code path: runs agree across devices up to floating-point differences.
+    device: str = "auto"
+
+    def check(self) -> None:
+        check_settings(
+            "agent",
+            self,
+            {
+                "gamma": (0 <= self.gamma <= 1, "the discount must be in [0, 1]"),
+                "learning_rate": (self.learning_rate > 0, "must be > 0"),
+                "batch_size": (self.batch_size >= 1, "must be >= 1"),
+                # The frame replay needs room for a frame stack of 4 on each side of a transition.
+                "buffer_size": (
+                    self.buffer_size >= max(self.batch_size, 8),
+                    "must be >= agent.batch_size and >= 8",
+                ),
+                "target_update_interval": (self.target_update_interval >= 1, "must be >= 1"),
+                "train_frequency": (self.train_frequency >= 1, "must be >= 1"),
+                "learning_starts_steps": (self.learning_starts_steps >= 0, "must be >= 0"),
+                "hidden_sizes": (all(size >= 1 for size in self.hidden_sizes), "every layer needs >= 1 unit"),
+                "loss": (self.loss in LOSSES, f"use one of {', '.join(LOSSES)}"),
+                "reward_clip": (self.reward_clip is None or self.reward_clip > 0, "must be > 0 or null"),
+            },
+        )
+        problem = device_problem(self.device)
+        check_settings("agent", self, {"device": (problem is None, problem or "")})
+
+
+# -- Fetch robotics (thesis 5.4) -----------------------------------------------------------------
+
+#: Replay strategies of the goal replay: HER's "future" (eq. 2.13) and "final" (Andrychowicz et
+#: al. 2017), or "none" (the stored goals only: plain DDPG).
+GOAL_REPLAY_STRATEGIES = ("future", "final", "none")
+VECTOR_ENV_MODES = ("sync", "async")
+
+
+@dataclass
+class GoalDDPGConfig(DDPGConfig):
+    """DDPG on the goal-based Fetch tasks with the setup of thesis 5.4.1.1 / Table 5.4: 3 x 64
+    ReLU layers with LayerNorm, the action at the critic's first layer (as Andrychowicz et al.
+    2017), tau 1e-3, batch 128, lr 1e-3 for both networks, gamma 0.98, 10^5 transitions, T = 50,
+    16 parallel envs. The policy and critic see observation || desired goal, both normalized by
+    running mean/std and clipped to [-5, 5] (separate statistics for observation and goal, as
+    the HER reference code). Table 5.4 lists no critic L2, and the HER reference has none: 0."""
+
+    actor_hidden_sizes: list[int] = field(default_factory=lambda: [64, 64, 64])
+    critic_hidden_sizes: list[int] = field(default_factory=lambda: [64, 64, 64])
+    critic_action_layer: int = 1
+    gamma: float = 0.98
+    actor_learning_rate: float = 1e-3
+    critic_l2: float = 0.0
+    # Goal replay (pnoise_cli/agents/goal_replay.py): "none" for DDPG; the "her" agent uses
+    # "future" with replay_k = 4, i.e. a sampled transition is relabelled with probability
+    # k / (k + 1) = 0.8 (the 4:1 ratio of Table 5.4).
+    replay_strategy: str = "none"
+    replay_k: float = 4.0
+    horizon: int = 50  # T: the episode length the replay's episode slots hold
+    # Rollouts (pnoise_cli/training/loop.py): parallel envs through gymnasium's vector envs.
+    num_envs: int = 16
+    vector_env: str = "sync"  # sync: in this process; async: one process per env
+
+    def check(self) -> None:
+        super().check()
+        check_settings(
+            "agent",
+            self,
+            {
+                "replay_strategy": (
+                    self.replay_strategy in GOAL_REPLAY_STRATEGIES,
+                    f"use one of {', '.join(GOAL_REPLAY_STRATEGIES)}",
+                ),
+                "replay_k": (self.replay_k >= 0, "the relabelling ratio k must be >= 0"),
+                "horizon": (self.horizon >= 1, "must be >= 1"),
+                "buffer_size": (
+                    self.buffer_size >= max(self.batch_size, self.horizon),
+                    "must be >= agent.batch_size and >= agent.horizon (one whole episode)",
+                ),
+                "num_envs": (self.num_envs >= 1, "a run needs >= 1 env"),
+                "vector_env": (
+                    self.vector_env in VECTOR_ENV_MODES,
+                    f"use one of {', '.join(VECTOR_ENV_MODES)}",
+                ),
+            },
+        )
+
+
+@dataclass
+class HERConfig(GoalDDPGConfig):
+    """DDPG + Hindsight Experience Replay (Andrychowicz et al. 2017; thesis 2.3.4, 5.4): the
+    "future" strategy with ratio 4:1, rewards recomputed with the env's ``compute_reward``."""
+
+    replay_strategy: str = "future"

@@ -1,0 +1,49 @@
+"""The one evaluation rollout: an episode in a single env with a given action function.
+
+Training's evaluation blocks and ``pnoise eval`` both roll out through ``rollout``: the agent's
+noise-free ``eval_action`` (or, for ``pnoise eval --explore X``, an explorer's action), mapped to
+the env's action space by ``agent.env_action`` (DDPG's rescaling of [-1, 1] to the env's bounds).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from pnoise_cli.evaluation.solve import EpisodeOutcome
+from pnoise_cli.evaluation.success import step_success
+from pnoise_cli.training.recording import EpisodeTrace, small_frame
+
+#: The explorer state recorded with evaluation episodes: exploration is off.
+EXPLORATION_OFF: dict[str, Any] = {"exploration_on": 0}
+
+
+def rollout(
+    env: gym.Env,
+    act: Callable[[Any], Any],
+    env_action: Callable[[Any], Any],
+    *,
+    seed: int | None,
+    trace: EpisodeTrace | None = None,
+    explorer_state: Callable[[], dict[str, Any]] = lambda: EXPLORATION_OFF,
+) -> EpisodeOutcome:
+    """Roll out one episode from ``env.reset(seed=seed)`` acting with ``act(obs)``."""
+    obs, _ = env.reset(seed=seed)
+    episode_return, length, done, reached_goal, success = 0.0, 0, False, False, False
+    while not done:
+        if trace is not None and trace.frames is not None:
+            trace.frames.append(small_frame(np.asarray(env.render())))
+        action = act(obs)
+        next_obs, reward, terminated, truncated, info = env.step(env_action(action))
+        success = step_success(info)
+        reached_goal = reached_goal or success
+        if trace is not None:
+            trace.add_step(explorer_state, obs, action, float(reward), terminated, truncated, success)
+        episode_return += float(reward)
+        length += 1
+        obs = next_obs
+        done = bool(terminated or truncated)
+    return EpisodeOutcome(episode_return, length, reached_goal, final_success=success)

@@ -1,0 +1,57 @@
+"""The agent table: each agent with its config, its factory and where it runs. Every entry is
+declared once, complete, with the variants it uses on particular env families."""
+
+from __future__ import annotations
+
+from pnoise_cli.agents.atari import AtariDQNAgent, PolicyHeadDQNAgent
+from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
+from pnoise_cli.agents.ddpg import DDPGAgent
+from pnoise_cli.agents.dqn import DQNAgent
+from pnoise_cli.agents.her import GoalDDPGAgent
+from pnoise_cli.config.agents import AtariDQNConfig, DDPGConfig, DQNConfig, GoalDDPGConfig, HERConfig
+from pnoise_cli.registry.specs import AgentSpec
+
+AGENTS: dict[str, AgentSpec] = {
+    "dqn": AgentSpec(
+        "dqn",
+        "DQN with an MLP Q-network and LayerNorm (thesis 2.3.1, 5.1.1); on Atari the Nature CNN (5.2.2)",
+        "discrete",
+        DQNConfig,
+        DQNAgent,
+        # On Atari: the Nature CNN with LayerNorm in its FC part (thesis 5.2.2, Table 5.1).
+        family_variants={"atari": (AtariDQNConfig, AtariDQNAgent)},
+    ),
+    "bootstrapped-dqn": AgentSpec(
+        "bootstrapped-dqn",
+        "Bootstrapped DQN: K heads, Bernoulli masks, one head per episode, majority vote at eval",
+        "discrete",
+        DQNConfig,
+        BootstrappedDQNAgent,
+    ),
+    "ddpg": AgentSpec(
+        "ddpg",
+        "DDPG, 2x64 actor and critic with LayerNorm, observation normalization (thesis 5.3.2)",
+        "continuous",
+        DDPGConfig,
+        DDPGAgent,
+        # On Fetch, the same goal-conditioned agent as `her` without relabelling (thesis 5.4's
+        # "DDPG"): Table 5.4's setup, replay_strategy "none".
+        family_variants={"fetch": (GoalDDPGConfig, GoalDDPGAgent)},
+    ),
+    "dqn-policy-head": AgentSpec(
+        "dqn-policy-head",
+        "Atari DQN with a separate softmax policy head on the conv torso; rollouts use it (thesis 5.2.2)",
+        "discrete",
+        AtariDQNConfig,
+        PolicyHeadDQNAgent,
+        families=("atari",),
+    ),
+    "her": AgentSpec(
+        "her",
+        "DDPG + Hindsight Experience Replay ('future', 4:1), goal-conditioned, 3x64 LayerNorm (thesis 5.4)",
+        "continuous",
+        HERConfig,
+        GoalDDPGAgent,
+        families=("fetch",),
+    ),
+}

@@ -1,0 +1,94 @@
+"""From a resolved config to the objects a run is made of: its env, its agent, its explorer (of
+K parallel envs for the training loop, or of one env), its solve rule."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import torch
+
+from pnoise_cli.agents.base import Agent
+from pnoise_cli.config.run_config import RunConfig
+from pnoise_cli.errors import UsageError
+from pnoise_cli.evaluation.solve import SolveRule
+from pnoise_cli.explorers.base import Explorer
+from pnoise_cli.explorers.spec import ExplorerSpec
+from pnoise_cli.explorers.vector import PerEnvExplorers, VectorExplorer
+from pnoise_cli.explorers.warmup import RandomWarmup, VectorRandomWarmup
+from pnoise_cli.registry.envs import ENVS, FAMILIES
+from pnoise_cli.registry.explorers import EXPLORERS
+from pnoise_cli.registry.resolve import agent_variant
+from pnoise_cli.training.seeding import Seeds
+
+
+def records_frames(env_id: str, asked: bool) -> bool:
+    """Whether recorded episodes carry rendered frames: on Atari always, since the game screen is
+    what a user watches in Foxglove (and the emulator renders it for free); elsewhere only with
+    --record-frames (MuJoCo rendering costs time and needs a GL backend)."""
+    return asked or FAMILIES[ENVS[env_id].family].always_records_frames
+
+
+def make_env(config: RunConfig, render: bool = False) -> gym.Env:
+    """The run's env; ``render`` makes it render RGB frames (MuJoCo: MUJOCO_GL=egl or osmesa)."""
+    entry = ENVS[config.env.id]
+    gym_id = entry.gym_id or config.env.id
+    if render:
+        if not entry.renders:
+            raise UsageError(f"{config.env.id} renders no frames; --record-frames needs a MuJoCo env")
+        return gym.make(gym_id, render_mode="rgb_array", **config.env.kwargs)
+    return gym.make(gym_id, **config.env.kwargs)
+
+
+def build_agent(config: RunConfig, env: gym.Env, seeds: Seeds) -> Agent:
+    torch.manual_seed(seeds.torch_init)
+    factory = agent_variant(config.agent_name, ENVS[config.env.id].family)[1]
+    return factory(env.observation_space, env.action_space, config.agent, seeds.agent)
+
+
+def _explorer_spec(config: RunConfig) -> ExplorerSpec[Any]:
+    spec = EXPLORERS.get(config.explorer_name)
+    if spec is None:
+        raise UsageError(f"unknown explorer {config.explorer_name!r}; choose one of: {', '.join(EXPLORERS)}")
+    return spec
+
+
+def _random_warmup(config: RunConfig) -> bool:
+    """Agents with ``random_warmup`` (Atari) act uniformly at random until learning starts
+    (thesis 5.2.2: "we perform 50 000 random actions ... before training starts"), whichever
+    explorer follows."""
+    return bool(getattr(config.agent, "random_warmup", False))
+
+
+def build_explorer(config: RunConfig, agent: Agent, seeds: Seeds, num_envs: int = 1) -> VectorExplorer:
+    """The run's explorer of ``num_envs`` parallel envs, what the training loop acts through
+    (K = 1 for a single env). The spec's ``vector_factory`` where it has one (parameter noise:
+    one perturbed copy per env, one shared sigma), else one explorer per env from its
+    ``factory``, all on the run's explorer stream; wrapped in the random warm-up for agents
+    with ``random_warmup``. With K = 1 every draw is the one ``build_single_explorer``'s
+    explorer makes, in the same order."""
+    assert num_envs >= 1, num_envs
+    spec = _explorer_spec(config)
+    explorer: VectorExplorer
+    if spec.vector_factory is not None:
+        explorer = spec.vector_factory(agent, config.explorer, seeds, num_envs)
+    else:
+        explorer = PerEnvExplorers([spec.factory(agent, config.explorer, seeds) for _ in range(num_envs)])
+    if _random_warmup(config):
+        return VectorRandomWarmup(explorer, agent, seeds.explorer)
+    return explorer
+
+
+def build_single_explorer(config: RunConfig, agent: Agent, seeds: Seeds) -> Explorer:
+    """The run's explorer of one env (``Explorer``: ``select_action(obs)`` for one observation),
+    from the spec's ``factory``, in the random warm-up where the agent asks for it."""
+    spec = _explorer_spec(config)
+    explorer = spec.factory(agent, config.explorer, seeds)
+    if _random_warmup(config):
+        return RandomWarmup(explorer, agent, seeds.explorer)
+    return explorer
+
+
+def solve_rule(config: RunConfig) -> SolveRule | None:
+    entry = ENVS[config.env.id]
+    return entry.solve_rule(config.env.kwargs, config.protocol) if entry.solve_rule else None

@@ -1,0 +1,37 @@
+"""The chain of thesis 5.1 (``envs/chain.py``): discrete actions, solved when the greedy policy
+earns the optimal return in ``solve_window`` consecutive evaluation rollouts (thesis 5.1.1)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from envs.chain import MIN_LENGTH, optimal_return
+from pnoise_cli.config.run_config import ProtocolConfig
+from pnoise_cli.evaluation.solve import OptimalReturnRule, SolveRule
+from pnoise_cli.registry.specs import EnvEntry, EnvFamily, KwargSpec
+
+
+def chain_solve_rule(kwargs: Mapping[str, Any], protocol: ProtocolConfig) -> SolveRule:
+    return OptimalReturnRule(optimal_return(int(kwargs["n"])), protocol.solve_window)
+
+
+FAMILY = EnvFamily(
+    name="chain",
+    summary="the chain of thesis 5.1",
+    # The chain protocol of thesis 5.1.1 is ProtocolConfig's defaults: up to 2000 episodes, one
+    # noise-free evaluation rollout after each, solved after 100 optimal ones in a row.
+    protocol=ProtocolConfig,
+)
+
+ENTRIES = [
+    EnvEntry(
+        id="Chain-v0",
+        family="chain",
+        action_kind="discrete",
+        summary="Chain of thesis 5.1: start in s2, 0.001 at s1, 1 at sN, horizon N+9",
+        kwargs={"n": KwargSpec(int, 10, MIN_LENGTH, "chain length N")},
+        renders=False,
+        solve_rule=chain_solve_rule,
+    )
+]

@@ -1,0 +1,212 @@
+"""From names to a checked run config: which combinations work, env kwargs, the family
+defaults of each section, ``--set`` overrides and ``--device``. Every refusal is a UsageError of
+one line that says why and what would work instead."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from pnoise_cli.agents.base import Agent
+from pnoise_cli.config.agents import DEVICES, device_problem
+from pnoise_cli.config.run_config import EnvConfig, ProtocolConfig, RunConfig, apply_overrides
+from pnoise_cli.errors import UsageError
+from pnoise_cli.registry.agents import AGENTS
+from pnoise_cli.registry.envs import ENVS, FAMILIES
+from pnoise_cli.registry.explorers import EXPLORERS
+from pnoise_cli.registry.specs import EnvEntry, KwargSpec
+
+
+def combination_problem(agent: str, explorer: str, env_id: str) -> str | None:
+    """Why (agent, explorer, env) cannot work, or None when it can. Names must be known."""
+    agent_spec, explorer_spec, env_entry = AGENTS[agent], EXPLORERS[explorer], ENVS[env_id]
+    family = FAMILIES[env_entry.family]
+    if agent_spec.action_kind != env_entry.action_kind:
+        return (
+            f"{agent} needs a {agent_spec.action_kind} action space but {env_id} has "
+            f"{env_entry.action_kind} actions"
+        )
+    if env_entry.action_kind not in explorer_spec.action_kinds:
+        kinds = " or ".join(explorer_spec.action_kinds)
+        return f"{explorer} works on {kinds} actions, {env_id} has {env_entry.action_kind} actions"
+    if agent_spec.families and env_entry.family not in agent_spec.families:
+        return (
+            f"{agent} runs on {' and '.join(agent_spec.families)} envs only; {env_id} is {env_entry.family}"
+        )
+    if (
+        family.needs_agent_variant is not None
+        and not agent_spec.families
+        and family.name not in agent_spec.family_variants
+    ):
+        return f"{agent} {family.needs_agent_variant}"
+    return explorer_spec.refuses.get(agent)
+
+
+def _lookup(table: Mapping[str, Any], name: str, what: str) -> Any:
+    if name not in table:
+        raise UsageError(f"unknown {what} {name!r}; choose one of: {', '.join(table)}")
+    return table[name]
+
+
+def env_key(env_id: str, kwargs: Mapping[str, Any]) -> str:
+    """Canonical name of an env with its kwargs, e.g. 'Chain-v0(n=20)'."""
+    if not kwargs:
+        return env_id
+    return f"{env_id}({','.join(f'{k}={kwargs[k]}' for k in sorted(kwargs))})"
+
+
+def _kwarg_value(entry: EnvEntry, name: str, kwarg: KwargSpec, value: Any) -> Any:
+    """``value`` of env kwarg ``name`` when its type and range are right, else a UsageError."""
+    if kwarg.type is int and (isinstance(value, bool) or not isinstance(value, int)):
+        raise UsageError(f"--env-kwarg {name}: expected an integer, got {value!r}")
+    if kwarg.type is float and (isinstance(value, bool) or not isinstance(value, int | float)):
+        raise UsageError(f"--env-kwarg {name}: expected a number, got {value!r}")
+    if kwarg.minimum is not None and value < kwarg.minimum:
+        raise UsageError(
+            f"--env-kwarg {name}={value} is out of range: {entry.id} needs {name} >= {kwarg.minimum:g}"
+        )
+    if kwarg.maximum is not None and value > kwarg.maximum:
+        raise UsageError(
+            f"--env-kwarg {name}={value} is out of range: {entry.id} needs {name} <= {kwarg.maximum:g}"
+        )
+    return value
+
+
+def resolve_env_kwargs(entry: EnvEntry, given: Mapping[str, Any]) -> dict[str, Any]:
+    """Fill defaults, check names, types and ranges."""
+    unknown = sorted(set(given) - set(entry.kwargs))
+    if unknown:
+        known = ", ".join(entry.kwargs) or "none"
+        raise UsageError(f"{entry.id} has no env kwarg {unknown[0]!r}; its kwargs are: {known}")
+    resolved = {
+        name: _kwarg_value(entry, name, kwarg, given.get(name, kwarg.default))
+        for name, kwarg in entry.kwargs.items()
+    }
+    problem = entry.kwargs_problem(resolved) if entry.kwargs_problem else None
+    if problem:
+        raise UsageError(f"--env-kwarg: {problem}")
+    return resolved
+
+
+def explorer_config(explorer: str, family: str) -> Any:
+    """The explorer's defaults for an env family (its spec's ``family_defaults``)."""
+    return EXPLORERS[explorer].default_config(family, FAMILIES[family].action_sigma)
+
+
+def agent_variant(agent: str, family: str) -> tuple[type, Callable[..., Agent]]:
+    """The (config type, factory) ``agent`` uses on ``family``."""
+    spec = AGENTS[agent]
+    return spec.family_variants.get(family, (spec.config_type, spec.factory))
+
+
+def agent_config(agent: str, family: str) -> Any:
+    """The agent's defaults for an env family: Atari gets AtariDQNConfig (Table 5.1)."""
+    return agent_variant(agent, family)[0]()
+
+
+def protocol_config(family: str) -> ProtocolConfig:
+    """How a family trains and evaluates (its ``EnvFamily.protocol``)."""
+    return FAMILIES[family].protocol()
+
+
+def resolve_config(
+    agent: str,
+    explorer: str,
+    env_id: str,
+    env_kwargs: dict[str, Any],
+    seed: int,
+    overrides: dict[str, Any] | None = None,
+    episodes: int | None = None,
+    steps: int | None = None,
+    device: str | None = None,
+) -> RunConfig:
+    """Names, combination, env kwargs, family defaults, then ``--set`` overrides and ``--device``,
+    all checked."""
+    config = default_config(agent, explorer, env_id, env_kwargs, seed, episodes, steps)
+    return finish_config(config, overrides or {}, device)
+
+
+def default_config(
+    agent: str,
+    explorer: str,
+    env_id: str,
+    env_kwargs: dict[str, Any],
+    seed: int,
+    episodes: int | None = None,
+    steps: int | None = None,
+) -> RunConfig:
+    """The first half of ``resolve_config``: names, combination, env kwargs, family defaults and
+    the budget, before any ``--set``. A sweep looks at it to see which settings a cell has."""
+    _lookup(AGENTS, agent, "agent")
+    _lookup(EXPLORERS, explorer, "explorer")
+    env_entry: EnvEntry = _lookup(ENVS, env_id, "env")
+    problem = combination_problem(agent, explorer, env_id)
+    if problem:
+        raise UsageError(f"{agent} + {explorer} on {env_id} cannot work: {problem}")
+    if seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {seed}")
+    config = RunConfig(
+        agent_name=agent,
+        explorer_name=explorer,
+        env=EnvConfig(env_id, resolve_env_kwargs(env_entry, env_kwargs)),
+        seed=seed,
+        agent=agent_config(agent, env_entry.family),
+        explorer=explorer_config(explorer, env_entry.family),
+        protocol=protocol_config(env_entry.family),
+    )
+    if episodes is not None:
+        config.protocol.episodes = episodes
+    if steps is not None:
+        config.protocol.steps = steps
+    return config
+
+
+def finish_config(config: RunConfig, overrides: dict[str, Any], device: str | None = None) -> RunConfig:
+    """The second half of ``resolve_config``: apply ``overrides`` (every key must exist in this
+    config) and ``--device`` to ``config`` in place, check each section and return it."""
+    apply_overrides(config, overrides)
+    if device is not None:
+        apply_device(config, device)
+    config.protocol.check()
+    config.agent.check()
+    config.explorer.check()
+    return config
+
+
+def apply_device(config: RunConfig, device: str) -> None:
+    """``--device auto|cpu|cuda``: where the Atari agents' networks and replay batches live. The
+    other agents run on the CPU; for them cpu and auto change nothing, cuda is refused."""
+    if device not in DEVICES and not device.startswith("cuda:"):
+        raise UsageError(f"--device {device!r}: use one of {', '.join(DEVICES)}")
+    if hasattr(config.agent, "device"):
+        problem = device_problem(device)
+        if problem is not None:
+            raise UsageError(f"--device {device}: {problem}")
+        config.agent.device = device
+    elif device.startswith("cuda"):
+        raise UsageError(
+            f"--device {device}: {config.agent_name} on {config.env.id} runs on the CPU; "
+            "only the Atari agents (dqn, dqn-policy-head on Atari envs) use a GPU"
+        )
+
+
+def config_from_dict(data: dict[str, Any]) -> RunConfig:
+    """Rebuild a stored config (``RunConfig.to_dict``) for eval. Keys a section no longer has are
+    dropped; fields the stored section lacks keep their defaults."""
+    agent_type = agent_variant(data["agent_name"], ENVS[data["env"]["id"]].family)[0]
+    explorer_spec = EXPLORERS[data["explorer_name"]]
+
+    def build(cls: type, values: dict[str, Any]) -> Any:
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in values.items() if k in names})
+
+    return RunConfig(
+        agent_name=data["agent_name"],
+        explorer_name=data["explorer_name"],
+        env=EnvConfig(**data["env"]),
+        seed=int(data["seed"]),
+        agent=build(agent_type, data["agent"]),
+        explorer=build(explorer_spec.config_type, data["explorer"]),
+        protocol=build(ProtocolConfig, data["protocol"]),
+    )

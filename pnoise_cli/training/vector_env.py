@@ -1,0 +1,47 @@
+"""The training envs: K copies of the run's env as one gymnasium vector env (K = 1 for one env;
+the Fetch tasks use 16, thesis 5.4.1.1: "we use an implementation that uses 16 simulations in
+parallel"), and how to read one env's part of a vector step."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import gymnasium as gym
+from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
+
+#: ``(env index, render) -> env``: how the loop makes its K training envs (index 0..K-1) and
+#: its evaluation env (index K). The default is the run's env (``registry.make_env``).
+EnvFactory = Callable[[int, bool], gym.Env]
+
+
+def make_vector_env(
+    env_fns: list[Callable[[], gym.Env]], mode: str = "sync"
+) -> SyncVectorEnv | AsyncVectorEnv:
+    """K envs that reset in the step their episode ends (the real last observation and info are
+    the step's ``final_obs`` / ``final_info``), so every env's episodes follow each other as a
+    single env's do. ``async`` runs each env in its own process."""
+    if mode == "async":
+        return AsyncVectorEnv(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
+    if mode != "sync":
+        raise ValueError(f"unknown vector env mode {mode!r}; use sync or async")
+    return SyncVectorEnv(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
+
+
+def env_info(infos: Mapping[str, Any], k: int) -> dict[str, Any]:
+    """Env ``k``'s entries of a vector env's info dict (keys with a ``_key`` mask set for k)."""
+    out: dict[str, Any] = {}
+    for key, value in infos.items():
+        if key.startswith("_") or key in ("final_obs", "final_info"):
+            continue
+        mask = infos.get(f"_{key}")
+        if mask is None or mask[k]:
+            out[key] = env_info(value, k) if isinstance(value, Mapping) else value[k]
+    return out
+
+
+def env_slice(obs: Any, k: int) -> Any:
+    """Env ``k``'s observation out of a vector env's batch (Dict observations: per key)."""
+    if isinstance(obs, Mapping):
+        return {key: value[k] for key, value in obs.items()}
+    return obs[k]
