@@ -103,8 +103,10 @@ BAD_INPUTS = [
     (["compare", "--format=xml"], "unknown --format 'xml'; choose one of: table, csv, json, markdown"),
     (["compare", "--status", "done"], "unknown --status 'done'"),
     (["report", "--status", "finished", "--status", "done"], "unknown --status 'done'"),
-    (["train", "--device", "gpu"], "unknown --device 'gpu'; choose one of: auto, cpu, cuda"),
-    (["eval", "1", "--device", "tpu"], "unknown --device 'tpu'"),
+    (["train", "--device", "gpu"], "--device 'gpu': use one of auto, cpu, cuda"),
+    # cuda:N is a device name (one GPU of several); the chain's agent runs on the CPU.
+    (["train", "--device", "cuda:1"], "--device cuda:1: dqn on Chain-v0 runs on the CPU"),
+    (["eval", "1", "--device", "tpu"], "--device 'tpu': use one of"),
     # User text is never read as rich markup: it is printed as it was given.
     (["train", "--set", "[/red]=1"], "--set [/red]: no such setting"),
     (["train", "--env-kwarg", "[bold]=1"], "Chain-v0 has no env kwarg '[bold]'"),
@@ -151,7 +153,7 @@ def test_choice_options_match_what_they_choose_from() -> None:
 
     assert tuple(RunStatus) == RUN_STATUSES
     assert tuple(OutputFormat) == FORMATS
-    assert set(CHOICE_OPTIONS) == {"--device", "--format", "--status"}
+    assert set(CHOICE_OPTIONS) == {"--format", "--status"}
 
 
 def test_the_cli_imports_no_heavy_module_until_a_command_runs() -> None:
@@ -374,3 +376,12 @@ def test_kill_of_a_sweep_interrupts_its_workers_and_starts_no_more_cells(tmp_pat
         == [("interrupted", "interrupted by the user (Ctrl-C or SIGTERM)")] * 2
     )
     assert query(db, "PRAGMA integrity_check") == [("ok",)]
+
+
+def test_list_to_a_pipe_folds_long_values_instead_of_cutting_them() -> None:
+    result = invoke("list")
+    assert result.exit_code == 0
+    assert "…" not in result.stdout
+    # The id column is narrower than the longest id: it continues on the next line.
+    first_cells = [line.split("│")[1].strip() for line in result.stdout.splitlines() if line.count("│") > 2]
+    assert "InvertedDoublePendulum-v5" in "".join(first_cells)

@@ -103,14 +103,6 @@ class PnoiseGroup(TyperGroup):
             raise typer.Exit(2) from None
 
 
-class Device(StrEnum):
-    """``--device``: where the Atari agents' networks live (auto: a GPU if present)."""
-
-    auto = "auto"
-    cpu = "cpu"
-    cuda = "cuda"
-
-
 class RunStatus(StrEnum):
     """``--status``: the statuses of storage.models.RUN_STATUSES."""
 
@@ -130,10 +122,11 @@ DbOption = Annotated[
         help="Database: an SQLite file path or an SQLAlchemy URL (default ./pnoise.db; env PNOISE_DB).",
     ),
 ]
+# Not an enum: "cuda:N" names one GPU of several. The registry checks the value (one line, exit 2).
 DeviceOption = Annotated[
-    Device | None,
-    choice_option(
-        Device, "--device", help="auto|cpu|cuda: where the Atari agents run (default auto: a GPU if present)."
+    str | None,
+    typer.Option(
+        "--device", help="auto|cpu|cuda|cuda:N: where the Atari agents run (default auto: a GPU if present)."
     ),
 ]
 EnvFilter = Annotated[

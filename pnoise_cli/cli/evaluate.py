@@ -8,7 +8,7 @@ import typer
 from rich.markup import escape
 from rich.table import Table
 
-from pnoise_cli.cli.app import DbOption, Device, app, choice_option, stdout, user_errors
+from pnoise_cli.cli.app import DbOption, app, stdout, user_errors
 from pnoise_cli.cli.common import use_software_rendering_by_default
 from pnoise_cli.errors import UsageError
 
@@ -33,10 +33,8 @@ def eval_(
         int | None, typer.Option(help="Evaluation seed (default: derived from the run's).")
     ] = None,
     device: Annotated[
-        Device | None,
-        choice_option(
-            Device, "--device", help="auto|cpu|cuda: where to evaluate an Atari run (default auto)."
-        ),
+        str | None,
+        typer.Option(help="auto|cpu|cuda|cuda:N: where to evaluate an Atari run (default auto)."),
     ] = None,
     db: DbOption = None,
 ) -> None:
@@ -57,11 +55,11 @@ def eval_(
             record=record or record_frames,
             seed=seed,
             record_frames=record_frames,
-            device=None if device is None else device.value,
+            device=device,
         )
     table = Table(title=escape(f"evaluation {result.evaluation_id} of run {run_id} (explore {explore})"))
     for column in ("Episode", "Return", "Length", "Solved"):
-        table.add_column(column, justify="right")
+        table.add_column(column, justify="right", overflow="fold")
     for i, (ret, length, solved) in enumerate(result.episodes):
         table.add_row(str(i), f"{ret:.4g}", str(length), "yes" if solved else "no")
     stdout.print(table)

@@ -20,7 +20,7 @@ def agents_table() -> Table:
 
     table = Table(title="agents")
     for column in ("name", "actions", "description"):
-        table.add_column(column)
+        table.add_column(column, overflow="fold")
     for spec in AGENTS.values():
         table.add_row(spec.name, spec.action_kind, spec.summary)
     return table
@@ -31,7 +31,7 @@ def explorers_table() -> Table:
 
     table = Table(title="explorers")
     for column in ("name", "actions", "description"):
-        table.add_column(column)
+        table.add_column(column, overflow="fold")
     for spec in EXPLORERS.values():
         table.add_row(spec.name, ", ".join(spec.action_kinds), spec.summary)
     return table
@@ -42,7 +42,7 @@ def environments_table() -> Table:
 
     table = Table(title="environments")
     for column in ("id", "family", "actions", "kwargs", "description"):
-        table.add_column(column)
+        table.add_column(column, overflow="fold")
     for spec in ENVS.values():
         kwargs = ", ".join(
             f"{k}={v.default} (>= {v.minimum:g})" if v.minimum is not None else f"{k}={v.default}"
@@ -57,9 +57,9 @@ def combinations_table() -> Table:
     from pnoise_cli.registry import AGENTS, ENVS, EXPLORERS, combination_problem
 
     table = Table(title="valid combinations (agent x explorer, per action kind)")
-    table.add_column("agent")
+    table.add_column("agent", overflow="fold")
     for explorer_name in EXPLORERS:
-        table.add_column(explorer_name, justify="center")
+        table.add_column(explorer_name, justify="center", overflow="fold")
     for agent_name, agent in AGENTS.items():
         env_id = next(
             env_id

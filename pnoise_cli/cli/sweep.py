@@ -17,7 +17,6 @@ from pnoise_cli.errors import UsageError
 if TYPE_CHECKING:
     from rich.progress import Progress
 
-    from pnoise_cli.cli.app import Device
     from pnoise_cli.config.run_config import RunConfig
 
 
@@ -92,7 +91,7 @@ def sweep_configs(
     episodes: int | None,
     steps: int | None,
     overrides: list[str],
-    device: Device | None,
+    device: str | None,
 ) -> list[RunConfig]:
     """Every cell's config, each with the ``--set`` keys its config has, resolved before anything
     is stored: a bad value is one error line, never a half-started sweep. Prints the combinations
@@ -112,8 +111,7 @@ def sweep_configs(
         agent_names, explorer_names, env_ids, sweep_axes(env_kwargs), seeds, episodes, steps
     )
     split = split_overrides(cells, set_values) if cells else SweepOverrides([], [])
-    device_name = None if device is None else device.value
-    configs = [finish_config(c, o, device_name) for c, o in zip(cells, split.per_cell, strict=True)]
+    configs = [finish_config(c, o, device) for c, o in zip(cells, split.per_cell, strict=True)]
     for line in skipped_invalid:
         stderr.print(f"skipping {line}", markup=False, highlight=False)
     if not configs:

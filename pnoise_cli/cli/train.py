@@ -69,7 +69,7 @@ def train(
         parse_assignments(set_ or [], "--set"),
         episodes,
         steps,
-        device=None if device is None else device.value,
+        device=device,
     )
     policy = record_policy(record, record_frames, env)
     with open_database(db) as database:

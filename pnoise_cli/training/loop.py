@@ -404,7 +404,7 @@ class Trainer:
         """Store what the run has, whatever the way it ended: pending rows, the final checkpoint,
         the 'last' recording, the outcome."""
         try:
-            if self.train_episodes:
+            if self.global_step:  # whatever it learned, even before its first episode ended
                 self.checkpoint()
             self.recorder.flush_last()
         finally:
