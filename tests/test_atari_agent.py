@@ -23,7 +23,8 @@ from pnoise_cli.config.agents import AtariDQNConfig, DQNConfig
 from pnoise_cli.errors import UsageError
 from pnoise_cli.explorers.base import Explorer
 from pnoise_cli.explorers.param_noise import AdaptiveParamNoise, kl_threshold_from_eps
-from pnoise_cli.explorers.warmup import RandomWarmup
+from pnoise_cli.explorers.vector import PerEnvExplorers
+from pnoise_cli.explorers.warmup import VectorRandomWarmup
 from pnoise_cli.registry import (
     Seeds,
     build_agent,
@@ -174,12 +175,11 @@ def test_parameter_noise_perturbs_only_the_fully_connected_part(agent_name: str)
     env = make_env(config)
     seeds = Seeds.from_seed(0)
     agent = build_agent(config, env, seeds)
-    explorer = build_single_explorer(config, agent, seeds)
-    assert isinstance(explorer, RandomWarmup) and isinstance(explorer.inner, AdaptiveParamNoise)
-    noise = explorer.inner
+    noise = build_single_explorer(config, agent, seeds)
+    assert isinstance(noise, AdaptiveParamNoise)
     assert noise.delta == pytest.approx(kl_threshold_from_eps(0.1, 6))  # eq. 4.11 with Pong's |A|
     torso_before = copy.deepcopy(agent.q_net.torso.state_dict())
-    explorer.on_episode_start(0)
+    noise.on_episode_start(0)
     perturbed = noise.perturbed_policy
     modules = dict(agent.policy.named_modules())
     changed = {
@@ -258,16 +258,17 @@ def test_warm_up_acts_uniformly_at_random_until_learning_starts() -> None:
             inner_calls.append(1)
             return 0
 
-    explorer = RandomWarmup(Greedy(agent, np.random.default_rng(1)), agent, np.random.default_rng(0))
-    obs = np.zeros((4, 84, 84), np.uint8)
+    inner = PerEnvExplorers([Greedy(agent, np.random.default_rng(1))])
+    explorer = VectorRandomWarmup(inner, agent, np.random.default_rng(0))
+    obs = np.zeros((1, 4, 84, 84), np.uint8)  # a vector step of one env
     actions = []
     for _ in range(300):
         assert agent.warming_up
-        actions.append(explorer.select_action(obs))
+        actions.extend(int(a) for a in explorer.select_actions(obs))
     assert set(actions) == set(range(6)) and not inner_calls
     for _ in range(3):
-        agent.observe(obs, 0, 0.0, obs.copy(), False, False)
-    assert not agent.warming_up and explorer.select_action(obs) == 0 and inner_calls
+        agent.observe(obs[0], 0, 0.0, obs[0].copy(), False, False)
+    assert not agent.warming_up and explorer.select_actions(obs).tolist() == [0] and inner_calls
 
 
 def test_device_setting() -> None:

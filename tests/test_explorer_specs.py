@@ -18,7 +18,7 @@ from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.errors import UsageError
 from pnoise_cli.explorers.param_noise import VectorParamNoise
 from pnoise_cli.explorers.vector import PerEnvExplorers, VectorExplorer
-from pnoise_cli.explorers.warmup import RandomWarmup, VectorRandomWarmup
+from pnoise_cli.explorers.warmup import VectorRandomWarmup
 from pnoise_cli.registry import (
     AGENTS,
     ENVS,
@@ -219,45 +219,31 @@ def test_vector_explorer_kinds() -> None:
 
 
 @pytest.mark.parametrize(("explorer", "k"), [("param-eps", 1), ("eps-greedy", 1), ("eps-greedy", 3)])
-def test_random_warmup_wraps_the_vector_explorer_with_the_same_draws(explorer: str, k: int) -> None:
-    """Atari agents act uniformly at random until learning starts (thesis 5.2.2); the wrapper
-    draws one action per env in env order from the explorer stream, as the single-env wrapper
-    (k = 1) and one wrapped explorer per env (k = 3) did."""
+def test_random_warmup_wraps_the_vector_explorer(explorer: str, k: int) -> None:
+    """Atari agents act uniformly at random until learning starts (thesis 5.2.2): the wrapper
+    draws one action per env, in env order, from the run's explorer stream, then hands over."""
     config = resolve_config("dqn", explorer, "Pong", {}, 0, {"buffer_size": 64, "learning_starts_steps": 6})
     obs = np.zeros((4, 84, 84), np.uint8)
-
-    def run(make: Callable[[Any, Seeds], Any], vector: bool) -> list[Any]:
-        torch.manual_seed(0)
-        seeds = Seeds.from_seed(0)
-        env = make_env(config)
-        agent = build_agent(config, env, seeds)
-        env.close()
-        explorer_ = make(agent, seeds)
-        chosen = []
-        for _ in range(12):
-            if vector:
-                action = explorer_.select_actions(np.stack([obs] * k))
-            else:
-                action = (
-                    [e.select_action(obs) for e in explorer_]
-                    if isinstance(explorer_, list)
-                    else [explorer_.select_action(obs)]
-                )
-            chosen.append(np.asarray(action).tolist())
-            agent.observe(obs, int(np.asarray(action).reshape(-1)[0]), 0.0, obs, False, False)
-        return chosen
-
-    built = run(lambda a, s: build_explorer(config, a, s, k), vector=True)
-    if k == 1:
-        before = run(lambda a, s: build_single_explorer(config, a, s), vector=False)
-    else:
-        before = run(lambda a, s: [build_single_explorer(config, a, s) for _ in range(k)], vector=False)
-    assert built == before
-    assert len({tuple(a) for a in built[:6]}) > 1  # the warm-up: random actions first
+    torch.manual_seed(0)
+    seeds = Seeds.from_seed(0)
+    env = make_env(config)
+    agent = build_agent(config, env, seeds)
+    env.close()
+    wrapped = build_explorer(config, agent, seeds, k)
+    assert isinstance(wrapped, VectorRandomWarmup)
+    expected_stream = Seeds.from_seed(0).explorer
+    for step in range(12):
+        warming_up = agent.warming_up
+        actions = wrapped.select_actions(np.stack([obs] * k)).tolist()
+        if warming_up:
+            assert actions == [agent.random_action(expected_stream) for _ in range(k)]
+        for _ in range(k):
+            agent.observe(obs, int(actions[0]), 0.0, obs, False, False)
+        assert agent.warming_up == (step + 1 < -(-6 // k))
 
     seeds = Seeds.from_seed(0)
     env = make_env(config)
     agent = build_agent(config, env, seeds)
     env.close()
     assert isinstance(build_explorer(config, agent, seeds, k), VectorRandomWarmup)
-    assert isinstance(build_single_explorer(config, agent, seeds), RandomWarmup)
+    assert not isinstance(build_single_explorer(config, agent, seeds), VectorRandomWarmup)

@@ -18,7 +18,6 @@ from typing import Any
 import numpy as np
 
 from pnoise_cli.agents.base import Agent
-from pnoise_cli.explorers.base import Explorer
 from pnoise_cli.explorers.vector import VectorExplorer
 
 
@@ -26,40 +25,11 @@ def warming_up(agent: Agent) -> bool:
     return bool(getattr(agent, "warming_up", False))
 
 
-class RandomWarmup(Explorer):
-    """Wraps ``inner``: uniform random actions while ``agent.warming_up``, ``inner``'s after.
-    Episode starts, steps and state always go to ``inner`` (its eps schedule counts from step 0,
-    as "anneal eps over the first 1 000 000 steps" reads; parameter noise perturbs as usual)."""
-
-    def __init__(self, inner: Explorer, agent: Agent, rng: np.random.Generator) -> None:
-        super().__init__(agent, rng)
-        self.inner = inner
-
-    def on_episode_start(self, episode: int) -> None:
-        self.inner.on_episode_start(episode)
-
-    def select_action(self, obs: np.ndarray) -> Any:
-        if warming_up(self.agent):
-            return self.agent.random_action(self.rng)
-        return self.inner.select_action(obs)
-
-    def after_step(self, global_step: int) -> None:
-        self.inner.after_step(global_step)
-
-    def state(self) -> dict[str, float | None]:
-        return self.inner.state()
-
-    def state_dict(self) -> dict[str, Any]:
-        return self.inner.state_dict()
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.inner.load_state_dict(state)
-
-
 class VectorRandomWarmup:
     """Wraps the vector explorer ``inner``: while ``agent.warming_up``, a uniform random action
     for each of the K envs (drawn in env order), ``inner``'s actions after. Episode starts,
-    steps and state always go to ``inner``, as for :class:`RandomWarmup`."""
+    steps and state always go to ``inner`` (its eps schedule counts from step 0, as "anneal eps over
+    the first 1 000 000 steps" reads; parameter noise perturbs as usual)."""
 
     def __init__(self, inner: VectorExplorer, agent: Agent, rng: np.random.Generator) -> None:
         self.inner = inner

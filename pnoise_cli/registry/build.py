@@ -15,7 +15,7 @@ from pnoise_cli.evaluation.solve import SolveRule
 from pnoise_cli.explorers.base import Explorer
 from pnoise_cli.explorers.spec import ExplorerSpec
 from pnoise_cli.explorers.vector import PerEnvExplorers, VectorExplorer
-from pnoise_cli.explorers.warmup import RandomWarmup, VectorRandomWarmup
+from pnoise_cli.explorers.warmup import VectorRandomWarmup
 from pnoise_cli.registry.envs import ENVS, FAMILIES
 from pnoise_cli.registry.explorers import EXPLORERS
 from pnoise_cli.registry.resolve import agent_variant
@@ -80,13 +80,10 @@ def build_explorer(config: RunConfig, agent: Agent, seeds: Seeds, num_envs: int 
 
 
 def build_single_explorer(config: RunConfig, agent: Agent, seeds: Seeds) -> Explorer:
-    """The run's explorer of one env (``Explorer``: ``select_action(obs)`` for one observation),
-    from the spec's ``factory``, in the random warm-up where the agent asks for it."""
-    spec = _explorer_spec(config)
-    explorer = spec.factory(agent, config.explorer, seeds)
-    if _random_warmup(config):
-        return RandomWarmup(explorer, agent, seeds.explorer)
-    return explorer
+    """The explorer of one env from the spec's ``factory`` (``select_action(obs)`` for one
+    observation), as tests of an explorer use it; without the Atari random warm-up, which the
+    training loop's ``build_explorer`` adds."""
+    return _explorer_spec(config).factory(agent, config.explorer, seeds)
 
 
 def solve_rule(config: RunConfig) -> SolveRule | None:
