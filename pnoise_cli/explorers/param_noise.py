@@ -226,7 +226,7 @@ class VectorParamNoise(AdaptiveParamNoise):
                 actions.append(np.asarray(self.agent.random_action(self.rng)))
             else:
                 actions.append(self.agent.act_with(policy, env_slice(obs, k)))
-        return np.stack(actions)
+        return np.asarray(actions)  # (K,) or (K, act_dim); cheaper than np.stack for small K
 
 
 def param_family_defaults(config: ParamNoiseConfig, family: str, action_sigma: float | None) -> None:

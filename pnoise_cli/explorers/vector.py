@@ -64,7 +64,7 @@ class PerEnvExplorers:
         self.explorers[env_index].on_episode_start(episode)
 
     def select_actions(self, obs: Any) -> np.ndarray:
-        return np.stack([e.select_action(env_slice(obs, k)) for k, e in enumerate(self.explorers)])
+        return np.asarray([e.select_action(env_slice(obs, k)) for k, e in enumerate(self.explorers)])
 
     def after_step(self, vector_step: int) -> None:
         for explorer in self.explorers:
