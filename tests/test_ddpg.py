@@ -508,3 +508,29 @@ def test_act_with_and_distance_use_the_module_they_are_given() -> None:
         expected = float(rms_action_distance(agent.actor(normalized), perturbed(normalized)))
     assert agent.policy_distance(perturbed, states) == pytest.approx(expected, rel=1e-5)
     assert expected > 0
+
+
+def test_pnoise_eval_rescales_actions_to_the_env_bounds_as_training_does(db, monkeypatch) -> None:
+    """`pnoise eval` rolls out through the same rollout as training's evaluation blocks, with the
+    agent's [-1, 1] -> [low, high] rescaling (thesis 5.3.2): the env sees every action rescaled.
+    (Before the one rollout, `pnoise eval` passed the raw [-1, 1] actions.)"""
+    from pnoise_cli.agents.ddpg import DDPGAgent
+    from pnoise_cli.evaluation.evaluate_run import evaluate_run
+    from pnoise_cli.training.loop import train
+
+    config = resolve_config(
+        "ddpg", "gaussian", "InvertedPendulum-v5", {}, 0, {"eval_every_steps": 0}, steps=50
+    )
+    run_id = train(config, db, show_progress=False).run_id
+    raw, sent = [], []
+    rescale = DDPGAgent.env_action
+
+    def spy(self: DDPGAgent, action: np.ndarray) -> np.ndarray:
+        raw.append(np.asarray(action).copy())
+        sent.append(rescale(self, action))
+        return sent[-1]
+
+    monkeypatch.setattr(DDPGAgent, "env_action", spy)
+    result = evaluate_run(db, run_id, episodes=2, explore="none", record=False, seed=0)
+    assert len(raw) == sum(length for _, length, _ in result.episodes)  # once per env step
+    np.testing.assert_allclose(np.concatenate(sent), 3.0 * np.clip(np.concatenate(raw), -1, 1), rtol=1e-6)

@@ -1,6 +1,10 @@
-"""Adaptive parameter noise, checked directly against thesis ch. 4 and the known bugs of other
-implementations (REFERENCE.md): what is perturbed, when sigma adapts and which way, the distance
-formula and its direction, separate measuring copy, consistent behaviour within an episode."""
+"""Adaptive parameter noise, checked directly against thesis ch. 4 and the bugs other
+implementations are known for (perturbing LayerNorm parameters; one object as measuring and acting
+copy, so the behaviour is re-perturbed mid-episode; KL of probabilities instead of
+log-probabilities, or in the wrong direction; a "deterministic" evaluation that still acts with
+the perturbed network; adapting every step instead of every 50; stored actions overwritten by
+unperturbed ones): what is perturbed, when sigma adapts and which way, the distance formula and
+its direction, separate measuring copy, consistent behaviour within an episode."""
 
 from __future__ import annotations
 
