@@ -166,10 +166,13 @@ def refused_setting(agent: str, explorer: str, family: str) -> tuple[str, Any, s
     return None
 
 
-@pytest.mark.parametrize(("agent", "explorer", "family"), combinations())
+def with_settings() -> list[tuple[str, str, str]]:
+    """The combinations whose explorer has settings to get wrong (``none`` has none)."""
+    return [cell for cell in combinations() if dataclasses.fields(EXPLORERS[cell[1]].config_type)]
+
+
+@pytest.mark.parametrize(("agent", "explorer", "family"), with_settings())
 def test_a_bad_explorer_setting_is_one_line_and_exit_2(agent: str, explorer: str, family: str) -> None:
-    if not dataclasses.fields(EXPLORERS[explorer].config_type):
-        pytest.skip(f"{explorer} has no settings")
     refused = refused_setting(agent, explorer, family)
     assert refused is not None, f"{explorer} accepts -1, 0 and 1e9 for every setting"
     name, value, message = refused
