@@ -1,16 +1,22 @@
 """Opening the pnoise database: URL resolution, safety checks, SQLite tuning and migrations.
 
 ``open_database`` never writes to a file it has not first recognised as empty or as a pnoise
-database, so pointing ``--db`` at the wrong file cannot damage it.
+database, so pointing ``--db`` at the wrong file cannot damage it. With ``read_only`` (the
+commands that only read: compare, report, reap --dry-run, verify without --repair) it writes
+nothing at all and leaves no file behind, so a database on a read-only disk, in a read-only
+folder or with mode 444 can still be read.
 """
 
 from __future__ import annotations
 
+import errno
 import os
 import sqlite3
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -18,7 +24,7 @@ from sqlalchemy import Engine, create_engine, event, inspect, text
 from sqlalchemy.engine import URL, Connection, make_url
 from sqlalchemy.exc import ArgumentError, NoSuchModuleError, OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session
-from sqlalchemy.pool import StaticPool
+from sqlalchemy.pool import QueuePool
 
 from storage import migrate
 
@@ -38,6 +44,18 @@ LOCKED_RETRIES = 5
 
 # Execution option read by the SQLite "begin" hook: which BEGIN flavour to emit.
 _SQLITE_BEGIN_OPTION = "pnoise_sqlite_begin"
+
+#: What a write that failed for want of room says, whatever failed: SQLite, a checkpoint, a recording.
+DISK_FULL = "the disk is full (or a file-size limit was hit)"
+# errno values of a write that found no room: no space, a file-size limit (RLIMIT_FSIZE), a quota.
+_NO_ROOM_ERRNOS = frozenset({errno.ENOSPC, errno.EFBIG, errno.EDQUOT})
+# SQLite result codes of such a write: SQLITE_FULL (ENOSPC), and the extended I/O errors SQLite
+# reports when write()/fsync()/ftruncate() fail otherwise, as with EFBIG: IOERR_WRITE, IOERR_FSYNC,
+# IOERR_DIR_FSYNC, IOERR_TRUNCATE, IOERR_SHMOPEN (the -shm file cannot be sized: opening a WAL
+# database writes it), IOERR_SHMSIZE.
+_SQLITE_NO_ROOM_CODES = frozenset({13, 778, 1034, 1290, 1546, 4618, 4874})
+# PostgreSQL's SQLSTATE for "could not extend file": disk_full.
+_POSTGRES_DISK_FULL = "53100"
 
 
 class DatabaseError(Exception):
@@ -83,7 +101,53 @@ def _sqlite_file(url: URL) -> Path | None:
     database = url.database or ""
     if database in ("", ":memory:") or database.startswith("file::memory:"):
         return None
+    if url.query.get("mode") == "memory":
+        return None
     return Path(database).expanduser().absolute()
+
+
+@dataclass(frozen=True)
+class NoRoom:
+    """A write that found no room: the failure's own words (e.g. "disk I/O error", "File too
+    large"), whether the database or a file failed, and the file where the error names it."""
+
+    problem: str
+    in_database: bool
+    filename: str | None = None
+
+    def describe(self, database: str, data_dir: Path) -> str:
+        """One line: what could not be written, why, and that the disk is full."""
+        if self.in_database:
+            what = f"the database {database}"
+        else:
+            what = self.filename or f"a file in the data folder {data_dir}"
+        return f"cannot write {what} ({self.problem}): {DISK_FULL}"
+
+
+def no_room(exc: BaseException) -> NoRoom | None:
+    """If ``exc``, or an error it was raised from, is a write that found no room (a full disk, a
+    file-size limit, a quota): what failed; else None. SQLite says "disk I/O error" for EFBIG: it
+    reports the errno only for ENOSPC ("database or disk is full")."""
+    seen: set[int] = set()
+    pending: list[BaseException | None] = [exc]
+    while pending:
+        error = pending.pop()
+        if error is None or id(error) in seen:
+            continue
+        seen.add(id(error))
+        if (
+            isinstance(error, sqlite3.Error)
+            and getattr(error, "sqlite_errorcode", None) in _SQLITE_NO_ROOM_CODES
+        ):
+            return NoRoom(_one_line(error), in_database=True)
+        if _POSTGRES_DISK_FULL in (getattr(error, "sqlstate", None), getattr(error, "pgcode", None)):
+            return NoRoom(_one_line(error), in_database=True)
+        if isinstance(error, OSError) and error.errno in _NO_ROOM_ERRNOS:
+            filename = None if error.filename is None else str(error.filename)
+            return NoRoom(error.strerror or _one_line(error), in_database=False, filename=filename)
+        orig = getattr(error, "orig", None)
+        pending += [orig if isinstance(orig, BaseException) else None, error.__cause__, error.__context__]
+    return None
 
 
 class Database:
@@ -92,11 +156,16 @@ class Database:
     ``data_dir`` holds recordings and checkpoints, which rows refer to by paths relative to it.
     """
 
-    def __init__(self, url: str, engine: Engine, data_dir: Path) -> None:
+    def __init__(
+        self, url: str, engine: Engine, data_dir: Path, *, read_only: bool = False, where: str | None = None
+    ) -> None:
         self.url = url
         self.engine = engine
         self.data_dir = data_dir
         self.is_sqlite = engine.dialect.name == "sqlite"
+        self.read_only = read_only
+        #: The database as messages name it: the SQLite file, or the URL without its password.
+        self.where = where or _safe(make_url(url))
         # Writers on SQLite take the write lock at BEGIN: a deferred transaction that reads and then
         # writes can fail at once with SQLITE_BUSY when another process committed in between, and
         # the busy timeout does not help there. BEGIN IMMEDIATE waits for the lock instead.
@@ -122,6 +191,8 @@ class Database:
         ``write=True`` marks a transaction that will write: on SQLite it takes the write lock up
         front (see ``__init__``). Objects stay readable after the block (no expiry on commit).
         """
+        if write and self.read_only:
+            raise DatabaseError(f"{self.where} was opened read-only: this command cannot write to it")
         session = Session(self._write_engine if write else self.engine, expire_on_commit=False)
         try:
             yield session
@@ -150,6 +221,15 @@ class Database:
                 time.sleep(0.05 * 2**attempt)
         raise AssertionError("unreachable")
 
+    def checkpoint_wal(self) -> None:
+        """SQLite: copy the write-ahead log into the database file and truncate it. After a write
+        failed for want of room (the log grows with each commit until a checkpoint), this can make
+        room for a small write such as marking the run failed. Raises what SQLite raises."""
+        if not self.is_sqlite or self.read_only:
+            return
+        with self.engine.connect() as conn:
+            conn.exec_driver_sql("PRAGMA wal_checkpoint(TRUNCATE)")
+
     def close(self) -> None:
         """Close all pooled connections."""
         self.engine.dispose()
@@ -166,12 +246,17 @@ def _is_locked(exc: OperationalError) -> bool:
     return "database is locked" in message or "database is busy" in message
 
 
-def open_database(db: str | None = None, *, create: bool = True) -> Database:
+def open_database(db: str | None = None, *, create: bool = True, read_only: bool = False) -> Database:
     """Open (and with ``create``, create) the pnoise database ``db`` and migrate it to the newest schema.
 
     ``db`` is resolved by ``resolve_url``. Raises ``DatabaseError`` with a one-line message for
-    anything the user must fix: a foreign or unwritable file, an unreachable server, or a database
-    written by a newer pnoise.
+    anything the user must fix: a foreign or unwritable file, an unreachable server, a database
+    written by a newer pnoise, or an in-memory database (which would keep nothing).
+
+    ``read_only``: for commands that only read. Nothing is written (every connection is
+    ``query_only``; ``Database.write`` refuses), no migration runs unless the schema is older
+    than this pnoise's and the file may be written, and no ``-wal``/``-shm`` file is left behind;
+    the database may then be in a read-only folder, on a read-only disk or have mode 444.
     """
     url_text = resolve_url(db)
     try:
@@ -181,27 +266,36 @@ def open_database(db: str | None = None, *, create: bool = True) -> Database:
 
     if url.get_backend_name() == "sqlite":
         path = _sqlite_file(url)
-        if path is not None:
-            _check_sqlite_file(path, create=create)
-        engine = _sqlite_engine(url, in_memory=path is None)
-        data_dir = path.with_name(path.stem + "-data") if path is not None else _default_data_dir()
-        where = str(path) if path is not None else _safe(url)
+        if path is None:
+            raise DatabaseError(
+                f"{url_text if url.password is None else _safe(url)} is an in-memory database:"
+                " nothing a command stores would be kept;"
+                " give a file path (e.g. --db runs.db) or a server URL"
+            )
+        data_dir = path.with_name(path.stem + "-data")
+        if read_only:
+            engine = _sqlite_read_only_engine(path)
+            return Database(url_text, engine, data_dir, read_only=True, where=str(path))
+        _check_sqlite_file(path, create=create)
+        engine = _sqlite_engine(url)
+        where = str(path)
     else:
         engine = _server_engine(url)
         data_dir = _default_data_dir()
         where = _safe(url)
 
     try:
-        _migrate(engine, where)
+        if not (read_only and _at_head(engine, where)):
+            _migrate(engine, where)
     except DatabaseError:
         engine.dispose()
         raise
     except SQLAlchemyError as exc:
         engine.dispose()
         if url.get_backend_name() == "sqlite":
-            raise DatabaseError(f"cannot open {where}: {_one_line(exc)}") from exc
+            raise DatabaseError(f"cannot open {where}: {_one_line(exc)}{_full_hint(exc)}") from exc
         raise DatabaseError(f"cannot connect to {where}: {_one_line(exc)}") from exc
-    return Database(url_text, engine, data_dir)
+    return Database(url_text, engine, data_dir, read_only=read_only, where=where)
 
 
 def _default_data_dir() -> Path:
@@ -234,16 +328,69 @@ def _check_sqlite_file(path: Path, *, create: bool) -> None:
     tables, revisions = _sqlite_inventory(path)
     _check_inventory(str(path), tables, revisions)
     # SQLite in WAL mode writes the -wal and -shm files next to the database.
-    if not os.access(path, os.W_OK) or not os.access(parent, os.W_OK | os.X_OK):
-        raise DatabaseError(f"cannot write {path} (or its folder {parent})")
+    if not _sqlite_writable(path):
+        raise DatabaseError(
+            f"cannot write {path} (or its folder {parent}); the commands that only read it"
+            " (compare, report, reap --dry-run, verify) still can"
+        )
+
+
+def _sqlite_writable(path: Path) -> bool:
+    """Whether this process may write the database file and create its -wal and -shm files."""
+    return os.access(path, os.W_OK) and os.access(path.parent, os.W_OK | os.X_OK)
+
+
+def _wal_file(path: Path) -> Path:
+    return path.with_name(path.name + "-wal")
+
+
+def _read_only_uri(path: Path) -> str:
+    """The SQLite URI that reads ``path`` without writing it and without leaving a file behind.
+
+    - A ``-wal`` file exists: a writer is open (or one died): ``mode=ro`` reads through the log
+      it shares, so what the writer committed is seen.
+    - No ``-wal``, and the file and folder are writable: a read-write connection (made
+      ``query_only`` by ``_configure_read_only``). ``mode=ro`` would create ``-wal`` and ``-shm``
+      and, unable to checkpoint, leave them; a read-write connection that closes last removes
+      them, as every pnoise writer does.
+    - No ``-wal``, and the file or its folder is read-only: ``immutable=1``. No log means no
+      connection is open, and with the file (or folder) read-only no writer is expected to
+      start; one that does (another user allowed to write) is not seen by this reader.
+      ``mode=ro`` would fail in a read-only folder ("unable to open database file": it cannot
+      create ``-shm``) and leave mode-444 ``-wal``/``-shm`` files in a writable one.
+    """
+    uri = path.as_uri()
+    if _wal_file(path).exists():
+        return uri + "?mode=ro"
+    if _sqlite_writable(path):
+        return uri + "?mode=rw"
+    return uri + "?immutable=1"
+
+
+def _connect_read_only(path: Path, uri: str) -> sqlite3.Connection:
+    """A connection that only reads ``path`` (``uri``: see ``_read_only_uri``)."""
+    conn = sqlite3.connect(uri, uri=True, check_same_thread=False)
+    try:
+        _configure_read_only(conn)
+    except BaseException:
+        conn.close()
+        raise
+    return conn
+
+
+def _configure_read_only(conn: sqlite3.Connection) -> None:
+    conn.isolation_level = None  # BEGIN comes from `_begin_sqlite_transaction`, as for writers
+    conn.execute(f"PRAGMA busy_timeout = {SQLITE_BUSY_TIMEOUT_MS}")
+    # Refuses every write on this connection, whatever the URI allowed.
+    conn.execute("PRAGMA query_only = ON")
 
 
 def _sqlite_inventory(path: Path) -> tuple[set[str], list[str]]:
-    """Table names and alembic revisions of an SQLite file, read through a read-only connection."""
+    """Table names and alembic revisions of an SQLite file, read without writing (``_read_only_uri``)."""
     try:
-        conn = sqlite3.connect(path.as_uri() + "?mode=ro", uri=True)
+        conn = _connect_read_only(path, _read_only_uri(path))
     except sqlite3.Error as exc:
-        raise DatabaseError(f"cannot read {path}: {exc}") from exc
+        raise _unreadable(path, exc) from exc
     try:
         rows = conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'").fetchall()
         tables = {name for (name,) in rows if not name.startswith("sqlite_")}
@@ -251,19 +398,64 @@ def _sqlite_inventory(path: Path) -> tuple[set[str], list[str]]:
         if migrate.VERSION_TABLE in tables:
             revisions = [str(v) for (v,) in conn.execute(f"SELECT version_num FROM {migrate.VERSION_TABLE}")]
         return tables, revisions
-    except sqlite3.DatabaseError as exc:
-        # "file is not a database", an encrypted or corrupt file: not something we may write to.
-        raise DatabaseError(f"{path} is not a pnoise database ({exc}); choose another path") from exc
+    except sqlite3.Error as exc:
+        raise _unreadable(path, exc) from exc
     finally:
         conn.close()
 
 
-def _sqlite_engine(url: URL, *, in_memory: bool) -> Engine:
-    extra: dict[str, Any] = {}
-    if in_memory:
-        # One shared connection, else every pooled connection would see its own empty database.
-        extra = {"poolclass": StaticPool, "connect_args": {"check_same_thread": False}}
-    engine = create_engine(url, **extra)
+# SQLite's result codes for a file that is not an SQLite database, or a damaged one.
+_SQLITE_NOTADB, _SQLITE_CORRUPT = 26, 11
+
+
+def _unreadable(path: Path, exc: sqlite3.Error) -> DatabaseError:
+    code = getattr(exc, "sqlite_errorcode", None)
+    if code is not None and code & 0xFF in (_SQLITE_NOTADB, _SQLITE_CORRUPT):
+        # "file is not a database", an encrypted or corrupt file: not something we may write to.
+        return DatabaseError(f"{path} is not a pnoise database ({exc}); choose another path")
+    # Anything else (no permission, an I/O error) says nothing about what the file holds.
+    return DatabaseError(f"cannot read {path}: {exc}{_full_hint(exc)}")
+
+
+def _full_hint(exc: BaseException) -> str:
+    """The full-disk hint for a message, where ``exc`` is a write without room (even opening a
+    WAL database writes: its -shm file)."""
+    return f"; {DISK_FULL}" if no_room(exc) is not None else ""
+
+
+def _sqlite_read_only_engine(path: Path) -> Engine:
+    """An engine that only reads ``path`` (see ``_read_only_uri``), at the newest schema: an older
+    one is migrated first where the file may be written, else refused."""
+    _check_sqlite_path(path)
+    tables, revisions = _sqlite_inventory(path)
+    _check_inventory(str(path), tables, revisions)
+    _check_revisions(str(path), revisions)
+    if set(revisions) != _head_revisions():
+        if not _sqlite_writable(path):
+            shown = ", ".join(revisions) if revisions else "none"
+            raise DatabaseError(
+                f"{path} has an older pnoise schema (revision {shown}) and cannot be written here,"
+                " so it cannot be upgraded; make it writable once and any pnoise command upgrades it"
+                if tables
+                else f"{path} is an empty database: nothing to read"
+            )
+        # What any pnoise command did on first use of an older database: upgrade it, once.
+        open_database(str(path), create=False).close()
+    uri = _read_only_uri(path)
+    engine = create_engine("sqlite://", creator=lambda: _connect_read_only(path, uri), poolclass=QueuePool)
+    event.listen(engine, "begin", _begin_sqlite_transaction)
+    return engine
+
+
+def _check_sqlite_path(path: Path) -> None:
+    if path.is_dir():
+        raise DatabaseError(f"{path} is a folder, not a database file")
+    if not path.exists():
+        raise DatabaseError(f"no pnoise database at {path}")
+
+
+def _sqlite_engine(url: URL) -> Engine:
+    engine = create_engine(url)
     event.listen(engine, "connect", _configure_sqlite_connection)
     event.listen(engine, "begin", _begin_sqlite_transaction)
     return engine
@@ -305,7 +497,8 @@ def _server_engine(url: URL) -> Engine:
     except ImportError as exc:
         raise DatabaseError(
             f"the driver for {_safe(url)} is not installed ({exc.name});"
-            " for PostgreSQL install pnoise[postgres]"
+            # Quoted: zsh would read the brackets as a glob. (The CLI prints it as plain text.)
+            " for PostgreSQL: pip install 'pnoise[postgres]'"
         ) from exc
 
 
@@ -326,6 +519,32 @@ def _check_inventory(where: str, tables: set[str], revisions: list[str]) -> None
     )
 
 
+@cache
+def _head_revisions() -> frozenset[str]:
+    """The newest revision(s) of the shipped migrations."""
+    from alembic.script import ScriptDirectory
+
+    return frozenset(ScriptDirectory.from_config(migrate.alembic_config()).get_heads())
+
+
+def _check_revisions(where: str, revisions: list[str]) -> None:
+    unknown = [r for r in revisions if not migrate.is_known_revision(r)]
+    if unknown:
+        raise DatabaseError(
+            f"{where} was written by a newer pnoise (schema revision {unknown[0]}); upgrade pnoise to use it"
+        )
+
+
+def _at_head(engine: Engine, where: str) -> bool:
+    """Whether a server database is at the newest schema (then a read-only opener need not migrate)."""
+    with engine.connect() as conn:
+        tables = set(inspect(conn).get_table_names())
+        revisions = migrate.current_revisions(conn)
+    _check_inventory(where, tables, revisions)
+    _check_revisions(where, revisions)
+    return set(revisions) == _head_revisions()
+
+
 def _migrate(engine: Engine, where: str) -> None:
     """Bring the schema to the newest revision, in one transaction that excludes other openers."""
     options = {_SQLITE_BEGIN_OPTION: "IMMEDIATE"} if engine.dialect.name == "sqlite" else {}
@@ -336,12 +555,7 @@ def _migrate(engine: Engine, where: str) -> None:
         tables = set(inspect(conn).get_table_names())
         revisions = migrate.current_revisions(conn)
         _check_inventory(where, tables, revisions)
-        unknown = [r for r in revisions if not migrate.is_known_revision(r)]
-        if unknown:
-            raise DatabaseError(
-                f"{where} was written by a newer pnoise (schema revision {unknown[0]});"
-                " upgrade pnoise to use it"
-            )
+        _check_revisions(where, revisions)
         if not revisions and "runs" in tables:
             # Made by metadata.create_all (e.g. a script): adopt it only if it is exactly our schema.
             if migrate.schema_differences(conn):

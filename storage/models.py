@@ -11,6 +11,7 @@ from typing import Any
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Boolean,
     DateTime,
     Float,
@@ -19,11 +20,17 @@ from sqlalchemy import (
     Integer,
     String,
     Text,
+    text,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 RUN_STATUSES = ("running", "finished", "failed", "interrupted")
 PHASES = ("train", "eval")
+CLAIM_STATES = ("active", "done", "released")
+
+#: Seeds are 64-bit signed integers in the database (numpy's SeedSequence would take any size):
+#: BIGINT on PostgreSQL, where INTEGER has 32 bits; SQLite's INTEGER already holds 64 bits.
+SEED_TYPE = BigInteger().with_variant(Integer(), "sqlite")
 
 
 def utcnow() -> datetime:
@@ -49,7 +56,7 @@ class Run(Base):
     env_kwargs: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     # Canonical "Chain-v0(n=20)": the env with its kwargs, one string to group by.
     env_key: Mapped[str] = mapped_column(String(256), index=True)
-    seed: Mapped[int] = mapped_column(Integer)
+    seed: Mapped[int] = mapped_column(SEED_TYPE)
     config: Mapped[dict[str, Any]] = mapped_column(JSON)
     # sha256 of the canonical resolved config: a sweep skips cells whose hash already finished.
     config_hash: Mapped[str] = mapped_column(String(64), index=True)
@@ -157,6 +164,9 @@ class Recording(Base):
     size_bytes: Mapped[int] = mapped_column(Integer)
     message_counts: Mapped[dict[str, Any]] = mapped_column(JSON)  # topic -> number of messages
     created: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    # Set by `pnoise verify --repair` when the file is missing or no longer matches its sha256,
+    # size or summary ("kind: detail"); None: no problem recorded. The row itself stays.
+    problem: Mapped[str | None] = mapped_column(Text)
 
     run: Mapped[Run] = relationship(back_populates="recordings")
 
@@ -173,5 +183,43 @@ class Checkpoint(Base):
     path: Mapped[str] = mapped_column(Text)  # relative to the database's data folder
     sha256: Mapped[str] = mapped_column(String(64))
     created: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    # As Recording.problem: what `pnoise verify --repair` found wrong with the file, or None.
+    problem: Mapped[str | None] = mapped_column(Text)
 
     run: Mapped[Run] = relationship(back_populates="checkpoints")
+
+
+class Claim(Base):
+    """A sweep's claim on a cell (a config hash, which includes the seed), taken right before the
+    cell trains so that any number of sweeps on any number of machines train each cell once.
+
+    ``active``: a sweep worker is training the cell; its thread heartbeats every few seconds.
+    ``done``: the cell's run finished; the claim stays so later sweeps skip the cell.
+    ``released``: the run ended otherwise (failed, interrupted) or ``pnoise reap`` found the
+    heartbeat dead; the cell may be claimed again. At most one claim per cell is active or done:
+    a unique partial index, so two sweeps inserting the same claim at once cannot both succeed
+    (a read-then-write check could let both through).
+    """
+
+    __tablename__ = "claims"
+    __table_args__ = (
+        Index(
+            "uq_claims_held_cell",
+            "config_hash",
+            unique=True,
+            sqlite_where=text("state IN ('active', 'done')"),
+            postgresql_where=text("state IN ('active', 'done')"),
+        ),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    config_hash: Mapped[str] = mapped_column(String(64))
+    seed: Mapped[int] = mapped_column(SEED_TYPE)
+    state: Mapped[str] = mapped_column(String(16), default="active")
+    # The run training the cell, set when its row is created (None before, or if it never was).
+    run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id", ondelete="SET NULL"), index=True)
+    host: Mapped[str] = mapped_column(String(256))
+    pid: Mapped[int] = mapped_column(Integer)  # the sweep worker holding the claim
+    claimed: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    heartbeat: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    ended: Mapped[datetime | None] = mapped_column(DateTime)  # when it became done or released

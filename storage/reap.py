@@ -8,6 +8,12 @@ training episodes), so only a heartbeat far older than that says the process is 
 is conditional on the status and the heartbeat, so a run that heartbeats after it was listed is
 left running. Heartbeats carry the clock of the run's host: with runs on several machines (one
 PostgreSQL database) their clocks must agree to well within the threshold.
+
+A run trained by a sweep has a claim on its cell (``storage.claims``) heartbeated by a thread of
+its worker, all the way through long episodes: while that claim heartbeats the run is alive and
+is never marked. A claim whose heartbeat died is released, so a later sweep trains the cell again.
+Marking a run recounts its training episodes from the rows it stored (its last heartbeat's count
+is older).
 """
 
 from __future__ import annotations
@@ -16,17 +22,12 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any, cast
 
-from sqlalchemy import select, update
+from sqlalchemy import ColumnElement, case, exists, func, select, update
 from sqlalchemy.engine import CursorResult
 from sqlalchemy.orm import Session
 
 from storage.db import Database
-from storage.models import Run, utcnow
-
-# Minutes without a heartbeat before a run counts as gone. Runs heartbeat every 5 s, but only
-# between training episodes, and an episode with an evaluation block in it (Atari on a CPU: up
-# to 10 episodes of 27 000 steps) can take many minutes; 30 minutes leaves room for that.
-DEFAULT_OLDER_THAN_MINUTES = 30.0
+from storage.models import Claim, Episode, Run, utcnow
 
 
 @dataclass(frozen=True)
@@ -55,11 +56,27 @@ def stale_runs(db: Database, cutoff: datetime) -> list[StaleRun]:
     """The runs still "running" whose last heartbeat is before ``cutoff``, oldest first."""
     query = (
         select(Run.id, Run.agent, Run.explorer, Run.env_key, Run.seed, Run.host, Run.heartbeat)
-        .where(Run.status == "running", Run.heartbeat < cutoff)
+        .where(Run.status == "running", Run.heartbeat < cutoff, ~_claim_alive(cutoff))
         .order_by(Run.heartbeat, Run.id)
     )
     with db.session() as session:
         return [StaleRun(*row) for row in session.execute(query)]
+
+
+def _claim_alive(cutoff: datetime) -> ColumnElement[bool]:
+    """The run's sweep worker still heartbeats the run's claim: the process is alive."""
+    return exists().where(Claim.run_id == Run.id, Claim.state == "active", Claim.heartbeat >= cutoff)
+
+
+def _stored_train_episodes() -> ColumnElement[int]:
+    return select(func.count()).where(Episode.run_id == Run.id, Episode.phase == "train").scalar_subquery()
+
+
+def _stored_steps() -> ColumnElement[int]:
+    """The run's steps as far as its rows tell: the last stored episode's, when past the
+    heartbeat's count."""
+    last = select(func.max(Episode.global_step)).where(Episode.run_id == Run.id).scalar_subquery()
+    return case((last > Run.total_steps, last), else_=Run.total_steps)
 
 
 def reap_error(heartbeat: datetime) -> str:
@@ -73,8 +90,9 @@ def format_utc(moment: datetime) -> str:
 def mark_failed(db: Database, runs: list[StaleRun], cutoff: datetime) -> list[StaleRun]:
     """Mark ``runs`` failed in one transaction and return those marked. Each update holds only
     while the run is still "running" with the heartbeat it was listed with (so before ``cutoff``):
-    one that heartbeated or ended since it was listed is left alone. ``ended`` becomes the last
-    heartbeat, the last time the run was known to be alive."""
+    one that heartbeated or ended since it was listed is left alone, and so is one whose claim
+    heartbeated. ``ended`` becomes the last heartbeat, the last time the run was known to be
+    alive; ``train_episodes`` and ``total_steps`` are recounted from the stored episodes."""
 
     def work(session: Session) -> list[StaleRun]:
         marked: list[StaleRun] = []
@@ -86,8 +104,15 @@ def mark_failed(db: Database, runs: list[StaleRun], cutoff: datetime) -> list[St
                     Run.status == "running",
                     Run.heartbeat == run.heartbeat,
                     Run.heartbeat < cutoff,
+                    ~_claim_alive(cutoff),
                 )
-                .values(status="failed", error=reap_error(run.heartbeat), ended=run.heartbeat)
+                .values(
+                    status="failed",
+                    error=reap_error(run.heartbeat),
+                    ended=run.heartbeat,
+                    train_episodes=_stored_train_episodes(),
+                    total_steps=_stored_steps(),
+                )
             )
             # Cast: Session.execute is typed as returning Result, but an UPDATE gives a
             # CursorResult, whose rowcount says whether the row still matched.

@@ -14,11 +14,13 @@ import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from types import TracebackType
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 from sqlalchemy import insert, select, update
+from sqlalchemy.engine import CursorResult
 from sqlalchemy.orm import Session
 
+from storage import claims
 from storage.db import Database
 from storage.models import PHASES, Checkpoint, Episode, Evaluation, Metric, Recording, Run, utcnow
 from storage.recording import RecordingInfo
@@ -199,6 +201,7 @@ class RunStore:
         def work(session: Session) -> int:
             session.add(run)
             session.flush()
+            claims.link_new_run(session, run.id)
             return run.id
 
         run_id = db.write(work)
@@ -305,15 +308,30 @@ class RunStore:
         )
         return int(self._write(lambda session: _insert(session, checkpoint)))
 
-    def finish(self, status: str, error: str | None = None, **outcome: Any) -> None:
+    def finish(self, status: str, error: str | None = None, **outcome: Any) -> str:
         """Flush, then record how the run ended: ``status`` (finished | failed | interrupted), the
-        end time, an error text and the outcome columns (as for ``heartbeat``)."""
+        end time, an error text and the outcome columns (as for ``heartbeat``). Returns the status
+        stored, which differs from ``status`` only for a run marked ended meanwhile by someone
+        else (``ended_elsewhere``)."""
         if status not in FINAL_STATUSES:
             raise ValueError(f"status must be one of {FINAL_STATUSES}, got {status!r}")
         now = utcnow()
         values = {"status": status, "error": error, "ended": now, "heartbeat": now, **_progress(outcome)}
-        self._write(lambda session: session.execute(update(Run).where(Run.id == self._run_id).values(values)))
+
+        def work(session: Session) -> str:
+            # FOR UPDATE (PostgreSQL; SQLite holds the write lock already): the status read is
+            # the one the update replaces.
+            stored = session.execute(
+                select(Run.status, Run.error).where(Run.id == self._run_id).with_for_update()
+            ).one()
+            if stored.status != "running":
+                values.update(ended_elsewhere(stored.status, stored.error, status, error))
+            session.execute(update(Run).where(Run.id == self._run_id).values(values))
+            return str(values["status"])
+
+        stored_status = self._write(work)
         self._finished = True
+        return stored_status
 
     def __enter__(self) -> RunStore:
         return self
@@ -351,6 +369,23 @@ class RunStore:
         return add_evaluation(db, run_id, checkpoint_id, explorer, episodes)
 
 
+def ended_elsewhere(stored: str, stored_error: str | None, status: str, error: str | None) -> dict[str, Any]:
+    """The status and error of a run that ends while its row already says it ended: ``pnoise
+    reap`` marked it failed because its heartbeat looked dead, but the process was alive.
+
+    The run's own end is the truth only when it finished: then ``finished`` wins (the run did
+    all its work, and everything it stored is there) and the error keeps a note of the reap. A
+    run that then failed or was interrupted stays as reap marked it, ``failed``, its error
+    telling both ends; nothing is overwritten silently."""
+    if status == "finished":
+        return {
+            "status": "finished",
+            "error": f"marked {stored} while it was still running ({stored_error}); it finished afterwards",
+        }
+    own = f"{status}: {error}" if error else status
+    return {"status": stored, "error": f"{stored_error}; the run was still alive and then ended {own}"}
+
+
 def _insert(session: Session, row: Any) -> int:
     session.add(row)
     session.flush()
@@ -369,8 +404,26 @@ def find_finished(db: Database, config_hash: str) -> int | None:
         return session.scalar(query)
 
 
+def explain_end(db: Database, run_id: int, status: str, error: str) -> bool:
+    """Replace the error of a run that ended with ``status`` by a better account of why (the loop
+    knows only that it was interrupted; a sweep worker knows its sweep was gone). False when the
+    run did not end that way."""
+    statement = update(Run).where(Run.id == run_id, Run.status == status).values(error=error)
+    return bool(db.write(lambda session: cast("CursorResult[Any]", session.execute(statement)).rowcount))
+
+
+def max_id(db: Database) -> int:
+    """The largest id an INTEGER key holds: 64 bits on SQLite, 32 on PostgreSQL. A larger id is
+    no run, and looking it up would fail (OverflowError on SQLite, "integer out of range" on
+    PostgreSQL)."""
+    return 2**63 - 1 if db.is_sqlite else 2**31 - 1
+
+
 def get_run(db: Database, run_id: int) -> Run | None:
-    """The run row, detached: its columns are loaded, its relationships are not."""
+    """The run row, detached: its columns are loaded, its relationships are not. None when no
+    run has that id (any integer, however large)."""
+    if not 0 <= run_id <= max_id(db):
+        return None
     with db.session() as session:
         return session.get(Run, run_id)
 

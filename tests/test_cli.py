@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import signal
 import sqlite3
 import subprocess
@@ -87,7 +88,34 @@ BAD_INPUTS = [
     (["train", "--set", "agent.nope=1"], "--set agent.nope: no such setting"),
     (["train", "--set", "gamma=high"], "--set gamma: expected a number"),
     (["train", "--set", "gamma=2"], "--set agent.gamma=2.0 is out of range"),
-    (["train", "--env-kwarg", "n=3"], "out of range: Chain-v0 needs n >= 4"),
+    # Out of range says the range.
+    (["train", "--env-kwarg", "n=3"], "--env-kwarg n=3 is out of range: Chain-v0 needs 4 <= n <= "),
+    (
+        ["train", "--env-kwarg", "n=1000000000"],
+        "--env-kwarg n=1000000000 is out of range: Chain-v0 needs 4 <= n",
+    ),
+    # A key given twice: which value was meant?
+    (
+        ["train", "--env-kwarg", "n=10", "--env-kwarg", "n=12"],
+        "--env-kwarg n is given twice ('n=10' and 'n=12'); give it once",
+    ),
+    (["train", "--set", "gamma=0.9", "--set", "gamma=0.8"], "--set gamma is given twice"),
+    (
+        ["train", "--set", "gamma=0.9", "--set", "agent.gamma=0.8"],
+        "--set gamma and --set agent.gamma both set agent.gamma; give it once",
+    ),
+    (["sweep", "--set", "gamma=0.9", "--set", "gamma=0.8"], "--set gamma is given twice"),
+    # A name no run has and the registry does not know is a typo, not "no finished runs match".
+    (["compare", "--env", "Nope-v0"], "unknown --env 'Nope-v0': not an env id"),
+    (["compare", "--env", "Chain-v0(n=5", "--format", "json"], "unknown --env 'Chain-v0(n=5'"),
+    (["compare", "--agent", "dqnn"], "unknown --agent 'dqnn'; choose one of: dqn, bootstrapped-dqn"),
+    (["report", "--explore", "parm"], "unknown --explore 'parm'; choose one of: none, eps-greedy"),
+    # Paths report cannot write: refused before anything is printed or written.
+    (["report", "--out", "/proc/x"], "cannot write the report to /proc/x"),
+    (
+        ["report", "--save-baseline", "/nodir/b.json"],
+        "--save-baseline /nodir/b.json: there is no folder /nodir",
+    ),
     (["train", "--episodes", "-5"], "--episodes must be >= 1, got -5"),
     (["train", "--steps", "0"], "--steps must be >= 1"),
     (["train", "--seed", "-1"], "--seed must be >= 0"),
@@ -95,6 +123,7 @@ BAD_INPUTS = [
     (["sweep", "--agent", "dqn,ppo"], "unknown agent 'ppo'"),
     (["sweep", "--env-kwarg", "n=10,,"], "malformed --env-kwarg n= '10,,'"),
     (["sweep", "--seeds", "0"], "--seeds must be >= 1"),
+    (["sweep", "--env-kwarg", "n=10", "--env-kwarg", "n=12"], "--env-kwarg n is given twice"),
     (["eval", "999"], "no run with id 999"),
     (["eval", "2"], "run 2 has no checkpoint"),
     (["eval", "1", "--episodes", "0"], "--episodes must be >= 1"),
@@ -156,19 +185,93 @@ def test_choice_options_match_what_they_choose_from() -> None:
     assert set(CHOICE_OPTIONS) == {"--format", "--status"}
 
 
+#: What `pnoise --help` must not import: seconds of torch, numpy and the registry, and the
+#: 0.4 s of SQLAlchemy and Alembic that storage.db brings (the commands import them when they run).
+HEAVY_MODULES = (
+    "torch",
+    "numpy",
+    "pnoise_cli.registry",
+    "pnoise_cli.training.loop",
+    "sqlalchemy",
+    "alembic",
+    "storage.db",
+    "matplotlib",
+)
+
+
 def test_the_cli_imports_no_heavy_module_until_a_command_runs() -> None:
-    """`pnoise --help` stays fast: the command modules import torch, the registry and the training
-    loop inside the commands; and importing the app registers every command."""
+    """`pnoise --help` stays fast: the command modules import torch, the registry, the training
+    loop and the database inside the commands; and importing the app registers every command."""
     code = (
         "import sys\n"
         "from pnoise_cli.cli.app import app\n"
         "print(' '.join(c.name or c.callback.__name__ for c in app.registered_commands))\n"
-        "print(' '.join(m for m in ('torch', 'pnoise_cli.registry', 'pnoise_cli.training.loop') "
-        "if m in sys.modules))\n"
+        f"print(' '.join(m for m in {HEAVY_MODULES!r} if m in sys.modules))\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.splitlines() == ["train sweep eval compare report reap list", ""]
+    commands, heavy = proc.stdout.splitlines()
+    assert commands.split()[:7] == ["train", "sweep", "eval", "compare", "report", "reap", "list"]
+    assert heavy == ""
+
+
+def test_help_and_version_import_nothing_heavy_and_exit_0() -> None:
+    """What `pnoise --help` and `pnoise --version` load, through the console script's main()."""
+    code = (
+        "import sys\n"
+        "from pnoise_cli.cli.app import main\n"
+        "sys.argv = ['pnoise', sys.argv[1]]\n"
+        "try:\n"
+        "    main()\n"
+        "finally:\n"
+        f"    print('heavy:', ' '.join(m for m in {HEAVY_MODULES!r} if m in sys.modules))\n"
+    )
+    for option in ("--help", "--version", "-V"):
+        proc = subprocess.run(
+            [sys.executable, "-c", code, option], capture_output=True, text=True, timeout=120
+        )
+        assert proc.returncode == 0, proc.stderr
+        assert proc.stdout.splitlines()[-1] == "heavy: ", option
+
+
+def test_version_names_the_package_and_the_code_version() -> None:
+    from pnoise_cli.training.provenance import code_version, package_version
+
+    for option in ("--version", "-V"):
+        result = invoke(option)
+        assert result.exit_code == 0, result.output
+        line = result.stdout.strip()
+        assert line.startswith(f"pnoise {package_version('pnoise')}")
+        assert code_version() in line  # the code version every run stores
+    assert "train" not in invoke("--version").stdout  # it printed the version, not the help
+
+
+def test_shell_completion_is_offered() -> None:
+    result = invoke("--help")
+    assert result.exit_code == 0
+    assert "--install-completion" in result.stdout and "--show-completion" in result.stdout
+    script = invoke("--show-completion", "bash")
+    assert script.exit_code == 0, script.output
+    assert "complete" in script.stdout and "pnoise" in script.stdout
+
+
+def test_a_database_url_hint_keeps_its_brackets(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """The hint names the extra to install, pnoise[postgres]: printed as text, not markup."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("PNOISE_DB", "mysql://u@h/db")
+    result = invoke("compare")
+    assert result.exit_code == 2, result.output
+    assert result.stderr.strip().splitlines() == [
+        "error: the driver for mysql://u@h/db is not installed (MySQLdb); "
+        "for PostgreSQL: pip install 'pnoise[postgres]'"
+    ]
+    # The console script too (main(), its stderr wrapper, rich's console on a real pipe).
+    proc = subprocess.run(
+        [sys.executable, "-m", "pnoise_cli", "compare"], capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [result.stderr.strip()]
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_a_file_that_is_not_a_pnoise_database(tmp_path: Path) -> None:
@@ -378,10 +481,68 @@ def test_kill_of_a_sweep_interrupts_its_workers_and_starts_no_more_cells(tmp_pat
     assert query(db, "PRAGMA integrity_check") == [("ok",)]
 
 
-def test_list_to_a_pipe_folds_long_values_instead_of_cutting_them() -> None:
+def test_list_to_a_pipe_cuts_no_value() -> None:
+    """Not a terminal: plain tab-separated rows, every id whole on its line (`pnoise list | grep`)."""
+    from pnoise_cli.registry import AGENTS, ENVS, EXPLORERS
+
     result = invoke("list")
     assert result.exit_code == 0
     assert "…" not in result.stdout
-    # The id column is narrower than the longest id: it continues on the next line.
-    first_cells = [line.split("│")[1].strip() for line in result.stdout.splitlines() if line.count("│") > 2]
-    assert "InvertedDoublePendulum-v5" in "".join(first_cells)
+    first_cells = {line.split("\t")[0] for line in result.stdout.splitlines()}
+    assert set(ENVS) | set(AGENTS) | set(EXPLORERS) <= first_cells
+    assert "Chain-v0\tchain\tdiscrete\tn=10 (4 <= n <= " in result.stdout  # the kwarg's range
+
+
+@pytest.mark.parametrize(
+    ("signum", "quiet"), [(signal.SIGINT, True), (signal.SIGTERM, False)], ids=["ctrl-c -q", "sigterm"]
+)
+def test_an_interrupted_train_names_its_run(tmp_path: Path, signum: int, quiet: bool) -> None:
+    """Ctrl-C (SIGINT to the process) or `kill`: the run is stored as interrupted, so the user
+    needs its id: stdout has it as a finished run would (-q: the id alone), stderr says so."""
+    db = tmp_path / "t.db"
+    args = [
+        "train",
+        "--explore",
+        "eps-greedy",
+        "--env-kwarg",
+        "n=50",
+        "--episodes",
+        "100000",
+        "--db",
+        str(db),
+    ]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pnoise_cli", *args, *(["-q"] if quiet else [])],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            time.sleep(0.3)
+            try:
+                if (
+                    db.exists()
+                    and query(db, "SELECT count(*) FROM episodes WHERE phase = 'train'")[0][0] >= 3
+                ):
+                    break
+            except sqlite3.OperationalError:
+                continue  # tables not made yet, or a writer holds the lock
+        else:
+            raise AssertionError("the run did not store 3 training episodes within 120 s")
+        proc.send_signal(signum)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, err
+    assert out.splitlines() == (["1"] if quiet else ["run id: 1"])
+    (line,) = [line for line in err.splitlines() if "interrupted" in line]
+    assert re.fullmatch(
+        r"interrupted: run 1 is stored as interrupted after \d+ training episodes?, with everything it wrote",
+        line,
+    )
+    assert "Traceback" not in err
+    assert query(db, "SELECT status FROM runs") == [("interrupted",)]

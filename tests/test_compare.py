@@ -16,7 +16,9 @@ from rich.console import Console
 from rich.table import Table
 from sqlalchemy import create_engine
 from sqlalchemy.orm import Session
+from typer.testing import CliRunner
 
+from pnoise_cli.cli.app import app
 from pnoise_cli.report.compare import (
     RECORD_FIELDS,
     CompareFilters,
@@ -30,6 +32,7 @@ from pnoise_cli.report.compare import (
 )
 from pnoise_cli.report.stats import Summary, iqr, median, summarize
 from pnoise_cli.report.summary import database_summary, render_summary
+from storage.db import open_database
 from storage.models import Base, Episode, Evaluation, Run
 from tests.helpers import add_run
 
@@ -496,3 +499,57 @@ def test_database_summary(session: Session) -> None:
     text = console.export_text()
     assert "Runs by status" in text and "Runs by env family" in text
     assert "2024-01-03 00:00:00" in text
+
+
+# -- runs that stopped before their cap ----------------------------------------------------------
+
+
+@pytest.fixture
+def stopped_db(session: Session) -> Session:
+    """Chain n=10, eps-greedy: a finished run solved at 300, one unsolved at the cap of 2000, and
+    two unsolved runs that did not finish: killed at episode 127 (failed, e.g. by reap) and
+    interrupted at 40. Neither stopped run ever reached the cap."""
+    _add_run(session, final=11.0, solved_at=300, train_episodes=400)
+    _add_run(session, final=0.02, train_episodes=2000)
+    _add_run(session, status="failed", final=0.0, train_episodes=127)
+    _add_run(session, status="interrupted", final=0.0, train_episodes=40)
+    session.commit()
+    return session
+
+
+def test_a_stopped_run_is_not_counted_at_the_cap(stopped_db: Session) -> None:
+    (failed,) = compare_rows(stopped_db, CompareFilters(status=["failed"]))
+    assert (failed.runs, failed.solved_runs, failed.unsolved_at_cap) == (1, 0, 0)
+    assert (failed.median_episodes_to_solve, failed.stopped, failed.stopped_at) == (None, 1, (127,))
+    assert format_episodes_to_solve(failed) == "stopped at 127"
+
+    (every,) = compare_rows(stopped_db, CompareFilters(status=None))
+    # The median is over the solved run (300) and the run at its cap (2000); half at the cap.
+    assert (every.runs, every.median_episodes_to_solve, every.unsolved_at_cap) == (4, 1150, 1)
+    assert (every.stopped, every.stopped_at) == (2, (40, 127))
+    assert format_episodes_to_solve(every) == ">=1150 (1 at cap; 2 stopped at 40, 127)"
+
+    (finished,) = compare_rows(stopped_db, CompareFilters())  # the default: finished runs only
+    assert format_episodes_to_solve(finished) == ">=1150 (1 at cap)"
+    (record,) = to_records([every])
+    assert (record["unsolved_at_cap"], record["stopped"], record["cap"]) == (1, 2, 2000)
+
+
+def test_stopped_runs_in_the_table_through_the_cli(stopped_db: Session) -> None:
+    # The session's engine wrote a plain SQLite file of the schema; the CLI reads it as a database.
+    url = str(stopped_db.get_bind().url)
+    with open_database(url):  # stamps the schema revision (the tables match the models)
+        pass
+    result = CliRunner().invoke(app, ["compare", "--status", "failed", "--db", url], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    assert "stopped at 127" in result.stdout and "at cap" not in result.stdout
+    result = CliRunner().invoke(app, ["compare", "--status", "failed", "--status", "interrupted",
+                                      "--status", "finished", "--format", "json", "--db", url])  # fmt: skip
+    (row,) = json.loads(result.stdout)
+    assert (row["runs"], row["stopped"], row["unsolved_at_cap"], row["episodes_to_solve_median"]) == (
+        4,
+        2,
+        1,
+        1150,
+    )
+    assert list(row) == [*RECORD_FIELDS]  # the csv header and the json keys agree

@@ -17,7 +17,7 @@ from storage import migrate
 from storage.db import Database, open_database
 from storage.models import Episode
 from storage.run_store import RunStore
-from tests.test_storage import episode, run_fields
+from tests.test_storage import HEAD_REVISION, episode, run_fields
 
 
 def old_database(path: Path) -> None:
@@ -50,7 +50,7 @@ def test_an_old_database_upgrades_and_keeps_its_episodes(tmp_path: Path) -> None
     old_database(path)
     with open_database(str(path)) as database:
         with database.engine.connect() as conn:
-            assert migrate.current_revisions(conn) == ["pnoise_0002"]
+            assert migrate.current_revisions(conn) == [HEAD_REVISION]
             assert migrate.schema_differences(conn) == []
         with database.session() as session:
             old = session.scalars(select(Episode)).one()

@@ -11,9 +11,15 @@ import pytest
 from sqlalchemy import update
 
 from pnoise_cli.training.loop import HEARTBEAT_SECONDS
+from storage.claims import CellClaim, claim_cell
 from storage.db import Database, open_database
-from storage.models import Run, utcnow
-from storage.reap import DEFAULT_OLDER_THAN_MINUTES, cutoff_before, mark_failed, stale_runs
+from storage.heartbeat import DEFAULT_OLDER_THAN_MINUTES, MIN_OLDER_THAN_MINUTES, RUN_HEARTBEAT_SECONDS
+from storage.models import Claim, Run, utcnow
+from storage.reap import (
+    cutoff_before,
+    mark_failed,
+    stale_runs,
+)
 from storage.run_store import RunStore
 from tests.test_cli import invoke, query, snapshot
 from tests.test_storage import episode, run_fields
@@ -157,3 +163,94 @@ def test_a_run_that_ended_after_it_was_listed_keeps_its_end(runs: Path) -> None:
 
 def test_the_default_threshold_is_far_above_the_heartbeat_interval() -> None:
     assert DEFAULT_OLDER_THAN_MINUTES * 60 >= 100 * HEARTBEAT_SECONDS
+
+
+def test_the_heartbeat_interval_is_the_training_loops() -> None:
+    # storage imports nothing from pnoise_cli: it keeps its own copy of the interval.
+    assert RUN_HEARTBEAT_SECONDS == HEARTBEAT_SECONDS
+    assert MIN_OLDER_THAN_MINUTES * 60 >= 12 * HEARTBEAT_SECONDS
+
+
+@pytest.mark.parametrize("older_than", ["0.02", "0.5"])
+def test_a_threshold_a_live_run_could_meet_is_refused(runs: Path, older_than: str) -> None:
+    """`--older-than 0.02` (1.2 s) marked the live run 2 failed between two of its 5 s heartbeats;
+    it is refused, not clamped, so the user knows nothing ran."""
+    before = snapshot(runs.parent)
+    result = invoke("reap", "--older-than", older_than, "--db", str(runs))
+    assert result.exit_code == 2
+    assert result.stderr.strip().splitlines() == [
+        f"error: --older-than {older_than} is too short: runs heartbeat every 5 s, so a live run can"
+        " look gone; use at least 1 minute"
+    ]
+    assert snapshot(runs.parent) == before
+    assert invoke("reap", "--older-than", "1", "--db", str(runs)).exit_code == 0
+    assert query(runs, "SELECT status FROM runs WHERE id = 2") == [("running",)]  # alive: kept
+
+
+def test_reaping_recounts_the_episodes_the_run_stored(runs: Path) -> None:
+    """The last heartbeat counted 5 training episodes; 3 more were stored after it."""
+    with open_database(str(runs)) as db:
+        store = RunStore(db, 1)
+        for i in range(5, 8):
+            store.add_episode(**episode(i))
+        store.flush()
+    assert query(runs, "SELECT train_episodes, total_steps FROM runs WHERE id = 1") == [(5, 50)]
+    assert invoke("reap", "--db", str(runs)).exit_code == 0
+    assert query(runs, "SELECT status, train_episodes, total_steps FROM runs WHERE id = 1") == [
+        ("failed", 8, 80)  # the last stored episode ended at step 80
+    ]
+    assert written(runs)[0] == (1, 9, 1, 1)
+
+
+def reap_live_run(db: Database) -> RunStore:
+    """Run 1 is marked failed by reap although its process lives on: its store is returned."""
+    cutoff = cutoff_before(timedelta(minutes=30))
+    assert [run.id for run in mark_failed(db, stale_runs(db, cutoff), cutoff)] == [1]
+    return RunStore(db, 1)
+
+
+def test_a_reaped_run_that_then_finishes_is_finished_and_says_it_was_reaped(runs: Path) -> None:
+    with open_database(str(runs)) as db:
+        store = reap_live_run(db)
+        reaped_error = RunStore.get_run(db, 1).error  # type: ignore[union-attr]
+        assert store.finish("finished", train_episodes=9) == "finished"
+        run = RunStore.get_run(db, 1)
+    assert run is not None and (run.status, run.train_episodes) == ("finished", 9)
+    assert run.error == f"marked failed while it was still running ({reaped_error}); it finished afterwards"
+
+
+def test_a_reaped_run_that_then_is_interrupted_stays_failed_and_tells_both_ends(runs: Path) -> None:
+    with open_database(str(runs)) as db:
+        store = reap_live_run(db)
+        reaped_error = RunStore.get_run(db, 1).error  # type: ignore[union-attr]
+        assert store.finish("interrupted", "interrupted by the user") == "failed"
+        run = RunStore.get_run(db, 1)
+    assert run is not None and run.status == "failed"
+    assert run.error == (
+        f"{reaped_error}; the run was still alive and then ended interrupted: interrupted by the user"
+    )
+
+
+def test_a_run_whose_sweep_claim_heartbeats_is_alive_and_left_alone(runs: Path) -> None:
+    """Run 1's loop has not heartbeated for 2 h (one long episode, say), but the thread of its
+    sweep worker heartbeats the run's claim: the process lives, so reap leaves both alone; once
+    the claim's heartbeat is stale too, reap marks the run and releases the claim."""
+    with open_database(str(runs)) as db:
+        claim = claim_cell(db, "c" * 64, 0, host="testhost", pid=4242)
+        assert isinstance(claim, CellClaim)
+        db.write(lambda session: session.execute(update(Claim).values(run_id=1)))
+    result = invoke("reap", "--db", str(runs))
+    assert result.stdout.strip() == "no running run without a heartbeat for 30 minutes"
+    assert query(runs, "SELECT status FROM runs WHERE id = 1") == [("running",)]
+
+    beat = utcnow() - timedelta(minutes=45)
+    with open_database(str(runs)) as db:
+        db.write(lambda session: session.execute(update(Claim).values(heartbeat=beat)))
+    result = invoke("reap", "--db", str(runs))
+    assert result.exit_code == 0, result.output
+    lines = result.stdout.strip().splitlines()
+    assert lines[0].startswith("run 1 dqn + param Chain-v0(n=20) seed 0 on lost-machine: ")
+    assert lines[1].startswith("sweep claim 1 on cell cccccccccccc seed 0 (run 1) by testhost pid 4242: ")
+    assert lines[1].endswith(" UTC (45 min ago): released")
+    assert lines[2] == "marked 1 run failed, 1 sweep claim released"
+    assert query(runs, "SELECT state FROM claims") == [("released",)]

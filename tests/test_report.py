@@ -4,6 +4,7 @@ and the report in a real browser (headless Chromium, skipped when /usr/bin/chrom
 from __future__ import annotations
 
 import base64
+import json
 import re
 import shutil
 import subprocess
@@ -499,3 +500,182 @@ def test_report_scale_benchmark_runs_small(tmp_path: Path) -> None:
     assert result.returncode == 0, result.stderr[-3000:]
     assert "write_report" in result.stdout
     assert (tmp_path / "bench" / "report" / "report.html").exists()
+
+
+# -- pnoise report: paths, baselines and the check through the CLI ----------------------------------
+
+
+def _cli(*args: str) -> Any:
+    from typer.testing import CliRunner
+
+    from pnoise_cli.cli.app import app
+
+    return CliRunner().invoke(app, list(args), catch_exceptions=False)
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    """Every file under ``folder`` but the open database's (its -shm changes as it is read)."""
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and not p.name.startswith("x.db")
+    }
+
+
+def _one_error_line(result: Any, code: int = 2) -> str:
+    assert result.exit_code == code, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    assert "Traceback" not in result.output
+    return lines[0]
+
+
+def test_report_out_on_an_existing_file_is_one_line_and_touches_nothing(
+    filled: Database, tmp_path: Path
+) -> None:
+    target = tmp_path / "notes.txt"
+    target.write_text("mine\n")
+    before = _files(tmp_path)
+    result = _cli("report", "--db", filled.url, "--out", str(target))
+    line = _one_error_line(result)
+    assert f"--out {target} is a file, not a folder" in line
+    assert result.stdout == ""  # refused before the summary
+    assert _files(tmp_path) == before
+
+
+def _reports_in_child(
+    db: Database, *commands: list[str], file_size_limit: int
+) -> tuple[list[int], list[str]]:
+    """`pnoise report --db DB ARGS` for each of ``commands``, one after the other in one child
+    process whose files may not grow past ``file_size_limit`` bytes (RLIMIT_FSIZE: the disk is
+    full for it; Python ignores SIGXFSZ, so a write fails with EFBIG). Their exit codes and the
+    stderr lines of all of them."""
+    code = (
+        "import json, resource, sys\n"
+        "limit, db, commands = int(sys.argv[1]), sys.argv[2], json.loads(sys.argv[3])\n"
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))\n"
+        "from pnoise_cli.cli.app import main\n"
+        "codes = []\n"
+        "for args in commands:\n"
+        "    sys.argv = ['pnoise', 'report', '--db', db, *args]\n"
+        "    try:\n"
+        "        main()\n"
+        "    except SystemExit as exc:\n"
+        "        codes.append(exc.code)\n"
+        "print(json.dumps(codes))\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(file_size_limit), db.url, json.dumps(commands)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout.splitlines()[-1]), proc.stderr.strip().splitlines()
+
+
+def test_a_report_that_fills_the_disk_leaves_nothing_half_written(filled: Database, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "report.html").write_text("<p>the report of yesterday</p>")
+    (out / "learning_curves_train.png").write_bytes(b"yesterday's figure")
+    before = _files(tmp_path)
+    (tmp_path / "report.html").write_text("<p>a report next to the database</p>")
+    (tmp_path / "photo.png").write_bytes(b"not a figure of ours")
+    before = _files(tmp_path)
+    fresh = tmp_path / "new" / "report"
+    # The disk fills while the first figure is written: over yesterday's report, into a new folder
+    # (whose parent is made for it), and in the database's own folder (written in place there,
+    # so the links to its data folder stay "x-data/...").
+    codes, errors = _reports_in_child(
+        filled, ["--out", str(out)], ["--out", str(fresh)], ["--out", str(tmp_path)], file_size_limit=10_000
+    )
+    assert codes == [2, 2, 2]
+    assert errors == [
+        f"error: cannot write the report to {path}: File too large" for path in (out, fresh, tmp_path)
+    ]
+    assert _files(tmp_path) == before  # yesterday's reports whole, no partial folder or figure
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+    assert not (tmp_path / "new").exists()
+
+
+def test_a_report_in_the_database_folder_links_its_data_and_keeps_other_files(
+    filled: Database, tmp_path: Path
+) -> None:
+    (tmp_path / "photo.png").write_bytes(b"not a figure of ours")
+    (tmp_path / "report.html").write_text("<p>yesterday</p>")
+    result = _cli("report", "--db", filled.url, "--out", str(tmp_path))
+    assert result.exit_code == 0, result.output
+    text = (tmp_path / "report.html").read_text()
+    (href,) = re.findall(r'href="([^"#]+\.mcap)"', text)
+    assert href.startswith("x-data/")  # moves with the folder
+    assert (tmp_path / "photo.png").read_bytes() == b"not a figure of ours"
+    assert (tmp_path / "learning_curves_train.png").read_bytes().startswith(b"\x89PNG")
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_a_baseline_that_fills_the_disk_keeps_the_old_one(filled: Database, tmp_path: Path) -> None:
+    path = tmp_path / "b.json"
+    saved = _cli("report", "--db", filled.url, "--save-baseline", str(path))
+    assert saved.exit_code == 0, saved.output
+    old = path.read_bytes()
+    codes, errors = _reports_in_child(filled, ["--save-baseline", str(path)], file_size_limit=300)
+    assert codes == [2]
+    assert errors == [f"error: cannot write the baseline {path}: File too large"]
+    assert path.read_bytes() == old
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith("x.db")) == ["b.json", "x-data"]
+
+
+def test_a_baseline_of_nothing_is_refused(filled: Database, tmp_path: Path) -> None:
+    path = tmp_path / "b.json"
+    result = _cli("report", "--db", filled.url, "--env", "Chain-v0(n=99)", "--save-baseline", str(path))
+    assert "nothing to save: no run with a final evaluation return matches" in _one_error_line(result)
+    assert not path.exists()
+
+
+def test_a_check_that_compares_no_cell_fails(filled: Database, database: Database, tmp_path: Path) -> None:
+    """A regression gate that compared nothing has proved nothing: exit 1, one line."""
+    empty = tmp_path / "empty.json"
+    with database.session() as session:  # `filled` is `database`: a baseline of an empty selection
+        save_baseline(session, empty, CompareFilters(tag=["none"]))
+    result = _cli("report", "--db", filled.url, "--check", str(empty))
+    line = _one_error_line(result, code=1)
+    assert (
+        line == f"error: no cell of the baseline {empty} was found: it has no cells, so nothing was compared"
+    )
+    assert "no cell is significantly worse" not in result.stdout
+
+    other = tmp_path / "other.json"
+    with filled.session() as session:
+        save_baseline(session, other, CompareFilters(env=["Chain-v0(n=20)"]))
+    result = _cli("report", "--db", filled.url, "--check", str(other), "--env", "Chain-v0(n=10)")
+    line = _one_error_line(result, code=1)
+    assert "none of its 2 cells has runs now, so nothing was compared" in line
+
+    result = _cli("report", "--db", filled.url, "--check", str(other))
+    assert result.exit_code == 0, result.output
+    assert f"no cell is significantly worse than {other} (2 of 2 cells compared)" in result.stdout
+
+
+NOT_BASELINES = [
+    ("{}", "is not a pnoise baseline (write one with pnoise report --save-baseline)"),
+    ("[1, 2]", "is not a pnoise baseline"),
+    ("{", "is not a pnoise baseline: not JSON"),
+    ('{"pnoise_baseline": "x", "cells": []}', "pnoise_baseline is 'x', not a version"),
+    ('{"pnoise_baseline": 1}', "'cells' must be a list"),
+    ('{"pnoise_baseline": 1, "cells": [{"env_key": "Chain-v0"}]}', "cell 0 is not an object with env_key"),
+    ('{"pnoise_baseline": 1, "by": ["nope"], "cells": []}', "'by': unknown field 'nope'"),
+    ('{"pnoise_baseline": 1, "filters": {"colour": ["red"]}, "cells": []}', "'filters' must be an object"),
+    ('{"pnoise_baseline": 99, "cells": []}', "written by a newer pnoise (baseline version 99)"),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), NOT_BASELINES, ids=[t for t, _ in NOT_BASELINES])
+def test_a_file_that_is_not_a_baseline_is_one_line_before_anything_prints(
+    filled: Database, tmp_path: Path, text: str, message: str
+) -> None:
+    path = tmp_path / "b.json"
+    path.write_text(text)
+    result = _cli("report", "--db", filled.url, "--check", str(path))
+    assert message in _one_error_line(result)
+    assert result.stdout == ""

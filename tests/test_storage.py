@@ -27,6 +27,8 @@ from storage.recording import EpisodeRecorder
 from storage.run_store import RunStore
 
 POSTGRES_URL_ENV = "PNOISE_TEST_POSTGRES_URL"
+# The newest schema revision: 0003 added the sweeps' cell claims, 0004 the artifacts' problem column.
+HEAD_REVISION = "pnoise_0004"
 
 
 def run_fields(**overrides: Any) -> dict[str, Any]:
@@ -108,7 +110,7 @@ def test_open_fresh_file_creates_schema(tmp_path: Path) -> None:
     try:
         assert path.read_bytes()[:16] == b"SQLite format 3\x00"
         with database.engine.connect() as conn:
-            assert migrate.current_revisions(conn) == ["pnoise_0002"]
+            assert migrate.current_revisions(conn) == [HEAD_REVISION]
             assert {"runs", "episodes", "metrics", "recordings", "checkpoints", "evaluations"} <= set(
                 conn.exec_driver_sql("SELECT name FROM sqlite_master WHERE type='table'").scalars()
             )
@@ -178,7 +180,7 @@ def test_empty_file_becomes_a_database(tmp_path: Path) -> None:
     path = tmp_path / "touched.db"
     path.touch()
     with open_database(str(path)) as database, database.engine.connect() as conn:
-        assert migrate.current_revisions(conn) == ["pnoise_0002"]
+        assert migrate.current_revisions(conn) == [HEAD_REVISION]
 
 
 def test_bad_paths_are_refused(tmp_path: Path) -> None:
@@ -352,7 +354,7 @@ def test_schema_made_by_create_all_is_adopted(tmp_path: Path) -> None:
     Base.metadata.create_all(engine)
     engine.dispose()
     with open_database(str(path)) as database, database.engine.connect() as conn:
-        assert migrate.current_revisions(conn) == ["pnoise_0002"]
+        assert migrate.current_revisions(conn) == [HEAD_REVISION]
 
 
 def test_finish_after_exception_keeps_episodes(db: Database) -> None:
@@ -464,7 +466,7 @@ def postgres_url() -> Any:
 def test_postgres_roundtrip(postgres_url: str) -> None:
     with open_database(postgres_url) as database:
         with database.engine.connect() as conn:
-            assert migrate.current_revisions(conn) == ["pnoise_0002"]
+            assert migrate.current_revisions(conn) == [HEAD_REVISION]
             assert migrate.schema_differences(conn) == []
         store = RunStore.create(database, **run_fields(config_hash="p" * 64))
         for i in range(600):
@@ -484,3 +486,100 @@ def test_postgres_roundtrip(postgres_url: str) -> None:
             assert row is not None and row.index == 600 and row.return_ == float(600 % 7)
             # "return" is a reserved word: check it is really the column's name.
             assert session.execute(text('SELECT max("return") FROM episodes')).scalar() == 6.0
+
+
+# --- opening read-only (issue 14.12) --------------------------------------------------------------
+
+
+def files_of(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+@pytest.mark.parametrize("what", ["file", "folder"])
+def test_read_only_opening_reads_and_writes_nothing(tmp_path: Path, what: str) -> None:
+    """A database that cannot be written (immutable for root, mode 444/555 otherwise: see
+    tests/test_faults.py's ``read_only``) opens read-only: rows read, integrity checks run, a
+    write is refused in one line, and no byte or -wal/-shm file changes."""
+    from tests.test_faults import read_only
+
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    path = folder / "pnoise.db"
+    with open_database(str(path)) as database:
+        RunStore.create(database, **run_fields()).finish("finished")
+    before = files_of(folder)
+    with read_only(path if what == "file" else folder):
+        with open_database(str(path), create=False, read_only=True) as database:
+            assert database.read_only
+            assert count(database, Run) == 1
+            with database.engine.connect() as conn:
+                assert conn.exec_driver_sql("PRAGMA integrity_check").scalar() == "ok"
+                assert migrate.current_revisions(conn) == [HEAD_REVISION]
+            with pytest.raises(DatabaseError, match="opened read-only: this command cannot write"):
+                RunStore.create(database, **run_fields())
+        with pytest.raises(DatabaseError, match=r"^cannot write .*the commands that only read it"):
+            open_database(str(path))
+        assert files_of(folder) == before
+
+
+def test_read_only_opening_of_a_writable_database_leaves_no_wal_files(tmp_path: Path) -> None:
+    """``mode=ro`` would leave -wal and -shm behind (a read-only connection cannot remove them);
+    the read-only opening of a writable file uses a query_only connection, which does."""
+    path = tmp_path / "pnoise.db"
+    open_database(str(path)).close()
+    before = files_of(tmp_path)
+    with open_database(str(path), create=False, read_only=True) as database:
+        assert count(database, Run) == 0
+        with database.engine.connect() as conn, pytest.raises(Exception, match="readonly database"):
+            conn.exec_driver_sql("DELETE FROM runs")
+    assert files_of(tmp_path) == before
+
+
+def test_read_only_opening_of_an_old_schema(tmp_path: Path) -> None:
+    """An older schema is upgraded first where the file may be written (what opening it did
+    before), and refused in one line where it cannot be; nothing is written then."""
+    from alembic import command
+
+    from tests.test_faults import read_only
+
+    path = tmp_path / "old.db"
+    engine = create_engine(f"sqlite:///{path}")
+    with engine.begin() as conn:
+        command.upgrade(migrate.alembic_config(conn), "pnoise_0001")
+    engine.dispose()
+    before = path.read_bytes()
+    with read_only(path), pytest.raises(DatabaseError, match=r"older pnoise schema \(revision pnoise_0001\)"):
+        open_database(str(path), create=False, read_only=True)
+    assert path.read_bytes() == before
+    with (
+        open_database(str(path), create=False, read_only=True) as database,
+        database.engine.connect() as conn,
+    ):
+        assert migrate.current_revisions(conn) == [HEAD_REVISION]
+
+
+def test_read_only_opening_refuses_what_it_cannot_read(tmp_path: Path) -> None:
+    (tmp_path / "text.db").write_text("not a database at all, but long enough to have a header......")
+    with pytest.raises(DatabaseError, match="is not a pnoise database"):
+        open_database(str(tmp_path / "text.db"), create=False, read_only=True)
+    with pytest.raises(DatabaseError, match="no pnoise database at"):
+        open_database(str(tmp_path / "absent.db"), create=False, read_only=True)
+    assert not (tmp_path / "absent.db").exists()
+
+
+@pytest.mark.parametrize(
+    "url", ["sqlite://", "sqlite:///:memory:", "sqlite:///file::memory:?uri=true", "sqlite:///x?mode=memory"]
+)
+@pytest.mark.parametrize("read_only", [False, True])
+def test_an_in_memory_database_is_refused(url: str, read_only: bool) -> None:
+    """Issue 14.5: an in-memory database keeps nothing a command stores."""
+    with pytest.raises(DatabaseError, match="is an in-memory database: nothing a command stores"):
+        open_database(url, read_only=read_only)
+
+
+def test_postgres_read_only_opening(postgres_url: str) -> None:
+    open_database(postgres_url).close()  # at the newest schema
+    with open_database(postgres_url, create=False, read_only=True) as database:
+        assert count(database, Run) == 0
+        with pytest.raises(DatabaseError, match="opened read-only"):
+            RunStore.create(database, **run_fields())

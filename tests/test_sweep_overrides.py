@@ -93,9 +93,15 @@ BAD_SETS = [
     ),
     ("explorer.heads=3", "--set explorer.heads: no cell of the sweep has this setting"),
     ("nope.anneal_length=3", "--set nope.anneal_length: unknown section 'nope'"),
-    ("anneal_length=soon", "--set anneal_length: expected an integer, got 'soon'"),
+    ("batch_size=soon", "--set batch_size: expected an integer, got 'soon'"),
     ("eps=often", "--set eps: expected a number, got 'often'"),
     ("gamma=2", "--set agent.gamma=2.0 is out of range"),
+    # One setting twice: which value was meant? (The sweep's cells get both keys, so each cell refuses.)
+    ("anneal_length=5", "--set anneal_length is given twice ('anneal_length=250000' and 'anneal_length=5')"),
+    (
+        "explorer.anneal_length=5",
+        "--set anneal_length and --set explorer.anneal_length both set explorer.anneal_length; give it once",
+    ),
 ]
 
 

@@ -4,15 +4,19 @@ is reported, and `main()`. Each command lives in a module of its own (``pnoise_c
 registered whenever this module is. This module imports none of them: they import it.
 
 Bad input is one line on stderr and exit code 2, before anything is stored. User text (names,
-paths, values) is never read as rich markup."""
+paths, values) is never read as rich markup.
+
+This module stays light: `pnoise --help` imports it with every command module, so SQLAlchemy,
+Alembic, torch and the registry are imported by the commands when they run, never here."""
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Callable, Sequence
 from enum import StrEnum
 from functools import wraps
-from typing import Annotated, Any, ParamSpec, TypeVar
+from typing import Annotated, Any, ParamSpec, TextIO, TypeVar
 
 import typer
 from rich.console import Console
@@ -21,7 +25,6 @@ from typer.core import TyperGroup
 
 from pnoise_cli.cli.signals import sigterm_as_interrupt
 from pnoise_cli.errors import UsageError
-from storage.db import DatabaseError
 
 stdout = Console()
 stderr = Console(stderr=True)
@@ -30,9 +33,21 @@ P = ParamSpec("P")
 R = TypeVar("R")
 
 
+def one_line(message: str) -> str:
+    """``message`` on one line: a multi-line message (a driver's error) has its lines joined."""
+    return "; ".join(line.strip() for line in message.splitlines() if line.strip())
+
+
 def print_error(message: str) -> None:
     """``error: message`` on stderr, one line; the message is plain text, never markup."""
-    stderr.print(Text.assemble(("error:", "bold red"), " ", message), highlight=False, soft_wrap=True)
+    stderr.print(
+        Text.assemble(("error:", "bold red"), " ", one_line(message)), highlight=False, soft_wrap=True
+    )
+
+
+def print_note(message: str) -> None:
+    """A plain line on stderr (a warning, "interrupted"): never markup, never wrapped."""
+    stderr.print(message, markup=False, highlight=False, soft_wrap=True)
 
 
 # -- options with a fixed set of values ---------------------------------------------------------
@@ -157,30 +172,118 @@ app = typer.Typer(
     name="pnoise",
     cls=PnoiseGroup,
     help="A benchmark for exploration in deep RL built around adaptive parameter space noise.",
-    add_completion=False,
+    add_completion=True,
     pretty_exceptions_enable=False,
     no_args_is_help=True,
 )
 
 
+def version_text() -> str:
+    """``pnoise 0.1.0 (code 89ba2df12345)``: the installed package and the code it runs (the git
+    commit of a checkout, what every run stores as its code_version)."""
+    from pnoise_cli.training.provenance import code_version, package_version
+
+    version, code = package_version("pnoise"), code_version()
+    # Outside a git checkout code_version() is the package version again: say it once.
+    return f"pnoise {version}" if code == f"pnoise-{version}" else f"pnoise {version} (code {code})"
+
+
+def show_version(value: bool) -> None:
+    if value:
+        stdout.print(version_text(), markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit()
+
+
+@app.callback()
+def root(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version",
+            "-V",
+            is_eager=True,
+            callback=show_version,
+            help="Print the pnoise version and the code version runs store, then exit.",
+        ),
+    ] = False,
+) -> None:
+    # The app's help is Typer(help=...): a docstring here would replace it.
+    pass
+
+
+def is_user_error(exc: BaseException) -> bool:
+    """A UsageError, or a storage.db.DatabaseError. storage.db (SQLAlchemy, Alembic) is not
+    imported to find out: if it was never imported, nothing raised its error."""
+    if isinstance(exc, UsageError):
+        return True
+    db = sys.modules.get("storage.db")
+    return db is not None and isinstance(exc, db.DatabaseError)
+
+
 def user_errors(command: Callable[P, R]) -> Callable[P, R]:
-    """Turn the errors a user can fix into one line on stderr and exit code 2."""
+    """Turn the errors a user can fix into one line on stderr and exit code 2, and Ctrl-C (or
+    SIGTERM) into an "interrupted" line and exit code 130. (Typer would turn the interrupt into
+    exit code 130 silently, so main() never sees it.)"""
 
     @wraps(command)
     def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
         try:
             return command(*args, **kwargs)
-        except (UsageError, DatabaseError) as exc:
+        except KeyboardInterrupt:
+            print_note("interrupted")
+            raise typer.Exit(130) from None
+        except Exception as exc:
+            if not is_user_error(exc):
+                raise
             print_error(str(exc))
             raise typer.Exit(2) from None
 
     return wrapper
 
 
+class ClosedPipeSafe:
+    """sys.stdout or sys.stderr that survives its reader going away (``pnoise list | head -1``):
+    once a write or flush meets a closed pipe, the stream's file descriptor is pointed at
+    os.devnull and the command carries on. It ends with its own exit code, as it would with its
+    output read to the end: a training run is not cut short by a closed pipe, a regression gate
+    still fails, and nothing prints a traceback."""
+
+    def __init__(self, stream: TextIO) -> None:
+        self._stream = stream
+
+    def write(self, text: str) -> int:
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:
+            self._divert()
+            return len(text)
+
+    def flush(self) -> None:
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            self._divert()
+            self._stream.flush()  # what the closed pipe refused now goes to os.devnull
+
+    def _divert(self) -> None:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(devnull, self._stream.fileno())
+        except (OSError, ValueError):
+            pass  # no file descriptor to point elsewhere: the next write fails again, quietly
+        finally:
+            os.close(devnull)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._stream, name)
+
+
 def main() -> None:
     sigterm_as_interrupt()
+    sys.stdout = ClosedPipeSafe(sys.stdout)  # type: ignore[assignment]
+    sys.stderr = ClosedPipeSafe(sys.stderr)  # type: ignore[assignment]
     try:
         app()
-    except KeyboardInterrupt:
-        stderr.print("interrupted")
+    except KeyboardInterrupt:  # outside a command (while parsing its options)
+        print_note("interrupted")
         sys.exit(130)

@@ -9,6 +9,8 @@ from typing import TYPE_CHECKING
 from pnoise_cli.errors import UsageError
 
 if TYPE_CHECKING:
+    from sqlalchemy.orm import Session
+
     from pnoise_cli.cli.app import RunStatus
     from pnoise_cli.report.compare import CompareFilters
 
@@ -50,3 +52,54 @@ def group_fields(by: str | None) -> list[str]:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     return fields
+
+
+#: The filter options of compare and report whose values are registry names: (filter field,
+#: option, registry table).
+NAMED_FILTERS = (
+    ("env", "--env", "ENVS"),
+    ("agent", "--agent", "AGENTS"),
+    ("explorer", "--explore", "EXPLORERS"),
+)
+
+
+def check_filter_names(session: Session, filters: CompareFilters) -> None:
+    """A ``--env``, ``--agent`` or ``--explore`` value that no stored run has and the registry
+    does not know is a typo: one line and exit 2 naming it, rather than "no finished runs match".
+    An env key ("Chain-v0(n=20)") is known when its env id is. The registry (torch: seconds) is
+    imported only for a value no stored run has."""
+    from sqlalchemy import or_, select
+
+    from storage.models import Run
+
+    columns = {"env": (Run.env_id, Run.env_key), "agent": (Run.agent,), "explorer": (Run.explorer,)}
+    for field_name, option, table_name in NAMED_FILTERS:
+        for name in getattr(filters, field_name) or []:
+            stored = select(Run.id).where(or_(*(c == name for c in columns[field_name]))).limit(1)
+            if session.execute(stored).first() is None:
+                check_registry_name(session, option, table_name, name)
+
+
+def check_registry_name(session: Session, option: str, table_name: str, name: str) -> None:
+    """Raise the UsageError for ``option name`` when the registry does not know ``name``."""
+    import pnoise_cli.registry as registry
+
+    table = getattr(registry, table_name)
+    if option == "--env" and name.endswith(")") and "(" in name:
+        known = name.partition("(")[0] in table  # an env key: the env id with its kwargs
+    else:
+        known = name in table
+    if known:
+        return
+    if option != "--env":
+        raise UsageError(f"unknown {option} {name!r}; choose one of: {', '.join(table)}")
+    from sqlalchemy import select
+
+    from storage.models import Run
+
+    stored = sorted(session.scalars(select(Run.env_id).distinct()))
+    has = f"this database has runs of: {', '.join(stored)}" if stored else "this database has no runs"
+    raise UsageError(
+        f"unknown --env {name!r}: not an env id (`pnoise list` shows them) nor an env key such as "
+        f"'Chain-v0(n=20)'; {has}"
+    )

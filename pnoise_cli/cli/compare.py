@@ -17,10 +17,10 @@ from pnoise_cli.cli.app import (
     TagFilter,
     app,
     choice_option,
-    stdout,
     user_errors,
 )
-from pnoise_cli.cli.common import compare_filters, group_fields
+from pnoise_cli.cli.common import check_filter_names, compare_filters, group_fields
+from pnoise_cli.cli.output import show
 from pnoise_cli.errors import UsageError
 
 if TYPE_CHECKING:
@@ -67,7 +67,8 @@ def compare(
     filters = compare_filters(env, agent, explore, tag, status)
     fields = group_fields(by)
     fmt: Format = format_.value
-    with open_database(db, create=False) as database, database.session() as session:
+    with open_database(db, create=False, read_only=True) as database, database.session() as session:
+        check_filter_names(session, filters)
         try:
             if aggregate:
                 output = render_aggregate(
@@ -82,4 +83,4 @@ def compare(
     if isinstance(output, str):
         print(output)
     else:
-        stdout.print(output)
+        show(output)

@@ -5,11 +5,12 @@ from __future__ import annotations
 from typing import Annotated
 
 import typer
-from rich.markup import escape
 from rich.table import Table
+from rich.text import Text
 
 from pnoise_cli.cli.app import DbOption, app, stdout, user_errors
 from pnoise_cli.cli.common import use_software_rendering_by_default
+from pnoise_cli.cli.output import show
 from pnoise_cli.errors import UsageError
 
 
@@ -57,13 +58,16 @@ def eval_(
             record_frames=record_frames,
             device=device,
         )
-    table = Table(title=escape(f"evaluation {result.evaluation_id} of run {run_id} (explore {explore})"))
+    table = Table(title=Text(f"evaluation {result.evaluation_id} of run {run_id} (explore {explore})"))
     for column in ("Episode", "Return", "Length", "Solved"):
         table.add_column(column, justify="right", overflow="fold")
     for i, (ret, length, solved) in enumerate(result.episodes):
         table.add_row(str(i), f"{ret:.4g}", str(length), "yes" if solved else "no")
-    stdout.print(table)
+    show(table)
     stdout.print(
         f"mean return {result.mean_return:.4g}, median {result.median_return:.4g}, "
-        f"solved {result.solved}/{len(result.episodes)}"
+        f"solved {result.solved}/{len(result.episodes)}",
+        markup=False,
+        highlight=False,
+        soft_wrap=True,
     )

@@ -2,17 +2,25 @@
 
 from __future__ import annotations
 
+from rich.console import Group
 from rich.table import Table
+from rich.text import Text
 
-from pnoise_cli.cli.app import app, stdout, user_errors
+from pnoise_cli.cli.app import app, user_errors
+from pnoise_cli.cli.output import show
 
 
 @app.command(name="list")
 @user_errors
 def list_() -> None:
     """The registry: agents, explorers, environments, and which combinations work."""
-    for table in (agents_table(), explorers_table(), environments_table(), combinations_table()):
-        stdout.print(table)
+    show(Group(agents_table(), explorers_table(), environments_table(), combinations_table()))
+
+
+def row(*cells: str) -> list[Text]:
+    """Table cells as Text: a name or summary is never read as rich markup (a registered
+    explorer's summary may well hold "[0, 1]")."""
+    return [Text(cell) for cell in cells]
 
 
 def agents_table() -> Table:
@@ -22,7 +30,7 @@ def agents_table() -> Table:
     for column in ("name", "actions", "description"):
         table.add_column(column, overflow="fold")
     for spec in AGENTS.values():
-        table.add_row(spec.name, spec.action_kind, spec.summary)
+        table.add_row(*row(spec.name, spec.action_kind, spec.summary))
     return table
 
 
@@ -33,22 +41,24 @@ def explorers_table() -> Table:
     for column in ("name", "actions", "description"):
         table.add_column(column, overflow="fold")
     for spec in EXPLORERS.values():
-        table.add_row(spec.name, ", ".join(spec.action_kinds), spec.summary)
+        table.add_row(*row(spec.name, ", ".join(spec.action_kinds), spec.summary))
     return table
 
 
 def environments_table() -> Table:
-    from pnoise_cli.registry import ENVS
+    from pnoise_cli.registry import ENVS, kwarg_range
 
     table = Table(title="environments")
     for column in ("id", "family", "actions", "kwargs", "description"):
         table.add_column(column, overflow="fold")
     for spec in ENVS.values():
         kwargs = ", ".join(
-            f"{k}={v.default} (>= {v.minimum:g})" if v.minimum is not None else f"{k}={v.default}"
+            f"{k}={v.default} ({kwarg_range(k, v)})"
+            if v.minimum is not None or v.maximum is not None
+            else f"{k}={v.default}"
             for k, v in spec.kwargs.items()
         )
-        table.add_row(spec.id, spec.family, spec.action_kind, kwargs, spec.summary)
+        table.add_row(*row(spec.id, spec.family, spec.action_kind, kwargs, spec.summary))
     return table
 
 
@@ -59,7 +69,7 @@ def combinations_table() -> Table:
     table = Table(title="valid combinations (agent x explorer, per action kind)")
     table.add_column("agent", overflow="fold")
     for explorer_name in EXPLORERS:
-        table.add_column(explorer_name, justify="center", overflow="fold")
+        table.add_column(Text(explorer_name), justify="center", overflow="fold")
     for agent_name, agent in AGENTS.items():
         env_id = next(
             env_id
@@ -67,7 +77,9 @@ def combinations_table() -> Table:
             if env.action_kind == agent.action_kind and (not agent.families or env.family in agent.families)
         )
         table.add_row(
-            agent_name,
-            *("yes" if combination_problem(agent_name, e, env_id) is None else "-" for e in EXPLORERS),
+            *row(
+                agent_name,
+                *("yes" if combination_problem(agent_name, e, env_id) is None else "-" for e in EXPLORERS),
+            )
         )
     return table

@@ -1,5 +1,8 @@
 """`pnoise sweep`: a grid of agents x explorers x env kwargs x seeds, one process per running cell;
-cells already finished are skipped, so running the same sweep again fills in what is missing."""
+cells already finished are skipped, so running the same sweep again fills in what is missing.
+
+Each worker claims its cell in the database right before training it (``sweep_worker``), so
+sweeps that overlap, on one machine or many, train each cell once."""
 
 from __future__ import annotations
 
@@ -47,11 +50,11 @@ def sweep(
     """Run a grid of agents x explorers x env kwargs x seeds; cells already finished are skipped,
     so running the same sweep again fills in only what is missing."""
     from pnoise_cli.registry import env_key
+    from storage.claims import held_cells
     from storage.db import open_database
     from storage.run_store import find_finished
 
-    if seeds < 1:
-        raise UsageError(f"--seeds must be >= 1, got {seeds}")
+    check_seeds(first_seed, seeds)
     if jobs < 1:
         raise UsageError(f"--jobs must be >= 1, got {jobs}")
     configs = sweep_configs(
@@ -67,8 +70,15 @@ def sweep(
     )
     with open_database(db) as database:
         todo = [c for c in configs if find_finished(database, c.config_hash()) is None]
+        claimed = held_cells(database)
+    # Cells another sweep trains now stay in the list: each worker checks its cell again right
+    # before it would start it (that sweep may yet fail or be interrupted, releasing the cell).
+    busy = sum(c.config_hash() in claimed for c in todo)
     stdout.print(
         f"sweep: {len(configs)} cells, {len(configs) - len(todo)} already finished, {len(todo)} to run"
+        + (f" ({busy} of them claimed by another sweep now)" if busy else ""),
+        highlight=False,
+        soft_wrap=True,
     )
     if dry_run or not todo:
         for c in todo:
@@ -79,7 +89,24 @@ def sweep(
         return
     failures = run_cells(todo, db, tag, jobs)
     if failures:
-        raise UsageError(f"{failures} of {len(todo)} sweep cells failed (marked failed in the database)")
+        # Not "marked failed in the database": a cell can fail before its run row exists.
+        raise UsageError(f"{failures} of {len(todo)} sweep cells failed (each one's error is above)")
+
+
+def check_seeds(first_seed: int, seeds: int) -> None:
+    """Seeds first_seed .. first_seed + seeds - 1, all within 0 .. MAX_SEED, before any cell is
+    resolved: the last one out of range would otherwise fail only when its cell came to run."""
+    from pnoise_cli.registry import MAX_SEED
+
+    if seeds < 1:
+        raise UsageError(f"--seeds must be >= 1, got {seeds}")
+    if first_seed < 0:
+        raise UsageError(f"--first-seed must be >= 0, got {first_seed}")
+    if first_seed + seeds - 1 > MAX_SEED:
+        raise UsageError(
+            f"--first-seed {first_seed} with --seeds {seeds} goes past the largest seed,"
+            f" 2**63 - 1 = {MAX_SEED} (a 64-bit integer)"
+        )
 
 
 def sweep_configs(
@@ -144,7 +171,10 @@ def sweep_axes(env_kwargs: list[str]) -> list[dict[str, Any]]:
         key, sep, values = item.partition("=")
         if not sep or not key.strip() or not values.strip():
             raise UsageError(f"malformed --env-kwarg {item!r}: expected key=v1,v2,..., e.g. n=10,20,50")
-        axes[key.strip()] = [parse_literal(v) for v in split_list(values, f"env-kwarg {key.strip()}=")]
+        name = key.strip()
+        if name in axes:
+            raise UsageError(f"--env-kwarg {name} is given twice; give its values once, comma-separated")
+        axes[name] = [parse_literal(v) for v in split_list(values, f"env-kwarg {name}=")]
     keys = list(axes)
     return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*axes.values())]
 
@@ -175,15 +205,6 @@ def sweep_grid(
 
 # -- running the cells ---------------------------------------------------------------------------
 
-#: Set by the sweep when it is interrupted; a worker checks it before starting a cell (the pool
-#: hands a worker its next cell before the current one ends, so cancelling futures is not enough).
-_sweep_stopped: Any = None
-
-
-def init_sweep_worker(stopped: Any) -> None:
-    global _sweep_stopped
-    _sweep_stopped = stopped
-
 
 def stop_workers(pool: ProcessPoolExecutor, stopped: Any) -> None:
     """The sweep itself was interrupted. Ctrl-C in a terminal reaches the workers too (one process
@@ -200,29 +221,14 @@ def stop_workers(pool: ProcessPoolExecutor, stopped: Any) -> None:
             process.terminate()
 
 
-def run_one_cell(
-    config: RunConfig, db: str | None, tag: str | None
-) -> tuple[int, str, bool, int | None] | None:
-    """Worker entry point: train one cell quietly in this process (None: the sweep was stopped
-    before this cell started, so no run was made)."""
-    from pnoise_cli.cli.signals import sigterm_as_interrupt
-    from pnoise_cli.training.loop import train
-    from storage.db import open_database
-
-    if _sweep_stopped is not None and _sweep_stopped.is_set():
-        return None
-    sigterm_as_interrupt()
-    with open_database(db) as database:
-        result = train(config, database, tag=tag, show_progress=False)
-    return result.run_id, result.status, result.solved, result.episodes_to_solve
-
-
 def run_cells(todo: list[RunConfig], db: str | None, tag: str | None, jobs: int) -> int:
     """Train the cells in ``jobs`` worker processes, one line per cell as it ends; returns how
     many failed."""
     import multiprocessing
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from pnoise_cli.cli.sweep_worker import init_sweep_worker, run_one_cell
 
     failures = 0
     progress = Progress(
@@ -263,14 +269,19 @@ def cell_label(config: RunConfig) -> str:
 def report_cell(progress: Progress, future: Future[Any], label: str) -> bool:
     """Print how one cell ended; False when it failed."""
     try:
-        result = future.result()
-        assert result is not None  # only a stopped sweep skips cells
-        run_id, status, solved, to_solve = result
+        outcome = future.result()
+        assert outcome is not None  # only a stopped sweep skips cells
     except Exception as exc:
         progress.console.print(
             Text.assemble(("failed", "red"), f": {label}: {type(exc).__name__}: {exc}"), highlight=False
         )
         return False
-    outcome = f"solved at {to_solve}" if solved else "unsolved"
-    progress.console.print(f"run {run_id} {status}: {label} {outcome}", markup=False, highlight=False)
+    if outcome.status == "skipped":
+        line = f"skipped: {label}: {outcome.note}"
+    else:
+        result = f"solved at {outcome.episodes_to_solve}" if outcome.solved else "unsolved"
+        line = f"run {outcome.run_id} {outcome.status}: {label} {result}"
+        if outcome.note:
+            line += f" ({outcome.note})"
+    progress.console.print(line, markup=False, highlight=False)
     return True

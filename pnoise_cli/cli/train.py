@@ -6,12 +6,12 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from pnoise_cli.cli.app import DbOption, DeviceOption, app, stdout, user_errors
+from pnoise_cli.cli.app import DbOption, DeviceOption, app, print_note, stdout, user_errors
 from pnoise_cli.cli.common import use_software_rendering_by_default
 from pnoise_cli.errors import UsageError
 
 if TYPE_CHECKING:
-    from pnoise_cli.training.loop import TrainResult
+    from pnoise_cli.training.loop import Trainer, TrainResult
     from pnoise_cli.training.record_policy import RecordPolicy
 
 
@@ -57,7 +57,7 @@ def train(
         use_software_rendering_by_default()
     from pnoise_cli.config.run_config import parse_assignments
     from pnoise_cli.registry import records_frames, resolve_config
-    from pnoise_cli.training.loop import train as train_run
+    from pnoise_cli.training.loop import Trainer
     from storage.db import open_database
 
     config = resolve_config(
@@ -72,20 +72,40 @@ def train(
         device=device,
     )
     policy = record_policy(record, record_frames, env)
-    with open_database(db) as database:
-        result = train_run(
-            config,
-            database,
-            name=name,
-            tag=tag,
-            record=policy,
-            record_frames=policy.active and records_frames(config.env.id, record_frames),
-            show_progress=not quiet,
-        )
+    trainer: Trainer | None = None
+    try:
+        with open_database(db) as database:
+            trainer = Trainer(
+                config,
+                database,
+                name=name,
+                tag=tag,
+                record=policy,
+                record_frames=policy.active and records_frames(config.env.id, record_frames),
+                show_progress=not quiet,
+            )
+            result = trainer.run()
+    except KeyboardInterrupt:
+        if trainer is None:
+            raise  # before the run was stored: user_errors says "interrupted"
+        # The run is stored, marked interrupted, with all it wrote: say which one, in quiet mode too.
+        print_interrupted(trainer, quiet)
+        raise typer.Exit(130) from None
     if quiet:
         print(result.run_id)
     else:
         print_result(result)
+
+
+def print_interrupted(trainer: Trainer, quiet: bool) -> None:
+    """The run id on stdout (as -q prints it: a script reads it there) and an "interrupted"
+    line on stderr."""
+    episodes = trainer.train_episodes
+    print(trainer.run_id if quiet else f"run id: {trainer.run_id}", flush=True)
+    print_note(
+        f"interrupted: run {trainer.run_id} is stored as interrupted after {episodes} training "
+        f"episode{'' if episodes == 1 else 's'}, with everything it wrote"
+    )
 
 
 def record_policy(record: str | None, record_frames: bool, env: str) -> RecordPolicy:
@@ -113,6 +133,9 @@ def print_result(result: TrainResult) -> None:
     final = "n/a" if result.final_eval_return is None else f"{result.final_eval_return:.4g}"
     stdout.print(
         f"run {result.run_id} {result.status}: {outcome}, {result.total_steps} steps, "
-        f"final eval return {final}"
+        f"final eval return {final}",
+        markup=False,
+        highlight=False,
+        soft_wrap=True,
     )
-    stdout.print(f"run id: {result.run_id}")
+    stdout.print(f"run id: {result.run_id}", markup=False, highlight=False, soft_wrap=True)

@@ -107,13 +107,18 @@ def parse_literal(text: str) -> Any:
 
 
 def parse_assignments(items: list[str], what: str) -> dict[str, Any]:
-    """Parse ``key=value`` strings; a malformed one is a UsageError naming the option."""
+    """Parse ``key=value`` strings; a malformed one, or a key given twice (which value was
+    meant?), is a UsageError naming the option."""
     parsed: dict[str, Any] = {}
+    given: dict[str, str] = {}
     for item in items:
         key, sep, value = item.partition("=")
         key = key.strip()
         if not sep or not key or not value.strip():
             raise UsageError(f"malformed {what} {item!r}: expected key=value, e.g. {what} n=20")
+        if key in given:
+            raise UsageError(f"{what} {key} is given twice ({given[key]!r} and {item!r}); give it once")
+        given[key] = item
         parsed[key] = parse_literal(value)
     return parsed
 
@@ -177,7 +182,9 @@ def setting_section(config: RunConfig, key: str) -> str | None:
 
 def apply_overrides(config: RunConfig, overrides: dict[str, Any]) -> None:
     """Apply ``--set`` overrides in place. ``section.key`` or a bare key that is unambiguous; a key
-    this config does not have is a UsageError listing the ones it has."""
+    this config does not have is a UsageError listing the ones it has, and so is one setting named
+    twice (``gamma`` and ``agent.gamma``, or a setting and its alias)."""
+    named: dict[str, str] = {}
     for given, value in overrides.items():
         key = SETTING_ALIASES.get(given, given)
         section_name = setting_section(config, key)
@@ -187,4 +194,8 @@ def apply_overrides(config: RunConfig, overrides: dict[str, Any]) -> None:
             )
         target = getattr(config, section_name)
         field_name = key.partition(".")[2] if "." in key else key
+        setting = f"{section_name}.{field_name}"
+        if setting in named:
+            raise UsageError(f"--set {named[setting]} and --set {given} both set {setting}; give it once")
+        named[setting] = given
         setattr(target, field_name, _coerce(value, _field_types(target)[field_name], given))

@@ -8,9 +8,12 @@ the run's solve rule alone.
 
 from __future__ import annotations
 
+import pickle
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import partial
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -39,8 +42,9 @@ from pnoise_cli.training.record_policy import RecordPolicy
 from pnoise_cli.training.recording import EpisodeTrace, Recorder
 from pnoise_cli.training.vector_env import env_slice
 from storage.db import Database
-from storage.models import Episode
+from storage.models import Checkpoint, Episode
 from storage.run_store import RunStore, add_evaluation, get_run, latest_checkpoint
+from storage.verify import MISSING, check_file
 
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes use a stream apart from training's
 
@@ -71,9 +75,7 @@ def evaluate_run(
     checkpoint = latest_checkpoint(db, run_id)
     if checkpoint is None:
         raise UsageError(f"run {run_id} has no checkpoint to evaluate (status {run.status})")
-    path = db.data_dir / checkpoint.path
-    if not path.is_file():
-        raise UsageError(f"run {run_id}'s checkpoint file {path} is missing")
+    path = checked_checkpoint_file(db, run_id, checkpoint)
     if explore not in EXPLORERS:
         raise UsageError(f"unknown explorer {explore!r}; choose one of: {', '.join(EXPLORERS)}")
     config = config_from_dict(run.config)
@@ -84,7 +86,7 @@ def evaluate_run(
         raise UsageError(f"cannot evaluate run {run_id} with --explore {explore}: {problem}")
 
     record_frames = record and records_frames(config.env.id, record_frames)
-    state = torch.load(path, map_location="cpu", weights_only=False)
+    state = load_checkpoint(run_id, path)
     eval_seed = config.seed + EVAL_SEED_OFFSET if seed is None else seed
     seeds = Seeds.from_seed(eval_seed)
     env = make_env(config, render=record_frames)
@@ -134,6 +136,33 @@ def evaluate_run(
         median_return=float(np.median(returns)),
         solved=sum(bool(r["solved"]) for r in rows),
     )
+
+
+def checked_checkpoint_file(db: Database, run_id: int, checkpoint: Checkpoint) -> Path:
+    """The checkpoint's file, once its bytes match the sha256 its row stores: a truncated or
+    overwritten file would otherwise reach torch.load and end in an UnpicklingError traceback."""
+    path = db.data_dir / checkpoint.path
+    problem = check_file(path, checkpoint.sha256)
+    if problem is None:
+        return path
+    if problem.kind == MISSING:
+        raise UsageError(f"run {run_id}'s checkpoint file {path} is missing; run `pnoise verify`")
+    raise UsageError(
+        f"run {run_id}'s checkpoint file {path} is corrupt ({problem.detail}); run `pnoise verify`"
+    )
+
+
+def load_checkpoint(run_id: int, path: Path) -> dict[str, Any]:
+    """``torch.load`` of a checkpoint whose sha256 matched: it can still fail (e.g. written by an
+    incompatible torch), and that is one line too."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except (pickle.UnpicklingError, EOFError, RuntimeError, ValueError, OSError, zipfile.BadZipFile) as exc:
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UsageError(f"cannot load run {run_id}'s checkpoint file {path}: {reason}") from exc
+    if not isinstance(state, dict) or "agent" not in state:
+        raise UsageError(f"run {run_id}'s checkpoint file {path} holds no agent state")
+    return state
 
 
 def explorer_action(explorer: VectorExplorer, obs: Any) -> Any:

@@ -26,6 +26,7 @@ from pnoise_cli.registry.explorers import (
     unregister_explorer,
 )
 from pnoise_cli.registry.resolve import (
+    MAX_SEED,
     apply_device,
     combination_problem,
     config_from_dict,
@@ -33,6 +34,7 @@ from pnoise_cli.registry.resolve import (
     env_key,
     explorer_config,
     finish_config,
+    kwarg_range,
     resolve_config,
 )
 from pnoise_cli.registry.specs import AgentSpec, EnvEntry, EnvFamily, KwargSpec
@@ -43,6 +45,7 @@ __all__ = [
     "ENVS",
     "EXPLORERS",
     "FAMILIES",
+    "MAX_SEED",
     "AgentSpec",
     "EnvEntry",
     "EnvFamily",
@@ -59,6 +62,7 @@ __all__ = [
     "env_key",
     "explorer_config",
     "finish_config",
+    "kwarg_range",
     "make_env",
     "parameter_noise_explorers",
     "records_frames",

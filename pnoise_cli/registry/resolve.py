@@ -10,12 +10,17 @@ from typing import Any
 
 from pnoise_cli.agents.base import Agent
 from pnoise_cli.config.agents import DEVICES, device_problem
+from pnoise_cli.config.memory import check_memory
 from pnoise_cli.config.run_config import EnvConfig, ProtocolConfig, RunConfig, apply_overrides
 from pnoise_cli.errors import UsageError
 from pnoise_cli.registry.agents import AGENTS
 from pnoise_cli.registry.envs import ENVS, FAMILIES
 from pnoise_cli.registry.explorers import EXPLORERS
 from pnoise_cli.registry.specs import EnvEntry, KwargSpec
+
+#: The largest seed: runs.seed is a 64-bit signed integer in the database (numpy's SeedSequence
+#: would take a larger one, but it could not be stored).
+MAX_SEED = 2**63 - 1
 
 
 def combination_problem(agent: str, explorer: str, env_id: str) -> str | None:
@@ -62,15 +67,30 @@ def _kwarg_value(entry: EnvEntry, name: str, kwarg: KwargSpec, value: Any) -> An
         raise UsageError(f"--env-kwarg {name}: expected an integer, got {value!r}")
     if kwarg.type is float and (isinstance(value, bool) or not isinstance(value, int | float)):
         raise UsageError(f"--env-kwarg {name}: expected a number, got {value!r}")
-    if kwarg.minimum is not None and value < kwarg.minimum:
+    too_small = kwarg.minimum is not None and value < kwarg.minimum
+    too_large = kwarg.maximum is not None and value > kwarg.maximum
+    if too_small or too_large:
         raise UsageError(
-            f"--env-kwarg {name}={value} is out of range: {entry.id} needs {name} >= {kwarg.minimum:g}"
-        )
-    if kwarg.maximum is not None and value > kwarg.maximum:
-        raise UsageError(
-            f"--env-kwarg {name}={value} is out of range: {entry.id} needs {name} <= {kwarg.maximum:g}"
+            f"--env-kwarg {name}={value} is out of range: {entry.id} needs {kwarg_range(name, kwarg)}"
         )
     return value
+
+
+def _bound(value: float) -> str:
+    """A bound as written: 1000000, not the 1e+06 of ``:g``; 0.5 as 0.5."""
+    return str(int(value)) if float(value).is_integer() else f"{value:g}"
+
+
+def kwarg_range(name: str, kwarg: KwargSpec) -> str:
+    """The values env kwarg ``name`` accepts: "4 <= n <= 100000", "n >= 4", or "any n"."""
+    low, high = kwarg.minimum, kwarg.maximum
+    if low is not None and high is not None:
+        return f"{_bound(low)} <= {name} <= {_bound(high)}"
+    if low is not None:
+        return f"{name} >= {_bound(low)}"
+    if high is not None:
+        return f"{name} <= {_bound(high)}"
+    return f"any {name}"
 
 
 def resolve_env_kwargs(entry: EnvEntry, given: Mapping[str, Any]) -> dict[str, Any]:
@@ -146,6 +166,8 @@ def default_config(
         raise UsageError(f"{agent} + {explorer} on {env_id} cannot work: {problem}")
     if seed < 0:
         raise UsageError(f"--seed must be >= 0, got {seed}")
+    if seed > MAX_SEED:
+        raise UsageError(f"--seed must be <= 2**63 - 1 = {MAX_SEED} (a 64-bit integer), got {seed}")
     config = RunConfig(
         agent_name=agent,
         explorer_name=explorer,
@@ -171,6 +193,10 @@ def finish_config(config: RunConfig, overrides: dict[str, Any], device: str | No
     config.protocol.check()
     config.agent.check()
     config.explorer.check()
+    # Before anything is allocated or stored: a run too large for this machine is refused here.
+    check_memory(
+        config, ENVS[config.env.id].family, perturbs_policy=EXPLORERS[config.explorer_name].perturbs_policy
+    )
     return config
 
 

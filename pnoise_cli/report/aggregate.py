@@ -468,10 +468,13 @@ def _is_numeric(index: int, columns: Sequence[str]) -> bool:
 
 
 def render_aggregate_table(agg: Aggregate) -> RenderableType:
-    """Two rich tables (IQM per group, P(X > Y) per pair) and the notes."""
+    """Two rich tables (IQM per group, P(X > Y) per pair) and the notes. Columns fold a long
+    value rather than cut it (a cut number would be a wrong one)."""
     scores = Table(title="pnoise compare --aggregate: IQM of normalized scores")
     for i, name in enumerate(_score_header(agg)):
-        scores.add_column(Text(name), justify="right" if _is_numeric(i, SCORE_COLUMNS) else "left")
+        scores.add_column(
+            Text(name), justify="right" if _is_numeric(i, SCORE_COLUMNS) else "left", overflow="fold"
+        )
     for row in agg.scores:
         scores.add_row(*(Text(c) for c in score_cells(row)))
     parts: list[RenderableType] = [scores]
@@ -479,7 +482,9 @@ def render_aggregate_table(agg: Aggregate) -> RenderableType:
         improvements = Table(title="Probability of improvement")
         for i, name in enumerate(_improvement_header(agg)):
             improvements.add_column(
-                Text(name), justify="right" if _is_numeric(i, IMPROVEMENT_COLUMNS) else "left"
+                Text(name),
+                justify="right" if _is_numeric(i, IMPROVEMENT_COLUMNS) else "left",
+                overflow="fold",
             )
         for pair in agg.improvements:
             improvements.add_row(*(Text(c) for c in improvement_cells(pair)))

@@ -14,14 +14,19 @@ only when every current run is below every baseline run). Rule 1 keeps a cell wh
 drop from being flagged on a shift elsewhere in the distribution. With ``correction="holm"`` the
 p-values are Holm-adjusted over all tested cells, which bounds the chance of any false alarm by
 alpha when many cells are checked (at the cost of power with few seeds). Cells of the baseline that
-have no current runs are not regressions; ``missing_cells`` lists them.
+have no current runs are not regressions; ``missing_cells`` lists them. A check that compared no
+cell at all (an empty baseline, or none of its cells has runs now) proves nothing:
+``compare_with_baseline`` says so (``BaselineCheck.compared == 0``) and the CLI fails it.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import os
+import tempfile
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, fields
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
@@ -88,8 +93,18 @@ def _cells(
     return cells
 
 
+def cells_of(session: Session, filters: CompareFilters, by: Sequence[str] = DEFAULT_BY) -> int:
+    """How many cells a baseline saved with ``filters`` and ``by`` would hold."""
+    return len(_cells(session, filters, check_by(by)))
+
+
 def _key(env_key: str, group: dict[str, Any], by: Sequence[str]) -> tuple[Any, ...]:
     return (env_key, *(hashable(group.get(name)) for name in by))
+
+
+def cell_name(cell: dict[str, Any]) -> str:
+    """A baseline cell as a user reads it: ``"env_key [field=value, ...]"``."""
+    return f"{cell['env_key']} [{', '.join(f'{k}={v}' for k, v in cell['group'].items())}]"
 
 
 def save_baseline(
@@ -110,31 +125,103 @@ def save_baseline(
         "cells": cells,
     }
     path = Path(path)
-    path.write_text(json.dumps(document, indent=2) + "\n")
+    write_atomically(path, json.dumps(document, indent=2) + "\n")
     return path
 
 
-def load_baseline(path: Path | str) -> dict[str, Any]:
-    """The baseline document; ValueError with a one-line reason for a file that is not one."""
+def write_atomically(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file beside it, renamed over ``path`` once
+    complete: a full disk or a kill leaves the old file (or none), never half a baseline.
+    Raises OSError, with the temporary file removed."""
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
     try:
-        document = json.loads(Path(path).read_text())
+        with os.fdopen(handle, "w", encoding="utf-8") as file:
+            file.write(text)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def load_baseline(path: Path | str) -> dict[str, Any]:
+    """The baseline document, checked; ValueError with a one-line reason for a file that is not
+    one (not JSON, not a baseline, a newer version, or a field of the wrong shape)."""
+    try:
+        document = json.loads(Path(path).read_text(encoding="utf-8"))
     except OSError as exc:
-        raise ValueError(f"cannot read baseline {path}: {exc.strerror}") from exc
+        raise ValueError(f"cannot read baseline {path}: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path} is not a pnoise baseline: it is not UTF-8 text") from exc
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path} is not JSON: {exc.msg} (line {exc.lineno})") from exc
+        raise ValueError(f"{path} is not a pnoise baseline: not JSON ({exc.msg}, line {exc.lineno})") from exc
     if not isinstance(document, dict) or "pnoise_baseline" not in document:
-        raise ValueError(f"{path} is not a pnoise baseline (write one with save_baseline)")
-    if document["pnoise_baseline"] > BASELINE_VERSION:
-        raise ValueError(
-            f"{path} was written by a newer pnoise (baseline version {document['pnoise_baseline']})"
-        )
+        raise ValueError(f"{path} is not a pnoise baseline (write one with pnoise report --save-baseline)")
+    version = document["pnoise_baseline"]
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise ValueError(f"{path} is not a pnoise baseline: pnoise_baseline is {version!r}, not a version")
+    if version > BASELINE_VERSION:
+        raise ValueError(f"{path} was written by a newer pnoise (baseline version {version})")
+    problem = _shape_problem(document)
+    if problem:
+        raise ValueError(f"{path} is not a pnoise baseline: {problem}")
     return document
+
+
+def _shape_problem(document: dict[str, Any]) -> str | None:
+    """What is wrong with the fields a check reads (by, filters, cells), or None."""
+    by = document.get("by", list(DEFAULT_BY))
+    if not isinstance(by, list) or not all(isinstance(name, str) for name in by):
+        return "'by' must be a list of field names"
+    try:
+        check_by(by)
+    except ValueError as exc:
+        return f"'by': {exc}"
+    filters = document.get("filters", {})
+    known = {f.name for f in fields(CompareFilters)}
+    if not isinstance(filters, dict) or not set(filters) <= known:
+        return f"'filters' must be an object with keys among {', '.join(sorted(known))}"
+    if not all(
+        v is None or (isinstance(v, list) and all(isinstance(i, str) for i in v)) for v in filters.values()
+    ):
+        return "each of 'filters' must be null or a list of strings"
+    cells = document.get("cells")
+    if not isinstance(cells, list):
+        return "'cells' must be a list"
+    for index, cell in enumerate(cells):
+        if not _is_cell(cell):
+            return f"cell {index} is not an object with env_key, group and final_returns (numbers)"
+    return None
+
+
+def _is_cell(cell: Any) -> bool:
+    if not isinstance(cell, dict) or not isinstance(cell.get("env_key"), str):
+        return False
+    returns = cell.get("final_returns")
+    return (
+        isinstance(cell.get("group"), dict)
+        and isinstance(returns, list)
+        and bool(returns)
+        and all(isinstance(r, int | float) and not isinstance(r, bool) and math.isfinite(r) for r in returns)
+    )
 
 
 def _filters_of(document: dict[str, Any], filters: CompareFilters | None) -> CompareFilters:
     if filters is not None:
         return filters
     return CompareFilters(**document.get("filters", {}))
+
+
+@dataclass(frozen=True)
+class BaselineCheck:
+    """What ``compare_with_baseline`` found: the regressions, how many of the baseline's cells
+    were compared (cells with current runs), and the names of those without current runs."""
+
+    cells: int  # cells in the baseline
+    compared: int
+    regressions: list[Regression] = field(default_factory=list)
+    missing: list[str] = field(default_factory=list)
 
 
 def check_against_baseline(
@@ -148,13 +235,28 @@ def check_against_baseline(
     """The cells of the baseline at ``path`` that got significantly worse (see the module
     docstring for the rule). Current runs are selected with ``filters``, by default the filters the
     baseline was saved with, and grouped by the baseline's ``by``. Sorted by env key and group."""
+    return compare_with_baseline(session, path, filters, alpha=alpha, correction=correction).regressions
+
+
+def compare_with_baseline(
+    session: Session,
+    path: Path | str,
+    filters: CompareFilters | None = None,
+    *,
+    alpha: float = ALPHA,
+    correction: Literal["none", "holm"] = "none",
+) -> BaselineCheck:
+    """``check_against_baseline`` with the count of cells compared and the missing cells, from
+    one reading of the baseline and one query. ``compared == 0`` means the check proved nothing."""
     document = load_baseline(path)
     by = check_by(document.get("by", DEFAULT_BY))
     current = _cells(session, _filters_of(document, filters), by)
     tested: list[tuple[dict[str, Any], list[float], list[float], float]] = []
+    missing: list[str] = []
     for cell in document["cells"]:
         now = current.get(_key(cell["env_key"], cell["group"], by))
         if now is None:
+            missing.append(cell_name(cell))
             continue
         base, cur = cell["final_returns"], now["final_returns"]
         p = mann_whitney_less(cur, base)
@@ -181,17 +283,13 @@ def check_against_baseline(
                     p_value=p,
                 )
             )
-    return sorted(regressions, key=lambda r: (r.env_key, json.dumps(r.group, sort_keys=True, default=str)))
+    regressions.sort(key=lambda r: (r.env_key, json.dumps(r.group, sort_keys=True, default=str)))
+    return BaselineCheck(
+        cells=len(document["cells"]), compared=len(tested), regressions=regressions, missing=missing
+    )
 
 
 def missing_cells(session: Session, path: Path | str, filters: CompareFilters | None = None) -> list[str]:
     """The baseline's cells without current runs (``"env_key [field=value, ...]"``): not
     regressions, but a check that silently skipped them would hide a deleted benchmark."""
-    document = load_baseline(path)
-    by = check_by(document.get("by", DEFAULT_BY))
-    current = _cells(session, _filters_of(document, filters), by)
-    return [
-        f"{cell['env_key']} [{', '.join(f'{k}={v}' for k, v in cell['group'].items())}]"
-        for cell in document["cells"]
-        if _key(cell["env_key"], cell["group"], by) not in current
-    ]
+    return compare_with_baseline(session, path, filters).missing

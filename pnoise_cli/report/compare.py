@@ -69,6 +69,11 @@ class CompareRow:
     Episode counts are training episodes. ``median_episodes_to_solve`` counts each unsolved run at
     its episode cap (``config.protocol.episodes``), so it is a lower bound whenever
     ``unsolved_at_cap`` > 0; ``cap`` is the largest cap among the cell's runs (None if unknown).
+    A run that did not finish (failed, interrupted, still running) and did not solve never reached
+    its cap: counting it there would claim episodes it never ran, and counting it where it stopped
+    would claim it solved. It is left out of the median and counted in ``stopped``, with the
+    training episodes it ran in ``stopped_at`` (shown as "stopped at 127"); the default filter
+    (finished runs) has none.
 
     For a SUCCESS_FAMILIES env, ``final_success_rate`` summarizes the runs' final-block success
     rates (in [0, 1]; over the runs with an evaluation block), and ``successful_eval_episodes`` /
@@ -94,6 +99,8 @@ class CompareRow:
     eval_episodes: int | None = None
     # The cell's (field, value) pairs of the ``by`` fields; with the default by, agent and explorer.
     group: tuple[tuple[str, Any], ...] = ()
+    stopped: int = 0  # unsolved runs that did not finish: not in median_episodes_to_solve
+    stopped_at: tuple[int, ...] = ()  # their training episodes, ascending
 
     @property
     def group_values(self) -> tuple[Any, ...]:
@@ -255,6 +262,7 @@ def _run_query(filters: CompareFilters, by: Sequence[str] = DEFAULT_BY) -> Any:
         Run.solved,
         Run.episodes_to_solve,
         Run.train_episodes,
+        Run.status,
         Run.config[("protocol", "episodes")].as_integer().label("cap"),
         solved_train.label("solved_train"),
         *_success_columns(),
@@ -320,17 +328,7 @@ def compare_rows(
     rows = []
     for key, runs in cells.items():
         env_key = key[0]
-        to_solve: list[float] = []
-        at_cap = 0
-        for run in runs:
-            if run.solved and run.episodes_to_solve is not None:
-                to_solve.append(run.episodes_to_solve)
-                continue
-            # An episode-capped run that never solved needed more than its cap; a step-capped
-            # protocol has no episode cap, so the episodes it did run are the bound instead.
-            bound = run.cap if run.cap is not None else run.train_episodes
-            to_solve.append(bound)
-            at_cap += 1
+        to_solve, at_cap, stopped_at = _episodes_to_solve(runs)
         caps = [run.cap for run in runs if run.cap is not None]
         first = runs[0]
         success = first.env_family in SUCCESS_FAMILIES  # one env per cell, so one family
@@ -357,10 +355,31 @@ def compare_rows(
                 successful_eval_episodes=sum(r.eval_successes or 0 for r in runs) if success else None,
                 eval_episodes=sum(r.eval_total or 0 for r in runs) if success else None,
                 group=tuple(zip(by, groups[key], strict=True)),
+                stopped=len(stopped_at),
+                stopped_at=tuple(sorted(stopped_at)),
             )
         )
     rows.sort(key=_row_sort_key)
     return rows
+
+
+def _episodes_to_solve(runs: Sequence[Any]) -> tuple[list[float], int, list[int]]:
+    """The values of the episodes-to-solve median, how many of them are at the cap, and the
+    training episodes of the unsolved runs that stopped before it (see CompareRow)."""
+    to_solve: list[float] = []
+    at_cap = 0
+    stopped_at: list[int] = []
+    for run in runs:
+        if run.solved and run.episodes_to_solve is not None:
+            to_solve.append(run.episodes_to_solve)
+        elif run.status != "finished":
+            stopped_at.append(int(run.train_episodes or 0))
+        else:
+            # An episode-capped run that never solved needed more than its cap; a step-capped
+            # protocol has no episode cap, so the episodes it did run are the bound instead.
+            to_solve.append(run.cap if run.cap is not None else run.train_episodes)
+            at_cap += 1
+    return to_solve, at_cap, stopped_at
 
 
 def _check_config_keys_found(by: Sequence[str], groups: Any) -> None:
@@ -441,15 +460,38 @@ def shows_success(rows: Sequence[CompareRow]) -> bool:
 
 def format_episodes_to_solve(row: CompareRow) -> str:
     """The median, flagged when unsolved runs were counted at the cap: "230 (1 at cap)"; with ">="
-    when the median itself rests on capped runs (at least half of them), ">=2000 (all at cap)"."""
+    when the median itself rests on capped runs (at least half of them), ">=2000 (all at cap)".
+    Unsolved runs that stopped before their cap (not in the median) follow: "230 (1 stopped at
+    127)", or "stopped at 127" alone when no run finished or solved."""
+    stopped = format_stopped(row)
     text = format_number(row.median_episodes_to_solve)
-    if row.unsolved_at_cap == 0 or row.median_episodes_to_solve is None:
-        return text
-    if row.unsolved_at_cap == row.runs:
-        return f">={text} (all at cap)"
-    # With half or more of the values censored at the cap, the median is a lower bound.
-    prefix = ">=" if 2 * row.unsolved_at_cap >= row.runs else ""
-    return f"{prefix}{text} ({row.unsolved_at_cap} at cap)"
+    if row.median_episodes_to_solve is None:
+        return stopped or text
+    counted = row.runs - row.stopped  # the values of the median
+    if row.unsolved_at_cap == 0:
+        capped = ""
+    elif row.unsolved_at_cap == counted:
+        text, capped = f">={text}", "all at cap"
+    else:
+        # With half or more of the values censored at the cap, the median is a lower bound.
+        text = f">={text}" if 2 * row.unsolved_at_cap >= counted else text
+        capped = f"{row.unsolved_at_cap} at cap"
+    notes = [note for note in (capped, stopped and f"{row.stopped} {stopped}") if note]
+    return f"{text} ({'; '.join(notes)})" if notes else text
+
+
+#: How many "stopped at" episode counts are listed before they are summarized as a range.
+STOPPED_LISTED = 3
+
+
+def format_stopped(row: CompareRow) -> str:
+    """ "stopped at 127", "stopped at 12, 127", "stopped at 12-900" (more than STOPPED_LISTED), or
+    "" when every run of the row finished or solved."""
+    if not row.stopped_at:
+        return ""
+    if len(row.stopped_at) > STOPPED_LISTED:
+        return f"stopped at {row.stopped_at[0]}-{row.stopped_at[-1]}"
+    return "stopped at " + ", ".join(str(n) for n in row.stopped_at)
 
 
 def by_of(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> tuple[str, ...]:
@@ -543,6 +585,7 @@ def to_records(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> l
             "episodes_to_solve_median": row.median_episodes_to_solve,
             "unsolved_at_cap": row.unsolved_at_cap,
             "cap": row.cap,
+            "stopped": row.stopped,
             "solved_train_episodes_median": row.median_solved_train_episodes,
             **_success_record(row),
         }
@@ -578,6 +621,7 @@ RECORD_FIELDS: tuple[str, ...] = (
     "episodes_to_solve_median",
     "unsolved_at_cap",
     "cap",
+    "stopped",
     "solved_train_episodes_median",
     "final_success_n",
     "final_success_median",
@@ -594,11 +638,10 @@ def render_table(rows: Sequence[CompareRow], by: Sequence[str] | None = None) ->
     success = shows_success(rows)
     table = Table(title="pnoise compare")
     # Text, not str: rich would read "[q25, q75]" (or brackets in an env key) as console markup.
-    # The group's names never wrap: a cell is found by them. Numbers may wrap in narrow terminals.
-    for index, name in enumerate(columns(by, success)):
-        table.add_column(
-            Text(name), justify="right" if name in NUMERIC_COLUMNS else "left", no_wrap=index <= len(by)
-        )
+    # Fold, never "…": a cut name or number is a wrong answer (a pipe gets plain rows instead,
+    # pnoise_cli.cli.output).
+    for name in columns(by, success):
+        table.add_column(Text(name), justify="right" if name in NUMERIC_COLUMNS else "left", overflow="fold")
     for row in rows:
         table.add_row(*(Text(cell) for cell in display_cells(row, by, success)))
     return table

@@ -55,6 +55,7 @@ from pnoise_cli.report.curves import (
 )
 from pnoise_cli.report.summary import database_summary
 from storage.models import Recording, Run
+from storage.verify import MISSING, FileProblem, check_recording
 
 REPORT_NAME = "report.html"
 
@@ -305,6 +306,9 @@ def _time(value: datetime | None) -> str:
 
 
 def _recordings_section(session: Session, filters: CompareFilters, data_dir: Path, out_dir: Path) -> str:
+    """Each recording with a link, its size and message counts; a missing or damaged file (size,
+    sha256 or MCAP summary not as its row stores) is flagged, and its stored numbers are not shown
+    as if they described it."""
     stmt = (
         select(Recording, Run.env_key)
         .join(Run, Run.id == Recording.run_id)
@@ -312,30 +316,63 @@ def _recordings_section(session: Session, filters: CompareFilters, data_dir: Pat
         .order_by(Recording.run_id, Recording.phase.desc(), Recording.episode_index)
     )
     rows = []
+    bad = 0
     for rec, env_key in session.execute(stmt):
         target = data_dir / rec.path
-        href = quote(Path(os.path.relpath(target, out_dir)).as_posix())
-        exists = target.exists()
-        counts = ", ".join(f"{_e(topic)}: {n}" for topic, n in sorted((rec.message_counts or {}).items()))
+        problem = check_recording(target, rec.sha256, rec.size_bytes, rec.message_counts)
+        bad += problem is not None
         rows.append(
             [
                 f'<a href="#run-{rec.run_id}">{rec.run_id}</a>',
                 _e(env_key),
                 _e(rec.phase),
                 _e(rec.episode_index),
-                f'<a href="{href}">{_e(Path(rec.path).name)}</a>'
-                + ("" if exists else " <span class=warn>(missing)</span>"),
-                _e(f"{rec.size_bytes:,}"),
-                counts or "-",
+                _recording_link(target, out_dir, rec.path, problem),
+                _recording_size(target, rec.size_bytes, problem),
+                _recording_counts(rec.message_counts, problem),
             ]
         )
     if not rows:
         return "<p>No recordings.</p>"
-    return _table(
+    note = (
+        f"<p class=warn>{bad} of {len(rows)} recordings are missing or damaged"
+        " (<code>pnoise verify</code> lists every damaged file).</p>"
+        if bad
+        else ""
+    )
+    return note + _table(
         ["Run", "Env", "Phase", "Episode", "MCAP file", "Bytes", "Messages per topic"],
         rows,
         [True, False, False, True, False, True, False],
     )
+
+
+def _recording_link(target: Path, out_dir: Path, stored_path: str, problem: FileProblem | None) -> str:
+    href = quote(Path(os.path.relpath(target, out_dir)).as_posix())
+    link = f'<a href="{href}">{_e(Path(stored_path).name)}</a>'
+    if problem is None:
+        return link
+    if problem.kind == MISSING:
+        return f"{link} <span class=warn>(missing)</span>"
+    return f"{link} <span class=warn>(damaged: {_e(problem.detail)})</span>"
+
+
+def _recording_size(target: Path, stored: int, problem: FileProblem | None) -> str:
+    if problem is None:
+        return _e(f"{stored:,}")
+    if problem.kind == MISSING:
+        return "-"
+    try:
+        actual = target.stat().st_size
+    except OSError:
+        return "-"
+    return _e(f"{actual:,} ({stored:,} stored)") if actual != stored else _e(f"{actual:,}")
+
+
+def _recording_counts(counts: dict[str, Any] | None, problem: FileProblem | None) -> str:
+    if problem is not None:
+        return "-"  # the stored counts describe a file that is no longer there as it was
+    return ", ".join(f"{_e(topic)}: {n}" for topic, n in sorted((counts or {}).items())) or "-"
 
 
 def _filters_text(filters: CompareFilters, by: Sequence[str]) -> str:

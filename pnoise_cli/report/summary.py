@@ -90,18 +90,20 @@ def render_summary(summary: DatabaseSummary) -> RenderableType:
     if summary.total_runs == 0:
         return Text("the database holds no runs")
 
+    # Columns fold a long value rather than cut it: "2026-12…" is no time (a pipe gets plain
+    # rows instead, pnoise_cli.cli.output).
     status_table = Table(title="Runs by status")
-    status_table.add_column("Status")
-    status_table.add_column("Runs", justify="right")
+    status_table.add_column("Status", overflow="fold")
+    status_table.add_column("Runs", justify="right", overflow="fold")
     for status, n in summary.by_status.items():
         status_table.add_row(Text(status), str(n))
     status_table.add_row("total", str(summary.total_runs), style="bold")
 
     family_table = Table(title="Runs by env family")
-    family_table.add_column("Family")
+    family_table.add_column("Family", overflow="fold")
     for name in ("Runs", "Envs", "Agents", "Explorers", "Train episodes", "Env steps"):
-        family_table.add_column(name, justify="right")
-    family_table.add_column("Last activity (UTC)")
+        family_table.add_column(name, justify="right", overflow="fold")
+    family_table.add_column("Last activity (UTC)", overflow="fold")
     for f in summary.families:
         family_table.add_row(
             Text(f.env_family),  # Text: a name is never console markup

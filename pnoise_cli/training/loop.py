@@ -22,10 +22,14 @@ the Fetch tasks use 16, thesis 5.4.1.1), as stable-baselines3 and cleanrl do:
   evaluation returns) and stops there unless ``protocol.stop_when_solved`` is false.
 - The budget (``protocol.episodes``, ``protocol.steps``) is checked after every env step; an
   episode the budget cuts short is not stored.
+- However a run ends, ``close`` stores what it has and how it ended. A write that finds no room
+  (a full disk, a file-size limit) ends the run ``failed`` with that error stored where the
+  database can still take it, and surfaces as one line (``StorageFull``), not a traceback.
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -34,6 +38,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
+from sqlalchemy import func, select
 
 from pnoise_cli.agents.base import Agent
 from pnoise_cli.config.run_config import RunConfig
@@ -47,11 +52,28 @@ from pnoise_cli.training.record_policy import RecordPolicy
 from pnoise_cli.training.recording import EpisodeTrace, Recorder, small_frame
 from pnoise_cli.training.run_row import create_run_store
 from pnoise_cli.training.vector_env import EnvFactory, env_info, env_slice, make_vector_env
-from storage.db import Database
+from storage.db import Database, DatabaseError, no_room
+from storage.models import Episode
+from storage.run_store import RunStore
 
 HEARTBEAT_SECONDS = 5.0
+INTERRUPTED = "interrupted by the user (Ctrl-C or SIGTERM)"
 #: Vector steps between progress-bar updates (and after every finished episode).
 PROGRESS_EVERY_VECTOR_STEPS = 64
+
+
+class StorageFull(DatabaseError):
+    """A run could not store what it made: the disk is full or a file-size limit was hit. The
+    message is one line saying so and whether the run could still be marked failed."""
+
+
+def run_error(exc: BaseException, db: Database) -> str:
+    """The error text stored with a failed run: one line (for a write without room, what could
+    not be written and why; the traceback of a database error says nothing more useful)."""
+    full = no_room(exc)
+    if full is not None:
+        return full.describe(db.where, db.data_dir)
+    return f"{type(exc).__name__}: {exc}"
 
 
 @dataclass
@@ -139,6 +161,7 @@ class Trainer:
         self.running: list[RunningEpisode] = []
         self._metric_time, self._metric_step = time.perf_counter(), 0
         self._last_beat = time.monotonic()
+        self._checkpointed_step: int | None = None
 
     # -- the run's state ----------------------------------------------------------------------
 
@@ -363,6 +386,7 @@ class Trainer:
         save_checkpoint(
             self.db, self.store, self.agent, self.explorer, self.config, self.global_step, self.train_episodes
         )
+        self._checkpointed_step = self.global_step
 
     def heartbeat_if_due(self) -> None:
         if time.monotonic() - self._last_beat > HEARTBEAT_SECONDS:
@@ -400,28 +424,105 @@ class Trainer:
                 self.update_progress(progress)
             self.heartbeat_if_due()
 
-    def close(self, status: str, error: str | None) -> None:
+    def close(self, status: str, error: str | None, fault: BaseException | None = None) -> str:
         """Store what the run has, whatever the way it ended: pending rows, the final checkpoint,
-        the 'last' recording, the outcome."""
+        the 'last' recording, the outcome; returns the status stored.
+
+        ``fault``: the exception that ended the loop, if one did (``run`` re-raises it). Saving
+        the final checkpoint or recording can fail as well (a full disk): the run is then marked
+        failed with that error, which is raised. A fault that is a write without room raises
+        ``StorageFull`` (one line) instead, once the outcome is stored or could not be."""
+        own: Exception | None = None
+        unstored: Exception | None = None
+        stored = status
         try:
-            if self.global_step:  # whatever it learned, even before its first episode ended
-                self.checkpoint()
-            self.recorder.flush_last()
+            try:
+                # Whatever it learned, even before its first episode ended; once per step.
+                if self.global_step and self._checkpointed_step != self.global_step:
+                    self.checkpoint()
+                self.recorder.flush_last()
+            except Exception as exc:
+                own = exc
+                status, error = "failed", error or run_error(exc, self.db)
+            finally:
+                stored, unstored = self.store_outcome(status, error)
         finally:
-            self.store.finish(
-                status,
-                error,
-                total_steps=self.global_step,
-                train_episodes=self.train_episodes,
-                solved=self.solved,
-                episodes_to_solve=self.episodes_to_solve,
-                final_eval_return=self.final_eval_return,
-            )
             self.envs.close()
             self.eval_env.close()
+        self.raise_storage_full(fault or own, unstored)
+        if unstored is not None:
+            raise unstored
+        if own is not None:
+            raise own
+        return stored
+
+    def outcome(self) -> dict[str, Any]:
+        return {
+            "total_steps": self.global_step,
+            "train_episodes": self.train_episodes,
+            "solved": self.solved,
+            "episodes_to_solve": self.episodes_to_solve,
+            "final_eval_return": self.final_eval_return,
+        }
+
+    def store_outcome(self, status: str, error: str | None) -> tuple[str, Exception | None]:
+        """``store.finish``; where that finds no room, the outcome alone, without the buffered
+        rows that could not be written. Returns (the status stored, None) or (the status meant,
+        the error that kept it from being stored)."""
+        try:
+            return str(self.store.finish(status, error, **self.outcome()) or status), None
+        except Exception as exc:
+            if no_room(exc) is None:
+                raise
+            first = exc
+        lost = self.store.pending
+        if lost:
+            error = f"{error}; {lost} buffered episode and metric rows could not be stored"
+        outcome = self.outcome()
+        with contextlib.suppress(Exception):  # reading needs no room
+            outcome["train_episodes"] = self.stored_train_episodes()
+        for attempt in range(2):
+            if attempt:
+                # The log grows with every commit until a checkpoint copies it into the database
+                # file and lets it start over: where the file still has room, that makes room.
+                with contextlib.suppress(Exception):
+                    self.db.checkpoint_wal()
+            try:
+                # A store without the buffered rows: they cannot be written, the run's outcome
+                # can (the log often has room for its one small transaction).
+                return str(RunStore(self.db, self.run_id).finish(status, error, **outcome) or status), None
+            except Exception as exc:
+                if no_room(exc) is None:
+                    return status, exc
+        return status, first
+
+    def stored_train_episodes(self) -> int:
+        """Training episodes of this run in the database (fewer than counted when some could not
+        be written)."""
+        query = (
+            select(func.count())
+            .select_from(Episode)
+            .where(Episode.run_id == self.run_id, Episode.phase == "train")
+        )
+        with self.db.session() as session:
+            return int(session.scalar(query) or 0)
+
+    def raise_storage_full(self, fault: BaseException | None, unstored: Exception | None) -> None:
+        """One line (``StorageFull``) when what ended the run, or what kept its outcome from being
+        stored, is a write that found no room; it says whether the run is marked failed."""
+        culprit = next((e for e in (fault, unstored) if e is not None and no_room(e) is not None), None)
+        if culprit is None:
+            return
+        if unstored is None:
+            where = "the run is marked failed with this error"
+        else:
+            where = (
+                "nothing more can be written to the database, so the run is still marked running;"
+                " `pnoise reap` marks it failed later, once its heartbeat is old"
+            )
+        raise StorageFull(f"run {self.run_id} failed: {run_error(culprit, self.db)}; {where}") from culprit
 
     def run(self) -> TrainResult:
-        status, error = "finished", None
         self._metric_time, self._metric_step = time.perf_counter(), 0
         self._last_beat = time.monotonic()
         progress = TrainingProgress(self.config, enabled=self.show_progress, run_id=self.run_id)
@@ -430,13 +531,15 @@ class Trainer:
                 self.loop(progress)
                 self.update_progress(progress)
         except KeyboardInterrupt:
-            status, error = "interrupted", "interrupted by the user (Ctrl-C or SIGTERM)"
+            self.close("interrupted", INTERRUPTED)
             raise
         except Exception as exc:
-            status, error = "failed", f"{type(exc).__name__}: {exc}"
+            self.close("failed", run_error(exc, self.db), fault=exc)
             raise
-        finally:
-            self.close(status, error)
+        except BaseException as exc:  # SystemExit and the like: the run did not get to its end
+            self.close("failed", f"{type(exc).__name__}: {exc}")
+            raise
+        status = self.close("finished", None)
         return TrainResult(
             run_id=self.run_id,
             status=status,
@@ -450,4 +553,11 @@ class Trainer:
 
 def train(config: RunConfig, db: Database, **kwargs: Any) -> TrainResult:
     """Train one run (see ``Trainer``)."""
-    return Trainer(config, db, **kwargs).run()
+    try:
+        trainer = Trainer(config, db, **kwargs)
+    except Exception as exc:
+        full = no_room(exc)
+        if full is None:
+            raise
+        raise StorageFull(f"cannot start the run: {full.describe(db.where, db.data_dir)}") from exc
+    return trainer.run()

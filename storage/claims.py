@@ -1,0 +1,258 @@
+"""Cells claimed in the database, so that any number of sweeps, on any number of machines sharing
+one database (SQLite file or PostgreSQL), train each cell once.
+
+A cell is a config hash (the hash covers the whole resolved config, the seed included). A sweep
+worker claims the cell right before it trains it (``claim_cell``): one INSERT into ``claims``,
+which a unique partial index on the claims held (``active`` or ``done``) lets only one sweep
+win, whatever the timing; the losers skip the cell. A cell whose config already finished is not
+claimed either (runs from before claims existed, or from ``pnoise train``).
+
+While the cell trains, a thread of the worker heartbeats the claim (``beat``, every
+``CLAIM_HEARTBEAT_SECONDS``). When the run finishes the claim becomes ``done`` and stays, so the
+cell is skipped from then on; when it fails or is interrupted the claim is ``released`` and a
+later sweep trains the cell again. A claim whose worker was killed hard keeps ``active`` with a
+dead heartbeat: ``pnoise reap`` releases it (``stale_claims`` / ``release_stale``), together with
+marking its run failed, and a later sweep picks the cell up.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any, cast
+
+from sqlalchemy import select, update
+from sqlalchemy.engine import CursorResult
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from storage.db import Database
+from storage.models import Claim, Run, utcnow
+
+#: How often a worker's thread heartbeats its claim. A thread, not the training loop: the loop
+#: only gets to heartbeat between episodes, and a claim must look alive all the way through.
+CLAIM_HEARTBEAT_SECONDS = 5.0
+HELD_STATES = ("active", "done")
+# Tries at claiming when the claim that blocked the insert was released before it could be read.
+CLAIM_TRIES = 5
+
+
+@dataclass(frozen=True)
+class CellClaim:
+    """A claim this process holds."""
+
+    id: int
+    config_hash: str
+    seed: int
+    host: str
+    pid: int
+
+
+@dataclass(frozen=True)
+class Taken:
+    """Why a cell was not claimed: its config finished (``finished_run``), or another worker
+    holds it (the claim's state, holder and heartbeat)."""
+
+    finished_run: int | None = None
+    state: str | None = None
+    run_id: int | None = None
+    host: str | None = None
+    pid: int | None = None
+    heartbeat: datetime | None = None
+
+    def describe(self) -> str:
+        if self.finished_run is not None:
+            return f"already finished (run {self.finished_run})"
+        run = f" (run {self.run_id})" if self.run_id is not None else ""
+        if self.state == "done":
+            return f"already done by another sweep{run}"
+        return f"claimed by another sweep{run}: {self.host} pid {self.pid}"
+
+
+def claim_cell(db: Database, config_hash: str, seed: int, *, host: str, pid: int) -> CellClaim | Taken:
+    """Claim the cell ``config_hash`` for this worker, or say why not (``Taken``)."""
+    for _ in range(CLAIM_TRIES):
+        try:
+            return db.write(lambda session: _insert_claim(session, config_hash, seed, host, pid))
+        except IntegrityError:
+            # Another worker holds the cell (the unique index refused the insert, and the
+            # transaction was rolled back): say who, unless it let go in between; then try again.
+            holder = holder_of(db, config_hash)
+            if holder is not None:
+                return holder
+    raise RuntimeError(f"could not claim cell {config_hash[:12]}: its claims kept changing")
+
+
+def _insert_claim(session: Session, config_hash: str, seed: int, host: str, pid: int) -> CellClaim | Taken:
+    finished = session.scalar(
+        select(Run.id)
+        .where(Run.config_hash == config_hash, Run.status == "finished")
+        .order_by(Run.id.desc())
+        .limit(1)
+    )
+    if finished is not None:
+        return Taken(finished_run=finished)
+    now = utcnow()
+    row = Claim(
+        config_hash=config_hash, seed=seed, state="active", host=host, pid=pid, claimed=now, heartbeat=now
+    )
+    session.add(row)
+    session.flush()  # the unique index speaks here: IntegrityError when the cell is held
+    return CellClaim(row.id, config_hash, seed, host, pid)
+
+
+def holder_of(db: Database, config_hash: str) -> Taken | None:
+    """The claim holding the cell (active or done), if any."""
+    query = select(Claim).where(Claim.config_hash == config_hash, Claim.state.in_(HELD_STATES))
+    with db.session() as session:
+        row = session.scalars(query).first()
+        if row is None:
+            return None
+        return Taken(state=row.state, run_id=row.run_id, host=row.host, pid=row.pid, heartbeat=row.heartbeat)
+
+
+def run_of(db: Database, claim: CellClaim) -> int | None:
+    """The run the claim was linked to (``claim_for_next_run``), if its row was created."""
+    with db.session() as session:
+        return session.scalar(select(Claim.run_id).where(Claim.id == claim.id))
+
+
+def held_cells(db: Database) -> set[str]:
+    """The config hashes with an active claim (being trained by some sweep now)."""
+    with db.session() as session:
+        return set(session.scalars(select(Claim.config_hash).where(Claim.state == "active")))
+
+
+def _update(db: Database, claim_id: int, **values: Any) -> bool:
+    """Set ``values`` on the claim while it is still active; False when it no longer is."""
+    statement = update(Claim).where(Claim.id == claim_id, Claim.state == "active").values(**values)
+
+    def work(session: Session) -> bool:
+        # Cast: an UPDATE gives a CursorResult, whose rowcount says whether the row matched.
+        return cast("CursorResult[Any]", session.execute(statement)).rowcount == 1
+
+    return db.write(work)
+
+
+def beat(db: Database, claim: CellClaim) -> bool:
+    """Heartbeat the claim; False when it is no longer active (``pnoise reap`` released it)."""
+    return _update(db, claim.id, heartbeat=utcnow())
+
+
+def finish_claim(db: Database, claim: CellClaim, run_id: int) -> bool:
+    """The cell's run finished: the claim becomes done and stays, so later sweeps skip the cell.
+    A claim reaped meanwhile (its heartbeat looked dead) is taken again as done; False when
+    another worker claimed the cell in between (it then trains it a second time)."""
+    now = utcnow()
+    if _update(db, claim.id, state="done", run_id=run_id, heartbeat=now, ended=now):
+        return True
+
+    def work(session: Session) -> None:
+        session.add(
+            Claim(
+                config_hash=claim.config_hash,
+                seed=claim.seed,
+                state="done",
+                run_id=run_id,
+                host=claim.host,
+                pid=claim.pid,
+                claimed=now,
+                heartbeat=now,
+                ended=now,
+            )
+        )
+
+    try:
+        db.write(work)
+    except IntegrityError:
+        return False
+    return True
+
+
+def release_claim(db: Database, claim: CellClaim) -> None:
+    """The cell's run did not finish (failed, interrupted) or never started: a later sweep may
+    claim the cell again."""
+    now = utcnow()
+    _update(db, claim.id, state="released", heartbeat=now, ended=now)
+
+
+# --- linking the claim to its run -----------------------------------------------------------------
+
+_claim_of_next_run: int | None = None
+
+
+@contextmanager
+def claim_for_next_run(claim: CellClaim) -> Iterator[None]:
+    """Inside the block, a run row created in this process (``RunStore.create``) is linked to
+    ``claim`` in the transaction that creates it. The link lets ``pnoise reap`` leave alone a run
+    whose claim heartbeats (it is alive, only between two heartbeats of its loop, inside a long
+    episode), and says which run a claim was for."""
+    global _claim_of_next_run
+    previous, _claim_of_next_run = _claim_of_next_run, claim.id
+    try:
+        yield
+    finally:
+        _claim_of_next_run = previous
+
+
+def link_new_run(session: Session, run_id: int) -> None:
+    """Called by ``RunStore.create`` in its transaction: link the claim set by
+    ``claim_for_next_run``, if any, to the new run."""
+    if _claim_of_next_run is not None:
+        session.execute(
+            update(Claim).where(Claim.id == _claim_of_next_run, Claim.state == "active").values(run_id=run_id)
+        )
+
+
+# --- reaping --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StaleClaim:
+    """An active claim whose heartbeat is older than the cutoff, as listed."""
+
+    id: int
+    config_hash: str
+    seed: int
+    run_id: int | None
+    host: str
+    pid: int
+    heartbeat: datetime  # UTC, as stored
+
+
+def stale_claims(db: Database, cutoff: datetime) -> list[StaleClaim]:
+    """Active claims whose heartbeat is before ``cutoff`` (their worker is gone), oldest first."""
+    query = (
+        select(Claim.id, Claim.config_hash, Claim.seed, Claim.run_id, Claim.host, Claim.pid, Claim.heartbeat)
+        .where(Claim.state == "active", Claim.heartbeat < cutoff)
+        .order_by(Claim.heartbeat, Claim.id)
+    )
+    with db.session() as session:
+        return [StaleClaim(*row) for row in session.execute(query)]
+
+
+def release_stale(db: Database, claims: list[StaleClaim], cutoff: datetime) -> list[StaleClaim]:
+    """Release ``claims`` in one transaction and return those released: each only while it is
+    still active with the heartbeat it was listed with (a claim that heartbeated since is kept)."""
+
+    def work(session: Session) -> list[StaleClaim]:
+        released = []
+        now = utcnow()
+        for claim in claims:
+            statement = (
+                update(Claim)
+                .where(
+                    Claim.id == claim.id,
+                    Claim.state == "active",
+                    Claim.heartbeat == claim.heartbeat,
+                    Claim.heartbeat < cutoff,
+                )
+                .values(state="released", ended=now)
+            )
+            if cast("CursorResult[Any]", session.execute(statement)).rowcount == 1:
+                released.append(claim)
+        return released
+
+    return db.write(work) if claims else []
