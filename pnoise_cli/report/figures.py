@@ -217,7 +217,8 @@ def chain_figure(rows: Sequence[CompareRow]) -> Figure | None:
             for cell in cells:
                 if cell.median_episodes_to_solve is None:
                     continue
-                censored = 2 * cell.unsolved_at_cap >= cell.runs
+                # The median is over the runs that finished or solved; stopped runs are not in it.
+                censored = 2 * cell.unsolved_at_cap >= cell.runs - cell.stopped
                 ax.plot(
                     cell.env_kwargs["n"],
                     cell.median_episodes_to_solve,
