@@ -1,15 +1,22 @@
-"""Shared fixtures: small real configs and real SQLite databases in a temporary folder."""
+"""Shared fixtures: small real configs, real SQLite databases in a temporary folder, and a fresh
+schema on the real PostgreSQL server .ci/run starts (PNOISE_TEST_POSTGRES_URL)."""
 
 from __future__ import annotations
 
+import os
+import uuid
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 import torch
+from sqlalchemy import create_engine, make_url, text
 
 from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.registry import resolve_config
 from storage.db import Database, open_database
+
+POSTGRES_URL_ENV = "PNOISE_TEST_POSTGRES_URL"
 
 # Small networks run fastest, and reproducibly, on one thread (as training does).
 torch.set_num_threads(1)
@@ -31,3 +38,26 @@ def chain_config(
     **overrides: object,
 ) -> RunConfig:
     return resolve_config(agent, explorer, "Chain-v0", {"n": n}, seed, dict(overrides), episodes)
+
+
+@pytest.fixture
+def postgres_url() -> Iterator[str]:
+    """A fresh schema on the server named by PNOISE_TEST_POSTGRES_URL, dropped afterwards."""
+    url = os.environ.get(POSTGRES_URL_ENV)
+    if not url:
+        pytest.skip(
+            f"set {POSTGRES_URL_ENV} (e.g. postgresql+psycopg://postgres@127.0.0.1:54329/pnoise_test)"
+        )
+    schema = f"pnoise_test_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(url)
+    with admin.begin() as conn:
+        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
+    # Every connection of the database under test works in the new schema only.
+    yield (
+        make_url(url)
+        .update_query_dict({"options": f"-csearch_path={schema}"})
+        .render_as_string(hide_password=False)
+    )
+    with admin.begin() as conn:
+        conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
+    admin.dispose()

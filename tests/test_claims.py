@@ -5,19 +5,16 @@ runs (duplicates made before claims existed included)."""
 
 from __future__ import annotations
 
-import os
 import sqlite3
 import subprocess
 import sys
 import time
-import uuid
 from pathlib import Path
 from typing import Any
 
 import pytest
 from alembic import command
 from sqlalchemy import create_engine, select, text, update
-from sqlalchemy.engine import make_url
 
 from storage import migrate
 from storage.claims import (
@@ -177,26 +174,6 @@ def test_postgres_stores_64_bit_seeds_and_finds_no_run_beyond_its_ids(postgres_u
         assert get_run(db, store.run_id).seed == 2**63 - 1  # type: ignore[union-attr]
         assert get_run(db, 2**31) is None
         assert get_run(db, 10**20) is None
-
-
-@pytest.fixture
-def postgres_url() -> Any:
-    """A fresh schema on the server named by PNOISE_TEST_POSTGRES_URL (as in test_storage.py)."""
-    url = os.environ.get(POSTGRES_URL_ENV)
-    if not url:
-        pytest.skip(f"set {POSTGRES_URL_ENV} to a PostgreSQL URL to run this test")
-    schema = f"pnoise_claims_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(url)
-    with admin.begin() as conn:
-        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
-    yield (
-        make_url(url)
-        .update_query_dict({"options": f"-csearch_path={schema}"})
-        .render_as_string(hide_password=False)
-    )
-    with admin.begin() as conn:
-        conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
-    admin.dispose()
 
 
 def test_an_old_database_with_duplicate_runs_upgrades_to_claims(tmp_path: Path) -> None:

@@ -8,17 +8,14 @@ from __future__ import annotations
 
 import hashlib
 import multiprocessing
-import os
 import sqlite3
 import time
-import uuid
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 from sqlalchemy import create_engine, func, select, text
-from sqlalchemy.engine import make_url
 
 from storage import migrate
 from storage.db import Database, DatabaseError, open_database, resolve_url
@@ -438,29 +435,6 @@ def test_two_processes_write_one_file(tmp_path: Path) -> None:
 
 
 # --- PostgreSQL -----------------------------------------------------------------------------------
-
-
-@pytest.fixture
-def postgres_url() -> Any:
-    """A fresh schema on the server named by PNOISE_TEST_POSTGRES_URL, dropped afterwards."""
-    url = os.environ.get(POSTGRES_URL_ENV)
-    if not url:
-        pytest.skip(
-            f"set {POSTGRES_URL_ENV} (e.g. postgresql+psycopg://postgres@127.0.0.1:54329/pnoise_test)"
-        )
-    schema = f"pnoise_test_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(url)
-    with admin.begin() as conn:
-        conn.execute(text(f'CREATE SCHEMA "{schema}"'))
-    # Every connection of the database under test works in the new schema only.
-    yield (
-        make_url(url)
-        .update_query_dict({"options": f"-csearch_path={schema}"})
-        .render_as_string(hide_password=False)
-    )
-    with admin.begin() as conn:
-        conn.execute(text(f'DROP SCHEMA "{schema}" CASCADE'))
-    admin.dispose()
 
 
 def test_postgres_roundtrip(postgres_url: str) -> None:
