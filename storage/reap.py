@@ -28,6 +28,7 @@ from sqlalchemy.orm import Session
 
 from storage.db import Database
 from storage.models import Claim, Episode, Run, utcnow
+from storage.run_store import stored_train_episodes
 
 
 @dataclass(frozen=True)
@@ -69,7 +70,7 @@ def _claim_alive(cutoff: datetime) -> ColumnElement[bool]:
 
 
 def _stored_train_episodes() -> ColumnElement[int]:
-    return select(func.count()).where(Episode.run_id == Run.id, Episode.phase == "train").scalar_subquery()
+    return stored_train_episodes(Run.id)
 
 
 def _stored_steps() -> ColumnElement[int]:

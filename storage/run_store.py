@@ -16,7 +16,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, TypeVar, cast
 
-from sqlalchemy import insert, select, update
+from sqlalchemy import ColumnElement, func, insert, select, update
 from sqlalchemy.engine import CursorResult
 from sqlalchemy.orm import Session
 
@@ -133,6 +133,17 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+def stored_train_episodes(run_id: Any) -> ColumnElement[int]:
+    """The number of training episodes stored for ``run_id`` (an id, or ``Run.id`` for a
+    correlated subquery): what a run's ``train_episodes`` should say."""
+    return (
+        select(func.count())
+        .select_from(Episode)
+        .where(Episode.run_id == run_id, Episode.phase == "train")
+        .scalar_subquery()
+    )
+
+
 class RunStore:
     """The database side of one run. Not thread-safe: one store per training loop.
 
@@ -210,6 +221,12 @@ class RunStore:
     @property
     def run_id(self) -> int:
         return self._run_id
+
+    def stored_train_episodes(self) -> int:
+        """Training episodes of this run in the database (fewer than counted when some could not
+        be written)."""
+        with self.db.session() as session:
+            return int(session.scalar(select(stored_train_episodes(self._run_id))) or 0)
 
     @property
     def pending(self) -> int:

@@ -38,7 +38,6 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import torch
-from sqlalchemy import func, select
 
 from pnoise_cli.agents.base import Agent
 from pnoise_cli.config.run_config import RunConfig
@@ -53,7 +52,6 @@ from pnoise_cli.training.recording import EpisodeTrace, Recorder, small_frame
 from pnoise_cli.training.run_row import create_run_store
 from pnoise_cli.training.vector_env import EnvFactory, env_info, env_slice, make_vector_env
 from storage.db import Database, DatabaseError, no_room
-from storage.models import Episode
 from storage.run_store import RunStore
 
 HEARTBEAT_SECONDS = 5.0
@@ -480,7 +478,7 @@ class Trainer:
             error = f"{error}; {lost} buffered episode and metric rows could not be stored"
         outcome = self.outcome()
         with contextlib.suppress(Exception):  # reading needs no room
-            outcome["train_episodes"] = self.stored_train_episodes()
+            outcome["train_episodes"] = self.store.stored_train_episodes()
         for attempt in range(2):
             if attempt:
                 # The log grows with every commit until a checkpoint copies it into the database
@@ -495,17 +493,6 @@ class Trainer:
                 if no_room(exc) is None:
                     return status, exc
         return status, first
-
-    def stored_train_episodes(self) -> int:
-        """Training episodes of this run in the database (fewer than counted when some could not
-        be written)."""
-        query = (
-            select(func.count())
-            .select_from(Episode)
-            .where(Episode.run_id == self.run_id, Episode.phase == "train")
-        )
-        with self.db.session() as session:
-            return int(session.scalar(query) or 0)
 
     def raise_storage_full(self, fault: BaseException | None, unstored: Exception | None) -> None:
         """One line (``StorageFull``) when what ended the run, or what kept its outcome from being
