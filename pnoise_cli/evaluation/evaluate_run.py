@@ -23,7 +23,7 @@ from sqlalchemy import select
 from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.errors import UsageError
 from pnoise_cli.evaluation.rollout import EXPLORATION_OFF, rollout
-from pnoise_cli.explorers.vector import VectorExplorer
+from pnoise_cli.explorers.vector import VectorExplorer, env_slice
 from pnoise_cli.registry import (
     ENVS,
     EXPLORERS,
@@ -40,7 +40,6 @@ from pnoise_cli.registry import (
 )
 from pnoise_cli.training.record_policy import RecordPolicy
 from pnoise_cli.training.recording import EpisodeTrace, Recorder
-from pnoise_cli.training.vector_env import env_slice
 from storage.db import Database
 from storage.models import Checkpoint, Episode
 from storage.run_store import RunStore, add_evaluation, get_run, latest_checkpoint

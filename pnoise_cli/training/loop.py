@@ -44,13 +44,14 @@ from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.evaluation.rollout import rollout
 from pnoise_cli.evaluation.solve import EpisodeOutcome, SolveRule, SolveTracker
 from pnoise_cli.evaluation.success import step_success
+from pnoise_cli.explorers.vector import env_slice
 from pnoise_cli.registry import Seeds, build_agent, build_explorer, make_env, solve_rule
 from pnoise_cli.training.checkpoint import save_checkpoint
 from pnoise_cli.training.progress import TrainingProgress
 from pnoise_cli.training.record_policy import RecordPolicy
 from pnoise_cli.training.recording import EpisodeTrace, Recorder, small_frame
 from pnoise_cli.training.run_row import create_run_store
-from pnoise_cli.training.vector_env import EnvFactory, env_info, env_slice, make_vector_env
+from pnoise_cli.training.vector_env import EnvFactory, env_info, make_vector_env
 from storage.db import Database, DatabaseError, no_room
 from storage.run_store import RunStore
 

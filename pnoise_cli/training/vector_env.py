@@ -38,10 +38,3 @@ def env_info(infos: Mapping[str, Any], k: int) -> dict[str, Any]:
         if mask is None or mask[k]:
             out[key] = env_info(value, k) if isinstance(value, Mapping) else value[k]
     return out
-
-
-def env_slice(obs: Any, k: int) -> Any:
-    """Env ``k``'s observation out of a vector env's batch (Dict observations: per key)."""
-    if isinstance(obs, Mapping):
-        return {key: value[k] for key, value in obs.items()}
-    return obs[k]
