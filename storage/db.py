@@ -470,12 +470,33 @@ def _configure_sqlite_connection(dbapi_connection: sqlite3.Connection, _record: 
         # busy_timeout first: switching to WAL needs a lock another process may hold.
         cursor.execute(f"PRAGMA busy_timeout = {SQLITE_BUSY_TIMEOUT_MS}")
         # WAL: readers never block the writer and several processes can share the file.
-        cursor.execute("PRAGMA journal_mode = WAL")
+        _switch_to_wal(cursor)
         # NORMAL in WAL mode: no fsync per commit; a power cut may lose the last commits, never corrupt.
         cursor.execute("PRAGMA synchronous = NORMAL")
         cursor.execute("PRAGMA foreign_keys = ON")
     finally:
         cursor.close()
+
+
+def _switch_to_wal(cursor: sqlite3.Cursor) -> None:
+    """Put the file in WAL mode, waiting out other processes that hold its lock.
+
+    The switch escalates a shared lock to an exclusive one; SQLite does not call the busy handler
+    for that step when another connection holds a pending write (it could deadlock), so
+    `busy_timeout` alone lets two processes opening one fresh file fail with "database is locked".
+    Retry until the same deadline instead.
+    """
+    deadline = time.monotonic() + SQLITE_BUSY_TIMEOUT_MS / 1000
+    pause_s = 0.005
+    while True:
+        try:
+            cursor.execute("PRAGMA journal_mode = WAL")
+            return
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() + pause_s > deadline:
+                raise
+        time.sleep(pause_s)
+        pause_s = min(pause_s * 2, 0.2)
 
 
 def _begin_sqlite_transaction(conn: Connection) -> None:

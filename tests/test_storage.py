@@ -434,6 +434,32 @@ def test_two_processes_write_one_file(tmp_path: Path) -> None:
             assert metrics == WORKER_EPISODES
 
 
+def open_fresh_file(db_path: str, barrier: Any) -> None:
+    barrier.wait(timeout=BARRIER_TIMEOUT_S)
+    open_database(db_path).close()
+
+
+def test_processes_opening_one_fresh_file_all_succeed(tmp_path: Path) -> None:
+    """Switching a fresh file to WAL escalates a shared lock, which SQLite refuses at once (no busy
+    wait) while another opener holds a pending write: every opener must wait it out, not fail with
+    "database is locked" (it did, about once in 130 opens, before the retry)."""
+    ctx = multiprocessing.get_context("fork")  # cheap starts: many rounds
+    failed = 0
+    for round_index in range(50):
+        db_path = str(tmp_path / f"fresh{round_index}.db")
+        barrier = ctx.Barrier(4)
+        openers = [ctx.Process(target=open_fresh_file, args=(db_path, barrier)) for _ in range(4)]
+        for opener in openers:
+            opener.start()
+        for opener in openers:
+            opener.join(timeout=60)
+            if opener.is_alive():
+                opener.kill()
+                opener.join()
+        failed += sum(opener.exitcode != 0 for opener in openers)
+    assert failed == 0
+
+
 # --- PostgreSQL -----------------------------------------------------------------------------------
 
 
