@@ -21,6 +21,7 @@ from pnoise_cli.cli.app import (
 )
 from pnoise_cli.cli.common import check_filter_names, compare_filters, group_fields
 from pnoise_cli.cli.output import show
+from pnoise_cli.cli.reading import AtOption, MetricOption, ReadMetric, reading_option
 from pnoise_cli.errors import UsageError
 
 if TYPE_CHECKING:
@@ -56,16 +57,20 @@ def compare(
     format_: Annotated[
         OutputFormat, choice_option(OutputFormat, "--format", help="table, csv, json or markdown.")
     ] = OutputFormat.table,
+    metric: MetricOption = ReadMetric.eval,
+    at: AtOption = None,
     db: DbOption = None,
 ) -> None:
     """Median final evaluation return [IQR], solved k/n, episodes to solve, per (env, agent, explorer);
-    on sparse and Fetch envs also the median final success rate [IQR] and successful eval episodes k/n."""
+    on sparse and Fetch envs also the median final success rate [IQR] and successful eval episodes k/n.
+    With --metric train, the training episodes (noise on) instead; with --at, as of an env step."""
     from pnoise_cli.report.aggregate import aggregate_rows, render_aggregate
     from pnoise_cli.report.compare import compare_rows, empty_message, render
     from storage.db import open_database
 
     filters = compare_filters(env, agent, explore, tag, status)
     fields = group_fields(by)
+    reading = reading_option(metric, at, aggregate=aggregate)
     fmt: Format = format_.value
     with open_database(db, create=False, read_only=True) as database, database.session() as session:
         check_filter_names(session, filters)
@@ -76,7 +81,10 @@ def compare(
                 )
             else:
                 output = render(
-                    compare_rows(session, filters, fields), fmt, empty=empty_message(filters), by=fields
+                    compare_rows(session, filters, fields, reading),
+                    fmt,
+                    empty=empty_message(filters, reading),
+                    by=fields,
                 )
         except ValueError as exc:
             raise UsageError(str(exc)) from None

@@ -31,12 +31,13 @@ from pnoise_cli.cli.app import (
 )
 from pnoise_cli.cli.common import check_filter_names, compare_filters, group_fields
 from pnoise_cli.cli.output import show
+from pnoise_cli.cli.reading import AtOption, MetricOption, ReadMetric, reading_option
 from pnoise_cli.errors import UsageError
 
 if TYPE_CHECKING:
     from sqlalchemy.orm import Session
 
-    from pnoise_cli.report.compare import CompareFilters
+    from pnoise_cli.report.compare import CompareFilters, Reading
 
 
 @app.command()
@@ -63,9 +64,12 @@ def report(
     tag: TagFilter = None,
     status: StatusFilter = None,
     by: ByOption = None,
+    metric: MetricOption = ReadMetric.eval,
+    at: AtOption = None,
     db: DbOption = None,
 ) -> None:
-    """What the database holds; with --out, a self-contained HTML report with the thesis' figures."""
+    """What the database holds; with --out, a self-contained HTML report with the thesis' figures
+    (its comparison table reads --metric and --at as `compare` does)."""
     from pnoise_cli.report.summary import database_summary, render_summary
     from storage.db import open_database
 
@@ -78,13 +82,14 @@ def report(
     filters = compare_filters(env, agent, explore, tag, status)
     any_filter = any((env, agent, explore, tag, status))
     fields = group_fields(by)
+    reading = reading_option(metric, at)
     passed = True
     with open_database(db, create=False, read_only=True) as database, database.session() as session:
         check_filter_names(session, filters)
         show(render_summary(database_summary(session)))
         try:
             if out is not None:
-                path = write_html(session, database.data_dir, out, filters, fields)
+                path = write_html(session, database.data_dir, out, filters, fields, reading=reading)
                 stdout.print(f"report written to {path}", markup=False, highlight=False, soft_wrap=True)
             if baseline_file is not None:
                 write_baseline(session, baseline_file, filters, fields)
@@ -158,7 +163,15 @@ def write_baseline(session: Session, path: Path, filters: CompareFilters, fields
         raise UsageError(f"cannot write the baseline {path}: {exc.strerror or exc}") from None
 
 
-def write_html(session: Session, data_dir: Path, out: Path, filters: CompareFilters, by: list[str]) -> Path:
+def write_html(
+    session: Session,
+    data_dir: Path,
+    out: Path,
+    filters: CompareFilters,
+    by: list[str],
+    *,
+    reading: Reading,
+) -> Path:
     """Write the report into a folder beside ``out`` and move it into place when complete, so a
     failure (a full disk, a kill) leaves ``out`` as it was. It is written in place instead (see
     write_in_place) where its links to the recordings would differ from beside it (``--out .``
@@ -176,8 +189,8 @@ def write_html(session: Session, data_dir: Path, out: Path, filters: CompareFilt
             staging = None
     try:
         if staging is None:
-            return write_in_place(session, data_dir, out, filters, by)
-        written = write_report(session, data_dir, staging, filters, by=by)
+            return write_in_place(session, data_dir, out, filters, by, reading=reading)
+        written = write_report(session, data_dir, staging, filters, by=by, reading=reading)
         publish(staging, out)
         return out / written.name
     except OSError as exc:
@@ -190,7 +203,7 @@ def write_html(session: Session, data_dir: Path, out: Path, filters: CompareFilt
 
 
 def write_in_place(
-    session: Session, data_dir: Path, out: Path, filters: CompareFilters, by: list[str]
+    session: Session, data_dir: Path, out: Path, filters: CompareFilters, by: list[str], *, reading: Reading
 ) -> Path:
     """Write the report into ``out`` itself. The files a report writes (report.html and the
     figures) that are there already are first moved aside, into a folder in ``out`` (a rename
@@ -200,7 +213,7 @@ def write_in_place(
 
     if not out.exists():
         try:
-            return write_report(session, data_dir, out, filters, by=by)
+            return write_report(session, data_dir, out, filters, by=by, reading=reading)
         except BaseException:
             shutil.rmtree(out, ignore_errors=True)
             raise
@@ -210,7 +223,7 @@ def write_in_place(
     try:
         for path in moved:
             os.rename(path, aside / path.name)
-        written = write_report(session, data_dir, out, filters, by=by)
+        written = write_report(session, data_dir, out, filters, by=by, reading=reading)
     except BaseException:
         for path in set(out.iterdir()) - before - {aside}:
             remove(path)

@@ -19,6 +19,17 @@ and Atari has none; their success fields are None and the human tables leave the
 unless a shown row is of a success family. The same correlated-subquery pattern computes these
 values, only for runs of a success family (a CASE skips the subqueries for the others).
 
+What a cell's numbers read (``Reading``): ``metric = "eval"`` (the default) takes the noise-free
+evaluation blocks of training time, as above; ``metric = "train"`` takes the training episodes
+themselves, exploration noise on, as the thesis plots its MuJoCo results (5.3.3: "the achieved
+return over training steps with exploration noise enabled"): a run's value is the mean return of
+its last TRAIN_WINDOW training episodes (stable-baselines3's ``ep_rew_mean`` and baselines DDPG's
+``return_history`` window), and its success rate the fraction of them that met the solve rule.
+``at = STEP`` reads every run as of env step STEP (its last evaluation block, or its last
+training episodes, up to that step; solved only if it solved by then), so that runs of different
+budgets in one database are compared at an equal budget; runs that stopped before STEP are left
+out, since they never reached it.
+
 Cells are (env, group), where the group is the runs' values of the ``by`` fields: by default
 (agent, explorer); any stored run field (code_version, tag, ...) or a config key such as
 ``agent.learning_rate`` may be used instead, to compare two code versions or two settings.
@@ -36,7 +47,7 @@ from typing import Any, Literal
 
 from rich.table import Table
 from rich.text import Text
-from sqlalchemy import case, func, or_, select
+from sqlalchemy import and_, case, func, literal, or_, select
 from sqlalchemy.orm import Session
 
 from pnoise_cli.report.stats import Summary, median, summarize
@@ -60,6 +71,37 @@ class CompareFilters:
     explorer: list[str] | None = None
     tag: list[str] | None = None
     status: list[str] | None = field(default_factory=lambda: ["finished"])
+
+
+Metric = Literal["eval", "train"]
+METRICS: tuple[str, ...] = ("eval", "train")
+#: Training episodes a run's "train" value averages over (see the module docstring).
+TRAIN_WINDOW = 100
+
+
+@dataclass(frozen=True)
+class Reading:
+    """Which episodes a comparison reads and as of when (see the module docstring)."""
+
+    metric: Metric = "eval"
+    at: int | None = None  # an env step; None: the runs' ends
+
+    def __post_init__(self) -> None:
+        if self.metric not in METRICS:
+            raise ValueError(f"unknown metric {self.metric!r}; expected one of {', '.join(METRICS)}")
+        if self.at is not None and self.at < 1:
+            raise ValueError(f"--at must be an env step >= 1, got {self.at}")
+
+    def describe(self) -> str:
+        """The reading in words, for table titles: "" for the default."""
+        parts = ["training episodes (noise on)"] if self.metric == "train" else []
+        if self.at is not None:
+            parts.append(f"at env step {self.at}")
+        return ", ".join(parts)
+
+
+#: The default reading: the final noise-free evaluation blocks.
+DEFAULT_READING = Reading()
 
 
 @dataclass(frozen=True)
@@ -101,6 +143,7 @@ class CompareRow:
     group: tuple[tuple[str, Any], ...] = ()
     stopped: int = 0  # unsolved runs that did not finish: not in median_episodes_to_solve
     stopped_at: tuple[int, ...] = ()  # their training episodes, ascending
+    reading: Reading = DEFAULT_READING
 
     @property
     def group_values(self) -> tuple[Any, ...]:
@@ -214,40 +257,115 @@ def episode_success(episode: Any) -> Any:
     return case((episode.solved.is_(True), 1.0), else_=0.0)
 
 
-def _success_columns() -> list[Any]:
-    """Per-run final-block success rate and successful / all training-time evaluation episodes,
-    as correlated subqueries that a CASE evaluates only for runs of a SUCCESS_FAMILIES env."""
+def _up_to(episode: Any, reading: Reading) -> list[Any]:
+    """The condition "``episode`` ended by the reading's step" (none without ``at``)."""
+    return [] if reading.at is None else [episode.global_step <= reading.at]
+
+
+def _final_block(value: Any, reading: Reading) -> Any:
+    """``value`` averaged over the run's last training-time evaluation block (up to ``at``)."""
     # A block's episodes share one global_step (no training steps between them), so the final
     # block is the first group by descending step. One pass over the run's evaluation rows: a
     # nested "global_step = (SELECT max ...)" would be evaluated again for every row, since SQLite
     # does not cache a subquery correlated to the outer run (300 Fetch runs of 2000 evaluation
     # episodes: 168 s instead of 0.35 s).
-    final_rate = (
-        select(func.avg(episode_success(Episode)))
-        .where(*_training_eval(Episode))
+    return (
+        select(func.avg(value))
+        .where(*_training_eval(Episode), *_up_to(Episode, reading))
         .group_by(Episode.global_step)
         .order_by(Episode.global_step.desc())
         .limit(1)
+        .correlate(Run)
+        .scalar_subquery()
     )
-    successful = select(func.count(Episode.id)).where(*_training_eval(Episode), Episode.solved.is_(True))
-    total = select(func.count(Episode.id)).where(*_training_eval(Episode))
+
+
+def _train_window(value: Any, reading: Reading) -> Any:
+    """``value`` averaged over the run's last TRAIN_WINDOW training episodes (up to ``at``)."""
+    last = (
+        select(value.label("value"))
+        .where(Episode.run_id == Run.id, Episode.phase == "train", *_up_to(Episode, reading))
+        .order_by(Episode.global_step.desc(), Episode.index.desc())
+        .limit(TRAIN_WINDOW)
+        .correlate(Run)
+        .subquery()
+    )
+    return select(func.avg(last.c.value)).scalar_subquery()
+
+
+def _final_value(reading: Reading) -> Any:
+    """A run's final return as the reading reads it."""
+    if reading.metric == "train":
+        return _train_window(Episode.return_, reading)
+    if reading.at is None:
+        return Run.final_eval_return  # the loop's own record of its last block
+    return _final_block(Episode.return_, reading)
+
+
+def _success_columns(reading: Reading) -> list[Any]:
+    """Per-run final success rate and successful / all episodes of the reading's phase (training-
+    time evaluation episodes, or training episodes), as correlated subqueries that a CASE
+    evaluates only for runs of a SUCCESS_FAMILIES env."""
+    if reading.metric == "train":
+        final_rate = _train_window(episode_success(Episode), reading)
+        counted = [Episode.run_id == Run.id, Episode.phase == "train"]
+    else:
+        final_rate = _final_block(episode_success(Episode), reading)
+        counted = _training_eval(Episode)
+    counted += _up_to(Episode, reading)
+    successful = select(func.count(Episode.id)).where(*counted, Episode.solved.is_(True))
+    total = select(func.count(Episode.id)).where(*counted)
     success_family = Run.env_family.in_(SUCCESS_FAMILIES)
     return [
-        case((success_family, query.correlate(Run).scalar_subquery()), else_=None).label(name)
-        for name, query in (
+        case((success_family, value), else_=None).label(name)
+        for name, value in (
             ("final_success", final_rate),
-            ("eval_successes", successful),
-            ("eval_total", total),
+            ("eval_successes", successful.correlate(Run).scalar_subquery()),
+            ("eval_total", total.correlate(Run).scalar_subquery()),
         )
     ]
 
 
-def _run_query(filters: CompareFilters, by: Sequence[str] = DEFAULT_BY) -> Any:
-    """The per-run SELECT: outcome columns, episode cap, solved-training-episode count, the
-    success columns (None outside SUCCESS_FAMILIES) and the ``by`` fields (labelled by_0, by_1, ...)."""
+def _solved_columns(reading: Reading) -> list[Any]:
+    """Whether the run solved (by ``at``), its episodes to solve, and its training episodes (up
+    to ``at``). A run solved at its ``episodes_to_solve``-th training episode; with ``at``, it
+    counts as solved when that episode (index episodes_to_solve - 1) ended by ``at``."""
+    if reading.at is None:
+        return [Run.solved.label("solved"), Run.episodes_to_solve, Run.train_episodes]
+    solve_step = (
+        select(func.min(Episode.global_step))
+        .where(Episode.run_id == Run.id, Episode.phase == "train", Episode.index == Run.episodes_to_solve - 1)
+        .correlate(Run)
+        .scalar_subquery()
+    )
+    train_episodes = (
+        select(func.count(Episode.id))
+        .where(Episode.run_id == Run.id, Episode.phase == "train", *_up_to(Episode, reading))
+        .correlate(Run)
+        .scalar_subquery()
+    )
+    solved = and_(Run.solved.is_(True), solve_step <= reading.at)
+    return [
+        case((solved, True), else_=False).label("solved"),
+        case((solved, Run.episodes_to_solve), else_=None).label("episodes_to_solve"),
+        train_episodes.label("train_episodes"),
+    ]
+
+
+def _run_query(
+    filters: CompareFilters, by: Sequence[str] = DEFAULT_BY, reading: Reading = DEFAULT_READING
+) -> Any:
+    """The per-run SELECT: outcome columns as ``reading`` reads them, episode cap, solved-
+    training-episode count, the success columns (None outside SUCCESS_FAMILIES) and the ``by``
+    fields (labelled by_0, by_1, ...)."""
     solved_train = (
         select(func.count(Episode.id))
-        .where(Episode.run_id == Run.id, Episode.phase == "train", Episode.solved.is_(True))
+        .where(
+            Episode.run_id == Run.id,
+            Episode.phase == "train",
+            Episode.solved.is_(True),
+            *_up_to(Episode, reading),
+        )
         .correlate(Run)
         .scalar_subquery()
     )
@@ -258,17 +376,21 @@ def _run_query(filters: CompareFilters, by: Sequence[str] = DEFAULT_BY) -> Any:
         Run.env_key,
         Run.agent,
         Run.explorer,
-        Run.final_eval_return,
-        Run.solved,
-        Run.episodes_to_solve,
-        Run.train_episodes,
+        _final_value(reading).label("final_eval_return"),
+        *_solved_columns(reading),
         Run.status,
-        Run.config[("protocol", "episodes")].as_integer().label("cap"),
+        # Read at a step, an unsolved run is censored where the reading stops, not at its cap.
+        (Run.config[("protocol", "episodes")].as_integer() if reading.at is None else literal(None)).label(
+            "cap"
+        ),
         solved_train.label("solved_train"),
-        *_success_columns(),
+        *_success_columns(reading),
         *(group_column(name).label(f"by_{i}") for i, name in enumerate(by)),
     )
-    return stmt.where(*filter_clauses(filters))
+    clauses = filter_clauses(filters)
+    if reading.at is not None:
+        clauses.append(Run.total_steps >= reading.at)  # a run that stopped short never got there
+    return stmt.where(*clauses)
 
 
 def _value_key(value: Any) -> tuple[int, Any]:
@@ -308,7 +430,10 @@ def _common(values: list[str]) -> str:
 
 
 def compare_rows(
-    session: Session, filters: CompareFilters | None = None, by: Sequence[str] = DEFAULT_BY
+    session: Session,
+    filters: CompareFilters | None = None,
+    by: Sequence[str] = DEFAULT_BY,
+    reading: Reading = DEFAULT_READING,
 ) -> list[CompareRow]:
     """One CompareRow per (env_key, group) among the runs that pass ``filters``, where the group is
     the runs' values of the ``by`` fields (default agent and explorer); sorted by env family, env
@@ -318,7 +443,7 @@ def compare_rows(
     by = check_by(by)
     cells: dict[tuple[Any, ...], list[Any]] = {}
     groups: dict[tuple[Any, ...], tuple[Any, ...]] = {}
-    for run in session.execute(_run_query(filters, by)):
+    for run in session.execute(_run_query(filters, by, reading)):
         values = tuple(run[-len(by) :])
         key = (run.env_key, *map(hashable, values))
         cells.setdefault(key, []).append(run)
@@ -328,7 +453,7 @@ def compare_rows(
     rows = []
     for key, runs in cells.items():
         env_key = key[0]
-        to_solve, at_cap, stopped_at = _episodes_to_solve(runs)
+        to_solve, at_cap, stopped_at = _episodes_to_solve(runs, reached=reading.at is not None)
         caps = [run.cap for run in runs if run.cap is not None]
         first = runs[0]
         success = first.env_family in SUCCESS_FAMILIES  # one env per cell, so one family
@@ -357,22 +482,25 @@ def compare_rows(
                 group=tuple(zip(by, groups[key], strict=True)),
                 stopped=len(stopped_at),
                 stopped_at=tuple(sorted(stopped_at)),
+                reading=reading,
             )
         )
     rows.sort(key=_row_sort_key)
     return rows
 
 
-def _episodes_to_solve(runs: Sequence[Any]) -> tuple[list[float], int, list[int]]:
+def _episodes_to_solve(runs: Sequence[Any], reached: bool = False) -> tuple[list[float], int, list[int]]:
     """The values of the episodes-to-solve median, how many of them are at the cap, and the
-    training episodes of the unsolved runs that stopped before it (see CompareRow)."""
+    training episodes of the unsolved runs that stopped before it (see CompareRow). ``reached``:
+    the runs are read at a step they all reached (``Reading.at``), so none of them had stopped
+    there, whatever became of it later; an unsolved one is censored at its episodes by then."""
     to_solve: list[float] = []
     at_cap = 0
     stopped_at: list[int] = []
     for run in runs:
         if run.solved and run.episodes_to_solve is not None:
             to_solve.append(run.episodes_to_solve)
-        elif run.status != "finished":
+        elif run.status != "finished" and not reached:
             stopped_at.append(int(run.train_episodes or 0))
         else:
             # An episode-capped run that never solved needed more than its cap; a step-capped
@@ -391,12 +519,14 @@ def _check_config_keys_found(by: Sequence[str], groups: Any) -> None:
             raise ValueError(f"no matching run has the config key {name!r}")
 
 
-def empty_message(filters: CompareFilters | None = None) -> str:
-    """What to print when no run matches, naming the statuses that were asked for."""
+def empty_message(filters: CompareFilters | None = None, reading: Reading = DEFAULT_READING) -> str:
+    """What to print when no run matches, naming the statuses that were asked for (and the step
+    they must have reached, when read at one)."""
     statuses = (filters or CompareFilters()).status
-    if not statuses:
-        return "no runs match"
-    return f"no {'/'.join(statuses)} runs match"
+    runs = f"{'/'.join(statuses)} runs" if statuses else "runs"
+    if reading.at is not None:
+        return f"no {runs} that reached env step {reading.at} match"
+    return f"no {runs} match"
 
 
 # -- formatting -------------------------------------------------------------------------------
@@ -414,8 +544,14 @@ COLUMNS: tuple[str, ...] = (
 )
 #: Appended to COLUMNS when a shown row is of a SUCCESS_FAMILIES env (see shows_success).
 SUCCESS_COLUMNS: tuple[str, ...] = ("Final success median [q25, q75]", "Successful eval episodes k/n")
+#: What the return and success columns are called when the training episodes are read.
+TRAIN_COLUMN_NAMES: dict[str, str] = {
+    COLUMNS[4]: f"Train return, last {TRAIN_WINDOW} episodes, median [q25, q75]",
+    SUCCESS_COLUMNS[0]: f"Train success, last {TRAIN_WINDOW} episodes, median [q25, q75]",
+    SUCCESS_COLUMNS[1]: "Successful train episodes k/n",
+}
 # Columns whose cells are numbers, right-aligned in the rich and markdown tables.
-NUMERIC_COLUMNS = frozenset(COLUMNS[3:] + SUCCESS_COLUMNS)
+NUMERIC_COLUMNS = frozenset(COLUMNS[3:] + SUCCESS_COLUMNS + tuple(TRAIN_COLUMN_NAMES.values()))
 
 
 def format_number(value: float | None) -> str:
@@ -510,15 +646,32 @@ def field_header(name: str) -> str:
     return name
 
 
-def columns(by: Sequence[str] = DEFAULT_BY, success: bool = False) -> tuple[str, ...]:
+def columns(
+    by: Sequence[str] = DEFAULT_BY, success: bool = False, reading: Reading = DEFAULT_READING
+) -> tuple[str, ...]:
     """The human-readable column headers for a comparison grouped by ``by`` (default: COLUMNS),
-    followed by SUCCESS_COLUMNS when ``success`` (see shows_success)."""
-    return (
+    followed by SUCCESS_COLUMNS when ``success`` (see shows_success); reading the training
+    episodes, the return and success columns say so (TRAIN_COLUMN_NAMES)."""
+    names = (
         COLUMNS[0],
         *(field_header(name) for name in by),
         *COLUMNS[3:],
         *(SUCCESS_COLUMNS if success else ()),
     )
+    if reading.metric == "train":
+        return tuple(TRAIN_COLUMN_NAMES.get(name, name) for name in names)
+    return names
+
+
+def reading_of(rows: Sequence[CompareRow]) -> Reading:
+    """The reading the rows were made with (one per comparison); the default for no rows."""
+    return rows[0].reading if rows else Reading()
+
+
+def table_title(rows: Sequence[CompareRow]) -> str:
+    """ "pnoise compare", with the reading in words where it is not the default."""
+    described = reading_of(rows).describe()
+    return f"pnoise compare: {described}" if described else "pnoise compare"
 
 
 def format_value(value: Any) -> str:
@@ -577,6 +730,8 @@ def to_records(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> l
             "env_id": row.env_id,
             **dict(zip(by, _group_values(row, by), strict=True)),
             "runs": row.runs,
+            "metric": row.reading.metric,
+            "at": row.reading.at,
             "final_return_n": row.final_return.n,
             "final_return_median": row.final_return.median,
             "final_return_q25": row.final_return.q25,
@@ -613,6 +768,8 @@ RECORD_FIELDS: tuple[str, ...] = (
     "agent",
     "explorer",
     "runs",
+    "metric",
+    "at",
     "final_return_n",
     "final_return_median",
     "final_return_q25",
@@ -636,11 +793,11 @@ def render_table(rows: Sequence[CompareRow], by: Sequence[str] | None = None) ->
     """A rich Table titled "pnoise compare"."""
     by = by_of(rows, by)
     success = shows_success(rows)
-    table = Table(title="pnoise compare")
+    table = Table(title=table_title(rows))  # our words only: no markup in them
     # Text, not str: rich would read "[q25, q75]" (or brackets in an env key) as console markup.
     # Fold, never "…": a cut name or number is a wrong answer (a pipe gets plain rows instead,
     # pnoise_cli.cli.output).
-    for name in columns(by, success):
+    for name in columns(by, success, reading_of(rows)):
         table.add_column(Text(name), justify="right" if name in NUMERIC_COLUMNS else "left", overflow="fold")
     for row in rows:
         table.add_row(*(Text(cell) for cell in display_cells(row, by, success)))
@@ -681,7 +838,7 @@ def render_markdown(rows: Sequence[CompareRow], by: Sequence[str] | None = None)
     """A GitHub pipe table with the same columns and cells as the rich table."""
     by = by_of(rows, by)
     success = shows_success(rows)
-    names = columns(by, success)
+    names = columns(by, success, reading_of(rows))
     header = "| " + " | ".join(markdown_cell(name) for name in names) + " |"
     rule = "|" + "|".join("---:" if name in NUMERIC_COLUMNS else "---" for name in names) + "|"
     lines = [header, rule]

@@ -36,8 +36,11 @@ from pnoise_cli.report.aggregate import (
 )
 from pnoise_cli.report.compare import (
     DEFAULT_BY,
+    DEFAULT_READING,
     NUMERIC_COLUMNS,
+    TRAIN_WINDOW,
     CompareFilters,
+    Reading,
     check_by,
     columns,
     compare_rows,
@@ -95,26 +98,42 @@ def _escaped(cells: Iterable[str]) -> list[str]:
 # -- sections -----------------------------------------------------------------------------------
 
 
-def _compare_section(session: Session, filters: CompareFilters, by: Sequence[str]) -> tuple[str, list[Any]]:
-    rows = compare_rows(session, filters, by)
+def _compare_section(
+    session: Session, filters: CompareFilters, by: Sequence[str], reading: Reading
+) -> tuple[str, list[Any]]:
+    rows = compare_rows(session, filters, by, reading)
     success = shows_success(rows)
-    names = columns(by, success)
+    names = columns(by, success, reading)
     if not rows:
         return "<p>No runs match.</p>", rows
     table = _table(
         names, (_escaped(display_cells(r, by, success)) for r in rows), [n in NUMERIC_COLUMNS for n in names]
     )
-    success_note = (
-        " Final success (sparse and Fetch envs): the fraction of the last evaluation block's episodes "
-        "that met the goal, median [25th, 75th percentile] over seeds; successful eval episodes count "
-        "every training-time evaluation block."
-        if success
+    if reading.metric == "train":
+        what = (
+            f"Train return: the mean return of a run's last {TRAIN_WINDOW} training episodes (exploration "
+            "noise on, as thesis 5.3.3 plots its results)"
+        )
+        success_what = (
+            f" Train success (sparse and Fetch envs): the fraction of those {TRAIN_WINDOW} episodes that met "
+            "the goal, median [25th, 75th percentile] over seeds; successful train episodes count them all."
+        )
+    else:
+        what = "Final return: the last evaluation block's mean return (noise off)"
+        success_what = (
+            " Final success (sparse and Fetch envs): the fraction of the last evaluation block's episodes "
+            "that met the goal, median [25th, 75th percentile] over seeds; successful eval episodes count "
+            "every training-time evaluation block."
+        )
+    at = (
+        f" Read at env step {reading.at}: each run as it stood then; runs that stopped earlier are left out."
+        if reading.at is not None
         else ""
     )
     note = (
-        "<p class=note>Final return: the last evaluation block's mean return (noise off), median "
-        "[25th, 75th percentile] over seeds. Episodes to solve: median over seeds, unsolved runs "
-        f"counted at the episode cap (a lower bound when flagged).{success_note}</p>"
+        f"<p class=note>{what}, median [25th, 75th percentile] over seeds. Episodes to solve: median over "
+        f"seeds, unsolved runs counted at the episode cap (a lower bound when flagged)."
+        f"{success_what if success else ''}{at}</p>"
     )
     return table + note, rows
 
@@ -422,6 +441,7 @@ def write_report(
     bins: int = DEFAULT_BINS,
     title: str = "pnoise report",
     max_runs_listed: int | None = None,
+    reading: Reading = DEFAULT_READING,
 ) -> Path:
     """Write ``out_dir/report.html`` and each figure as ``<name>.png`` and ``<name>.svg`` in
     ``out_dir`` (created if needed); return the HTML file's path.
@@ -429,7 +449,8 @@ def write_report(
     ``data_dir`` is the database's data folder (``Database.data_dir``), which recording paths are
     relative to. ``filters`` selects the runs (default: finished runs); ``by`` groups them as in
     ``compare`` (default agent and explorer); ``bins`` is the number of env-step bins of the
-    learning curves; ``max_runs_listed`` caps the per-run configuration table (None: every run).
+    learning curves; ``max_runs_listed`` caps the per-run configuration table (None: every run);
+    ``reading`` is what the comparison table reads (compare's ``--metric`` and ``--at``).
     Raises ValueError for a bad ``by``.
     """
     filters = filters if filters is not None else CompareFilters()
@@ -438,7 +459,7 @@ def write_report(
     out_dir.mkdir(parents=True, exist_ok=True)
 
     summary = database_summary(session)
-    compare_html, rows = _compare_section(session, filters, by)
+    compare_html, rows = _compare_section(session, filters, by, reading)
     agg = aggregate_rows(session, filters, by)
     figs = _figures(session, filters, by, rows, out_dir, bins)
     status = ", ".join(f"{n} {s}" for s, n in summary.by_status.items() if n)
