@@ -177,12 +177,14 @@ def test_a_database_path_is_not_read_as_markup(tmp_path: Path, monkeypatch: pyte
 def test_choice_options_match_what_they_choose_from() -> None:
     from pnoise_cli.cli.app import CHOICE_OPTIONS, RunStatus
     from pnoise_cli.cli.compare import OutputFormat
-    from pnoise_cli.report.compare import FORMATS
+    from pnoise_cli.cli.reading import ReadMetric
+    from pnoise_cli.report.compare import FORMATS, METRICS
     from storage.models import RUN_STATUSES
 
     assert tuple(RunStatus) == RUN_STATUSES
     assert tuple(OutputFormat) == FORMATS
-    assert set(CHOICE_OPTIONS) == {"--format", "--status"}
+    assert tuple(ReadMetric) == METRICS
+    assert set(CHOICE_OPTIONS) == {"--format", "--status", "--metric"}
 
 
 #: What `pnoise --help` must not import: seconds of torch, numpy and the registry, and the
