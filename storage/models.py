@@ -26,6 +26,9 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 RUN_STATUSES = ("running", "finished", "failed", "interrupted")
 PHASES = ("train", "eval")
+#: ``policy``: what ``pnoise eval`` loads (networks, explorer); ``resume``: everything a run needs
+#: to continue exactly (``pnoise resume``), replay buffer included, of which only the newest is kept.
+CHECKPOINT_KINDS = ("policy", "resume")
 CLAIM_STATES = ("active", "done", "released")
 
 #: Seeds are 64-bit signed integers in the database (numpy's SeedSequence would take any size):
@@ -77,6 +80,10 @@ class Run(Base):
     episodes_to_solve: Mapped[int | None] = mapped_column(Integer)
     # Mean return of the last evaluation block (chain: the last single eval rollout).
     final_eval_return: Mapped[float | None] = mapped_column(Float)
+    # Each `pnoise resume` of the run, oldest first: {"step", "at", "host", "code_version",
+    # "forced"} (forced: resumed with --force by code other than the run's ``code_version``,
+    # which stays the code that started it). None: never resumed.
+    resumes: Mapped[list[Any] | None] = mapped_column(JSON(none_as_null=True))
 
     episodes: Mapped[list[Episode]] = relationship(back_populates="run", cascade="all, delete-orphan")
     metrics: Mapped[list[Metric]] = relationship(back_populates="run", cascade="all, delete-orphan")
@@ -185,6 +192,8 @@ class Checkpoint(Base):
     created: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     # As Recording.problem: what `pnoise verify --repair` found wrong with the file, or None.
     problem: Mapped[str | None] = mapped_column(Text)
+    # One of CHECKPOINT_KINDS; rows from before the column are policy checkpoints.
+    kind: Mapped[str] = mapped_column(String(16), default="policy", server_default="policy")
 
     run: Mapped[Run] = relationship(back_populates="checkpoints")
 

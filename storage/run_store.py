@@ -12,11 +12,13 @@ import math
 import statistics
 import time
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 from types import TracebackType
 from typing import Any, TypeVar, cast
 
-from sqlalchemy import ColumnElement, func, insert, select, update
+from sqlalchemy import ColumnElement, delete, func, insert, select, update
 from sqlalchemy.engine import CursorResult
 from sqlalchemy.orm import Session
 
@@ -314,16 +316,57 @@ class RunStore:
         )
         return int(self._write(lambda session: _insert(session, recording)))
 
-    def add_checkpoint(self, *, step: int, episode: int, path: Path) -> int:
-        """Store a saved checkpoint file (its sha256 and its path relative to the data folder)."""
-        checkpoint = Checkpoint(
+    def add_checkpoint(self, *, step: int, episode: int, path: Path, sha256: str | None = None) -> int:
+        """Store a saved policy checkpoint file (its sha256, read from the file unless given, and
+        its path relative to the data folder)."""
+        checkpoint = self._checkpoint_row(step, episode, path, sha256, "policy")
+        return int(self._write(lambda session: _insert(session, checkpoint)))
+
+    def add_resume_point(self, *, step: int, episode: int, path: Path, sha256: str, keep: int) -> list[str]:
+        """Store a resume checkpoint (kind ``resume``) together with every buffered row, so each
+        row up to its step is in the database with it, and drop the rows of this run's older
+        resume checkpoints beyond the newest ``keep`` in the same transaction. Returns the paths
+        (relative to the data folder) of the rows dropped: their files are the caller's to delete,
+        after this commit, so a crash in between leaves a registered file intact."""
+        checkpoint = self._checkpoint_row(step, episode, path, sha256, "resume")
+
+        def work(session: Session) -> list[str]:
+            _insert(session, checkpoint)
+            older = session.execute(
+                select(Checkpoint.id, Checkpoint.path)
+                .where(Checkpoint.run_id == self._run_id, Checkpoint.kind == "resume")
+                .order_by(Checkpoint.step.desc(), Checkpoint.id.desc())
+                .offset(keep)
+            ).all()
+            if older:
+                session.execute(delete(Checkpoint).where(Checkpoint.id.in_([row.id for row in older])))
+            return [row.path for row in older]
+
+        return self._write(work)
+
+    def drop_resume_points(self) -> list[str]:
+        """Drop this run's resume checkpoints (a finished run cannot be resumed, and they can be
+        GBs); returns their paths as ``add_resume_point`` does."""
+
+        def work(session: Session) -> list[str]:
+            where = (Checkpoint.run_id == self._run_id, Checkpoint.kind == "resume")
+            paths = list(session.scalars(select(Checkpoint.path).where(*where)))
+            session.execute(delete(Checkpoint).where(*where))
+            return paths
+
+        return self._write(work)
+
+    def _checkpoint_row(
+        self, step: int, episode: int, path: Path, sha256: str | None, kind: str
+    ) -> Checkpoint:
+        return Checkpoint(
             run_id=self._run_id,
             step=int(step),
             episode=int(episode),
             path=_relative_to_data_dir(self.db, path),
-            sha256=file_sha256(path),
+            sha256=sha256 or file_sha256(path),
+            kind=kind,
         )
-        return int(self._write(lambda session: _insert(session, checkpoint)))
 
     def finish(self, status: str, error: str | None = None, **outcome: Any) -> str:
         """Flush, then record how the run ended: ``status`` (finished | failed | interrupted), the
@@ -376,8 +419,8 @@ class RunStore:
         return get_run(db, run_id)
 
     @staticmethod
-    def latest_checkpoint(db: Database, run_id: int) -> Checkpoint | None:
-        return latest_checkpoint(db, run_id)
+    def latest_checkpoint(db: Database, run_id: int, kind: str = "policy") -> Checkpoint | None:
+        return latest_checkpoint(db, run_id, kind)
 
     @staticmethod
     def add_evaluation(
@@ -445,11 +488,12 @@ def get_run(db: Database, run_id: int) -> Run | None:
         return session.get(Run, run_id)
 
 
-def latest_checkpoint(db: Database, run_id: int) -> Checkpoint | None:
-    """The checkpoint of the run with the highest step (the newest among equal steps)."""
+def latest_checkpoint(db: Database, run_id: int, kind: str = "policy") -> Checkpoint | None:
+    """The checkpoint of the run of this kind with the highest step (the newest among equal
+    steps): by default the policy `pnoise eval` loads; ``"resume"``: what `pnoise resume` loads."""
     query = (
         select(Checkpoint)
-        .where(Checkpoint.run_id == run_id)
+        .where(Checkpoint.run_id == run_id, Checkpoint.kind == kind)
         .order_by(Checkpoint.step.desc(), Checkpoint.id.desc())
         .limit(1)
     )
@@ -505,5 +549,90 @@ def add_evaluation(
             ],
         )
         return evaluation_id
+
+    return db.write(work)
+
+
+class ResumeConflict(Exception):
+    """The run changed between reading it and resuming it (another resume, a reap, the run
+    itself): nothing was changed."""
+
+
+@dataclass(frozen=True)
+class ResumeClaim:
+    """What ``reopen_run`` checks and writes: the run's status and heartbeat as they were read
+    (the run is reopened only if they are still so), the checkpoint's step, the progress columns
+    at that step, and the entry appended to ``runs.resumes``."""
+
+    status: str
+    heartbeat: datetime
+    step: int
+    progress: dict[str, Any]
+    entry: dict[str, Any]
+
+
+def reopen_run(
+    db: Database,
+    run_id: int,
+    resume: ResumeClaim,
+    keep_recording: Callable[[str, int], bool],
+) -> list[str]:
+    """Mark the run running again from its resume checkpoint at ``resume.step``, in one
+    transaction with removing what it stored after that step: its training-loop episodes (not
+    those of a `pnoise eval`) and metrics past the step, the recordings of those episodes and
+    those ``keep_recording(phase, index)`` rejects (a 'last' recording made when the run
+    stopped: the run goes on), and its checkpoints past the step. So nothing is counted twice
+    and nothing is lost when the loop stores those steps again. A sweep claim set with
+    ``claims.claim_for_next_run`` is linked to the run. Returns the paths (relative to the data
+    folder) of the removed files' rows, for the caller to delete after the commit; raises
+    ``ResumeConflict`` (nothing changed) when the run's status or heartbeat moved meanwhile."""
+    step = int(resume.step)
+
+    def work(session: Session) -> list[str]:
+        runs = session.execute(
+            select(Run.resumes)
+            .where(Run.id == run_id, Run.status == resume.status, Run.heartbeat == resume.heartbeat)
+            .with_for_update()
+        ).all()
+        if not runs:
+            raise ResumeConflict(f"run {run_id} changed while it was being resumed; nothing was changed")
+        loop_episodes = (Episode.run_id == run_id, Episode.evaluation_id.is_(None))
+        later = set(session.scalars(select(Episode.id).where(*loop_episodes, Episode.global_step > step)))
+        recordings = session.execute(
+            select(
+                Recording.id, Recording.path, Recording.phase, Recording.episode_index, Recording.episode_id
+            )
+            .outerjoin(Episode, Episode.id == Recording.episode_id)
+            .where(Recording.run_id == run_id, Episode.evaluation_id.is_(None))
+        ).all()
+        dropped = [
+            r for r in recordings if r.episode_id in later or not keep_recording(r.phase, r.episode_index)
+        ]
+        checkpoints = session.execute(
+            select(Checkpoint.id, Checkpoint.path).where(Checkpoint.run_id == run_id, Checkpoint.step > step)
+        ).all()
+        if dropped:
+            session.execute(delete(Recording).where(Recording.id.in_([r.id for r in dropped])))
+        if checkpoints:
+            ids = [c.id for c in checkpoints]
+            # A `pnoise eval` of a checkpoint removed here keeps its episodes, without the link.
+            session.execute(
+                update(Evaluation).where(Evaluation.checkpoint_id.in_(ids)).values(checkpoint_id=None)
+            )
+            session.execute(delete(Checkpoint).where(Checkpoint.id.in_(ids)))
+        session.execute(delete(Episode).where(*loop_episodes, Episode.global_step > step))
+        session.execute(delete(Metric).where(Metric.run_id == run_id, Metric.step > step))
+        now = utcnow()
+        values = {
+            "status": "running",
+            "error": None,
+            "ended": None,
+            "heartbeat": now,
+            "resumes": [*(runs[0].resumes or []), {**resume.entry, "at": now.isoformat(timespec="seconds")}],
+            **_progress(resume.progress),
+        }
+        session.execute(update(Run).where(Run.id == run_id).values(values))
+        claims.link_new_run(session, run_id)  # as a new run's row is linked to the sweep's claim
+        return [r.path for r in dropped] + [c.path for c in checkpoints]
 
     return db.write(work)

@@ -34,6 +34,9 @@ class ProtocolConfig:
     solve_window: int = 100  # chain: solved = this many consecutive optimal evaluation returns
     stop_when_solved: bool = True
     checkpoint_every_episodes: int = 0  # 0: only the final checkpoint
+    # A resume checkpoint (the whole state, replay included: `pnoise resume`) every this many env
+    # steps; 0: only when stopped by Ctrl-C or SIGTERM. Not in the config hash (RESULT_NEUTRAL).
+    checkpoint_every_steps: int = 100_000
     metrics_every_steps: int = 1000  # how often losses and steps/s are stored
     threads: int = 1  # torch CPU threads; 1 is fastest for small networks and keeps runs reproducible
 
@@ -50,6 +53,11 @@ class ProtocolConfig:
             raise UsageError("protocol.solve_window must be >= 1 and eval settings >= 0")
         if self.threads < 1:
             raise UsageError(f"protocol.threads must be >= 1, got {self.threads}")
+        if self.checkpoint_every_steps < 0:
+            raise UsageError(
+                f"--set protocol.checkpoint_every_steps={self.checkpoint_every_steps} is out of range:"
+                " it must be >= 0 (0: resume checkpoints only when the run is stopped)"
+            )
 
 
 @dataclass
@@ -80,12 +88,20 @@ class RunConfig:
         }
 
     def config_hash(self) -> str:
-        """sha256 of the canonical JSON of the resolved config: equal configs, equal hashes."""
-        canonical = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        """sha256 of the canonical JSON of the resolved config: equal configs, equal hashes.
+        Settings that cannot change what a run stores (``RESULT_NEUTRAL``) are left out, so the
+        hashes of runs made before they existed stay as they were and a sweep still skips them."""
+        config = self.to_dict()
+        for section, key in RESULT_NEUTRAL:
+            config[section].pop(key, None)
+        canonical = json.dumps(config, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(canonical.encode()).hexdigest()
 
 
 SECTIONS = ("agent", "explorer", "protocol")
+#: (section, key) of settings left out of the config hash: where a run checkpoints to resume
+#: changes nothing it stores (a resumed run stores what the uninterrupted one would).
+RESULT_NEUTRAL = (("protocol", "checkpoint_every_steps"),)
 
 #: Other names ``--set`` accepts for a setting: the parallel-env settings of the goal-based agents
 #: live in their agent section (they size the agent's rollout), but read naturally as ``envs.*``.

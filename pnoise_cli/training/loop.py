@@ -22,6 +22,11 @@ the Fetch tasks use 16, thesis 5.4.1.1), as stable-baselines3 and cleanrl do:
   evaluation returns) and stops there unless ``protocol.stop_when_solved`` is false.
 - The budget (``protocol.episodes``, ``protocol.steps``) is checked after every env step; an
   episode the budget cuts short is not stored.
+- Every ``protocol.checkpoint_every_steps`` env steps, and when Ctrl-C or SIGTERM stops it
+  (``stopping.DeferredStop``), the run saves its whole state between two vector steps
+  (``resume_state``: agent, explorer, every env and random generator, the counters, the running
+  episodes, the solve tracker), from which ``pnoise resume`` continues it exactly
+  (``training.resume``); policy checkpoints due after a training episode are written there too.
 - However a run ends, ``close`` stores what it has and how it ended. A write that finds no room
   (a full disk, a file-size limit) ends the run ``failed`` with that error stored where the
   database can still take it, and surfaces as one line (``StorageFull``), not a traceback.
@@ -46,16 +51,20 @@ from pnoise_cli.evaluation.solve import EpisodeOutcome, SolveRule, SolveTracker
 from pnoise_cli.evaluation.success import step_success
 from pnoise_cli.explorers.vector import env_slice
 from pnoise_cli.registry import Seeds, build_agent, build_explorer, make_env, solve_rule
-from pnoise_cli.training.checkpoint import save_checkpoint
+from pnoise_cli.training import run_state
+from pnoise_cli.training.checkpoint import save_checkpoint, save_resume_point
 from pnoise_cli.training.progress import TrainingProgress
 from pnoise_cli.training.record_policy import RecordPolicy
 from pnoise_cli.training.recording import EpisodeTrace, Recorder, small_frame
 from pnoise_cli.training.run_row import create_run_store
+from pnoise_cli.training.stopping import DeferredStop
 from pnoise_cli.training.vector_env import EnvFactory, env_info, make_vector_env
 from storage.db import Database, DatabaseError, no_room
 from storage.run_store import RunStore
 
 HEARTBEAT_SECONDS = 5.0
+#: What ``resume_state`` returns; a resume file of another format is refused.
+RESUME_FORMAT = 1
 INTERRUPTED = "interrupted by the user (Ctrl-C or SIGTERM)"
 #: Vector steps between progress-bar updates (and after every finished episode).
 PROGRESS_EVERY_VECTOR_STEPS = 64
@@ -125,12 +134,16 @@ class Trainer:
         record_frames: bool = False,
         show_progress: bool = True,
         env_factory: EnvFactory | None = None,
+        store: RunStore | None = None,
     ) -> None:
+        """``store``: the run's row exists already (``pnoise resume`` continues it); else a new
+        row is made."""
         self.config = config
         self.db = db
         torch.set_num_threads(config.protocol.threads)
         self.seeds = Seeds.from_seed(config.seed)
         self.record = record or RecordPolicy()
+        self.record_frames = record_frames
         self.num_envs = num_envs_of(config)
         factory = env_factory or partial(default_env_factory, config)
         # Only the envs whose episodes are recorded render: rendering is slow.
@@ -147,7 +160,7 @@ class Trainer:
         self.rule: SolveRule | None = solve_rule(config)
         self.tracker: SolveTracker | None = self.rule.tracker() if self.rule else None
         self.show_progress = show_progress
-        self.store = create_run_store(db, config, name=name, tag=tag)
+        self.store = store or create_run_store(db, config, name=name, tag=tag)
         self.recorder = Recorder(self.store, db, config, self.record, frames=record_frames)
         self.global_step = 0
         self.vector_steps = 0
@@ -161,6 +174,10 @@ class Trainer:
         self._metric_time, self._metric_step = time.perf_counter(), 0
         self._last_beat = time.monotonic()
         self._checkpointed_step: int | None = None
+        self._policy_checkpoint_due = False
+        self._resume_step = 0  # global_step of the newest resume checkpoint (0: none yet)
+        self._resumed_obs: Any = None  # the observations to go on from, once restore_state ran
+        self.stop = DeferredStop()
 
     # -- the run's state ----------------------------------------------------------------------
 
@@ -221,7 +238,8 @@ class Trainer:
         if p.eval_every_episodes and self.train_episodes % p.eval_every_episodes == 0:
             self.evaluate()
         if p.checkpoint_every_episodes and self.train_episodes % p.checkpoint_every_episodes == 0:
-            self.checkpoint()
+            # Written once the vector step is over (``at_boundary``), where the state is whole.
+            self._policy_checkpoint_due = True
 
     def vector_step(self, obs: Any) -> Any:
         """One step of all K envs; returns the next observations (reset ones where an episode ended)."""
@@ -411,17 +429,111 @@ class Trainer:
     # -- the run ------------------------------------------------------------------------------
 
     def loop(self, progress: TrainingProgress) -> None:
-        obs, _ = self.envs.reset(seed=self.seeds.env)  # env k gets seed + k
-        for k in range(self.num_envs):
-            self.start_episode(k)
-        while self.budget_left():
-            episodes_before = self.train_episodes
-            obs = self.vector_step(obs)
-            if progress.enabled and (
-                self.train_episodes != episodes_before or self.vector_steps % PROGRESS_EVERY_VECTOR_STEPS == 0
-            ):
-                self.update_progress(progress)
-            self.heartbeat_if_due()
+        if self._resumed_obs is not None:  # a resumed run goes on where it stopped: no reset
+            obs, self._resumed_obs = self._resumed_obs, None
+        else:
+            obs, _ = self.envs.reset(seed=self.seeds.env)  # env k gets seed + k
+            for k in range(self.num_envs):
+                self.start_episode(k)
+        with self.stop:
+            while self.budget_left():
+                episodes_before = self.train_episodes
+                obs = self.vector_step(obs)
+                if progress.enabled and (
+                    self.train_episodes != episodes_before
+                    or self.vector_steps % PROGRESS_EVERY_VECTOR_STEPS == 0
+                ):
+                    self.update_progress(progress)
+                self.heartbeat_if_due()
+                self.at_boundary(obs)
+
+    def at_boundary(self, obs: Any) -> None:
+        """Between two vector steps: the checkpoints due, and the stop a signal asked for (after
+        saving the state to resume from, ``KeyboardInterrupt``: the run ends interrupted)."""
+        if self._policy_checkpoint_due:
+            self._policy_checkpoint_due = False
+            self.checkpoint()
+        every = self.config.protocol.checkpoint_every_steps
+        due = bool(every) and self.global_step // every > self._resume_step // every
+        if self.stop.requested or (due and self.budget_left()):
+            self.save_resume_point(obs)
+        if self.stop.requested:
+            raise KeyboardInterrupt
+
+    def save_resume_point(self, obs: Any) -> None:
+        save_resume_point(self.db, self.store, self.resume_state(obs), self.global_step, self.train_episodes)
+        self._resume_step = self.global_step
+
+    # -- resuming -----------------------------------------------------------------------------
+
+    def resume_state(self, obs: Any) -> dict[str, Any]:
+        """Everything the run needs to go on exactly from here, between two vector steps, with
+        the observations ``obs`` to act on next. Holds references to live arrays (the replay):
+        save it before the loop goes on. Running episodes' recording traces are left out: an
+        episode in progress at the checkpoint is not recorded after a resume."""
+        record = self.record
+        return {
+            "format": RESUME_FORMAT,
+            "step": self.global_step,
+            "record": {"phase": record.phase, "mode": record.mode, "every": record.every},
+            "record_frames": self.record_frames,
+            "loop": {
+                "global_step": self.global_step,
+                "vector_steps": self.vector_steps,
+                "train_episodes": self.train_episodes,
+                "episodes_started": self.episodes_started,
+                "eval_episodes": self.eval_episodes,
+                "final_eval_return": self.final_eval_return,
+                "last_return": self.last_return,
+                "last_losses": self.last_losses,
+                "metric_step": self._metric_step,
+                "checkpointed_step": self._checkpointed_step,
+            },
+            "running": [
+                {
+                    "index": e.index,
+                    "state_at_start": e.state_at_start,
+                    "episode_return": e.episode_return,
+                    "length": e.length,
+                    "reached_goal": e.reached_goal,
+                    "final_success": e.final_success,
+                }
+                for e in self.running
+            ],
+            "obs": obs,
+            # One capture: what the parts share (the explorer holds the agent, the agent and
+            # its replay hold the Seeds' generators) is stored once and restored as one object.
+            "parts": run_state.capture(self.parts()),
+            "envs": run_state.capture_vector_env(self.envs),
+            "eval_env": run_state.capture_env(self.eval_env),
+            "global_rngs": run_state.capture_global_rngs(),
+        }
+
+    def parts(self) -> dict[str, Any]:
+        """The run's stateful parts besides its envs and the loop's own counters."""
+        return {"agent": self.agent, "explorer": self.explorer, "tracker": self.tracker, "seeds": self.seeds}
+
+    def restore_state(self, state: dict[str, Any]) -> None:
+        """Put this freshly built run (same config) in the state ``resume_state`` saved; ``run``
+        then goes on from there without resetting the envs."""
+        loop = state["loop"]
+        self.global_step, self.vector_steps = int(loop["global_step"]), int(loop["vector_steps"])
+        self.train_episodes, self.episodes_started = (
+            int(loop["train_episodes"]),
+            int(loop["episodes_started"]),
+        )
+        self.eval_episodes = int(loop["eval_episodes"])
+        self.final_eval_return, self.last_return = loop["final_eval_return"], float(loop["last_return"])
+        self.last_losses, self._metric_step = loop["last_losses"], int(loop["metric_step"])
+        self._checkpointed_step = loop["checkpointed_step"]
+        self._resume_step = self.global_step
+        self.running = [RunningEpisode(trace=None, **episode) for episode in state["running"]]
+        run_state.restore(self.parts(), state["parts"])
+        run_state.restore_vector_env(self.envs, state["envs"])
+        run_state.restore_env(self.eval_env, state["eval_env"])
+        # Last: building this run drew from the global generators (network initialization).
+        run_state.restore_global_rngs(state["global_rngs"])
+        self._resumed_obs = state["obs"]
 
     def close(self, status: str, error: str | None, fault: BaseException | None = None) -> str:
         """Store what the run has, whatever the way it ended: pending rows, the final checkpoint,
@@ -448,12 +560,21 @@ class Trainer:
         finally:
             self.envs.close()
             self.eval_env.close()
+        if stored == "finished" and unstored is None:
+            self.drop_resume_points()
         self.raise_storage_full(fault or own, unstored)
         if unstored is not None:
             raise unstored
         if own is not None:
             raise own
         return stored
+
+    def drop_resume_points(self) -> None:
+        """A finished run cannot be resumed: its resume files (GBs on Atari) go. Best effort: a
+        file left behind is an orphan `pnoise verify` lists."""
+        with contextlib.suppress(Exception):
+            for relative in self.store.drop_resume_points():
+                (self.db.data_dir / relative).unlink(missing_ok=True)
 
     def outcome(self) -> dict[str, Any]:
         return {
@@ -511,7 +632,8 @@ class Trainer:
         raise StorageFull(f"run {self.run_id} failed: {run_error(culprit, self.db)}; {where}") from culprit
 
     def run(self) -> TrainResult:
-        self._metric_time, self._metric_step = time.perf_counter(), 0
+        # Not the metric step: a resumed run counts its steps/s from where it stopped.
+        self._metric_time = time.perf_counter()
         self._last_beat = time.monotonic()
         progress = TrainingProgress(self.config, enabled=self.show_progress, run_id=self.run_id)
         try:

@@ -5,10 +5,13 @@ parallel"), and how to read one env's part of a vector step."""
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from functools import partial
 from typing import Any
 
 import gymnasium as gym
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
+
+from pnoise_cli.training.run_state import StatefulEnv
 
 #: ``(env index, render) -> env``: how the loop makes its K training envs (index 0..K-1) and
 #: its evaluation env (index K). The default is the run's env (``registry.make_env``).
@@ -20,12 +23,18 @@ def make_vector_env(
 ) -> SyncVectorEnv | AsyncVectorEnv:
     """K envs that reset in the step their episode ends (the real last observation and info are
     the step's ``final_obs`` / ``final_info``), so every env's episodes follow each other as a
-    single env's do. ``async`` runs each env in its own process."""
+    single env's do. ``async`` runs each env in its own process, wrapped in ``StatefulEnv`` so
+    that a resume checkpoint can reach its state there (``run_state.capture_vector_env``)."""
     if mode == "async":
-        return AsyncVectorEnv(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
+        stateful = [partial(_stateful, fn) for fn in env_fns]
+        return AsyncVectorEnv(stateful, autoreset_mode=AutoresetMode.SAME_STEP)
     if mode != "sync":
         raise ValueError(f"unknown vector env mode {mode!r}; use sync or async")
     return SyncVectorEnv(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
+
+
+def _stateful(make: Callable[[], gym.Env]) -> gym.Env:
+    return StatefulEnv(make())
 
 
 def env_info(infos: Mapping[str, Any], k: int) -> dict[str, Any]:
