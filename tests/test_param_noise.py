@@ -48,6 +48,12 @@ def test_delta_from_eps_matches_eq_4_11() -> None:
     assert explorer.delta == pytest.approx(-math.log(1 - 0.1 + 0.1 / 2))
 
 
+def test_the_state_stored_per_episode_names_delta() -> None:
+    """The report's noise figure and the recordings draw delta beside the distance from it."""
+    _, _, explorer = build()
+    assert explorer.state()["delta"] == pytest.approx(kl_threshold_from_eps(0.1, 2))
+
+
 def test_delta_given_directly_wins() -> None:
     _, _, explorer = build(**{"explorer.delta": 0.2})
     assert explorer.delta == 0.2

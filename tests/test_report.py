@@ -225,6 +225,37 @@ def test_noise_panels_fall_back_to_episode_columns(database: Database) -> None:
     assert [p.env_key for p in distance] == ["Chain-v0(n=10)", "Chain-v0(n=20)"]
 
 
+def test_the_noise_figure_draws_delta_beside_the_distance(database: Database) -> None:
+    """delta comes from the explorer_state JSON of the training episodes (no column has it) and is
+    drawn dashed in the distance panel, in its group's colour."""
+    with database.session() as session:
+        run = add_run(session, n=10, episodes=6)
+        session.execute(
+            insert(Episode),
+            [{"run_id": run.id, "phase": "train", "index": i, "global_step": 19 * (i + 1), "return_": 0.0,
+              "length": 19, "sigma": 0.2, "distance": 0.1 * i,
+              "explorer_state": {"sigma": 0.2, "distance": 0.1 * i, "delta": 0.0513}} for i in range(6)],
+        )  # fmt: skip
+        session.flush()
+        filters = CompareFilters()
+        runs = selected_runs(session, filters)
+        panels = {
+            key: noise_panels(session, runs, filters, key, bins=3) for key in ("sigma", "distance", "delta")
+        }
+    (delta,) = panels["delta"]
+    assert delta.bands[0].median == pytest.approx([0.0513] * 3)
+    palette = figures.colours([b.label for b in delta.bands])
+    fig = figures.noise_figure(
+        panels["sigma"], panels["distance"], palette, "Agent / Explorer", panels["delta"]
+    )
+    assert fig is not None
+    distance_axis = fig.axes[1]
+    dashed = [line for line in distance_axis.get_lines() if line.get_linestyle() == "--"]
+    assert len(dashed) == 1 and list(dashed[0].get_ydata()) == pytest.approx([0.0513] * 3)
+    assert not [line for line in fig.axes[0].get_lines() if line.get_linestyle() == "--"]  # not on sigma
+    figures.plt.close(fig)
+
+
 # -- success rate (sparse and Fetch envs) --------------------------------------------------------
 
 FETCH = {"env_id": "FetchReach-v4", "n": None, "family": "fetch", "agent": "her", "total_steps": 1000}

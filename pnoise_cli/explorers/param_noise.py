@@ -169,7 +169,13 @@ class AdaptiveParamNoise(Explorer):
         self.adapt_sigma(self.last_distance)
 
     def state(self) -> dict[str, float | None]:
-        state: dict[str, float | None] = {"sigma": self.sigma, "distance": self.last_distance}
+        # delta beside the distance: a reader (the report's figure, a recording) sees whether sigma
+        # has brought the perturbation's effect to its target (eq. 4.7).
+        state: dict[str, float | None] = {
+            "sigma": self.sigma,
+            "distance": self.last_distance,
+            "delta": self.delta,
+        }
         if self.config.eps > 0:
             state["epsilon"] = self.config.eps
         return state

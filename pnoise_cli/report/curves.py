@@ -41,7 +41,7 @@ from storage.models import Episode, Metric, Run
 DEFAULT_BINS = 50
 #: The explorer series of parameter-space-noise runs, as stored by training (metrics keys, and the
 #: episodes columns of the same names).
-NOISE_KEYS = ("sigma", "distance")
+NOISE_KEYS = ("sigma", "distance", "delta")
 
 
 @dataclass(frozen=True)
@@ -142,7 +142,12 @@ def _source(kind: str, key: str) -> tuple[Any, Any, Any, list[Any]]:
     if kind == "metric":
         return Metric.run_id, Metric.step, Metric.value, [Metric.key == key]
     phase, _, column = key.partition(":")
-    value = getattr(Episode, column) if column else Episode.return_
+    if not column:
+        value = Episode.return_
+    elif column in Episode.__table__.columns:
+        value = getattr(Episode, column)
+    else:  # a number only the explorer_state JSON has (delta)
+        value = Episode.explorer_state[column].as_float()
     conditions = [Episode.phase == phase, during_training()]
     if column:
         conditions.append(value.is_not(None))

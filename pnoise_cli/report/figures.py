@@ -150,14 +150,21 @@ def curve_figure(
 
 
 def noise_figure(
-    sigma: Sequence[Panel], distance: Sequence[Panel], palette: dict[str, Any], legend_title: str
+    sigma: Sequence[Panel],
+    distance: Sequence[Panel],
+    palette: dict[str, Any],
+    legend_title: str,
+    delta: Sequence[Panel] = (),
 ) -> Figure | None:
     """Parameter noise over time, per env (columns): the perturbation scale sigma (top row) and
-    the measured policy distance (bottom row), median over seeds with IQR shaded."""
+    the measured policy distance (bottom row), median over seeds with IQR shaded; the distance
+    panel draws each group's target delta (eq. 4.7) dashed, so a reader sees at a glance whether
+    sigma has brought the distance to it."""
     envs = list(dict.fromkeys([p.env_key for p in sigma] + [p.env_key for p in distance]))
     if not envs:
         return None
     series = {"sigma": {p.env_key: p for p in sigma}, "distance": {p.env_key: p for p in distance}}
+    targets = {p.env_key: p for p in delta}
     labels = sorted({b.label for panels in (sigma, distance) for p in panels for b in p.bands})
     with plt.rc_context(STYLE):
         # Each env gets a (sigma, distance) pair of panels side by side, two envs per row.
@@ -176,6 +183,10 @@ def noise_figure(
                         band.steps, band.q25, band.q75, color=colour, alpha=IQR_ALPHA, linewidth=0
                     )
                     handles.setdefault(band.label, line)
+                for band in targets[env].bands if name == "distance" and env in targets else []:
+                    ax.plot(band.steps, band.median, color=palette.get(band.label, "black"), linestyle="--")
+                if name == "distance" and env in targets:
+                    ax.text(0.99, 0.98, "dashed: delta", ha="right", va="top", transform=ax.transAxes)
                 if panel is None:
                     ax.text(0.5, 0.5, "not logged", ha="center", va="center", transform=ax.transAxes)
                 ax.set_title(f"{env}: {name}")

@@ -192,6 +192,7 @@ def _figures(
     evals = binned_panels(session, runs, filters, "episodes", "eval", bins=bins)
     sigma = noise_panels(session, runs, filters, "sigma", bins=bins)
     distance = noise_panels(session, runs, filters, "distance", bins=bins)
+    delta = noise_panels(session, runs, filters, "delta", bins=bins)
     success = success_panels(session, runs, filters, bins=bins)  # [] without a sparse or Fetch env
     # The success groups come last, so they do not shift the colours of the other figures.
     labels = [b.label for panels in (train, evals, sigma, distance, success) for p in panels for b in p.bands]
@@ -236,8 +237,9 @@ def _figures(
             "parameter_noise",
             "Parameter noise",
             "Perturbation scale sigma and measured policy distance of the parameter-noise runs, against env "
-            "steps; median over seeds with interquartile range.",
-            figures.noise_figure(sigma, distance, palette, legend),
+            "steps; median over seeds with interquartile range. Dashed: the target distance delta that "
+            "sigma adapts towards (eq. 4.7), where the runs stored it.",
+            figures.noise_figure(sigma, distance, palette, legend, delta),
         ),
     ]
     return [
