@@ -16,6 +16,8 @@ what the env produced. An episode of T transitions takes T + stack slots.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 
@@ -59,6 +61,17 @@ class FrameReplay:
         """Bytes of the preallocated arrays (frames dominate: capacity x 84 x 84)."""
         arrays = (self.frames, self.actions, self.rewards, self.dones, self.valid)
         return sum(a.nbytes for a in arrays)
+
+    def __run_state__(self) -> dict[str, Any]:
+        """For an exact resume (training/run_state.py): the arrays cut to the slots written so
+        far, [0, min(written, capacity)) (the ring fills from slot 0); the rest are zeros."""
+        n = min(self.written, self.capacity)
+        names = ("frames", "actions", "rewards", "dones", "valid")
+        return {name: getattr(self, name)[:n] for name in names}
+
+    def __restore_run_state__(self, parts: dict[str, np.ndarray]) -> None:
+        for name, part in parts.items():
+            getattr(self, name)[: len(part)] = part
 
     def _invalidate(self, slot: int) -> None:
         if self.valid[slot]:

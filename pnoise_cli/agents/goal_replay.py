@@ -137,6 +137,16 @@ class EpisodeGoalReplay:
         self._starts = np.zeros(0, dtype=np.int64)  # first flat transition index of each slot
         self._total = 0
 
+    def __run_state__(self) -> dict[str, Any]:
+        """For an exact resume (training/run_state.py): the episode arrays cut to the slots
+        stored so far, [0, stored_episodes) (the ring fills from slot 0); the rest are zeros."""
+        names = ("obs", "achieved", "desired", "actions", "rewards", "dones", "successes", "lengths")
+        return {name: getattr(self, name)[: self.stored_episodes] for name in names}
+
+    def __restore_run_state__(self, parts: dict[str, np.ndarray]) -> None:
+        for name, part in parts.items():
+            getattr(self, name)[: len(part)] = part
+
     def __len__(self) -> int:
         return self._total
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -50,6 +51,18 @@ class ReplayBuffer:
 
     def __len__(self) -> int:
         return self.size
+
+    def __run_state__(self) -> dict[str, Any]:
+        """For an exact resume (training/run_state.py): the arrays cut to their filled part,
+        slots [0, size), since the ring fills from slot 0; the rest are still the zeros of
+        ``__init__``, so a 1M-slot buffer holding 10k transitions saves 10k."""
+        arrays: dict[str, np.ndarray | None] = {"obs": self.obs, "next_obs": self.next_obs}
+        arrays |= {"actions": self.actions, "rewards": self.rewards, "dones": self.dones, "masks": self.masks}
+        return {name: a[: self.size] for name, a in arrays.items() if a is not None}
+
+    def __restore_run_state__(self, parts: dict[str, np.ndarray]) -> None:
+        for name, part in parts.items():
+            getattr(self, name)[: len(part)] = part
 
     def add(
         self,
