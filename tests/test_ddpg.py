@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import math
 
 import gymnasium as gym
 import numpy as np
@@ -12,7 +13,7 @@ from torch import nn
 
 from pnoise_cli.agents.ddpg import Critic, DDPGAgent, FlatAdam, rms_action_distance, soft_update
 from pnoise_cli.agents.normalizer import RunningNormalizer
-from pnoise_cli.config.agents import DDPGConfig
+from pnoise_cli.config.agents import DDPGConfig, GoalDDPGConfig
 from pnoise_cli.errors import UsageError
 from pnoise_cli.explorers.gaussian import GaussianActionNoise
 from pnoise_cli.explorers.ornstein_uhlenbeck import OrnsteinUhlenbeckNoise
@@ -266,6 +267,7 @@ class ReferenceDDPG:
 
     def __init__(self, agent: DDPGAgent) -> None:
         c = self.config = agent.config
+        self.target_range = agent.target_range
         self.normalizer = agent.normalizer
         self.actor, self.critic = copy.deepcopy(agent.actor), copy.deepcopy(agent.critic)
         self.target_actor, self.target_critic = (
@@ -288,11 +290,14 @@ class ReferenceDDPG:
             target = batch.rewards + c.gamma * (1.0 - batch.dones) * self.target_critic(
                 next_obs, self.target_actor(next_obs)
             )
+            if self.target_range is not None:
+                target = target.clamp(*self.target_range)
         critic_loss = (self.critic(obs, batch.actions) - target).pow(2).mean()
         self.critic_optimizer.zero_grad()
         critic_loss.backward()
         self.critic_optimizer.step()
-        actor_loss = -self.critic(obs, self.actor(obs)).mean()
+        pi = self.actor(obs)
+        actor_loss = -self.critic(obs, pi).mean() + c.action_l2 * pi.pow(2).mean()
         self.actor_optimizer.zero_grad()
         actor_loss.backward(inputs=list(self.actor.parameters()))
         self.actor_optimizer.step()
@@ -378,6 +383,59 @@ def test_updates_follow_the_autograd_reference(action_layer: int, layer_norm: bo
         resumed.update(batch)
         reference.update(batch)
     assert_networks_close(resumed, reference, atol=1e-5)
+
+
+@pytest.mark.parametrize("action_l2", [1.0, 0.3])
+def test_action_penalty_and_target_clip_follow_autograd(action_l2: float) -> None:
+    """The HER reference's actor loss -mean(Q) + action_l2 * mean(pi^2) and its clip of the TD
+    target: the hand-written gradients and 20 real updates against autograd."""
+    agent = random_agent(action_l2=action_l2, actor_learning_rate=0.0, critic_learning_rate=0.0)
+    agent.target_range = (-0.05, 0.0)  # tight: most targets of these random rewards are clipped
+    reference = ReferenceDDPG(agent)
+    batch = agent.replay.sample(128)
+    critic_loss, actor_loss = agent.update(batch)
+    ref_critic_loss, ref_actor_loss = reference.update(batch)
+    assert float(critic_loss) == pytest.approx(ref_critic_loss, rel=1e-6)
+    assert float(actor_loss) == pytest.approx(ref_actor_loss, rel=1e-6)
+    theirs = dict(reference.actor.named_parameters())
+    for key, p in agent.actor.named_parameters():
+        torch.testing.assert_close(p.grad, theirs[key].grad, atol=1e-5, rtol=1e-5, msg=key)
+    trained = random_agent(action_l2=action_l2)
+    trained.target_range = (-0.05, 0.0)
+    reference = ReferenceDDPG(trained)
+    for _ in range(20):
+        batch = trained.replay.sample(128)
+        trained.update(batch)
+        reference.update(batch)
+    assert_networks_close(trained, reference, atol=1e-5)
+
+
+def test_the_action_penalty_adds_its_own_gradient_and_nothing_else() -> None:
+    """Two identical agents, one with action_l2 = 1, one batch (lr 0): the output bias gradients
+    differ by exactly d/db of mean(pi^2) = sum_batch 2 pi (1 - pi^2) / (B |A|)."""
+    plain, penalized = (
+        random_agent(actor_learning_rate=0.0),
+        random_agent(action_l2=1.0, actor_learning_rate=0.0),
+    )
+    batch = plain.replay.sample(128)
+    plain.update(batch)
+    penalized.update(batch)
+    with torch.no_grad():
+        pi = penalized.actor(penalized.normalizer(batch.obs))
+    expected = (2.0 * pi * (1.0 - pi * pi) / pi.numel()).sum(0)
+    difference = penalized.actor.body.output_tensors[1].grad - plain.actor.body.output_tensors[1].grad
+    assert expected.abs().max() > 1e-4  # the check has something to see
+    torch.testing.assert_close(difference, expected, atol=1e-6, rtol=1e-4)
+
+
+def test_her_targets_stay_inside_the_return_range() -> None:
+    """Goal tasks: rewards -1/0, so clip_return keeps every TD target in [-1/(1 - gamma), 0]."""
+    config = GoalDDPGConfig()
+    assert config.target_range() == pytest.approx((-50.0, 0.0))  # gamma 0.98
+    assert GoalDDPGConfig(clip_return=False).target_range() is None
+    assert GoalDDPGConfig(gamma=1.0).target_range() == (-math.inf, 0.0)
+    assert DDPGConfig().target_range() is None  # the thesis' DDPG: no clip
+    assert (GoalDDPGConfig().action_l2, DDPGConfig().action_l2) == (1.0, 0.0)
 
 
 def test_critic_l2_is_on_hidden_weights_only() -> None:

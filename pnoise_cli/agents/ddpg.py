@@ -161,6 +161,7 @@ class DDPGAgent(FlatBound, Agent):
         self.replay = ReplayBuffer(c.buffer_size, (obs_dim,), (self.act_dim,), np.float32, rng)
         self.rng = rng
         self.gradient_steps = 0
+        self.target_range = c.target_range()
 
     def _bind(self) -> None:
         """Point the four networks' parameters (and the online ones' gradients) at the flat buffers."""
@@ -241,6 +242,8 @@ class DDPGAgent(FlatBound, Agent):
         obs, next_obs = self.normalizer(batch.obs), self.normalizer(batch.next_obs)
         next_q = self.target_critic.fast_forward(next_obs, self.target_actor.fast_forward(next_obs))
         target = batch.rewards + c.gamma * (1.0 - batch.dones) * next_q
+        if self.target_range is not None:  # the HER reference's clip_return (GoalDDPGConfig)
+            target.clamp_(*self.target_range)
         critic_loss = self._critic_gradients(obs, batch.actions, target)
         self.critic_optimizer.step()
         actor_loss = self._actor_gradients(obs)
@@ -259,8 +262,8 @@ class DDPGAgent(FlatBound, Agent):
 
     @torch.no_grad()
     def actor_gradients(self, obs: torch.Tensor) -> torch.Tensor:
-        """The actor's ``.grad`` of -mean(Q(s, pi(s))) (eq. 2.12), through the critic as it is; the
-        critic's gradients are left alone. Returns the loss."""
+        """The actor's ``.grad`` of -mean(Q(s, pi(s))) (eq. 2.12) + action_l2 * mean(pi(s)^2),
+        through the critic as it is; the critic's gradients are left alone. Returns the loss."""
         return self._actor_gradients(obs)
 
     def _critic_gradients(
@@ -303,6 +306,11 @@ class DDPGAgent(FlatBound, Agent):
             (w_out * (-1.0 / batch)).expand(batch, -1), critic.joint_tensors, joint_saved, None
         )
         d_pi = torch.mm(grad, critic.joint_tensors[0].weight[:, -self.act_dim :])
+        action_l2 = self.config.action_l2
+        if action_l2:
+            # + action_l2 * mean(pi^2) over batch and action dims: d/dpi = 2 action_l2 pi / (B |A|).
+            loss = loss + action_l2 * pi.square().mean()
+            d_pi.add_(pi, alpha=2.0 * action_l2 / pi.numel())
         d_pre = d_pi.mul_(1.0 - pi * pi)  # tanh'
         torch.mm(d_pre.t(), hidden, out=self._actor_output_grads[0])
         torch.sum(d_pre, 0, out=self._actor_output_grads[1])

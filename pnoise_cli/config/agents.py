@@ -7,6 +7,7 @@ renaming a field or changing a default changes what a stored config means.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from pnoise_cli.config.checks import check_settings
@@ -85,6 +86,14 @@ class DDPGConfig:
     normalize_observations: bool = True  # running mean/std, eq. 5.1
     observation_clip: float = 5.0  # normalized observations are clipped to [-5, 5]
     truncation_is_terminal: bool = False  # time limits are not terminal states: bootstrap through them
+    # The actor's action penalty: actor loss -mean(Q(s, pi(s))) + action_l2 * mean(pi(s)^2). The
+    # thesis' DDPG (5.3.2) has none; the HER reference sets 1.0 (GoalDDPGConfig), which keeps the
+    # tanh away from its bounds where no reward says where to go.
+    action_l2: float = 0.0
+
+    def target_range(self) -> tuple[float, float] | None:
+        """The interval TD targets are clipped to, or None (no clip: the thesis' DDPG)."""
+        return None
 
     def check(self) -> None:
         layers = len(self.critic_hidden_sizes)
@@ -97,6 +106,7 @@ class DDPGConfig:
                 "actor_learning_rate": (self.actor_learning_rate > 0, "must be > 0"),
                 "critic_learning_rate": (self.critic_learning_rate > 0, "must be > 0"),
                 "critic_l2": (self.critic_l2 >= 0, "must be >= 0"),
+                "action_l2": (self.action_l2 >= 0, "must be >= 0"),
                 "batch_size": (self.batch_size >= 1, "must be >= 1"),
                 "buffer_size": (self.buffer_size >= self.batch_size, "must be >= agent.batch_size"),
                 "train_frequency": (self.train_frequency >= 1, "must be >= 1"),
@@ -193,7 +203,12 @@ class GoalDDPGConfig(DDPGConfig):
     2017), tau 1e-3, batch 128, lr 1e-3 for both networks, gamma 0.98, 10^5 transitions, T = 50,
     16 parallel envs. The policy and critic see observation || desired goal, both normalized by
     running mean/std and clipped to [-5, 5] (separate statistics for observation and goal, as
-    the HER reference code). Table 5.4 lists no critic L2, and the HER reference has none: 0."""
+    the HER reference code). Table 5.4 lists no critic L2, and the HER reference has none: 0.
+
+    As the HER reference (openai/baselines ``her``, which the thesis' HER follows) and unlike the
+    thesis' DDPG: the actor's action penalty with ``action_l2 = 1``, and TD targets clipped to
+    [-1/(1 - gamma), 0] (``clip_return``): the rewards are -1 or 0, so no return leaves that range,
+    and without the clip Q drifts above 0 where relabelled rewards are mostly 0."""
 
     actor_hidden_sizes: list[int] = field(default_factory=lambda: [64, 64, 64])
     critic_hidden_sizes: list[int] = field(default_factory=lambda: [64, 64, 64])
@@ -201,6 +216,8 @@ class GoalDDPGConfig(DDPGConfig):
     gamma: float = 0.98
     actor_learning_rate: float = 1e-3
     critic_l2: float = 0.0
+    action_l2: float = 1.0
+    clip_return: bool = True
     # Goal replay (pnoise_cli/agents/goal_replay.py): "none" for DDPG; the "her" agent uses
     # "future" with replay_k = 4, i.e. a sampled transition is relabelled with probability
     # k / (k + 1) = 0.8 (the 4:1 ratio of Table 5.4).
@@ -210,6 +227,13 @@ class GoalDDPGConfig(DDPGConfig):
     # Rollouts (pnoise_cli/training/loop.py): parallel envs through gymnasium's vector envs.
     num_envs: int = 16
     vector_env: str = "sync"  # sync: in this process; async: one process per env
+
+    def target_range(self) -> tuple[float, float] | None:
+        """[-1/(1 - gamma), 0] with ``clip_return`` (the reference's clip_return; gamma = 1: no
+        lower bound), else None."""
+        if not self.clip_return:
+            return None
+        return (-1.0 / (1.0 - self.gamma) if self.gamma < 1 else -math.inf, 0.0)
 
     def check(self) -> None:
         super().check()
