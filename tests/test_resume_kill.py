@@ -1,0 +1,156 @@
+"""Deterministic resume after a real SIGKILL (issue #12): ``pnoise train`` in a child process is
+killed from outside at a random moment after its first resume checkpoint, its heartbeat is aged
+as if its process had died two hours ago, and ``pnoise resume`` continues it; the run then
+stores exactly the episodes (phase, index, global step, return, length, solved, epsilon, sigma,
+distance, explorer state) and the same outcome as the same run left alone. One case per agent
+family of the issue, each with adaptive parameter noise: DQN on the chain, DDPG on a sparse task,
+HER on FetchReach with its 16 envs, DQN on Atari with a tiny replay.
+"""
+
+from __future__ import annotations
+
+import random
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from datetime import timedelta
+from pathlib import Path
+
+import pytest
+
+from pnoise_cli.training.provenance import code_version
+from storage.db import open_database
+from storage.models import Run
+
+ROOT = Path(__file__).resolve().parent.parent
+
+EPISODE_COLUMNS = (
+    'phase, "index", global_step, "return", length, solved, epsilon, sigma, distance, explorer_state'
+)
+OUTCOME_COLUMNS = "status, total_steps, train_episodes, solved, episodes_to_solve, final_eval_return"
+
+CASES = {
+    "dqn-chain": [
+        *("--agent", "dqn", "--explore", "param", "--env", "Chain-v0", "--env-kwarg", "n=10"),
+        *("--episodes", "400", "--set", "protocol.stop_when_solved=false"),
+        *("--set", "protocol.checkpoint_every_steps=500"),
+    ],
+    "ddpg-sparse": [
+        *("--agent", "ddpg", "--explore", "param", "--env", "SparseMountainCar-v0", "--steps", "4000"),
+        *("--set", "protocol.eval_every_steps=1000", "--set", "protocol.eval_episodes=2"),
+        *("--set", "protocol.checkpoint_every_steps=700"),
+    ],
+    "her-fetch-16-envs": [
+        *("--agent", "her", "--explore", "param", "--env", "FetchReach-v4", "--steps", "4000"),
+        *("--set", "protocol.eval_every_steps=1600", "--set", "protocol.eval_episodes=2"),
+        *("--set", "protocol.checkpoint_every_steps=800"),
+    ],
+    "dqn-atari": [
+        *("--agent", "dqn", "--explore", "param", "--env", "Breakout", "--env-kwarg", "fire=1"),
+        *("--steps", "800", "--set", "agent.buffer_size=2000", "--set", "agent.learning_starts_steps=100"),
+        *("--set", "protocol.eval_every_steps=0", "--set", "protocol.checkpoint_every_steps=200"),
+    ],
+}
+
+
+def pnoise(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "pnoise_cli", *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT
+    )
+
+
+def query(db: Path, sql: str) -> list[tuple]:
+    conn = sqlite3.connect(f"{db.as_uri()}?mode=ro", uri=True)
+    try:
+        return conn.execute(sql).fetchall()
+    finally:
+        conn.close()
+
+
+def episodes(db: Path) -> list[tuple]:
+    return query(
+        db, f'SELECT {EPISODE_COLUMNS} FROM episodes WHERE evaluation_id IS NULL ORDER BY phase, "index"'
+    )
+
+
+def wait_for(condition: Callable[[], bool], timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if condition():
+                return
+        except sqlite3.OperationalError:
+            pass  # the file may exist before its tables do
+        time.sleep(0.02)
+    raise AssertionError(f"{what} within {timeout} s")
+
+
+def age_heartbeat(db: Path, run_id: int) -> None:
+    """As if the killed process had died two hours ago (stored as SQLAlchemy writes it: resume
+    matches the heartbeat it read exactly)."""
+    with open_database(str(db), create=False) as database, database.session(write=True) as session:
+        run = session.get(Run, run_id)
+        assert run is not None
+        run.heartbeat -= timedelta(hours=2)
+
+
+def kill_after_first_resume_point(db: Path, args: list[str], delay: float) -> int:
+    """Train in a child process; SIGKILL it ``delay`` seconds after its first resume checkpoint
+    is registered. Returns the step of the newest resume checkpoint at the kill."""
+    child = subprocess.Popen(
+        [sys.executable, "-m", "pnoise_cli", "train", *args, "--db", str(db), "-q"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        cwd=ROOT,
+    )
+    try:
+        resume_rows = "SELECT count(*) FROM checkpoints WHERE kind = 'resume'"
+        wait_for(lambda: query(db, resume_rows)[0][0] >= 1, 180, "no resume checkpoint")
+        time.sleep(delay)
+        child.send_signal(signal.SIGKILL)
+        child.communicate(timeout=30)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.communicate()
+    assert child.returncode == -signal.SIGKILL, "the run ended before the kill: give it a longer budget"
+    ((step,),) = query(db, "SELECT max(step) FROM checkpoints WHERE kind = 'resume'")
+    return int(step)
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_a_sigkilled_run_resumes_to_the_episodes_of_an_uninterrupted_one(tmp_path: Path, case: str) -> None:
+    args = CASES[case]
+    alone, killed = tmp_path / "alone.db", tmp_path / "killed.db"
+    result = pnoise("train", *args, "--db", str(alone), "-q")
+    assert result.returncode == 0, result.stderr
+    delay = random.uniform(0.0, 1.5)
+    step = kill_after_first_resume_point(killed, args, delay)
+    assert query(killed, "SELECT status FROM runs") == [("running",)]
+    age_heartbeat(killed, 1)
+    ((made_by,),) = query(killed, "SELECT code_version FROM runs")
+    # Others may commit to this checkout meanwhile: then the resume needs --force (and says so).
+    forced = made_by != code_version()
+    resumed = pnoise("resume", "1", "--db", str(killed), "-q", *(["--force"] if forced else []))
+    assert resumed.returncode == 0, resumed.stderr
+    assert resumed.stdout.strip() == "1"
+    note = f"{case}: killed {delay:.2f} s after the first resume checkpoint, resumed from step {step}"
+    assert episodes(killed) == episodes(alone), note
+    assert episodes(alone), note
+    assert query(killed, f"SELECT {OUTCOME_COLUMNS} FROM runs") == query(
+        alone, f"SELECT {OUTCOME_COLUMNS} FROM runs"
+    )
+    # Same id, hash and code version; the resume is on record, and a finished run keeps no
+    # resume checkpoint (it cannot be resumed), only its policy checkpoint.
+    assert query(killed, "SELECT id, config_hash FROM runs") == query(
+        alone, "SELECT id, config_hash FROM runs"
+    )
+    ((resumes, kept_version),) = query(killed, "SELECT resumes, code_version FROM runs")
+    assert kept_version == made_by
+    assert f'"step": {step}' in resumes and f'"forced": {str(forced).lower()}' in resumes, resumes
+    assert query(killed, "SELECT kind FROM checkpoints WHERE kind = 'resume'") == []
+    data = killed.with_name("killed-data") / "runs" / "1"
+    assert not list(data.glob("resume-*")) and not list(data.glob(".*tmp-*"))
