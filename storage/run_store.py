@@ -464,6 +464,22 @@ def find_finished(db: Database, config_hash: str) -> int | None:
         return session.scalar(query)
 
 
+def find_resumable(db: Database, config_hash: str) -> int | None:
+    """The id of the newest interrupted or failed run with this config hash that has a resume
+    checkpoint (a sweep continues such a cell rather than starting it over), if any."""
+    has_resume_point = (
+        select(Checkpoint.id).where(Checkpoint.run_id == Run.id, Checkpoint.kind == "resume").exists()
+    )
+    query = (
+        select(Run.id)
+        .where(Run.config_hash == config_hash, Run.status.in_(("interrupted", "failed")), has_resume_point)
+        .order_by(Run.id.desc())
+        .limit(1)
+    )
+    with db.session() as session:
+        return session.scalar(query)
+
+
 def explain_end(db: Database, run_id: int, status: str, error: str) -> bool:
     """Replace the error of a run that ended with ``status`` by a better account of why (the loop
     knows only that it was interrupted; a sweep worker knows its sweep was gone). False when the

@@ -46,6 +46,14 @@ def sweep(
     dry_run: Annotated[
         bool, typer.Option(help="List the cells and what would be skipped; run nothing.")
     ] = False,
+    restart: Annotated[
+        bool,
+        typer.Option(
+            "--restart",
+            help="Start interrupted or failed cells over as new runs (default: resume them from"
+            " their last resume checkpoint).",
+        ),
+    ] = False,
 ) -> None:
     """Run a grid of agents x explorers x env kwargs x seeds; cells already finished are skipped,
     so running the same sweep again fills in only what is missing."""
@@ -87,7 +95,7 @@ def sweep(
                 markup=False,
             )
         return
-    failures = run_cells(todo, db, tag, jobs)
+    failures = run_cells(todo, db, tag, jobs, restart)
     if failures:
         # Not "marked failed in the database": a cell can fail before its run row exists.
         raise UsageError(f"{failures} of {len(todo)} sweep cells failed (each one's error is above)")
@@ -221,9 +229,11 @@ def stop_workers(pool: ProcessPoolExecutor, stopped: Any) -> None:
             process.terminate()
 
 
-def run_cells(todo: list[RunConfig], db: str | None, tag: str | None, jobs: int) -> int:
+def run_cells(
+    todo: list[RunConfig], db: str | None, tag: str | None, jobs: int, restart: bool = False
+) -> int:
     """Train the cells in ``jobs`` worker processes, one line per cell as it ends; returns how
-    many failed."""
+    many failed. A cell whose run was interrupted or failed resumes it unless ``restart``."""
     import multiprocessing
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -246,7 +256,7 @@ def run_cells(todo: list[RunConfig], db: str | None, tag: str | None, jobs: int)
     )
     with progress, pool:
         task = progress.add_task("sweep", total=len(todo), last="")
-        futures = {pool.submit(run_one_cell, c, db, tag): c for c in todo}
+        futures = {pool.submit(run_one_cell, c, db, tag, restart): c for c in todo}
         try:
             for future in as_completed(futures):
                 label = cell_label(futures[future])

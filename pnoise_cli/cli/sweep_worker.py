@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from pnoise_cli.config.run_config import RunConfig
+    from pnoise_cli.training.loop import Trainer
     from storage.claims import CellClaim
     from storage.db import Database
 
@@ -141,9 +142,12 @@ def init_sweep_worker(stopped: Any) -> None:
     _watch.start()
 
 
-def run_one_cell(config: RunConfig, db: str | None, tag: str | None) -> CellOutcome | None:
-    """Worker entry point: claim the cell, then train it quietly in this process (None: the sweep
-    was stopped before this cell started, so no run was made)."""
+def run_one_cell(
+    config: RunConfig, db: str | None, tag: str | None, restart: bool = False
+) -> CellOutcome | None:
+    """Worker entry point: claim the cell, then train it quietly in this process, continuing its
+    interrupted or failed run from its resume checkpoint unless ``restart`` (None: the sweep was
+    stopped before this cell started, so no run was made)."""
     from pnoise_cli.cli.signals import sigterm_as_interrupt
 
     if _sweep_stopped is not None and _sweep_stopped.is_set():
@@ -151,11 +155,16 @@ def run_one_cell(config: RunConfig, db: str | None, tag: str | None) -> CellOutc
     sigterm_as_interrupt()
     watch = _watch if _watch is not None else WorkerWatch(os.getppid())  # (called outside a pool)
     with watch.cell():
-        return train_claimed_cell(config, db, tag, watch)
+        return train_claimed_cell(config, db, tag, watch, restart=restart)
 
 
-def train_claimed_cell(config: RunConfig, db: str | None, tag: str | None, watch: WorkerWatch) -> CellOutcome:
-    """Claim the cell; train it if the claim was won; done when the run finished, else released."""
+def train_claimed_cell(
+    config: RunConfig, db: str | None, tag: str | None, watch: WorkerWatch, *, restart: bool = False
+) -> CellOutcome:
+    """Claim the cell; train it if the claim was won; done when the run finished, else released.
+    A cell whose run was interrupted or failed (a killed worker, reaped; a retry of it) goes on
+    from that run's resume checkpoint, with the same run id, unless ``restart``; a resume that
+    is refused (e.g. its checkpoint is damaged, or the code changed) starts the cell over."""
     from pnoise_cli.training.loop import train
     from pnoise_cli.training.provenance import host
     from storage.claims import CellClaim, claim_cell, claim_for_next_run, finish_claim, release_claim
@@ -166,9 +175,14 @@ def train_claimed_cell(config: RunConfig, db: str | None, tag: str | None, watch
         if not isinstance(claim, CellClaim):
             return CellOutcome(None, "skipped", note=claim.describe())
         watch.hold(database, claim)
+        note = None
         try:
             with claim_for_next_run(claim):
-                result = train(config, database, tag=tag, show_progress=False)
+                trainer, note = (None, None) if restart else resumed_cell(database, config)
+                if trainer is not None:
+                    result = trainer.run()
+                else:
+                    result = train(config, database, tag=tag, show_progress=False)
         except BaseException:
             watch.let_go()
             # The error that ended the run is the one to report; a claim left active has a dead
@@ -189,8 +203,26 @@ def train_claimed_cell(config: RunConfig, db: str | None, tag: str | None, watch
         result.status,
         result.solved,
         result.episodes_to_solve,
-        None if kept and not lost else LOST_CLAIM_NOTE,
+        note if kept and not lost else LOST_CLAIM_NOTE,
     )
+
+
+def resumed_cell(database: Database, config: RunConfig) -> tuple[Trainer | None, str | None]:
+    """The cell's interrupted or failed run, resumed (its row marked running again, linked to
+    the claim), with a note for the sweep's line; (None, None) when there is none, (None, why)
+    when it cannot be resumed and the cell starts over."""
+    from pnoise_cli.errors import UsageError
+    from pnoise_cli.training.resume import start_resumed
+    from storage.run_store import find_resumable
+
+    run_id = find_resumable(database, config.config_hash())
+    if run_id is None:
+        return None, None
+    try:
+        trainer = start_resumed(database, run_id, show_progress=False)
+    except UsageError as exc:
+        return None, f"started over: run {run_id} could not be resumed: {exc}"
+    return trainer, f"resumed run {run_id} from step {trainer.global_step}"
 
 
 def explain_interruption(db: Database, claim: CellClaim, parent_pid: int) -> None:
