@@ -428,6 +428,36 @@ def test_the_action_penalty_adds_its_own_gradient_and_nothing_else() -> None:
     torch.testing.assert_close(difference, expected, atol=1e-6, rtol=1e-4)
 
 
+def test_a_cycle_schedule_trains_in_bursts_and_moves_the_targets_once() -> None:
+    """train_frequency 5, 3 updates each, targets by tau once after them (the HER reference's
+    schedule, scaled down): no update between cycles, 3 at each, target = lerp(before, online, tau)."""
+    agent = random_agent(train_frequency=5, gradient_steps_per_train=3, target_update="cycle", tau=0.05)
+    for step in range(1, 5):
+        agent.learn(step, 0)
+    assert agent.gradient_steps == 0
+    before = agent._flat["target_actor"].clone(), agent._flat["target_critic"].clone()
+    agent.learn(5, 0)
+    assert agent.gradient_steps == 3
+    torch.testing.assert_close(agent._flat["target_actor"], before[0].lerp(agent._flat["actor"], 0.05))
+    torch.testing.assert_close(agent._flat["target_critic"], before[1].lerp(agent._flat["critic"], 0.05))
+
+
+def test_her_baselines_is_the_reference_schedule() -> None:
+    from pnoise_cli.config.agents import HERBaselinesConfig
+    from pnoise_cli.registry import AGENTS
+
+    config = HERBaselinesConfig()
+    schedule = (
+        config.train_frequency,
+        config.gradient_steps_per_train,
+        config.batch_size,
+        config.target_update,
+    )
+    assert schedule == (100, 40, 256, "cycle") and config.tau == pytest.approx(1 - 0.95)
+    assert AGENTS["her-baselines"].config_type is HERBaselinesConfig
+    assert (DDPGConfig().gradient_steps_per_train, DDPGConfig().target_update) == (1, "update")
+
+
 def test_her_targets_stay_inside_the_return_range() -> None:
     """Goal tasks: rewards -1/0, so clip_return keeps every TD target in [-1/(1 - gamma), 0]."""
     config = GoalDDPGConfig()

@@ -229,15 +229,31 @@ class DDPGAgent(FlatBound, Agent):
             return None
         if global_step % c.train_frequency:
             return None
-        critic_loss, actor_loss = self.update(self.replay.sample(c.batch_size))
-        self.gradient_steps += 1
-        if self.gradient_steps % 100 == 0:
-            return {"critic_loss": float(critic_loss), "actor_loss": float(actor_loss)}
-        return None
+        # Every train_frequency env steps, gradient_steps_per_train updates: 1 and 1 is the
+        # thesis' schedule; the HER reference trains 40 batches every 100 transitions (her-baselines).
+        per_update = c.target_update == "update"
+        logged = None
+        for _ in range(c.gradient_steps_per_train):
+            critic_loss, actor_loss = self.update(self.replay.sample(c.batch_size), move_targets=per_update)
+            self.gradient_steps += 1
+            if self.gradient_steps % 100 == 0:
+                logged = {"critic_loss": float(critic_loss), "actor_loss": float(actor_loss)}
+        if not per_update:
+            self.move_targets()  # once per cycle: the reference's polyak step
+        return logged
 
     @torch.no_grad()
-    def update(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-        """One critic step on eq. 2.11 (+ L2), one actor step on eq. 2.12, then soft target updates."""
+    def move_targets(self) -> None:
+        """theta_target <- (1 - tau) theta_target + tau theta for both networks (soft_update, one
+        tensor each); tau = 1 - polyak in the HER reference's terms."""
+        tau = self.config.tau
+        self._flat["target_critic"].lerp_(self._flat["critic"], tau)
+        self._flat["target_actor"].lerp_(self._flat["actor"], tau)
+
+    @torch.no_grad()
+    def update(self, batch: Batch, move_targets: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
+        """One critic step on eq. 2.11 (+ L2), one actor step on eq. 2.12, then (unless the
+        targets move once per cycle instead) soft target updates."""
         c = self.config
         obs, next_obs = self.normalizer(batch.obs), self.normalizer(batch.next_obs)
         next_q = self.target_critic.fast_forward(next_obs, self.target_actor.fast_forward(next_obs))
@@ -248,8 +264,8 @@ class DDPGAgent(FlatBound, Agent):
         self.critic_optimizer.step()
         actor_loss = self._actor_gradients(obs)
         self.actor_optimizer.step()
-        self._flat["target_critic"].lerp_(self._flat["critic"], c.tau)  # soft_update, one tensor each
-        self._flat["target_actor"].lerp_(self._flat["actor"], c.tau)
+        if move_targets:
+            self.move_targets()
         return critic_loss, actor_loss
 
     @torch.no_grad()

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pnoise_cli.config.checks import check_settings
 
 LOSSES = ("mse", "huber")
+TARGET_UPDATES = ("update", "cycle")
 
 
 @dataclass
@@ -82,7 +83,11 @@ class DDPGConfig:
     batch_size: int = 128
     buffer_size: int = 100_000
     learning_starts_steps: int = 0  # the reference trains as soon as a batch is in the buffer
-    train_frequency: int = 1  # env steps per gradient step
+    train_frequency: int = 1  # env steps between two trainings
+    gradient_steps_per_train: int = 1  # updates each time it trains
+    # "update": the targets move by tau after every update (Lillicrap et al., the thesis);
+    # "cycle": once by tau after each training's updates (the HER reference's polyak step).
+    target_update: str = "update"
     normalize_observations: bool = True  # running mean/std, eq. 5.1
     observation_clip: float = 5.0  # normalized observations are clipped to [-5, 5]
     truncation_is_terminal: bool = False  # time limits are not terminal states: bootstrap through them
@@ -110,6 +115,11 @@ class DDPGConfig:
                 "batch_size": (self.batch_size >= 1, "must be >= 1"),
                 "buffer_size": (self.buffer_size >= self.batch_size, "must be >= agent.batch_size"),
                 "train_frequency": (self.train_frequency >= 1, "must be >= 1"),
+                "gradient_steps_per_train": (self.gradient_steps_per_train >= 1, "must be >= 1"),
+                "target_update": (
+                    self.target_update in TARGET_UPDATES,
+                    f"use one of {', '.join(TARGET_UPDATES)}",
+                ),
                 "critic_action_layer": (
                     1 <= self.critic_action_layer <= layers,
                     f"must name one of the critic's {layers} hidden layers (1..{layers})",
@@ -266,3 +276,18 @@ class HERConfig(GoalDDPGConfig):
     "future" strategy with ratio 4:1, rewards recomputed with the env's ``compute_reward``."""
 
     replay_strategy: str = "future"
+
+
+@dataclass
+class HERBaselinesConfig(HERConfig):
+    """HER with the update schedule of the HER reference (openai/baselines ``her``,
+    experiment/config.py): every 100 transitions (a cycle of 2 episodes of 50 steps) 40 updates
+    of batch 256, then one polyak step with polyak = 0.95 (tau = 0.05); buffer 10^6. The thesis'
+    HER (Table 5.4) keeps 1 update of batch 128 per transition with tau = 1e-3 soft updates."""
+
+    batch_size: int = 256
+    buffer_size: int = 1_000_000
+    train_frequency: int = 100
+    gradient_steps_per_train: int = 40
+    target_update: str = "cycle"
+    tau: float = 0.05

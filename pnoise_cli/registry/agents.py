@@ -8,7 +8,14 @@ from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
 from pnoise_cli.agents.ddpg import DDPGAgent
 from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.agents.her import GoalDDPGAgent
-from pnoise_cli.config.agents import AtariDQNConfig, DDPGConfig, DQNConfig, GoalDDPGConfig, HERConfig
+from pnoise_cli.config.agents import (
+    AtariDQNConfig,
+    DDPGConfig,
+    DQNConfig,
+    GoalDDPGConfig,
+    HERBaselinesConfig,
+    HERConfig,
+)
 from pnoise_cli.registry.specs import AgentSpec
 
 AGENTS: dict[str, AgentSpec] = {
@@ -51,6 +58,14 @@ AGENTS: dict[str, AgentSpec] = {
         "DDPG + Hindsight Experience Replay ('future', 4:1), goal-conditioned, 3x64 LayerNorm (thesis 5.4)",
         "continuous",
         HERConfig,
+        GoalDDPGAgent,
+        families=("fetch",),
+    ),
+    "her-baselines": AgentSpec(
+        "her-baselines",
+        "HER with openai/baselines' schedule: 40 updates of batch 256 per 100 transitions, polyak 0.95",
+        "continuous",
+        HERBaselinesConfig,
         GoalDDPGAgent,
         families=("fetch",),
     ),
