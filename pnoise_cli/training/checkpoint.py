@@ -142,7 +142,8 @@ def _save_streamed(state: dict[str, Any], f: IO[bytes], path: Path) -> str:
     writer = _HashingWriter(f)
     try:
         torch.save(_arrays_as_tensors(state), writer)  # type: ignore[arg-type]
-    except RuntimeError:
+    except (RuntimeError, OSError):
+        # torch passes the write's OSError on, or turns it into a RuntimeError (versions differ).
         if writer.error is None:
             raise
         error = writer.error
