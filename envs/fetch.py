@@ -15,6 +15,22 @@ before the first step. The goal is sampled as usual. This is the thesis' learnin
 two-stage Pick & Place task, in the form of a reset distribution (cf. Nair et al. 2018's resets
 to demonstration states); the episode is otherwise unchanged.
 
+``penetration_penalty`` (the tasks with an object, default 0 = off): thesis 5.4.1 adds "a
+penalty to discourage the agent to exploit the soft constrained realization of the physics
+simulation" on Push, without a coefficient. MuJoCo's contacts are soft: pressed down, the
+fingers sink into the table. Measured on FetchPush over 40 random-action episodes, half with the
+gripper driven down, with ``PenetrationPenalty.depth``'s rule per contact pair: a
+finger in the table, the deepest point of the contact: median 1.5 mm, 90th percentile 2.1 mm,
+max 4.4 mm; a finger in the block up to 2.3 mm; the block resting on the table 0.1 mm (not
+counted: only the fingers' contacts are). The penalty is ``penetration_penalty`` x the summed
+depth (metres) of the fingers' contacts with the table and the object, subtracted from the
+reward and reported as ``info["penetration_penalty"]`` (<= 0). pnoise's value for Push is 100
+per metre (0.1 per mm): both fingers pressed into the table (about 3.4 mm) cost 0.34 a step,
+a third of a failed step's -1. HER keeps it through relabelling: the relabelled reward is
+``compute_reward(ag', g')`` plus the stored penalty of that step (it does not depend on the
+goal). The goal agents clip TD targets to [-1/(1 - gamma), 0] (``clip_return``), a bound of the
+goal reward alone: where Q is near that bound the penalty's share of a target is cut off.
+
 gymnasium-robotics 1.4.2's Fetch envs fail with mujoco >= 3.12 (AssertionError in
 ``set_joint_qpos``), hence the pin ``mujoco<3.12`` in pyproject.toml. The package is imported
 only when an env is made.
@@ -97,14 +113,64 @@ def place_block_in_gripper(fetch: Any) -> dict[str, np.ndarray]:
     return fetch._get_obs()
 
 
-def make_fetch(task: str, grasp_start: float = 0.0, **kwargs: Any) -> gym.Env:
-    """``task`` from gymnasium-robotics (with its TimeLimit of T = 50), plus the grasp start."""
+#: Penetration penalty per metre of depth that pnoise suggests for Push (see the module docstring).
+PUSH_PENETRATION_PENALTY = 100.0
+#: Bodies whose contacts the penalty counts: the fingers, against the table or the object.
+PENALIZED_BODIES = ("robot0:l_gripper_finger_link", "robot0:r_gripper_finger_link")
+PENETRABLE_BODIES = ("table0", "object0")
+OBJECT_TASKS = ("FetchPush-v4", "FetchSlide-v4", "FetchPickAndPlace-v4")
+
+
+class PenetrationPenalty(gym.Wrapper):
+    """reward - coefficient x the fingers' penetration depth into the table and the object (m)."""
+
+    def __init__(self, env: gym.Env, coefficient: float) -> None:
+        super().__init__(env)
+        if coefficient < 0:
+            raise ValueError(f"penetration_penalty must be >= 0, got {coefficient}")
+        self.coefficient = float(coefficient)
+        fetch: Any = env.unwrapped
+        mujoco, model = fetch._mujoco, fetch.model
+        body = mujoco.mjtObj.mjOBJ_BODY
+        fingers = {mujoco.mj_name2id(model, body, name) for name in PENALIZED_BODIES}
+        others = {mujoco.mj_name2id(model, body, name) for name in PENETRABLE_BODIES}
+        # Body-id pairs, either order: a contact's two geoms belong to a finger and a penetrable body.
+        self._pairs = {(a, b) for a in fingers for b in others} | {(b, a) for a in fingers for b in others}
+
+    def depth(self) -> float:
+        """The penetration now, m: for each finger and each body it touches, the deepest of their
+        contact points (-dist; a box contact comes as up to 4 points of one overlap), summed."""
+        fetch: Any = self.env.unwrapped
+        data, geom_body = fetch.data, fetch.model.geom_bodyid
+        deepest: dict[tuple[int, int], float] = {}
+        for contact in data.contact[: data.ncon]:
+            pair = (int(geom_body[contact.geom1]), int(geom_body[contact.geom2]))
+            if contact.dist < 0 and pair in self._pairs:
+                key = (min(pair), max(pair))
+                deepest[key] = max(deepest.get(key, 0.0), -float(contact.dist))
+        return sum(deepest.values())
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        penalty = -self.coefficient * self.depth()
+        return obs, float(reward) + penalty, terminated, truncated, {**info, "penetration_penalty": penalty}
+
+
+def make_fetch(
+    task: str, grasp_start: float = 0.0, penetration_penalty: float = 0.0, **kwargs: Any
+) -> gym.Env:
+    """``task`` from gymnasium-robotics (with its TimeLimit of T = 50), plus the grasp start and
+    the penetration penalty."""
     import_robotics()
     env = gym.make(task, **kwargs)
     if grasp_start:
         if task != PICK_AND_PLACE:
             raise ValueError(f"grasp_start is an option of {PICK_AND_PLACE} only, not of {task}")
         env = GraspStart(env, float(grasp_start))
+    if penetration_penalty:
+        if task not in OBJECT_TASKS:
+            raise ValueError(f"penetration_penalty is an option of {', '.join(OBJECT_TASKS)}, not of {task}")
+        env = PenetrationPenalty(env, float(penetration_penalty))
     return env
 
 

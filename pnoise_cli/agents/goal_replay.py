@@ -54,6 +54,7 @@ class OpenEpisode:
     rewards: list[float] = field(default_factory=list)
     dones: list[float] = field(default_factory=list)
     successes: list[float] = field(default_factory=list)
+    penalties: list[float] = field(default_factory=list)
     last_obs: np.ndarray | None = None
     last_achieved: np.ndarray | None = None
 
@@ -130,6 +131,7 @@ class EpisodeGoalReplay:
         self.rewards = np.zeros((e, t), dtype=np.float32)
         self.dones = np.zeros((e, t), dtype=np.float32)
         self.successes = np.zeros((e, t), dtype=np.float32)
+        self.penalties = np.zeros((e, t), dtype=np.float32)  # goal-independent reward terms
         self.lengths = np.zeros(e, dtype=np.int64)
         self.stored_episodes = 0
         self._next = 0
@@ -140,8 +142,13 @@ class EpisodeGoalReplay:
     def __run_state__(self) -> dict[str, Any]:
         """For an exact resume (training/run_state.py): the episode arrays cut to the slots
         stored so far, [0, stored_episodes) (the ring fills from slot 0); the rest are zeros."""
-        names = ("obs", "achieved", "desired", "actions", "rewards", "dones", "successes", "lengths")
-        return {name: getattr(self, name)[: self.stored_episodes] for name in names}
+        # Every per-slot array (first axis = the slots), so one added later is not forgotten.
+        slotted = {
+            name: value
+            for name, value in vars(self).items()
+            if isinstance(value, np.ndarray) and value.ndim and value.shape[0] == self.max_episodes
+        }
+        return {name: value[: self.stored_episodes] for name, value in slotted.items()}
 
     def __restore_run_state__(self, parts: dict[str, np.ndarray]) -> None:
         for name, part in parts.items():
@@ -174,6 +181,9 @@ class EpisodeGoalReplay:
         episode.rewards.append(float(reward))
         episode.dones.append(float(done))
         episode.successes.append(float((info or {}).get("is_success", 0.0)))
+        # A goal-independent part of the reward (the Push penetration penalty, envs/fetch.py):
+        # kept, so that a relabelled reward is compute_reward(ag', g') plus it.
+        episode.penalties.append(float((info or {}).get("penetration_penalty", 0.0)))
         episode.last_obs = np.asarray(next_obs["observation"], dtype=np.float32)
         episode.last_achieved = np.asarray(next_obs["achieved_goal"], dtype=np.float32)
         if episode_over or done or len(episode) >= self.horizon:
@@ -196,6 +206,7 @@ class EpisodeGoalReplay:
         self.rewards[slot, :n] = episode.rewards
         self.dones[slot, :n] = episode.dones
         self.successes[slot, :n] = episode.successes
+        self.penalties[slot, :n] = episode.penalties
         self.lengths[slot] = n
         self._next = (slot + 1) % self.max_episodes
         self.stored_episodes = min(self.stored_episodes + 1, self.max_episodes)
@@ -238,6 +249,7 @@ class EpisodeGoalReplay:
             info = {"is_success": self.successes[episodes[relabel], steps[relabel]]}
             recomputed = self.compute_reward(achieved_next[relabel], goals[relabel], info)
             rewards[relabel] = np.asarray(recomputed, dtype=np.float32).reshape(-1)
+            rewards[relabel] += self.penalties[episodes[relabel], steps[relabel]]
         return GoalTransitions(
             episodes=episodes,
             steps=steps,

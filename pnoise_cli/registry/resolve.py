@@ -103,6 +103,13 @@ def resolve_env_kwargs(entry: EnvEntry, given: Mapping[str, Any]) -> dict[str, A
         name: _kwarg_value(entry, name, kwarg, given.get(name, kwarg.default))
         for name, kwarg in entry.kwargs.items()
     }
+    # A kwarg added after runs were stored is left out at its default, so those runs keep their
+    # env key and config hash (a sweep does not train their cells again).
+    resolved = {
+        name: value
+        for name, value in resolved.items()
+        if entry.kwargs[name].stored_at_default or value != entry.kwargs[name].default
+    }
     problem = entry.kwargs_problem(resolved) if entry.kwargs_problem else None
     if problem:
         raise UsageError(f"--env-kwarg: {problem}")

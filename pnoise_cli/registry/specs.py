@@ -38,6 +38,8 @@ class KwargSpec:
     minimum: float | None = None
     help: str = ""
     maximum: float | None = None
+    #: False: left out of a run's env kwargs (its env key, its config hash) while at the default
+    stored_at_default: bool = True
 
 
 def _no_kwargs() -> Mapping[str, KwargSpec]:

@@ -13,23 +13,41 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from envs.fetch import FETCH_TASKS, PICK_AND_PLACE
+from envs.fetch import FETCH_TASKS, OBJECT_TASKS, PICK_AND_PLACE, PUSH_PENETRATION_PENALTY
 from envs.fetch import gym_id as fetch_gym_id
 from pnoise_cli.config.run_config import ProtocolConfig
 from pnoise_cli.evaluation.solve import SolveRule
 from pnoise_cli.evaluation.success import FinalSuccessRule
 from pnoise_cli.registry.specs import EnvEntry, EnvFamily, KwargSpec
 
-FETCH_KWARGS = {
-    "grasp_start": KwargSpec(
-        float,
-        0.0,
-        0.0,
-        "probability that an episode starts with the block grasped (thesis 5.4.1's single "
-        "demonstration frame; envs/fetch.py); 0 = off",
-        1.0,
-    )
-}
+GRASP_START = KwargSpec(
+    float,
+    0.0,
+    0.0,
+    "probability that an episode starts with the block grasped (thesis 5.4.1's single "
+    "demonstration frame; envs/fetch.py); 0 = off",
+    1.0,
+)
+PENETRATION_PENALTY = KwargSpec(
+    float,
+    0.0,
+    0.0,
+    "reward penalty per metre the fingers sink into the table or the object (thesis 5.4.1; "
+    f"envs/fetch.py suggests {PUSH_PENETRATION_PENALTY:g} for Push); 0 = off",
+    # Added after Fetch results were stored: runs without it keep their env key and hash.
+    stored_at_default=False,
+)
+
+
+def fetch_kwargs(task: str) -> dict[str, KwargSpec]:
+    """The env kwargs of ``task``: the penetration penalty where there is an object, the grasp
+    start on Pick & Place."""
+    kwargs: dict[str, KwargSpec] = {}
+    if task in OBJECT_TASKS:
+        kwargs["penetration_penalty"] = PENETRATION_PENALTY
+    if task == PICK_AND_PLACE:
+        kwargs["grasp_start"] = GRASP_START
+    return kwargs
 
 
 def fetch_protocol() -> ProtocolConfig:
@@ -64,7 +82,7 @@ ENTRIES = [
         "fetch",
         "continuous",
         f"Fetch robotics (gymnasium-robotics), T = 50, sparse reward: {summary}",
-        kwargs=FETCH_KWARGS if task == PICK_AND_PLACE else {},
+        kwargs=fetch_kwargs(task),
         solve_rule=final_success_rule,
         gym_id=fetch_gym_id(task),
     )
