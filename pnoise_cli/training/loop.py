@@ -66,6 +66,11 @@ HEARTBEAT_SECONDS = 5.0
 #: What ``resume_state`` returns; a resume file of another format is refused.
 RESUME_FORMAT = 1
 INTERRUPTED = "interrupted by the user (Ctrl-C or SIGTERM)"
+#: Periodic resume checkpoints cost at most this share of training time: after one that took
+#: more than ``CHEAP_CHECKPOINT_SECONDS`` (an Atari replay of 1M frames is 7 GB), the next is
+#: taken no sooner than its duration / share later, whatever ``checkpoint_every_steps`` says.
+MAX_CHECKPOINT_SHARE = 0.02
+CHEAP_CHECKPOINT_SECONDS = 1.0
 #: Vector steps between progress-bar updates (and after every finished episode).
 PROGRESS_EVERY_VECTOR_STEPS = 64
 
@@ -176,6 +181,7 @@ class Trainer:
         self._checkpointed_step: int | None = None
         self._policy_checkpoint_due = False
         self._resume_step = 0  # global_step of the newest resume checkpoint (0: none yet)
+        self._resume_cost = (0.0, 0.0)  # seconds the newest one took, time.monotonic() when done
         self._resumed_obs: Any = None  # the observations to go on from, once restore_state ran
         self.stop = DeferredStop()
 
@@ -455,14 +461,24 @@ class Trainer:
             self.checkpoint()
         every = self.config.protocol.checkpoint_every_steps
         due = bool(every) and self.global_step // every > self._resume_step // every
-        if self.stop.requested or (due and self.budget_left()):
+        if self.stop.requested or (due and self.budget_left() and self.resume_point_affordable()):
             self.save_resume_point(obs)
         if self.stop.requested:
             raise KeyboardInterrupt
 
+    def resume_point_affordable(self) -> bool:
+        """Whether a periodic resume checkpoint keeps their cost within MAX_CHECKPOINT_SHARE."""
+        cost, done = self._resume_cost
+        if cost <= CHEAP_CHECKPOINT_SECONDS:
+            return True
+        return time.monotonic() - done >= cost * (1 - MAX_CHECKPOINT_SHARE) / MAX_CHECKPOINT_SHARE
+
     def save_resume_point(self, obs: Any) -> None:
+        started = time.monotonic()
         save_resume_point(self.db, self.store, self.resume_state(obs), self.global_step, self.train_episodes)
         self._resume_step = self.global_step
+        done = time.monotonic()
+        self._resume_cost = (done - started, done)
 
     # -- resuming -----------------------------------------------------------------------------
 
