@@ -13,6 +13,12 @@ cell is skipped from then on; when it fails or is interrupted the claim is ``rel
 later sweep trains the cell again. A claim whose worker was killed hard keeps ``active`` with a
 dead heartbeat: ``pnoise reap`` releases it (``stale_claims`` / ``release_stale``), together with
 marking its run failed, and a later sweep picks the cell up.
+
+A claim may carry an ``owner`` (``claims_owned_by``): a token naming one sweep cell's attempts,
+such as a Ray task and its retries. A killed attempt leaves its claim active with a heartbeat
+that looks alive for a while; the retry, claiming under the same owner, takes that claim over
+(and marks the dead attempt's run failed, so the retry can resume it) instead of skipping the
+cell. Claims of any other owner, or of none, are skipped as always.
 """
 
 from __future__ import annotations
@@ -23,13 +29,13 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, cast
 
-from sqlalchemy import select, update
+from sqlalchemy import ColumnElement, case, func, select, update
 from sqlalchemy.engine import CursorResult
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from storage.db import Database
-from storage.models import Claim, Run, utcnow
+from storage.models import Claim, Episode, Run, utcnow
 
 #: How often a worker's thread heartbeats its claim. A thread, not the training loop: the loop
 #: only gets to heartbeat between episodes, and a claim must look alive all the way through.
@@ -71,11 +77,16 @@ class Taken:
         return f"claimed by another sweep{run}: {self.host} pid {self.pid}"
 
 
-def claim_cell(db: Database, config_hash: str, seed: int, *, host: str, pid: int) -> CellClaim | Taken:
-    """Claim the cell ``config_hash`` for this worker, or say why not (``Taken``)."""
+def claim_cell(
+    db: Database, config_hash: str, seed: int, *, host: str, pid: int, owner: str | None = None
+) -> CellClaim | Taken:
+    """Claim the cell ``config_hash`` for this worker, or say why not (``Taken``). With an
+    ``owner`` (default: the one ``claims_owned_by`` set), an active claim of the same owner is
+    taken over (``_take_over``)."""
+    owner = owner if owner is not None else _owner_of_claims
     for _ in range(CLAIM_TRIES):
         try:
-            return db.write(lambda session: _insert_claim(session, config_hash, seed, host, pid))
+            return db.write(lambda session: _insert_claim(session, config_hash, seed, host, pid, owner))
         except IntegrityError:
             # Another worker holds the cell (the unique index refused the insert, and the
             # transaction was rolled back): say who, unless it let go in between; then try again.
@@ -85,22 +96,85 @@ def claim_cell(db: Database, config_hash: str, seed: int, *, host: str, pid: int
     raise RuntimeError(f"could not claim cell {config_hash[:12]}: its claims kept changing")
 
 
-def _insert_claim(session: Session, config_hash: str, seed: int, host: str, pid: int) -> CellClaim | Taken:
+def _insert_claim(
+    session: Session, config_hash: str, seed: int, host: str, pid: int, owner: str | None
+) -> CellClaim | Taken:
     finished = session.scalar(
         select(Run.id)
         .where(Run.config_hash == config_hash, Run.status == "finished")
         .order_by(Run.id.desc())
         .limit(1)
     )
+    own = _own_active_claim(session, config_hash, owner) if owner is not None else None
     if finished is not None:
+        if own is not None:
+            # The earlier attempt died after its run finished but before its claim said so.
+            now = utcnow()
+            own.state, own.run_id, own.heartbeat, own.ended = "done", finished, now, now
         return Taken(finished_run=finished)
+    if own is not None:
+        return _take_over(session, own, host, pid)
     now = utcnow()
     row = Claim(
-        config_hash=config_hash, seed=seed, state="active", host=host, pid=pid, claimed=now, heartbeat=now
+        config_hash=config_hash,
+        seed=seed,
+        state="active",
+        host=host,
+        pid=pid,
+        owner=owner,
+        claimed=now,
+        heartbeat=now,
     )
     session.add(row)
     session.flush()  # the unique index speaks here: IntegrityError when the cell is held
     return CellClaim(row.id, config_hash, seed, host, pid)
+
+
+def _own_active_claim(session: Session, config_hash: str, owner: str) -> Claim | None:
+    query = select(Claim).where(
+        Claim.config_hash == config_hash, Claim.state == "active", Claim.owner == owner
+    )
+    return session.scalars(query.with_for_update()).first()
+
+
+def _take_over(session: Session, row: Claim, host: str, pid: int) -> CellClaim:
+    """The claim ``row`` was left active by an earlier attempt of this cell under the same owner:
+    that attempt's worker is dead (Ray retries a task once its worker is gone), though its
+    heartbeat may look alive for a while yet. In one transaction: its run, still "running", is
+    marked failed as ``pnoise reap`` would (so the retry may resume it), and the claim passes to
+    this worker."""
+    if row.run_id is not None:
+        error = f"its worker ({row.host} pid {row.pid}) died; the sweep retried the cell ({row.owner})"
+        session.execute(
+            update(Run)
+            .where(Run.id == row.run_id, Run.status == "running")
+            .values(
+                status="failed",
+                error=error,
+                ended=Run.heartbeat,
+                train_episodes=_stored_train_episodes(),
+                total_steps=_stored_steps(),
+            )
+        )
+    row.host, row.pid, row.heartbeat = host, pid, utcnow()
+    return CellClaim(row.id, row.config_hash, row.seed, host, pid)
+
+
+def _stored_train_episodes() -> ColumnElement[int]:
+    """The run's stored training episodes (as ``storage.run_store.stored_train_episodes``, which
+    this module cannot import: run_store imports it)."""
+    return (
+        select(func.count())
+        .select_from(Episode)
+        .where(Episode.run_id == Run.id, Episode.phase == "train")
+        .scalar_subquery()
+    )
+
+
+def _stored_steps() -> ColumnElement[int]:
+    """The run's steps as far as its rows tell (as ``storage.reap`` recounts them)."""
+    last = select(func.max(Episode.global_step)).where(Episode.run_id == Run.id).scalar_subquery()
+    return case((last > Run.total_steps, last), else_=Run.total_steps)
 
 
 def holder_of(db: Database, config_hash: str) -> Taken | None:
@@ -176,6 +250,25 @@ def release_claim(db: Database, claim: CellClaim) -> None:
     claim the cell again."""
     now = utcnow()
     _update(db, claim.id, state="released", heartbeat=now, ended=now)
+
+
+# --- who may take a claim over -------------------------------------------------------------------
+
+_owner_of_claims: str | None = None
+
+
+@contextmanager
+def claims_owned_by(owner: str) -> Iterator[None]:
+    """Inside the block, claims this process takes (``claim_cell``) carry ``owner``, a token naming
+    one sweep cell's attempts (a Ray task and its retries; other cells and sweeps need other
+    tokens), and an active claim of that owner is taken over instead of skipped. A context rather
+    than an argument, so the sweep worker that claims needs no change to run under Ray."""
+    global _owner_of_claims
+    previous, _owner_of_claims = _owner_of_claims, owner
+    try:
+        yield
+    finally:
+        _owner_of_claims = previous
 
 
 # --- linking the claim to its run -----------------------------------------------------------------

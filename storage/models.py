@@ -229,6 +229,9 @@ class Claim(Base):
     run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id", ondelete="SET NULL"), index=True)
     host: Mapped[str] = mapped_column(String(256))
     pid: Mapped[int] = mapped_column(Integer)  # the sweep worker holding the claim
+    # Who may take the claim over while it is active (``storage.claims.claims_owned_by``): a token
+    # naming one sweep cell's attempts, e.g. a Ray task and its retries; None for other sweeps.
+    owner: Mapped[str | None] = mapped_column(String(128))
     claimed: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     heartbeat: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     ended: Mapped[datetime | None] = mapped_column(DateTime)  # when it became done or released

@@ -273,3 +273,79 @@ def assert_verified(db: Path) -> None:
     verify = pytest.importorskip("storage.verify")
     with open_database(str(db)) as database:
         assert verify.verify_database(database) == []
+
+
+# --- a retry of the same sweep cell takes over its dead attempt's claim ----------------------------
+
+
+def test_a_retry_under_the_same_owner_takes_over_the_claim_and_fails_the_dead_attempts_run(
+    db: Database,
+) -> None:
+    """A killed attempt (a Ray task's worker) leaves its claim active, heartbeat fresh. The retry,
+    claiming under the same owner token, gets that very claim, and the dead attempt's run is
+    marked failed (its train episodes recounted) so the retry can resume it; another owner, or a
+    sweep with none, still skips the cell."""
+    from storage.claims import claims_owned_by
+    from storage.models import Episode, Run
+
+    with claims_owned_by("ray sweep s1 cell 0"):
+        first = claim(db, pid=10)
+    assert isinstance(first, CellClaim)
+    with claim_for_next_run(first):
+        store = RunStore.create(db, **fields())
+    store.add_episode(**episode_fields(0))
+    store.flush()
+    # The worker is SIGKILLed here: no release, the run stays "running".
+
+    assert isinstance(claim(db, pid=11), Taken)  # a sweep without owner skips the cell
+    assert isinstance(claim_cell(db, HASH, 0, host="h", pid=12, owner="ray sweep s2 cell 0"), Taken)
+    with claims_owned_by("ray sweep s1 cell 0"):
+        retry = claim(db, pid=13)
+    assert isinstance(retry, CellClaim) and retry.id == first.id and retry.pid == 13
+    with db.session() as session:
+        run = session.get(Run, store.run_id)
+        assert run is not None
+        assert (run.status, run.train_episodes) == ("failed", 1)
+        assert run.error == (
+            "its worker (testhost pid 10) died; the sweep retried the cell (ray sweep s1 cell 0)"
+        )
+        assert session.scalars(select(Episode.id)).all()  # nothing stored is lost
+        rows = session.execute(select(Claim.state, Claim.pid, Claim.owner, Claim.run_id)).all()
+    assert [tuple(r) for r in rows] == [("active", 13, "ray sweep s1 cell 0", store.run_id)]
+    assert beat(db, retry)
+    assert isinstance(claim(db, pid=14), Taken)  # the cell is held again, by the retry
+
+
+def test_a_retry_of_a_cell_whose_run_finished_before_its_claim_said_so_skips_it_and_closes_the_claim(
+    db: Database,
+) -> None:
+    from storage.claims import claims_owned_by
+
+    with claims_owned_by("ray sweep s1 cell 3"):
+        first = claim(db, pid=10)
+        assert isinstance(first, CellClaim)
+        with claim_for_next_run(first):
+            store = RunStore.create(db, **fields())
+        store.finish("finished")  # killed here, before finish_claim
+        retry = claim(db, pid=11)
+    assert isinstance(retry, Taken) and retry.finished_run == store.run_id
+    with db.session() as session:
+        rows = session.execute(select(Claim.state, Claim.run_id)).all()
+    assert [tuple(r) for r in rows] == [("done", store.run_id)]
+
+
+def test_owned_claims_take_over_on_postgres(postgres_url: str) -> None:
+    from storage.claims import claims_owned_by
+
+    with open_database(postgres_url) as db, claims_owned_by("ray sweep pg cell 0"):
+        first = claim(db, pid=1)
+        again = claim(db, pid=2)
+        assert isinstance(first, CellClaim) and isinstance(again, CellClaim) and again.id == first.id
+    with open_database(postgres_url) as db:
+        assert isinstance(claim(db, pid=3), Taken)
+        assert held_cells(db) == {HASH}
+
+
+def episode_fields(index: int) -> dict[str, Any]:
+    """One training episode row (as tests/test_storage.py's ``episode``)."""
+    return {"phase": "train", "index": index, "global_step": 10 * (index + 1), "return_": 1.0, "length": 10}

@@ -24,8 +24,9 @@ from storage.recording import EpisodeRecorder
 from storage.run_store import RunStore
 
 POSTGRES_URL_ENV = "PNOISE_TEST_POSTGRES_URL"
-# The newest schema revision: 0003 added the sweeps' cell claims, 0004 the artifacts' problem column.
-HEAD_REVISION = "pnoise_0004"
+# The newest schema revision: 0003 added the sweeps' cell claims, 0004 the artifacts' problem column,
+# 0005 resume checkpoints, 0006 the claims' owner (a Ray retry takes over its dead attempt's claim).
+HEAD_REVISION = "pnoise_0006"
 
 
 def run_fields(**overrides: Any) -> dict[str, Any]:

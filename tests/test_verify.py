@@ -385,6 +385,6 @@ def test_a_database_from_before_the_problem_column_upgrades(db: Path) -> None:
     assert stored(db) == rows
     result = verify_cli(db)  # opening upgrades it
     assert result.exit_code == 0, result.output
-    assert result.stdout.strip().endswith("schema revision pnoise_0004")
+    assert result.stdout.strip().endswith(f"schema revision {', '.join(verify.migrate_heads())}")
     assert stored(db) == rows
     assert query(db, "SELECT count(*) FROM recordings WHERE problem IS NULL") == [(RECORDINGS,)]
