@@ -7,8 +7,9 @@ command when imported, and they are all imported here, in the order ``pnoise --h
 
 # isort: off
 from pnoise_cli.cli import app
-from pnoise_cli.cli import train, resume, sweep, evaluate, compare, report, reap, listing
+from pnoise_cli.cli import train, sweep, evaluate, compare, report, reap, listing
 from pnoise_cli.cli import verify as verify
+from pnoise_cli.cli import resume as resume
 # isort: on
 
 __all__ = ["app", "compare", "evaluate", "listing", "reap", "report", "resume", "sweep", "train"]

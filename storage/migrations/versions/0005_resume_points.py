@@ -23,9 +23,7 @@ depends_on: str | Sequence[str] | None = None
 def upgrade() -> None:
     # A server default: every existing checkpoint is a policy checkpoint, and ADD COLUMN with a
     # constant default is instant in SQLite and PostgreSQL (no table rewrite).
-    op.add_column(
-        "checkpoints", sa.Column("kind", sa.String(16), nullable=False, server_default="policy")
-    )
+    op.add_column("checkpoints", sa.Column("kind", sa.String(16), nullable=False, server_default="policy"))
     # Nullable without a default: existing runs read NULL ("never resumed").
     op.add_column("runs", sa.Column("resumes", sa.JSON(), nullable=True))
 
