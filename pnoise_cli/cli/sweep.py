@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from enum import StrEnum
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
@@ -20,7 +21,15 @@ from pnoise_cli.errors import UsageError
 if TYPE_CHECKING:
     from rich.progress import Progress
 
+    from pnoise_cli.cli import sweep_ray
     from pnoise_cli.config.run_config import RunConfig
+
+
+class Backend(StrEnum):
+    """Where a sweep's cells run (``--on``)."""
+
+    local = "local"
+    ray = "ray"
 
 
 @app.command()
@@ -54,6 +63,20 @@ def sweep(
             " their last resume checkpoint).",
         ),
     ] = False,
+    on: Annotated[
+        Backend,
+        typer.Option(
+            "--on", help="Where the cells run: local processes (--jobs), or tasks on a Ray cluster."
+        ),
+    ] = Backend.local,
+    address: Annotated[
+        str | None,
+        typer.Option(
+            help="With --on ray: the cluster's address, host:port (default: RAY_ADDRESS, else a local"
+            " Ray instance).",
+            show_default=False,
+        ),
+    ] = None,
 ) -> None:
     """Run a grid of agents x explorers x env kwargs x seeds; cells already finished are skipped,
     so running the same sweep again fills in only what is missing."""
@@ -65,6 +88,7 @@ def sweep(
     check_seeds(first_seed, seeds)
     if jobs < 1:
         raise UsageError(f"--jobs must be >= 1, got {jobs}")
+    check_backend(on, address, jobs)
     configs = sweep_configs(
         agent,
         explore,
@@ -76,6 +100,8 @@ def sweep(
         set_ or [],
         device,
     )
+    # Before the database is opened: a sweep Ray cannot run stores nothing.
+    cluster = connect_ray(address, db) if on is Backend.ray and not dry_run else None
     with open_database(db) as database:
         todo = [c for c in configs if find_finished(database, c.config_hash()) is None]
         claimed = held_cells(database)
@@ -95,10 +121,28 @@ def sweep(
                 markup=False,
             )
         return
-    failures = run_cells(todo, db, tag, jobs, restart)
+    if cluster is not None:
+        from pnoise_cli.cli import sweep_ray
+
+        failures = sweep_ray.run_cells(cluster, todo, tag, restart, report_cell, cell_label)
+    else:
+        failures = run_cells(todo, db, tag, jobs, restart)
     if failures:
         # Not "marked failed in the database": a cell can fail before its run row exists.
         raise UsageError(f"{failures} of {len(todo)} sweep cells failed (each one's error is above)")
+
+
+def check_backend(on: Backend, address: str | None, jobs: int) -> None:
+    if on is Backend.local and address is not None:
+        raise UsageError("--address is the Ray cluster's: give it with --on ray")
+    if on is Backend.ray and jobs != 1:
+        raise UsageError("--jobs is for --on local: on Ray, the cluster's CPUs decide how many cells run")
+
+
+def connect_ray(address: str | None, db: str | None) -> sweep_ray.RayCluster:
+    from pnoise_cli.cli import sweep_ray
+
+    return sweep_ray.connect(address, db)
 
 
 def check_seeds(first_seed: int, seeds: int) -> None:

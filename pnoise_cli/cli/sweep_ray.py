@@ -1,0 +1,343 @@
+"""`pnoise sweep --on ray`: each cell a Ray task, on a cluster (``--address`` or ``RAY_ADDRESS``)
+or on a Ray instance started for the sweep, writing into the sweep's ``--db``.
+
+A task runs the local pool's cell function (``sweep_worker.run_one_cell``) unchanged: it claims
+the cell, resumes the cell's interrupted or failed run or trains a new one, and heartbeats the
+claim. What Ray adds is placement (each task declares the CPUs its run uses, and a GPU with
+``--device cuda``) and retries: a task whose worker process or node dies runs again, up to
+``MAX_RETRIES`` times. The retry claims under the same owner token as its dead attempt
+(``storage.claims.claims_owned_by``), so it takes over the claim that attempt left active,
+whose heartbeat may look alive for a while yet, and resumes that attempt's run from its last
+resume checkpoint; every other sweep still skips the cell.
+
+Ray is an optional extra and is imported only here, when a sweep runs on it. Everything that
+can refuse the sweep (no Ray, no cluster at the address, an SQLite file with a multi-node
+cluster) is checked before the database is opened: one line, exit 2, nothing stored.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import socket
+import uuid
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+from pnoise_cli.cli.app import stderr
+from pnoise_cli.errors import UsageError
+
+if TYPE_CHECKING:
+    from rich.progress import Progress
+
+    from pnoise_cli.cli.sweep_worker import CellOutcome
+    from pnoise_cli.config.run_config import RunConfig
+
+#: Runs of a task after the first when its worker process or node dies (not when the cell
+#: raised: a cell that failed fails the same way again, as in a local sweep).
+MAX_RETRIES = 3
+#: How long the address may take to accept a TCP connection: ray.init itself waits minutes
+#: for a cluster that is not there.
+CONNECT_TIMEOUT_S = 5.0
+#: How often the sweep looks for finished cells and for retried ones (in the database).
+POLL_SECONDS = 1.0
+#: How long an interrupted sweep waits for its running cells to mark their runs interrupted.
+CANCEL_WAIT_S = 60.0
+#: Environment a worker needs from the sweep's: Ray starts workers with the raylet's own.
+FORWARDED_ENV_PREFIXES = ("PNOISE_", "MUJOCO_GL")
+RAY_MISSING = 'Ray is not installed: --on ray needs the ray extra (pip install -e ".[ray]")'
+
+
+@dataclass(frozen=True)
+class RayCluster:
+    """The cluster the sweep is connected to."""
+
+    where: str  # its address, or "a local Ray instance"
+    nodes: int
+    cpus: float
+    gpus: float
+    db_url: str  # the sweep's database, resolved as every worker must open it
+    data_dir: str | None  # PNOISE_DATA_DIR for a server database, absolute; None for SQLite
+    pin_node: str | None  # the node every task must run on (SQLite: the one beside the file)
+
+    def describe(self) -> str:
+        gpus = f", {self.gpus:g} GPUs" if self.gpus else ""
+        nodes = "1 node" if self.nodes == 1 else f"{self.nodes} nodes"
+        return f"on Ray ({self.where}): {nodes}, {self.cpus:g} CPUs{gpus}"
+
+
+def check_database_for_cluster(db_url: str, node_count: int, data_dir: str | None = None) -> None:
+    """Refuse a database the cluster's nodes cannot all write: with more than one node, an SQLite
+    file would be written from several machines (over a network file system, where SQLite's
+    locking does not hold, or as a different file on each), and checkpoints and recordings must
+    go to a folder every node mounts, named by PNOISE_DATA_DIR. One node may use SQLite."""
+    from sqlalchemy import make_url
+
+    from storage.db import DATA_DIR_ENV
+
+    if node_count <= 1:
+        return
+    url = make_url(db_url)
+    if url.get_backend_name() == "sqlite":
+        raise UsageError(
+            f"the database {url.database} is an SQLite file, and the Ray cluster has {node_count} nodes:"
+            " workers on other nodes cannot share it safely; use a PostgreSQL server"
+            " (--db postgresql+psycopg://user@host/name) that every node reaches"
+        )
+    if not data_dir:
+        raise UsageError(
+            f"{DATA_DIR_ENV} is not set, and the Ray cluster has {node_count} nodes: checkpoints and"
+            f" recordings must go to a folder every node mounts; set {DATA_DIR_ENV} to it"
+        )
+
+
+def connect(address: str | None, db: str | None) -> RayCluster:
+    """Import Ray, reach the cluster (a local instance without an address) and check the database
+    against it; a one-line UsageError when any of that fails. Opens no database."""
+    from storage.db import DATA_DIR_ENV, DEFAULT_DATA_DIR_NAME, resolve_url
+
+    try:
+        import ray
+    except ImportError as exc:
+        raise UsageError(f"{RAY_MISSING} ({exc})") from None
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if address is not None:
+        probe(address)
+    db_url = resolve_url(db)
+    sqlite = db_url.startswith("sqlite")
+    data_dir = None
+    if not sqlite:
+        # As storage.db resolves it in the sweep's own folder: the workers' folder is another.
+        value = os.environ.get(DATA_DIR_ENV)
+        data_dir = os.path.abspath(os.path.expanduser(value or DEFAULT_DATA_DIR_NAME))
+    try:
+        ray.init(
+            address=address,
+            logging_level=logging.WARNING,
+            log_to_driver=False,  # a cell's error comes back with its task; its log stays quiet
+            runtime_env={"env_vars": worker_env(data_dir)},
+        )
+    except Exception as exc:
+        raise UsageError(f"cannot connect to the Ray cluster at {address}: {first_line(exc)}") from None
+    try:
+        nodes = [node for node in ray.nodes() if node.get("Alive")]
+        check_database_for_cluster(db_url, len(nodes), os.environ.get(DATA_DIR_ENV) if not sqlite else None)
+        resources = ray.cluster_resources()
+        # SQLite: every cell on this node, beside the file, even if an autoscaler adds nodes later.
+        pin = ray.get_runtime_context().get_node_id() if sqlite else None
+    except BaseException:
+        ray.shutdown()
+        raise
+    return RayCluster(
+        where=address or "a local Ray instance",
+        nodes=len(nodes),
+        cpus=float(resources.get("CPU", 0)),
+        gpus=float(resources.get("GPU", 0)),
+        db_url=db_url,
+        data_dir=data_dir,
+        pin_node=pin,
+    )
+
+
+def probe(address: str) -> None:
+    """A TCP connection to the address's host and port, or a one-line UsageError: "auto" and
+    "local" name no server, and ray.init finds or starts one itself."""
+    if address in ("auto", "local"):
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise UsageError(f"--address {address!r}: expected host:port (e.g. 10.0.0.5:6379), auto or local")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=CONNECT_TIMEOUT_S).close()
+    except OSError as exc:
+        reason = exc.strerror or str(exc) or type(exc).__name__
+        raise UsageError(
+            f"cannot reach the Ray cluster at {address}: {reason} (is `ray start --head` running there?)"
+        ) from None
+
+
+def worker_env(data_dir: str | None) -> dict[str, str]:
+    """The sweep's pnoise settings for its workers, the data folder resolved here."""
+    from storage.db import DATA_DIR_ENV
+
+    env = {k: v for k, v in os.environ.items() if k.startswith(FORWARDED_ENV_PREFIXES)}
+    if data_dir is not None:
+        env[DATA_DIR_ENV] = data_dir
+    return env
+
+
+def first_line(exc: BaseException) -> str:
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return lines[0] if lines else type(exc).__name__
+
+
+def cell_resources(config: RunConfig) -> dict[str, Any]:
+    """What a cell's task declares: its torch threads as CPUs, and a GPU when its agent was told
+    to use CUDA (``auto`` takes no GPU from the scheduler, so it may land on a node without)."""
+    device = str(getattr(config.agent, "device", "cpu"))
+    return {"num_cpus": max(1, config.protocol.threads), "num_gpus": 1 if device.startswith("cuda") else 0}
+
+
+# --- in the Ray worker -----------------------------------------------------------------------------
+
+_worker_ready = False
+
+
+def train_cell_task(
+    config: RunConfig, db_url: str, tag: str | None, restart: bool, owner: str
+) -> CellOutcome | None:
+    """The Ray task: the local pool's cell function, claiming under ``owner`` (one token per
+    sweep cell, the same for each retry of its task)."""
+    from pnoise_cli.cli.sweep_worker import init_sweep_worker, run_one_cell
+    from storage.claims import claims_owned_by
+
+    global _worker_ready
+    if not _worker_ready:
+        # Once per worker process (Ray reuses them): the thread that heartbeats the claim and
+        # ends the cell if the raylet, this process's parent, is gone. No stop flag: a stopped
+        # sweep cancels its tasks instead.
+        init_sweep_worker(None)
+        _worker_ready = True
+    with claims_owned_by(owner):
+        return run_one_cell(config, db_url, tag, restart)
+
+
+# --- in the sweep ----------------------------------------------------------------------------------
+
+
+class CellLost(RuntimeError):
+    """A cell whose task Ray gave up on: its worker or node died on every try."""
+
+
+def run_cells(
+    cluster: RayCluster,
+    todo: list[RunConfig],
+    tag: str | None,
+    restart: bool,
+    report: Callable[[Progress, Future[Any], str], bool],
+    label: Callable[[RunConfig], str],
+) -> int:
+    """Submit every cell, then print one line per cell as it ends (``report``, as a local sweep
+    does) and per retried cell, under a live count; returns how many failed."""
+    import ray
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    stderr.print(cluster.describe(), markup=False, highlight=False, soft_wrap=True)
+    sweep_id = uuid.uuid4().hex[:16]
+    task = ray.remote(train_cell_task)
+    placement: dict[str, Any] = {}
+    if cluster.pin_node is not None:
+        placement["scheduling_strategy"] = NodeAffinitySchedulingStrategy(cluster.pin_node, soft=False)
+    refs: dict[Any, tuple[str, RunConfig]] = {}
+    for index, config in enumerate(todo):
+        owner = f"ray sweep {sweep_id} cell {index}"
+        options = {**cell_resources(config), **placement, "max_retries": MAX_RETRIES}
+        ref = task.options(**options).remote(config, cluster.db_url, tag, restart, owner)
+        refs[ref] = (owner, config)
+    progress = Progress(
+        TextColumn("sweep"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[last]}", markup=False),
+        console=stderr,
+    )
+    retries = RetryWatch(cluster.db_url, sweep_id, {owner: label(c) for owner, c in refs.values()})
+    failures = 0
+    pending = list(refs)
+    with progress:
+        bar = progress.add_task("sweep", total=len(todo), last="")
+        try:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1, timeout=POLL_SECONDS)
+                for line in retries.poll():
+                    progress.console.print(line, markup=False, highlight=False, soft_wrap=True)
+                for ref in done:
+                    cell = label(refs[ref][1])
+                    if not report(progress, settle(ref), cell):
+                        failures += 1
+                    progress.update(bar, advance=1, last=cell)
+        except KeyboardInterrupt:
+            stop_tasks(pending)
+            raise
+        finally:
+            retries.close()
+            ray.shutdown()
+    return failures
+
+
+def settle(ref: Any) -> Future[Any]:
+    """The task's outcome as the Future a local sweep's line is printed from, its error as the
+    cell raised it (not Ray's wrapper with the worker's traceback)."""
+    import ray
+    from ray.exceptions import RayTaskError
+
+    future: Future[Any] = Future()
+    try:
+        future.set_result(ray.get(ref))
+    except RayTaskError as exc:
+        cause = exc.cause if isinstance(exc.cause, Exception) else RuntimeError(first_line(exc))
+        future.set_exception(cause)
+    except ray.exceptions.RayError as exc:
+        why = f"{type(exc).__name__}: {first_line(exc)}"
+        future.set_exception(CellLost(f"Ray gave up on the cell after {MAX_RETRIES + 1} tries: {why}"))
+    return future
+
+
+def stop_tasks(pending: list[Any]) -> None:
+    """The sweep was interrupted: cancel the cells not done (a running one gets KeyboardInterrupt,
+    marks its run interrupted and releases its claim, as after Ctrl-C locally), and wait a while
+    for those writes before the sweep exits and Ray ends its workers."""
+    import ray
+
+    for ref in pending:
+        ray.cancel(ref)
+    if pending:
+        ray.wait(pending, num_returns=len(pending), timeout=CANCEL_WAIT_S)
+
+
+class RetryWatch:
+    """Notices the sweep's cells that Ray retried: the claim of a cell's owner token changed hands
+    (the retry took over what its dead attempt left, or claimed again after it)."""
+
+    def __init__(self, db_url: str, sweep_id: str, labels: dict[str, str]) -> None:
+        from storage.db import open_database
+
+        self.db = open_database(db_url, read_only=True)
+        self.prefix = f"ray sweep {sweep_id} cell "
+        self.labels = labels
+        self.holders: dict[str, tuple[str, int]] = {}
+
+    def poll(self) -> list[str]:
+        from sqlalchemy import select
+
+        from storage.models import Claim
+
+        query = (
+            select(Claim.owner, Claim.host, Claim.pid)
+            .where(Claim.owner.startswith(self.prefix, autoescape=True))
+            .order_by(Claim.id)
+        )
+        try:
+            with self.db.session() as session:
+                rows = session.execute(query).all()
+        except Exception:  # a busy database: the next poll looks again
+            return []
+        lines = []
+        for owner, host, pid in rows:  # (the newest claim of an owner comes last)
+            if owner is None:
+                continue
+            before = self.holders.get(owner)
+            if before is not None and before != (host, pid):
+                lines.append(
+                    f"retried: {self.labels.get(owner, owner)}: its worker ({before[0]} pid {before[1]})"
+                    f" died; Ray runs the cell again ({host} pid {pid})"
+                )
+            self.holders[owner] = (host, pid)
+        return lines
+
+    def close(self) -> None:
+        self.db.close()
