@@ -621,4 +621,35 @@ def test_pnoise_eval_rescales_actions_to_the_env_bounds_as_training_does(db, mon
     monkeypatch.setattr(DDPGAgent, "env_action", spy)
     result = evaluate_run(db, run_id, episodes=2, explore="none", record=False, seed=0)
     assert len(raw) == sum(length for _, length, _ in result.episodes)  # once per env step
-    np.testing.assert_allclose(np.concatenate(sent), 3.0 * np.clip(np.concatenate(raw), -1, 1), rtol=1e-6)
+    np.testing.assert_allclose(
+        np.concatenate(sent), 3.0 * np.clip(np.concatenate(raw), -1, 1), rtol=1e-6, atol=1e-6
+    )  # float32 rescaling: absolute error near 0
+
+
+def saturated_fraction(agent: DDPGAgent, env: gym.Env, points: int = 60) -> float:
+    """Fraction of action components with |pi| > 0.99 over a points x points grid of the
+    observation box, through the agent's normalizer."""
+    low, high = env.observation_space.low, env.observation_space.high  # type: ignore[attr-defined]
+    axes = [np.linspace(lo, hi, points) for lo, hi in zip(low, high, strict=True)]
+    states = torch.from_numpy(
+        np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes)).astype(np.float32)
+    )
+    with torch.no_grad():
+        return float((agent.actor(agent.normalizer(states)).abs() > 0.99).float().mean())
+
+
+@pytest.mark.parametrize(("output_init", "pinned"), [(3e-3, False), (None, True)])
+def test_a_trained_actor_is_not_pinned_at_its_bounds(db, output_init: float | None, pinned: bool) -> None:
+    """#11 item 7: on SparseMountainCar (no reward yet) DDPG + parameter noise with torch's default
+    output init had its actor saturated everywhere after 1000 steps (a constant full-throttle
+    policy); with Lillicrap's U(-3e-3, 3e-3) output layers it is not. Both directions are checked,
+    so the test shows the init is what makes the difference."""
+    from pnoise_cli.training.loop import Trainer
+
+    config = resolve_config(
+        "ddpg", "param", "SparseMountainCar-v0", {}, 3, {"agent.output_init": output_init}, steps=1000
+    )
+    trainer = Trainer(config, db, show_progress=False)
+    trainer.run()
+    fraction = saturated_fraction(trainer.agent, trainer.eval_env)  # type: ignore[arg-type]
+    assert (fraction > 0.9) if pinned else (fraction < 0.1), fraction

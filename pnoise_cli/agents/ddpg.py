@@ -42,12 +42,31 @@ from pnoise_cli.agents.replay import Batch, ReplayBuffer
 from pnoise_cli.config.agents import DDPGConfig
 
 
+def init_output_layer(tensors: Sequence[torch.Tensor], bound: float | None) -> None:
+    """Weights and bias of an output layer from U(-bound, bound) (Lillicrap et al. 2016 and
+    baselines' DDPG: 3e-3, so the first actions and Q-values are near 0 and the tanh starts in
+    its linear range); None keeps torch's default (U(+-1/sqrt(fan_in)))."""
+    if bound is None:
+        return
+    with torch.no_grad():
+        for tensor in tensors:
+            tensor.uniform_(-bound, bound)
+
+
 class Actor(nn.Module):
     """pi(s) = tanh(MLP(s)): hidden blocks of eq. 4.5, then a linear layer and tanh."""
 
-    def __init__(self, obs_dim: int, hidden_sizes: Sequence[int], act_dim: int, layer_norm: bool) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        hidden_sizes: Sequence[int],
+        act_dim: int,
+        layer_norm: bool,
+        output_init: float | None = None,
+    ) -> None:
         super().__init__()
         self.body = MLP(obs_dim, hidden_sizes, act_dim, layer_norm)
+        init_output_layer(self.body.output_tensors, output_init)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.body(obs))
@@ -61,7 +80,13 @@ class Critic(nn.Module):
     """Q(s, a): the action joins at hidden layer ``action_layer`` (1-based; 2 in thesis 5.3.2)."""
 
     def __init__(
-        self, obs_dim: int, act_dim: int, hidden_sizes: Sequence[int], layer_norm: bool, action_layer: int
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden_sizes: Sequence[int],
+        layer_norm: bool,
+        action_layer: int,
+        output_init: float | None = None,
     ) -> None:
         super().__init__()
         if not 1 <= action_layer <= len(hidden_sizes):
@@ -83,6 +108,7 @@ class Critic(nn.Module):
         self.state_tensors = dense_blocks(self.state_layers)
         self.joint_tensors = dense_blocks(self.joint_layers)
         self.output_tensors = (self.output.weight, self.output.bias)
+        init_output_layer(self.output_tensors, output_init)
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         features = torch.cat([self.state_layers(obs), action], dim=-1)
@@ -130,9 +156,9 @@ class DDPGAgent(FlatBound, Agent):
         self.low = action_space.low.astype(np.float64)
         self.high = action_space.high.astype(np.float64)
         c = config
-        self.actor = Actor(obs_dim, c.actor_hidden_sizes, self.act_dim, c.layer_norm)
+        self.actor = Actor(obs_dim, c.actor_hidden_sizes, self.act_dim, c.layer_norm, c.output_init)
         self.critic = Critic(
-            obs_dim, self.act_dim, c.critic_hidden_sizes, c.layer_norm, c.critic_action_layer
+            obs_dim, self.act_dim, c.critic_hidden_sizes, c.layer_norm, c.critic_action_layer, c.output_init
         )
         self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)

@@ -95,6 +95,10 @@ class DDPGConfig:
     # thesis' DDPG (5.3.2) has none; the HER reference sets 1.0 (GoalDDPGConfig), which keeps the
     # tanh away from its bounds where no reward says where to go.
     action_l2: float = 0.0
+    # The output layers of actor and critic from U(-output_init, output_init): 3e-3 as Lillicrap
+    # et al. and baselines' DDPG (the thesis' reference code); None: torch's default. With the
+    # default, the actor's first pre-tanh outputs are ~10x larger and it saturates far sooner.
+    output_init: float | None = 3e-3
 
     def target_range(self) -> tuple[float, float] | None:
         """The interval TD targets are clipped to, or None (no clip: the thesis' DDPG)."""
@@ -112,6 +116,7 @@ class DDPGConfig:
                 "critic_learning_rate": (self.critic_learning_rate > 0, "must be > 0"),
                 "critic_l2": (self.critic_l2 >= 0, "must be >= 0"),
                 "action_l2": (self.action_l2 >= 0, "must be >= 0"),
+                "output_init": (self.output_init is None or self.output_init > 0, "must be > 0 or null"),
                 "batch_size": (self.batch_size >= 1, "must be >= 1"),
                 "buffer_size": (self.buffer_size >= self.batch_size, "must be >= agent.batch_size"),
                 "train_frequency": (self.train_frequency >= 1, "must be >= 1"),
@@ -228,6 +233,7 @@ class GoalDDPGConfig(DDPGConfig):
     critic_l2: float = 0.0
     action_l2: float = 1.0
     clip_return: bool = True
+    output_init: float | None = None  # the HER reference keeps its framework's default init
     # Goal replay (pnoise_cli/agents/goal_replay.py): "none" for DDPG; the "her" agent uses
     # "future" with replay_k = 4, i.e. a sampled transition is relabelled with probability
     # k / (k + 1) = 0.8 (the 4:1 ratio of Table 5.4).
