@@ -1,6 +1,8 @@
 # pnoise in a container: `docker build -t pnoise .` then
 #   docker run --rm -v "$PWD/pnoise-data:/data" pnoise train --env-kwarg n=20
 # The database (pnoise.db) and its recordings/checkpoints (pnoise-data/) live in the /data volume.
+# With Ray, for `pnoise sweep --on ray` on a cluster (docs/cluster.md):
+#   docker build --build-arg WITH_RAY=true -t pnoise:ray .
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -16,9 +18,12 @@ COPY storage ./storage
 
 # The CPU build of torch first, from PyTorch's CPU index, so the project does not pull a CUDA build.
 # DL3013 asks to pin what pip installs: "." is this checkout, whose pyproject pins its ranges.
+# WITH_RAY=true adds the ray extra (Ray core, no dashboard): the image then runs a cluster's nodes.
+ARG WITH_RAY=false
 # hadolint ignore=DL3013
 RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu torch==2.13.0 \
-    && pip install --no-cache-dir ".[postgres]"
+    && pip install --no-cache-dir ".[postgres]" \
+    && if [ "$WITH_RAY" = true ]; then pip install --no-cache-dir ".[postgres,ray]"; fi
 
 RUN useradd --create-home --uid 1000 pnoise && mkdir /data && chown pnoise /data
 USER 1000
