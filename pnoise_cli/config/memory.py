@@ -159,16 +159,16 @@ def _ddpg(config: DDPGConfig, shape: EnvShape, policy_copies: int) -> dict[str, 
 
     The goal-based agents first build DDPG's flat ReplayBuffer (never written, but allocated),
     then the episode replay of agents/goal_replay.py: per transition obs, achieved goal, desired
-    goal, action, reward, done, success. Both are counted: an allocation the machine cannot back
+    goal, action, reward, done, success, penalty. Both are counted: an allocation the machine cannot back
     fails outright even untouched."""
     obs = shape.obs + shape.goal  # the networks see observation || desired goal
     flat_row = 2 * obs * FLOAT + shape.action * FLOAT + 2 * FLOAT
     replay = config.buffer_size * flat_row
     if isinstance(config, GoalDDPGConfig):
         # buffer_size // T episode slots of T + 1 observations and achieved goals, T desired
-        # goals, actions, rewards, dones and successes, and a length.
+        # goals, actions, rewards, dones, successes and penalties, and a length.
         t = config.horizon
-        slot = ((t + 1) * (shape.obs + shape.goal) + t * (shape.goal + shape.action + 3)) * FLOAT + INT64
+        slot = ((t + 1) * (shape.obs + shape.goal) + t * (shape.goal + shape.action + 4)) * FLOAT + INT64
         replay += config.buffer_size // t * slot
     actor = mlp_params([obs, *config.actor_hidden_sizes, shape.action], config.layer_norm)
     critic_widths = [obs, *config.critic_hidden_sizes, 1]
