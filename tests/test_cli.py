@@ -423,7 +423,8 @@ def test_console_script_exits_2_without_traceback(tmp_path: Path) -> None:
     )
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
-        "error: unknown agent 'nope'; choose one of: dqn, bootstrapped-dqn, ddpg, dqn-policy-head, her, her-baselines"
+        "error: unknown agent 'nope'; choose one of:"
+        " dqn, bootstrapped-dqn, ddpg, dqn-policy-head, her, her-baselines"
     ]
     assert not (tmp_path / "x.db").exists()
 

@@ -114,7 +114,10 @@ def test_a_bad_explorer_setting_is_one_line_and_exit_2(
     ],
 )
 def test_agent_checks_name_the_setting(agent: str, setting: dict[str, Any]) -> None:
-    env = "FetchReach-v4" if agent.startswith("her") else "Chain-v0" if "dqn" in agent else "InvertedPendulum-v5"
+    if agent.startswith("her"):
+        env = "FetchReach-v4"
+    else:
+        env = "Chain-v0" if "dqn" in agent else "InvertedPendulum-v5"
     explorer = "none"
     (key,) = setting
     with pytest.raises(UsageError, match=rf"^--set agent\.{key}=\S+ is out of range"):

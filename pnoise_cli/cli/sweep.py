@@ -327,7 +327,9 @@ def report_cell(progress: Progress, future: Future[Any], label: str) -> bool:
         assert outcome is not None  # only a stopped sweep skips cells
     except Exception as exc:
         progress.console.print(
-            Text.assemble(("failed", "red"), f": {label}: {type(exc).__name__}: {exc}"), highlight=False
+            Text.assemble(("failed", "red"), f": {label}: {type(exc).__name__}: {exc}"),
+            highlight=False,
+            soft_wrap=True,  # a pipe gets the whole line, not one cut at 80 columns
         )
         return False
     if outcome.status == "skipped":
@@ -337,5 +339,5 @@ def report_cell(progress: Progress, future: Future[Any], label: str) -> bool:
         line = f"run {outcome.run_id} {outcome.status}: {label} {result}"
         if outcome.note:
             line += f" ({outcome.note})"
-    progress.console.print(line, markup=False, highlight=False)
+    progress.console.print(line, markup=False, highlight=False, soft_wrap=True)
     return True
