@@ -12,6 +12,7 @@ from storage.heartbeat import DEFAULT_OLDER_THAN_MINUTES
 
 if TYPE_CHECKING:
     from pnoise_cli.training.loop import Trainer
+    from storage.db import Database
 
 
 @app.command()
@@ -40,24 +41,14 @@ def resume(
     checkpoint: what it stored after that checkpoint is replaced, so the run ends as if it had
     never stopped. A finished run, or one without a usable resume checkpoint, is refused."""
     from pnoise_cli.cli.reap import check_older_than
-    from pnoise_cli.cli.train import print_interrupted, print_result
+    from pnoise_cli.cli.train import run_and_report
     from pnoise_cli.training.resume import start_resumed
-    from storage.db import open_database
 
     check_older_than(older_than)
-    trainer: Trainer | None = None
-    try:
-        with open_database(db, create=False) as database:
-            trainer = start_resumed(
-                database, run_id, force=force, older_than_minutes=older_than, show_progress=not quiet
-            )
-            result = trainer.run()
-    except KeyboardInterrupt:
-        if trainer is None:
-            raise
-        print_interrupted(trainer, quiet)
-        raise typer.Exit(130) from None
-    if quiet:
-        print(result.run_id)
-    else:
-        print_result(result)
+
+    def reopened(database: Database) -> Trainer:
+        return start_resumed(
+            database, run_id, force=force, older_than_minutes=older_than, show_progress=not quiet
+        )
+
+    run_and_report(db, reopened, quiet, create=False)

@@ -124,7 +124,7 @@ def sweep(
     if cluster is not None:
         from pnoise_cli.cli import sweep_ray
 
-        failures = sweep_ray.run_cells(cluster, todo, tag, restart, report_cell, cell_label)
+        failures = sweep_ray.run_cells(cluster, todo, tag, restart, sweep_progress(), report_cell, cell_label)
     else:
         failures = run_cells(todo, db, tag, jobs, restart)
     if failures:
@@ -280,19 +280,10 @@ def run_cells(
     many failed. A cell whose run was interrupted or failed resumes it unless ``restart``."""
     import multiprocessing
 
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
     from pnoise_cli.cli.sweep_worker import init_sweep_worker, run_one_cell
 
     failures = 0
-    progress = Progress(
-        TextColumn("sweep"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TextColumn("{task.fields[last]}", markup=False),
-        console=stderr,
-    )
+    progress = sweep_progress()
     context = multiprocessing.get_context("spawn")
     stopped = context.Event()
     pool = ProcessPoolExecutor(
@@ -311,6 +302,21 @@ def run_cells(
             stop_workers(pool, stopped)
             raise
     return failures
+
+
+def sweep_progress() -> Progress:
+    """The live count of a sweep's cells on stderr, with the last cell's line beside it (local
+    processes and Ray alike)."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(
+        TextColumn("sweep"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TextColumn("{task.fields[last]}", markup=False),
+        console=stderr,
+    )
 
 
 def cell_label(config: RunConfig) -> str:

@@ -216,14 +216,14 @@ def run_cells(
     todo: list[RunConfig],
     tag: str | None,
     restart: bool,
+    progress: Progress,
     report: Callable[[Progress, Future[Any], str], bool],
     label: Callable[[RunConfig], str],
 ) -> int:
     """Submit every cell, then print one line per cell as it ends (``report``, as a local sweep
-    does) and per retried cell, under a live count; returns how many failed."""
+    does) and per retried cell, under the live count ``progress``; returns how many failed."""
     import ray
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     stderr.print(cluster.describe(), markup=False, highlight=False, soft_wrap=True)
     sweep_id = uuid.uuid4().hex[:16]
@@ -237,14 +237,6 @@ def run_cells(
         options = {**cell_resources(config), **placement, "max_retries": MAX_RETRIES}
         ref = task.options(**options).remote(config, cluster.db_url, tag, restart, owner)
         refs[ref] = (owner, config)
-    progress = Progress(
-        TextColumn("sweep"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TextColumn("{task.fields[last]}", markup=False),
-        console=stderr,
-    )
     retries = RetryWatch(cluster.db_url, sweep_id, {owner: label(c) for owner, c in refs.values()})
     failures = 0
     pending = list(refs)

@@ -11,8 +11,11 @@ from pnoise_cli.cli.common import use_software_rendering_by_default
 from pnoise_cli.errors import UsageError
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from pnoise_cli.training.loop import Trainer, TrainResult
     from pnoise_cli.training.record_policy import RecordPolicy
+    from storage.db import Database
 
 
 @app.command()
@@ -58,7 +61,6 @@ def train(
     from pnoise_cli.config.run_config import parse_assignments
     from pnoise_cli.registry import records_frames, resolve_config
     from pnoise_cli.training.loop import Trainer
-    from storage.db import open_database
 
     config = resolve_config(
         agent,
@@ -72,22 +74,36 @@ def train(
         device=device,
     )
     policy = record_policy(record, record_frames, env)
+
+    def new_trainer(database: Database) -> Trainer:
+        return Trainer(
+            config,
+            database,
+            name=name,
+            tag=tag,
+            record=policy,
+            record_frames=policy.active and records_frames(config.env.id, record_frames),
+            show_progress=not quiet,
+        )
+
+    run_and_report(db, new_trainer, quiet)
+
+
+def run_and_report(
+    db: str | None, make_trainer: Callable[[Database], Trainer], quiet: bool, *, create: bool = True
+) -> None:
+    """Open the database, run the trainer ``make_trainer`` builds, print its outcome (``-q``: the
+    run id). Ctrl-C or SIGTERM: the run is stored as interrupted; its id is said and the exit is 130."""
+    from storage.db import open_database
+
     trainer: Trainer | None = None
     try:
-        with open_database(db) as database:
-            trainer = Trainer(
-                config,
-                database,
-                name=name,
-                tag=tag,
-                record=policy,
-                record_frames=policy.active and records_frames(config.env.id, record_frames),
-                show_progress=not quiet,
-            )
+        with open_database(db, create=create) as database:
+            trainer = make_trainer(database)
             result = trainer.run()
     except KeyboardInterrupt:
         if trainer is None:
-            raise  # before the run was stored: user_errors says "interrupted"
+            raise  # before the run was stored (or reopened): user_errors says "interrupted"
         # The run is stored, marked interrupted, with all it wrote: say which one, in quiet mode too.
         print_interrupted(trainer, quiet)
         raise typer.Exit(130) from None

@@ -38,12 +38,12 @@ from pnoise_cli.registry import (
     records_frames,
     solve_rule,
 )
+from pnoise_cli.training.checkpoint import checked_checkpoint_file
 from pnoise_cli.training.record_policy import RecordPolicy
 from pnoise_cli.training.recording import EpisodeTrace, Recorder
 from storage.db import Database
-from storage.models import Checkpoint, Episode
+from storage.models import Episode
 from storage.run_store import RunStore, add_evaluation, get_run, latest_checkpoint
-from storage.verify import MISSING, check_file
 
 EVAL_SEED_OFFSET = 1_000_003  # evaluation episodes use a stream apart from training's
 
@@ -134,20 +134,6 @@ def evaluate_run(
         mean_return=float(np.mean(returns)),
         median_return=float(np.median(returns)),
         solved=sum(bool(r["solved"]) for r in rows),
-    )
-
-
-def checked_checkpoint_file(db: Database, run_id: int, checkpoint: Checkpoint) -> Path:
-    """The checkpoint's file, once its bytes match the sha256 its row stores: a truncated or
-    overwritten file would otherwise reach torch.load and end in an UnpicklingError traceback."""
-    path = db.data_dir / checkpoint.path
-    problem = check_file(path, checkpoint.sha256)
-    if problem is None:
-        return path
-    if problem.kind == MISSING:
-        raise UsageError(f"run {run_id}'s checkpoint file {path} is missing; run `pnoise verify`")
-    raise UsageError(
-        f"run {run_id}'s checkpoint file {path} is corrupt ({problem.detail}); run `pnoise verify`"
     )
 
 

@@ -26,9 +26,11 @@ from sqlalchemy import select
 
 from pnoise_cli.agents.base import Agent
 from pnoise_cli.config.run_config import RunConfig
+from pnoise_cli.errors import UsageError
 from storage.db import Database
 from storage.models import Checkpoint
 from storage.run_store import RunStore
+from storage.verify import MISSING, check_file
 
 T = TypeVar("T")
 
@@ -175,6 +177,21 @@ def _arrays_back(value: Any) -> Any:
     if isinstance(value, tuple) and type(value) is tuple:
         return tuple(_arrays_back(item) for item in value)
     return value
+
+
+def checked_checkpoint_file(
+    db: Database, run_id: int, checkpoint: Checkpoint, what: str = "checkpoint file"
+) -> Path:
+    """The checkpoint's file, once its bytes match the sha256 its row stores: a truncated or
+    overwritten file would otherwise reach torch.load and end in an UnpicklingError traceback.
+    ``what`` names it in the error line (a policy checkpoint, a resume checkpoint)."""
+    path = db.data_dir / checkpoint.path
+    problem = check_file(path, checkpoint.sha256)
+    if problem is None:
+        return path
+    if problem.kind == MISSING:
+        raise UsageError(f"run {run_id}'s {what} {path} is missing; run `pnoise verify`")
+    raise UsageError(f"run {run_id}'s {what} {path} is corrupt ({problem.detail}); run `pnoise verify`")
 
 
 def write_durably(path: Path, data: memoryview | bytes) -> None:

@@ -25,7 +25,12 @@ from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.errors import UsageError
 from pnoise_cli.registry import config_from_dict
 from pnoise_cli.training import provenance
-from pnoise_cli.training.checkpoint import RESUME_PREFIX, is_leftover, load_resume_point
+from pnoise_cli.training.checkpoint import (
+    RESUME_PREFIX,
+    checked_checkpoint_file,
+    is_leftover,
+    load_resume_point,
+)
 from pnoise_cli.training.loop import RESUME_FORMAT, Trainer, TrainResult
 from pnoise_cli.training.record_policy import RecordPolicy
 from storage.db import Database
@@ -40,7 +45,6 @@ from storage.run_store import (
     latest_checkpoint,
     reopen_run,
 )
-from storage.verify import MISSING, check_file
 
 RESUMABLE = ("interrupted", "failed")
 
@@ -82,7 +86,7 @@ def plan_resume(
             f"run {run_id} was made by code {run.code_version}, this is code {code_version}: its"
             " results would mix two versions; --force resumes it anyway (and stores that it did)"
         )
-    path = checked_resume_file(db, run_id, checkpoint)
+    path = checked_checkpoint_file(db, run_id, checkpoint, what="resume checkpoint")
     config = config_from_dict(run.config)
     if config.config_hash() != run.config_hash and not force:
         raise UsageError(
@@ -106,18 +110,6 @@ def check_status(db: Database, run: Run, older_than_minutes: float) -> None:
             f" is alive): only a run whose heartbeat is older than {older_than_minutes:g} minutes"
             " counts as gone (--older-than)"
         )
-
-
-def checked_resume_file(db: Database, run_id: int, checkpoint: Checkpoint) -> Path:
-    path = db.data_dir / checkpoint.path
-    problem = check_file(path, checkpoint.sha256)
-    if problem is None:
-        return path
-    if problem.kind == MISSING:
-        raise UsageError(f"run {run_id}'s resume checkpoint {path} is missing; run `pnoise verify`")
-    raise UsageError(
-        f"run {run_id}'s resume checkpoint {path} is corrupt ({problem.detail}); run `pnoise verify`"
-    )
 
 
 def load_state(run_id: int, path: Path, step: int) -> dict[str, Any]:

@@ -15,8 +15,9 @@ import numpy as np
 import torch
 from sqlalchemy import select
 
-from pnoise_cli.evaluation.evaluate_run import checked_checkpoint_file, load_checkpoint
+from pnoise_cli.evaluation.evaluate_run import load_checkpoint
 from pnoise_cli.registry import Seeds, build_agent, config_from_dict, make_env
+from pnoise_cli.training.checkpoint import checked_checkpoint_file
 from storage.db import open_database
 from storage.models import Checkpoint, Run
 
