@@ -154,3 +154,51 @@ def test_a_sigkilled_run_resumes_to_the_episodes_of_an_uninterrupted_one(tmp_pat
     assert query(killed, "SELECT kind FROM checkpoints WHERE kind = 'resume'") == []
     data = killed.with_name("killed-data") / "runs" / "1"
     assert not list(data.glob("resume-*")) and not list(data.glob(".*tmp-*"))
+
+
+def test_a_kill_during_a_checkpoint_write_resumes_from_the_previous_one(tmp_path: Path) -> None:
+    """A real SIGKILL while a resume checkpoint is being written (its temporary file exists: the
+    Atari case's checkpoints hold the Nature CNN's networks and Adam state, tens of MB, so a
+    write lasts long enough to be caught): the previous checkpoint is intact and the newest
+    registered one, the run resumes from it to the uninterrupted run's episodes, and the
+    half-written file is gone."""
+    args = [*CASES["dqn-atari"][:-1], "protocol.checkpoint_every_steps=100"]
+    alone, killed = tmp_path / "alone.db", tmp_path / "killed.db"
+    result = pnoise("train", *args, "--db", str(alone), "-q")
+    assert result.returncode == 0, result.stderr
+    folder = killed.with_name("killed-data") / "runs" / "1"
+    child = subprocess.Popen(
+        [sys.executable, "-m", "pnoise_cli", "train", *args, "--db", str(killed), "-q"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        cwd=ROOT,
+    )
+    caught: list[Path] = []
+    try:
+        resume_rows = "SELECT count(*) FROM checkpoints WHERE kind = 'resume'"
+        wait_for(lambda: query(killed, resume_rows)[0][0] >= 1, 180, "no resume checkpoint")
+        deadline = time.monotonic() + 120
+        while not caught and child.poll() is None and time.monotonic() < deadline:
+            caught = [p for p in folder.glob(".resume-*") if "tmp" in p.name]
+            if caught:
+                child.send_signal(signal.SIGKILL)
+                break
+            time.sleep(0.001)
+        child.communicate(timeout=30)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.communicate()
+    assert caught, "no checkpoint write was caught in progress"
+    assert child.returncode == -signal.SIGKILL
+    ((newest,),) = query(killed, "SELECT max(step) FROM checkpoints WHERE kind = 'resume'")
+    in_progress = caught[0].name
+    assert f"{newest:09d}" not in in_progress  # the write that was cut is not the registered one
+    age_heartbeat(killed, 1)
+    ((made_by,),) = query(killed, "SELECT code_version FROM runs")
+    forced = made_by != code_version()
+    resumed = pnoise("resume", "1", "--db", str(killed), "-q", *(["--force"] if forced else []))
+    assert resumed.returncode == 0, resumed.stderr
+    assert f'"step": {newest}' in query(killed, "SELECT resumes FROM runs")[0][0]
+    assert episodes(killed) == episodes(alone), f"killed writing {in_progress}, resumed from step {newest}"
+    assert not list(folder.glob(".*tmp-*")) and not list(folder.glob("resume-*"))
