@@ -1,0 +1,398 @@
+"""DQN for a population: K members' MLP Q-networks trained as one computation (issue #13).
+
+Each member is an ordinary :class:`~pnoise_cli.agents.dqn.DQNAgent` built as a single run builds
+it (same seeds, same initialization); :class:`PopulationQ` then moves the flat buffers of all K
+(the Q-network, its target, the gradient and Adam's two moments, ``agents/flat.py``) into
+tensors with a leading member dimension, (K, P), and makes every member's parameters views of
+its row. Whatever a member does on its own (evaluation rollouts, parameter noise perturbing
+from its policy, checkpoints) sees its row; what every member does at every step runs once for
+all K:
+
+- the TD update of eq. 2.10: one batched forward and the hand-written backward of
+  ``DQNAgent.td_gradients`` with ``bmm`` in place of ``mm`` (a member's gradient is the single
+  run's), one fused Adam call over the K rows (each row its own step count, as FlatAdam has);
+- the greedy action of every member's acting network (its Q-network, or parameter noise's
+  perturbed copy theta~ of eq. 4.4), one batched forward on the K observations.
+
+Each member samples its own replay with its own generator, at the moment the single run would
+(``MemberDQN.learn``), so the random streams are the single run's; the K batches are then
+gathered from one (K, capacity, ...) replay array in one indexing per field.
+
+bmm against torch.func.vmap(grad(loss)) of the single-member loss (K = 16, chain n = 50, 2x16,
+batch 32, one thread, this 2-core machine under load, 2026-12-16): 1.45 ms against 3.9 ms per
+update of all 16, and vmap's autograd is not the single run's arithmetic bit for bit; bmm is
+kept. bmm and the LayerNorm forward on (K, B, H) give each member exactly what ``F.linear`` and
+``F.layer_norm`` give it alone; the LayerNorm backward runs per member (``layer_norm_backward``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from pnoise_cli.agents.dqn import DQNAgent
+from pnoise_cli.agents.flat import FlatAdam, bind_flat
+
+_layer_norm_backward = torch.ops.aten.native_layer_norm_backward
+_relu_backward = torch.ops.aten.threshold_backward
+
+
+class MemberDQN(DQNAgent):
+    """A DQN agent trained inside a population: ``learn`` samples its batch from its replay (its
+    own generator, as ``DQNAgent.learn`` does) but leaves the update to :class:`PopulationQ`;
+    ``act_with`` returns the action the population computed for this member's acting network
+    when there is one. Made from a built ``DQNAgent`` by :meth:`adopt` (so its construction, and
+    every draw it made, is the single run's)."""
+
+    pending: np.ndarray | None
+    pending_target: bool
+    acting: tuple[nn.Module, int] | None
+
+    @classmethod
+    def adopt(cls, agent: DQNAgent) -> MemberDQN:
+        assert type(agent) is DQNAgent and agent.flat_update, "a population trains DQN on an MLP"
+        agent.__class__ = cls
+        assert isinstance(agent, MemberDQN)
+        agent.pending, agent.pending_target, agent.acting = None, False, None
+        return agent
+
+    def learn(self, global_step: int, completed_episodes: int) -> dict[str, float] | None:
+        # DQNAgent.learn's schedule; the update of a sampled batch runs batched, before the
+        # explorer or an evaluation sees the parameters (as in the single run).
+        c = self.config
+        if not self.learning_started(global_step, completed_episodes):
+            return None
+        if global_step % c.train_frequency == 0:
+            self.pending = self.replay.sample_indices(c.batch_size)
+            self.gradient_steps += 1
+        self.pending_target = global_step % c.target_update_interval == 0
+        return None
+
+    @torch.no_grad()
+    def act_with(self, policy: nn.Module, obs: np.ndarray) -> int:
+        if self.acting is not None and self.acting[0] is policy:
+            action = self.acting[1]
+            self.acting = None
+            return action
+        return super().act_with(policy, obs)
+
+
+@dataclass(frozen=True)
+class Slot:
+    """Where one parameter tensor lies in a member's flat buffer."""
+
+    offset: int
+    shape: tuple[int, ...]
+
+    def view(self, flat: torch.Tensor) -> torch.Tensor:
+        """The tensor for every row of ``flat`` (S, P): (S, *shape)."""
+        size = int(np.prod(self.shape))
+        return flat[:, self.offset : self.offset + size].view(flat.shape[0], *self.shape)
+
+
+@dataclass(frozen=True)
+class Layout:
+    """The MLP's tensors as slots of its flat buffer: hidden blocks (weight, bias, gain, shift,
+    eps), then the output layer."""
+
+    hidden: list[tuple[Slot, Slot, Slot | None, Slot | None, float]]
+    output: tuple[Slot, Slot]
+    size: int
+
+    @classmethod
+    def of(cls, agent: DQNAgent) -> Layout:
+        base = agent._flat["q_net"]
+
+        def slot(t: torch.Tensor) -> Slot:
+            return Slot((t.data_ptr() - base.data_ptr()) // t.element_size(), tuple(t.shape))
+
+        q_net = agent.flat_q_net
+        hidden = [
+            (slot(w), slot(b), None if g is None else slot(g), None if s is None else slot(s), eps)
+            for w, b, g, s, eps in q_net.hidden_tensors
+        ]
+        w_out, b_out = q_net.output_tensors
+        return cls(hidden, (slot(w_out), slot(b_out)), base.numel())
+
+
+@dataclass(frozen=True)
+class Net:
+    """S members' MLPs as (S, ...) views of their flat buffers (S, P), shaped for the batched
+    calls: per hidden block the weight transposed (S, in, out), the bias, gain and shift as
+    (S, 1, out); then the output layer likewise."""
+
+    hidden: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None, float]]
+    weights: list[torch.Tensor]  # the hidden weights untransposed (S, out, in), for the backward
+    output: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # W^T, b, W
+    gains: list[torch.Tensor | None]  # (S, out), as the LayerNorm kernel takes them per member
+    shifts: list[torch.Tensor | None]
+
+    @classmethod
+    def of(cls, layout: Layout, flat: torch.Tensor) -> Net:
+        hidden, weights, gains, shifts = [], [], [], []
+        for w, b, g, s, eps in layout.hidden:
+            weight = w.view(flat)
+            gain, shift = (None, None) if g is None or s is None else (g.view(flat), s.view(flat))
+            hidden.append(
+                (
+                    weight.transpose(1, 2),
+                    b.view(flat).unsqueeze(1),
+                    None if gain is None else gain.unsqueeze(1),
+                    None if shift is None else shift.unsqueeze(1),
+                    eps,
+                )
+            )
+            weights.append(weight)
+            gains.append(gain)
+            shifts.append(shift)
+        w_out = layout.output[0].view(flat)
+        return cls(
+            hidden,
+            weights,
+            (w_out.transpose(1, 2), layout.output[1].view(flat).unsqueeze(1), w_out),
+            gains,
+            shifts,
+        )
+
+
+def batched_forward(
+    net: Net, x: torch.Tensor, saved: list[tuple[torch.Tensor, ...]] | None = None
+) -> torch.Tensor:
+    """Q(x) of S members at once: ``x`` (S, B, in) -> (S, B, A). The hidden blocks of eq. 4.5
+    (Linear -> LayerNorm -> ReLU) as bmm, bit for bit what ``F.linear`` and ``F.layer_norm``
+    give each member; with ``saved``, what the backward needs (block input, linear output,
+    mean, 1/std, ReLU input)."""
+    for w_t, b, gain, shift, eps in net.hidden:
+        z = torch.baddbmm(b, x, w_t)
+        if gain is None or shift is None:
+            mean, rstd, pre = z, z, z
+        else:
+            # Per-member gain and shift: normalize without them, then scale and shift.
+            normed, mean, rstd = torch.native_layer_norm(z, (z.shape[-1],), None, None, eps)
+            pre = torch.addcmul(shift, normed, gain)
+        if saved is not None:
+            saved.append((x, z, mean, rstd, pre))
+        x = torch.relu(pre)
+    return torch.baddbmm(net.output[1], x, net.output[0])
+
+
+class PopulationQ:
+    """The K members' Q-networks, targets, gradients and Adam states as (K, P) tensors."""
+
+    def __init__(self, members: list[MemberDQN]) -> None:
+        assert members, "a population has members"
+        self.members = members
+        self.layout = Layout.of(members[0])
+        self.params = torch.stack([m._flat["q_net"] for m in members])
+        self.target = torch.stack([m._flat["target_net"] for m in members])
+        self.grad = torch.zeros_like(self.params)
+        self.exp_avg = torch.stack([flat_adam(m).exp_avg for m in members])
+        self.exp_avg_sq = torch.stack([flat_adam(m).exp_avg_sq for m in members])
+        self.gammas = torch.tensor([m.config.gamma for m in members], dtype=torch.float32)
+        self.huber = members[0].config.loss == "huber"
+        for i, m in enumerate(members):
+            adam = flat_adam(m)
+            m._flat = {"q_net": self.params[i], "target_net": self.target[i]}
+            m._grad = self.grad[i]
+            adam.param, adam.grad = self.params[i], self.grad[i]
+            adam.exp_avg, adam.exp_avg_sq = self.exp_avg[i], self.exp_avg_sq[i]
+            m._bind()
+        self.q_net = Net.of(self.layout, self.params)
+        self.target_net = Net.of(self.layout, self.target)
+        self.replay = PopulationReplay(members)
+
+    # -- acting -----------------------------------------------------------------------------
+
+    def bind_policy(self, index: int, module: nn.Module, rows: torch.Tensor) -> None:
+        """Make ``module`` (a copy of member ``index``'s policy, e.g. parameter noise's acting
+        copy) a view of ``rows[index]``, keeping its values, so that it is evaluated batched."""
+        names = self.members[index]._names
+        params = dict(module.named_parameters())
+        rows[index].copy_(torch.cat([params[n].detach().reshape(-1) for n in names]))
+        bind_flat(module, names, rows[index], None)
+
+    @torch.no_grad()
+    def greedy(self, net: Net, obs: torch.Tensor) -> list[int]:
+        """argmax_a Q(s, a) (eq. 2.9) of each member's network in ``net`` on its observation
+        ``obs`` (K, in)."""
+        return batched_forward(net, obs.unsqueeze(1))[:, 0].argmax(dim=1).tolist()
+
+    # -- learning ---------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def update(self, learners: list[int]) -> torch.Tensor | None:
+        """One gradient step of eq. 2.10 for each member in ``learners`` on the batch it sampled
+        (``MemberDQN.pending``), then the hard target copies due; returns the learners' losses."""
+        losses = None
+        if learners:
+            indices = []
+            for i in learners:
+                pending = self.members[i].pending
+                assert pending is not None, "a learner has sampled its batch"
+                indices.append(pending)
+                self.members[i].pending = None
+            losses = self.gradient_step(learners, *self.replay.gather(learners, np.stack(indices)))
+        for i, m in enumerate(self.members):
+            if m.pending_target:
+                # "update the target network every 100 timesteps" (thesis 5.1.1)
+                self.target[i].copy_(self.params[i])
+                m.pending_target = False
+        return losses
+
+    def gradient_step(
+        self,
+        learners: list[int],
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        rewards: torch.Tensor,
+        next_obs: torch.Tensor,
+        dones: torch.Tensor,
+    ) -> torch.Tensor:
+        """``DQNAgent.td_gradients`` and FlatAdam's step for each learner, batched."""
+        if len(learners) == len(self.members):
+            q_net, target_net, gammas = self.q_net, self.target_net, self.gammas
+        else:
+            rows = torch.tensor(learners)
+            q_net = Net.of(self.layout, self.params.index_select(0, rows))
+            target_net = Net.of(self.layout, self.target.index_select(0, rows))
+            gammas = self.gammas.index_select(0, rows)
+        saved: list[tuple[torch.Tensor, ...]] = []
+        q_all = batched_forward(q_net, obs, saved)
+        q = q_all.gather(2, actions.unsqueeze(2)).squeeze(2)  # (S, B)
+        next_q = batched_forward(target_net, next_obs).max(dim=2).values
+        td_target = rewards + gammas.unsqueeze(1) * (1.0 - dones) * next_q
+        error = q - td_target
+        n = error.shape[1]
+        if self.huber:
+            loss = F.smooth_l1_loss(q, td_target, reduction="none").mean(dim=1)
+            d_q = error.clamp(-1.0, 1.0).mul_(1.0 / n)  # smooth_l1' (beta 1), then the mean
+        else:
+            loss = error.square().mean(dim=1)
+            d_q = error * (2.0 / n)
+        d_out = torch.zeros_like(q_all).scatter_(2, actions.unsqueeze(2), d_q.unsqueeze(2))
+        flat_grad = torch.cat([g.reshape(g.shape[0], -1) for g in self.backward(q_net, saved, d_out)], dim=1)
+        if len(learners) == len(self.members):
+            self.grad.copy_(flat_grad)
+        else:
+            self.grad.index_copy_(0, rows, flat_grad)
+        self.adam_step(learners)
+        return loss
+
+    def backward(
+        self, net: Net, saved: list[tuple[torch.Tensor, ...]], d_out: torch.Tensor
+    ) -> list[torch.Tensor]:
+        """The gradients of ``DQNAgent.td_gradients`` (``flat.backward_blocks``), per member, in
+        flat-buffer order, from dL/dQ ``d_out`` (S, B, A)."""
+        layout = self.layout
+        hidden = torch.relu(saved[-1][4])
+        by_offset: dict[int, torch.Tensor] = {
+            layout.output[0].offset: torch.bmm(d_out.transpose(1, 2), hidden),
+            layout.output[1].offset: d_out.sum(dim=1),
+        }
+        grad = torch.bmm(d_out, net.output[2])
+        for i in range(len(layout.hidden) - 1, -1, -1):
+            w_slot, b_slot, g_slot, s_slot, _ = layout.hidden[i]
+            x, z, mean, rstd, pre = saved[i]
+            grad = _relu_backward(grad, pre, 0.0)
+            gain, shift = net.gains[i], net.shifts[i]
+            if g_slot is not None and s_slot is not None and gain is not None and shift is not None:
+                grad, by_offset[g_slot.offset], by_offset[s_slot.offset] = layer_norm_backward(
+                    grad, z, mean, rstd, gain, shift
+                )
+            by_offset[w_slot.offset] = torch.bmm(grad.transpose(1, 2), x)
+            by_offset[b_slot.offset] = grad.sum(dim=1)
+            if i:
+                grad = torch.bmm(grad, net.weights[i])
+        return [by_offset[offset] for offset in sorted(by_offset)]
+
+    def adam_step(self, learners: list[int]) -> None:
+        """FlatAdam's step (torch's fused Adam kernel) on each learner's row, one call per
+        learning rate; each member keeps its own step count."""
+        by_lr: dict[float, list[FlatAdam]] = {}
+        for i in learners:
+            adam = flat_adam(self.members[i])
+            by_lr.setdefault(adam.lr, []).append(adam)
+        for lr, adams in by_lr.items():
+            steps = [a.step_count for a in adams]
+            torch._foreach_add_(steps, 1)
+            torch._fused_adam_(
+                [a.param for a in adams],
+                [a.grad for a in adams],
+                [a.exp_avg for a in adams],
+                [a.exp_avg_sq for a in adams],
+                [],
+                steps,
+                lr=lr,
+                beta1=adams[0].betas[0],
+                beta2=adams[0].betas[1],
+                weight_decay=0.0,
+                eps=adams[0].eps,
+                amsgrad=False,
+                maximize=False,
+            )
+
+
+def layer_norm_backward(
+    grad: torch.Tensor,
+    z: torch.Tensor,
+    mean: torch.Tensor,
+    rstd: torch.Tensor,
+    gain: torch.Tensor,
+    shift: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """dL/dz, dL/dgain, dL/dshift of each member's LayerNorm (eq. 4.5): torch's kernel once per
+    member, as the single run calls it. One call for all members (the gain folded into the
+    incoming gradient) differs from it in the last bits (the kernel's own order of sums), and a
+    ReLU's kink turns such a bit into a different run (measured: 1 of 16 members off by 1e-2
+    after 300 updates); per member every bit is the single run's."""
+    size = (z.shape[-1],)
+    mask = [True, True, True]
+    parts = [
+        _layer_norm_backward(g, x, size, m, r, w, b, mask)
+        for g, x, m, r, w, b in zip(
+            grad.unbind(0),
+            z.unbind(0),
+            mean.unbind(0),
+            rstd.unbind(0),
+            gain.unbind(0),
+            shift.unbind(0),
+            strict=True,
+        )
+    ]
+    d_z, d_gain, d_shift = (torch.stack([p[i] for p in parts]) for i in range(3))
+    return d_z, d_gain, d_shift
+
+
+def flat_adam(member: DQNAgent) -> FlatAdam:
+    assert isinstance(member.optimizer, FlatAdam), "a population trains DQN on the flat path"
+    return member.optimizer
+
+
+class PopulationReplay:
+    """The members' replay memories as one array per field with a leading member dimension;
+    each member's ``ReplayBuffer`` writes into (and samples indices from) its own row."""
+
+    FIELDS = ("obs", "actions", "rewards", "next_obs", "dones")
+
+    def __init__(self, members: list[MemberDQN]) -> None:
+        first = members[0].replay
+        assert all(m.replay.capacity == first.capacity for m in members), "one replay size"
+        assert all(m.replay.masks is None for m in members), "DQN stores no bootstrap masks"
+        self.arrays: dict[str, np.ndarray] = {}
+        for name in self.FIELDS:
+            template = getattr(first, name)
+            array = np.zeros((len(members), *template.shape), template.dtype)
+            for i, m in enumerate(members):
+                size = m.replay.size
+                array[i, :size] = getattr(m.replay, name)[:size]
+                setattr(m.replay, name, array[i])
+            self.arrays[name] = array
+
+    def gather(self, learners: list[int], indices: np.ndarray) -> tuple[torch.Tensor, ...]:
+        """The learners' batches, (S, B, ...) per field, one indexing per field."""
+        rows = np.asarray(learners)[:, None]
+        return tuple(torch.from_numpy(self.arrays[name][rows, indices]) for name in self.FIELDS)

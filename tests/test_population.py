@@ -1,0 +1,167 @@
+"""Population training (issue #13): K DQN runs on the chain in one process, each stored as the
+single run of its config stores itself, bit for bit."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from sqlalchemy import select
+
+import envs  # noqa: F401  (registers Chain-v0)
+from pnoise_cli.agents.dqn import DQNAgent
+from pnoise_cli.agents.population_dqn import MemberDQN, PopulationQ
+from pnoise_cli.config.agents import DQNConfig
+from pnoise_cli.config.run_config import RunConfig
+from pnoise_cli.errors import UsageError
+from pnoise_cli.training.loop import Trainer
+from pnoise_cli.training.population import Population, check_population
+from storage.db import Database
+from storage.models import Episode, Metric, Run
+from tests.conftest import chain_config
+
+
+def episode_rows(db: Database, run_id: int) -> list[tuple[Any, ...]]:
+    with db.session() as session:
+        rows = session.scalars(
+            select(Episode).where(Episode.run_id == run_id).order_by(Episode.phase, Episode.index)
+        )
+        return [
+            (e.phase, e.index, e.global_step, e.return_, e.length, e.solved, e.epsilon, e.sigma, e.distance)
+            for e in rows
+        ]
+
+
+def loss_rows(db: Database, run_id: int) -> list[tuple[int, float]]:
+    with db.session() as session:
+        rows = session.scalars(
+            select(Metric).where(Metric.run_id == run_id, Metric.key != "steps_per_second")
+        )
+        return sorted((m.step, m.value) for m in rows if m.key == "loss")
+
+
+def single_runs(db: Database, configs: list[RunConfig]) -> list[Trainer]:
+    trainers = []
+    for config in configs:
+        trainer = Trainer(config, db, show_progress=False)
+        trainer.run()
+        trainers.append(trainer)
+    return trainers
+
+
+@pytest.mark.parametrize("explorer", ["eps-greedy", "param"])
+def test_members_store_the_single_runs_episodes_and_parameters(db: Database, explorer: str) -> None:
+    # 25 episodes of 19 steps, learning from episode 5: ~380 updates per member.
+    configs = [chain_config(explorer, seed=seed, episodes=25) for seed in range(3)]
+    singles = single_runs(db, configs)
+    population = Population(configs, db)
+    results = population.run()
+    assert [r.status for r in results] == ["finished"] * 3
+    for single, member in zip(singles, population.members, strict=True):
+        assert single.agent.gradient_steps == member.agent.gradient_steps > 300
+        for name in ("q_net", "target_net"):
+            assert torch.equal(single.agent._flat[name], member.agent._flat[name])  # bit for bit
+        assert episode_rows(db, single.run_id) == episode_rows(db, member.run_id)  # returns, sigma, ...
+        assert loss_rows(db, single.run_id) == loss_rows(db, member.run_id)
+    with db.session() as session:
+        rows = [session.get(Run, m.run_id) for m in population.members]
+        single_row = session.get(Run, singles[0].run_id)
+        assert rows[0] is not None and single_row is not None
+        assert rows[0].config_hash == single_row.config_hash and rows[0].config == single_row.config
+        record = rows[0].package_versions["population"]
+        assert record["size"] == 3 and record["index"] == 0
+        assert rows[2] is not None and rows[2].package_versions["population"]["first_run"] == rows[0].id
+
+
+def test_mixed_explorers_and_budgets_members_that_stop_leave_the_others_running(db: Database) -> None:
+    configs = [
+        chain_config("param-eps", seed=0, episodes=8),
+        chain_config("eps-greedy", seed=1, episodes=14, **{"agent.learning_rate": 3e-3, "agent.gamma": 0.99}),
+        chain_config("none", seed=2, episodes=11),
+    ]
+    singles = single_runs(db, configs)
+    population = Population(configs, db)
+    results = population.run()
+    assert [r.train_episodes for r in results] == [8, 14, 11]
+    for single, member in zip(singles, population.members, strict=True):
+        assert episode_rows(db, single.run_id) == episode_rows(db, member.run_id)
+        assert torch.equal(single.agent._flat["q_net"], member.agent._flat["q_net"])
+
+
+def test_a_member_that_fails_fails_alone(db: Database) -> None:
+    configs = [chain_config("param", seed=seed, episodes=10) for seed in range(3)]
+    population = Population(configs, db)
+    broken = population.members[1]
+    steps = {"n": 0}
+    real_step = broken.env.step
+
+    def failing_step(action: Any) -> Any:
+        steps["n"] += 1
+        if steps["n"] == 60:
+            raise RuntimeError("the env broke")
+        return real_step(action)
+
+    broken.env.step = failing_step  # type: ignore[method-assign]
+    results = population.run()
+    assert [r.status for r in results] == ["finished", "failed", "finished"]
+    with db.session() as session:
+        row = session.get(Run, broken.run_id)
+        assert row is not None and row.status == "failed" and row.error == "RuntimeError: the env broke"
+    single = single_runs(db, [configs[2]])[0]
+    assert episode_rows(db, single.run_id) == episode_rows(db, population.members[2].run_id)
+
+
+def test_batched_update_is_the_single_update_bit_for_bit() -> None:
+    """PopulationQ's step against DQNAgent.update for 16 members on random replay data, both
+    losses; this also times bmm against torch.func.vmap (the docstring of population_dqn)."""
+    import gymnasium as gym
+
+    env = gym.make("Chain-v0", n=20)
+
+    def agent(seed: int, loss: str) -> DQNAgent:
+        torch.manual_seed(seed)
+        made = DQNAgent(
+            env.observation_space, env.action_space, DQNConfig(loss=loss), np.random.default_rng(seed)
+        )
+        data = np.random.default_rng(100 + seed)
+        for _ in range(200):
+            obs, next_obs = (data.random((2, 20)) < 0.5).astype(np.float32)
+            made.observe(
+                obs, int(data.integers(2)), float(data.random()), next_obs, bool(data.random() < 0.1), False
+            )
+        return made
+
+    for loss in ("mse", "huber"):
+        singles = [agent(seed, loss) for seed in range(16)]
+        members = [MemberDQN.adopt(agent(seed, loss)) for seed in range(16)]
+        population = PopulationQ(members)
+        for step in range(1, 151):
+            for single in singles:
+                single.learn(step, 10)
+            for member in members:
+                member.learn(step, 10)
+            population.update([i for i, m in enumerate(members) if m.pending is not None])
+        for single, member in zip(singles, members, strict=True):
+            assert torch.equal(single._flat["q_net"], member._flat["q_net"])
+            assert torch.equal(single._flat["target_net"], member._flat["target_net"])
+
+
+def test_cells_that_cannot_share_a_population_are_refused_in_one_line() -> None:
+    with pytest.raises(UsageError, match="must share"):
+        check_population([chain_config(n=10), chain_config(n=12)])
+    with pytest.raises(UsageError, match="must share"):
+        check_population([chain_config(), chain_config(**{"agent.hidden_sizes": [8, 8]})])
+    with pytest.raises(UsageError, match="flat observations only"):
+        check_population([chain_config("none", agent="bootstrapped-dqn")])
+
+
+def test_a_population_too_large_for_memory_is_refused_before_training() -> None:
+    configs = [chain_config(seed=seed) for seed in range(16)]
+    with pytest.raises(UsageError) as refused:
+        check_population(configs, available=10**8)
+    message = str(refused.value)
+    assert "\n" not in message and message.startswith("--population 16 needs about")
+    assert "lower --population or agent.buffer_size" in message
+    check_population(configs, available=10**10)
