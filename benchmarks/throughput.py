@@ -49,10 +49,18 @@ class Variant:
         return statistics.median(self.rates)
 
 
-def run_case(title: str, variants: list[Variant], steps: int, repeats: int, warmup: int = 0) -> float:
+def run_case(
+    title: str,
+    variants: list[Variant],
+    steps: int,
+    repeats: int,
+    warmup: int = 0,
+    before_ratio: Callable[[list[Variant]], None] | None = None,
+) -> float:
     """Interleave the variants ``repeats`` times, print a table, return pnoise/sb3 of medians.
 
-    ``warmup`` env steps of each variant run first, untimed (first-call costs, lazy imports)."""
+    ``warmup`` env steps of each variant run first, untimed (first-call costs, lazy imports).
+    ``before_ratio(variants)`` prints lines of its own just before the ``ratio_vs_sb3`` line."""
     if warmup:
         for v in variants:
             v.run(warmup, SEED)
@@ -73,6 +81,8 @@ def run_case(title: str, variants: list[Variant], steps: int, repeats: int, warm
     for v in variants:
         if v.role == "info":
             print(f"info: {v.name}: {v.median:,.0f} steps/s (median), {v.median / sb3.median:.2f}x sb3")
+    if before_ratio is not None:
+        before_ratio(variants)
     print(f"ratio_vs_sb3={ratio:.2f}", flush=True)
     return ratio
 
@@ -165,14 +175,16 @@ def pnoise_dqn_chain(
     eval_rollouts: bool,
     db_dir: Path,
     patch: Callable[[Any], None] | None = None,
-) -> Callable[[int, int], tuple[int, float]]:
+    configs_only: bool = False,
+) -> Any:
     """pnoise's own path: resolve_config -> Trainer(...).run() against a throwaway SQLite file.
 
     ``patch(trainer)``, if given, runs after construction and before timing (to try speedups
-    without touching pnoise_cli)."""
+    without touching pnoise_cli). ``configs_only``: return ``(steps, seed) -> the RunConfig``
+    instead (the population case trains those)."""
     from pnoise_cli.registry import resolve_config
 
-    def run(steps: int, seed: int) -> tuple[int, float]:
+    def config_of(steps: int, seed: int) -> Any:
         overrides: dict[str, Any] = {
             "agent.hidden_sizes": HIDDEN,
             "agent.layer_norm": True,
@@ -198,10 +210,12 @@ def pnoise_dqn_chain(
                 "explorer.anneal_unit": "steps",
                 "explorer.anneal_length": eps_anneal_steps(n, steps),
             }
-        config = resolve_config("dqn", explorer, "Chain-v0", {"n": n}, seed, overrides)
-        return time_trainer(config, db_dir, patch)
+        return resolve_config("dqn", explorer, "Chain-v0", {"n": n}, seed, overrides)
 
-    return run
+    def run(steps: int, seed: int) -> tuple[int, float]:
+        return time_trainer(config_of(steps, seed), db_dir, patch)
+
+    return config_of if configs_only else run
 
 
 def sb3_dqn_chain(n: int) -> Callable[[int, int], tuple[int, float]]:
@@ -283,6 +297,59 @@ def case_dqn_chain(args: argparse.Namespace) -> float:
         ]
         title = f"dqn-chain n={n}, {args.steps} steps"
         return run_case(title, variants, args.steps, args.repeats, args.warmup)
+
+
+# --- case population ----------------------------------------------------------------------------
+
+POPULATION_SIZE = 16
+
+
+def pnoise_dqn_chain_population(n: int, size: int, db_dir: Path) -> Callable[[int, int], tuple[int, float]]:
+    """``size`` DQN eps-greedy runs of ``pnoise_dqn_chain``'s settings (seeds seed .. seed + size
+    - 1) trained as one population (pnoise_cli/training/population.py); returns the env steps of
+    all members together and the seconds of ``Population.run()``."""
+    from pnoise_cli.training.population import Population
+    from storage.db import open_database
+
+    configs_of = pnoise_dqn_chain(n, "eps-greedy", False, db_dir, configs_only=True)
+
+    def run(steps: int, seed: int) -> tuple[int, float]:
+        db = open_database(str(db_dir / "bench.db"))
+        try:
+            population = Population([configs_of(steps, seed + i) for i in range(size)], db)
+            start = time.perf_counter()
+            population.run()
+            seconds = time.perf_counter() - start
+            return sum(m.global_step for m in population.members), seconds
+        finally:
+            db.close()
+
+    return run
+
+
+def case_population(args: argparse.Namespace) -> float:
+    """Chain DQN eps-greedy, n = 50: a population of 16 against one pnoise run and SB3 (#13)."""
+    torch.set_num_threads(1)
+    n = args.n
+    with tempfile.TemporaryDirectory(prefix="pnoise-bench-") as tmp:
+        single = Variant(
+            "pnoise dqn eps-greedy, one run", pnoise_dqn_chain(n, "eps-greedy", False, Path(tmp)), "info"
+        )
+        variants = [
+            Variant(
+                f"pnoise dqn eps-greedy, population of {POPULATION_SIZE} (all members)",
+                pnoise_dqn_chain_population(n, POPULATION_SIZE, Path(tmp)),
+                "pnoise",
+            ),
+            single,
+            Variant("sb3 dqn eps-greedy", sb3_dqn_chain(n), "sb3"),
+        ]
+
+        def ratio_vs_single(variants: list[Variant]) -> None:
+            print(f"ratio_vs_single={variants[0].median / single.median:.2f}")
+
+        title = f"population dqn-chain n={n}, K={POPULATION_SIZE}, {args.steps} steps per member"
+        return run_case(title, variants, args.steps, args.repeats, args.warmup, before_ratio=ratio_vs_single)
 
 
 # --- case ddpg-halfcheetah ----------------------------------------------------------------------
@@ -680,12 +747,14 @@ CASES: dict[str, Callable[[argparse.Namespace], float]] = {
     "dqn-chain": case_dqn_chain,
     "ddpg-halfcheetah": case_ddpg_halfcheetah,
     "dqn-atari": case_dqn_atari,
+    "population": case_population,
 }
 #: Per-case defaults of --steps and --warmup (HalfCheetah DDPG is ~50x slower per step than the chain).
 CASE_DEFAULTS: dict[str, dict[str, int]] = {
     "dqn-chain": {"steps": 20_000, "warmup": 1500},
     "ddpg-halfcheetah": {"steps": 4000, "warmup": 1200},
     "dqn-atari": {"steps": 3000, "warmup": 600},
+    "population": {"steps": 10_000, "warmup": 1200},
 }
 
 

@@ -165,3 +165,61 @@ def test_a_population_too_large_for_memory_is_refused_before_training() -> None:
     assert "\n" not in message and message.startswith("--population 16 needs about")
     assert "lower --population or agent.buffer_size" in message
     check_population(configs, available=10**10)
+
+
+def sweep_args(db: str, *extra: str) -> list[str]:
+    return [
+        "sweep",
+        "--explore",
+        "param,eps-greedy",
+        "--env-kwarg",
+        "n=8",
+        "--seeds",
+        "1",
+        "--episodes",
+        "6",
+        "--db",
+        db,
+        *extra,
+    ]
+
+
+def stored_cells(db: str) -> dict[str, list[tuple[Any, ...]]]:
+    import sqlite3
+
+    conn = sqlite3.connect(db)
+    try:
+        runs = conn.execute("SELECT id, config_hash, status FROM runs").fetchall()
+        return {
+            f"{config_hash} {status}": conn.execute(
+                "SELECT phase, idx, global_step, return, length, solved, epsilon, sigma, distance"
+                ' FROM (SELECT *, "index" AS idx FROM episodes) WHERE run_id = ? ORDER BY phase, idx',
+                (run_id,),
+            ).fetchall()
+            for run_id, config_hash, status in runs
+        }
+    finally:
+        conn.close()
+
+
+def test_sweep_population_stores_what_the_per_process_sweep_stores(tmp_path: Any) -> None:
+    from typer.testing import CliRunner
+
+    from pnoise_cli.cli.app import app
+
+    runner = CliRunner()
+    single, together = str(tmp_path / "single.db"), str(tmp_path / "population.db")
+    first = runner.invoke(app, sweep_args(single), catch_exceptions=False)
+    assert first.exit_code == 0, first.output
+    second = runner.invoke(app, sweep_args(together, "--population", "4"), catch_exceptions=False)
+    assert second.exit_code == 0, second.output
+    assert second.output.count(" finished: dqn+") == 2, second.output
+    assert stored_cells(single) == stored_cells(together)
+    again = runner.invoke(app, sweep_args(together, "--population", "4"), catch_exceptions=False)
+    assert "2 cells, 2 already finished, 0 to run" in again.stdout
+    refused = runner.invoke(
+        app,
+        ["sweep", "--agent", "bootstrapped-dqn", "--explore", "none", "--population", "2", "--db", together],
+    )
+    assert refused.exit_code == 2
+    assert "--population trains dqn on flat observations only" in refused.output

@@ -50,6 +50,14 @@ def sweep(
     ] = None,
     tag: Annotated[str | None, typer.Option(help="A label for every run of the sweep.")] = None,
     jobs: Annotated[int, typer.Option(help="Runs in parallel (processes).")] = 1,
+    population: Annotated[
+        int,
+        typer.Option(
+            help="Train up to K cells that share agent, env and network shapes in one process, as"
+            " one computation (DQN so far); each is stored as its own run.",
+            show_default=False,
+        ),
+    ] = 1,
     device: DeviceOption = None,
     db: DbOption = None,
     dry_run: Annotated[
@@ -89,6 +97,8 @@ def sweep(
     if jobs < 1:
         raise UsageError(f"--jobs must be >= 1, got {jobs}")
     check_backend(on, address, jobs)
+    if population != 1 and on is Backend.ray:
+        raise UsageError("--population runs on --on local only (so far)")
     configs = sweep_configs(
         agent,
         explore,
@@ -114,6 +124,10 @@ def sweep(
         highlight=False,
         soft_wrap=True,
     )
+    if population != 1:
+        from pnoise_cli.cli.sweep_population import populations
+
+        populations(todo, population)  # refuses what cannot train (or fit) as populations, before any runs
     if dry_run or not todo:
         for c in todo:
             stdout.print(
@@ -125,6 +139,11 @@ def sweep(
         from pnoise_cli.cli import sweep_ray
 
         failures = sweep_ray.run_cells(cluster, todo, tag, restart, sweep_progress(), report_cell, cell_label)
+    elif population != 1:
+        from pnoise_cli.cli.sweep_population import run_populations
+
+        parts = (sweep_progress(), report_cell, cell_label, stop_workers)
+        failures = run_populations(todo, db, tag, jobs, restart, population, parts)
     else:
         failures = run_cells(todo, db, tag, jobs, restart)
     if failures:

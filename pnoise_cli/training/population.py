@@ -56,6 +56,8 @@ from storage.run_store import RunStore
 #: agent setting (gamma, learning rate, update and target schedules, ...) may differ per member.
 SHARED_AGENT_SETTINGS = ("hidden_sizes", "layer_norm", "batch_size", "buffer_size", "loss")
 POPULATION_AGENTS = ("dqn",)
+#: Seconds between calls of ``Population.on_heartbeat`` (the sweep beats its cells' claims there).
+HEARTBEAT_SECONDS = 5.0
 
 
 def population_key(config: RunConfig) -> tuple[Any, ...] | None:
@@ -339,6 +341,6 @@ class Population:
         return [m.result for m in self.members if m.result is not None]
 
     def heartbeat(self) -> None:
-        if self.on_heartbeat is not None and time.monotonic() - self._beat > 1.0:
+        if self.on_heartbeat is not None and time.monotonic() - self._beat > HEARTBEAT_SECONDS:
             self._beat = time.monotonic()
             self.on_heartbeat()

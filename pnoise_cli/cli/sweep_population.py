@@ -1,0 +1,228 @@
+"""`pnoise sweep --population K`: the sweep's cells in populations of up to K, one population
+per worker task (``training/population.py``), each cell still claimed, skipped, finished and
+reported on its own as ``sweep_worker`` does for one.
+
+A cell whose interrupted or failed run has a resume checkpoint (a single run's) is resumed on
+its own first, as without ``--population``; the population's members take no resume
+checkpoints, so a stopped member's cell starts over in the next sweep."""
+
+from __future__ import annotations
+
+import os
+from collections import defaultdict
+from collections.abc import Sequence
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from contextlib import suppress
+from typing import TYPE_CHECKING, Any
+
+from pnoise_cli.errors import UsageError
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from rich.progress import Progress
+
+    from pnoise_cli.cli.sweep_worker import CellOutcome
+    from pnoise_cli.config.run_config import RunConfig
+    from storage.claims import CellClaim
+    from storage.db import Database
+
+
+#: From ``cli/sweep.py`` (which imports this module): the progress bar, ``report_cell``,
+#: ``cell_label`` and ``stop_workers``.
+SweepParts = tuple[
+    "Progress",
+    "Callable[[Progress, Future[Any], str], bool]",
+    "Callable[[RunConfig], str]",
+    "Callable[[ProcessPoolExecutor, Any], None]",
+]
+
+
+def populations(todo: Sequence[RunConfig], size: int) -> list[list[RunConfig]]:
+    """The cells grouped by ``population_key`` (in sweep order), cut into populations of at most
+    ``size``; refuses, in one line, cells that cannot train in a population, and a population
+    that would not fit in memory."""
+    from pnoise_cli.training.population import check_population, population_key
+
+    if size < 1:
+        raise UsageError(f"--population must be >= 1, got {size}")
+    groups: dict[Any, list[RunConfig]] = defaultdict(list)
+    for config in todo:
+        groups[population_key(config)].append(config)
+    chunks = [cells[i : i + size] for cells in groups.values() for i in range(0, len(cells), size)]
+    for chunk in chunks:
+        check_population(chunk)
+    return chunks
+
+
+def run_populations(
+    todo: list[RunConfig],
+    db: str | None,
+    tag: str | None,
+    jobs: int,
+    restart: bool,
+    size: int,
+    sweep: SweepParts,
+) -> int:
+    """``sweep.run_cells`` for populations: ``jobs`` worker processes, each training one
+    population at a time; one line per cell as its population ends. Returns the failed cells.
+    ``sweep``: the sweep's progress bar and how it reports a cell and stops its workers."""
+    import multiprocessing
+
+    from pnoise_cli.cli.sweep_worker import init_sweep_worker
+
+    chunks = populations(todo, size)
+    failures = 0
+    progress, report_cell, cell_label, stop_workers = sweep
+    context = multiprocessing.get_context("spawn")
+    stopped = context.Event()
+    pool = ProcessPoolExecutor(
+        max_workers=jobs, mp_context=context, initializer=init_sweep_worker, initargs=(stopped,)
+    )
+    with progress, pool:
+        task = progress.add_task("sweep", total=len(todo), last="")
+        futures = {pool.submit(run_population_cells, c, db, tag, restart): c for c in chunks}
+        try:
+            for future in as_completed(futures):
+                for config, done in zip(
+                    futures[future], cell_futures(future, len(futures[future])), strict=True
+                ):
+                    label = cell_label(config)
+                    if not report_cell(progress, done, label):
+                        failures += 1
+                    progress.update(task, advance=1, last=label)
+        except KeyboardInterrupt:
+            stop_workers(pool, stopped)
+            raise
+    return failures
+
+
+def cell_futures(future: Future[Any], cells: int) -> list[Future[Any]]:
+    """A population's future as one finished future per cell, for ``sweep.report_cell``: its
+    outcome, or the population's error for every cell when the population as a whole failed."""
+    out: list[Future[Any]] = []
+    error = future.exception()
+    outcomes = None if error is not None else future.result()
+    for i in range(cells):
+        done: Future[Any] = Future()
+        if error is not None:
+            done.set_exception(error)
+        else:
+            assert outcomes is not None  # only a stopped sweep skips cells
+            done.set_result(outcomes[i])
+        out.append(done)
+    return out
+
+
+def run_population_cells(
+    configs: list[RunConfig], db: str | None, tag: str | None, restart: bool
+) -> list[CellOutcome] | None:
+    """Worker entry point (``sweep_worker.run_one_cell`` for a population): None when the sweep
+    was stopped before it started."""
+    from pnoise_cli.cli import sweep_worker
+    from pnoise_cli.cli.signals import sigterm_as_interrupt
+
+    stopped = sweep_worker._sweep_stopped
+    if stopped is not None and stopped.is_set():
+        return None
+    sigterm_as_interrupt()
+    watch = sweep_worker._watch if sweep_worker._watch is not None else sweep_worker.WorkerWatch(os.getppid())
+    with watch.cell():
+        return train_claimed_population(configs, db, tag, restart)
+
+
+def train_claimed_population(
+    configs: list[RunConfig], db: str | None, tag: str | None, restart: bool
+) -> list[CellOutcome]:
+    """Claim each cell; resume on its own a cell with a resumable run (unless ``restart``); train
+    the rest as one population; finish or release each claim as its member ended."""
+    from pnoise_cli.cli.sweep_worker import CellOutcome
+    from pnoise_cli.training.provenance import host
+    from storage.claims import CellClaim, claim_cell, finish_claim, release_claim
+    from storage.db import open_database
+
+    outcomes: dict[int, CellOutcome] = {}
+    with open_database(db) as database:
+        claimed: list[tuple[int, CellClaim]] = []
+        for i, config in enumerate(configs):
+            claim = claim_cell(database, config.config_hash(), config.seed, host=host(), pid=os.getpid())
+            if isinstance(claim, CellClaim):
+                claimed.append((i, claim))
+            else:
+                outcomes[i] = CellOutcome(None, "skipped", note=claim.describe())
+        try:
+            members, notes = resume_singly(database, configs, claimed, restart, outcomes)
+            results = train_members(database, [configs[i] for i, _ in members], [c for _, c in members], tag)
+        except BaseException:
+            for i, claim in claimed:
+                if i not in outcomes:
+                    with suppress(Exception):
+                        release_claim(database, claim)
+            raise
+        for (i, claim), result in zip(members, results, strict=True):
+            if result.status == "finished":
+                finish_claim(database, claim, result.run_id)
+            else:
+                release_claim(database, claim)
+            solved, to_solve = result.solved, result.episodes_to_solve
+            outcomes[i] = CellOutcome(result.run_id, result.status, solved, to_solve, notes.get(i))
+    return [outcomes[i] for i in range(len(configs))]
+
+
+def resume_singly(
+    database: Database,
+    configs: list[RunConfig],
+    claimed: list[tuple[int, CellClaim]],
+    restart: bool,
+    outcomes: dict[int, CellOutcome],
+) -> tuple[list[tuple[int, CellClaim]], dict[int, str]]:
+    """Resume, one by one, the claimed cells whose runs can be resumed (their outcomes go into
+    ``outcomes``); returns the cells left for the population and notes for their lines."""
+    from pnoise_cli.cli.sweep_worker import CellOutcome, resumed_cell
+    from storage.claims import claim_for_next_run, finish_claim, release_claim
+
+    members: list[tuple[int, CellClaim]] = []
+    notes: dict[int, str] = {}
+    for i, claim in claimed:
+        trainer, note = (None, None) if restart else resumed_cell(database, configs[i])
+        if trainer is None:
+            members.append((i, claim))
+            if note:
+                notes[i] = note
+            continue
+        with claim_for_next_run(claim):
+            result = trainer.run()
+        if result.status == "finished":
+            finish_claim(database, claim, result.run_id)
+        else:
+            release_claim(database, claim)
+        outcomes[i] = CellOutcome(result.run_id, result.status, result.solved, result.episodes_to_solve, note)
+    return members, notes
+
+
+def train_members(
+    database: Database, configs: list[RunConfig], claims: list[CellClaim], tag: str | None
+) -> list[Any]:
+    """The population of ``configs``, each member's row linked to its cell's claim, the claims
+    heartbeating while it trains."""
+    from pnoise_cli.training.population import Population, create_member_store
+    from storage.claims import beat, claim_for_next_run
+
+    if not configs:
+        return []
+    by_hash = dict(zip((c.config_hash() for c in configs), claims, strict=True))
+
+    class ClaimedPopulation(Population):
+        def create_store(self, config: RunConfig, tag: str | None, population: dict[str, Any]) -> Any:
+            with claim_for_next_run(by_hash[config.config_hash()]):
+                return create_member_store(self.db, config, tag=tag, population=population)
+
+    population = ClaimedPopulation(configs, database, tag=tag)
+
+    def beat_claims() -> None:
+        for claim in claims:
+            with suppress(Exception):  # a database busy for long: the next beat tries again
+                beat(database, claim)
+
+    population.on_heartbeat = beat_claims
+    return population.run()
