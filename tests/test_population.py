@@ -113,10 +113,15 @@ def test_a_member_that_fails_fails_alone(db: Database) -> None:
     assert episode_rows(db, single.run_id) == episode_rows(db, population.members[2].run_id)
 
 
-def test_batched_update_is_the_single_update_bit_for_bit() -> None:
+@pytest.mark.parametrize("batched_layer_norm", [True, False])
+def test_batched_update_is_the_single_update_bit_for_bit(
+    monkeypatch: pytest.MonkeyPatch, batched_layer_norm: bool
+) -> None:
     """PopulationQ's step against DQNAgent.update for 16 members on random replay data, both
-    losses; this also times bmm against torch.func.vmap (the docstring of population_dqn)."""
+    losses, with the batched LayerNorm backward and with the per-member one."""
     import gymnasium as gym
+
+    monkeypatch.setattr(PopulationQ, "batched_layer_norm", batched_layer_norm)
 
     env = gym.make("Chain-v0", n=20)
 
@@ -223,3 +228,35 @@ def test_sweep_population_stores_what_the_per_process_sweep_stores(tmp_path: Any
     )
     assert refused.exit_code == 2
     assert "--population trains dqn on flat observations only" in refused.output
+
+
+def test_batched_layer_norm_backward_is_the_per_member_kernel_bit_for_bit() -> None:
+    """The hand-written LayerNorm backward over (K, B, H) against torch's kernel called once per
+    member, on many random inputs and shapes (where this machine's kernel width is known)."""
+    from pnoise_cli.agents.population_dqn import (
+        batched_layer_norm_backward,
+        batched_layer_norm_exact,
+        kernel_lanes,
+        layer_norm_backward,
+    )
+
+    lanes = kernel_lanes()
+    if lanes is None:
+        pytest.skip("torch's CPU kernel width is unknown here: the per-member path is used")
+    rng = torch.Generator().manual_seed(1)
+    # Rows of one vector only (H = lanes, the chain's 2x16 on AVX512); wider ones keep the
+    # per-member calls.
+    assert not batched_layer_norm_exact(5, 32, 2 * lanes)
+    width = lanes
+    for members, batch in [(16, 32), (3, 7), (5, 64), (1, 32)]:
+        assert batched_layer_norm_exact(members, batch, width)
+        for _ in range(50):
+            z = torch.randn(members, batch, width, generator=rng) * 4
+            gain = 1 + 0.5 * torch.randn(members, width, generator=rng)
+            shift = 0.1 * torch.randn(members, width, generator=rng)
+            grad = torch.randn(members, batch, width, generator=rng) * 0.02
+            _, mean, rstd = torch.native_layer_norm(z, (width,), None, None, 1e-5)
+            reference = layer_norm_backward(grad, z, mean, rstd, gain, shift)
+            batched = batched_layer_norm_backward(grad, z, mean, rstd, gain, lanes)
+            for expected, got in zip(reference, batched, strict=True):
+                assert torch.equal(expected, got)

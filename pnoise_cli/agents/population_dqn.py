@@ -22,7 +22,9 @@ bmm against torch.func.vmap(grad(loss)) of the single-member loss (K = 16, chain
 batch 32, one thread, this 2-core machine under load, 2026-12-16): 1.45 ms against 3.9 ms per
 update of all 16, and vmap's autograd is not the single run's arithmetic bit for bit; bmm is
 kept. bmm and the LayerNorm forward on (K, B, H) give each member exactly what ``F.linear`` and
-``F.layer_norm`` give it alone; the LayerNorm backward runs per member (``layer_norm_backward``).
+``F.layer_norm`` give it alone; the LayerNorm backward is torch's CPU kernel rewritten over
+(K, B, H) (``batched_layer_norm_backward``, ~35 % cheaper than 16 calls), used only where a check
+on this machine finds it bit for bit the per-member calls (``layer_norm_backward``, the fallback).
 """
 
 from __future__ import annotations
@@ -183,6 +185,9 @@ def batched_forward(
 class PopulationQ:
     """The K members' Q-networks, targets, gradients and Adam states as (K, P) tensors."""
 
+    #: False: the LayerNorm backward per member always (the reference the tests compare with).
+    batched_layer_norm = True
+
     def __init__(self, members: list[MemberDQN]) -> None:
         assert members, "a population has members"
         self.members = members
@@ -300,14 +305,24 @@ class PopulationQ:
             grad = _relu_backward(grad, pre, 0.0)
             gain, shift = net.gains[i], net.shifts[i]
             if g_slot is not None and s_slot is not None and gain is not None and shift is not None:
-                grad, by_offset[g_slot.offset], by_offset[s_slot.offset] = layer_norm_backward(
-                    grad, z, mean, rstd, gain, shift
+                lanes = self.layer_norm_lanes(z)
+                grad, by_offset[g_slot.offset], by_offset[s_slot.offset] = (
+                    layer_norm_backward(grad, z, mean, rstd, gain, shift)
+                    if lanes is None
+                    else batched_layer_norm_backward(grad, z, mean, rstd, gain, lanes)
                 )
             by_offset[w_slot.offset] = torch.bmm(grad.transpose(1, 2), x)
             by_offset[b_slot.offset] = grad.sum(dim=1)
             if i:
                 grad = torch.bmm(grad, net.weights[i])
         return [by_offset[offset] for offset in sorted(by_offset)]
+
+    def layer_norm_lanes(self, z: torch.Tensor) -> int | None:
+        """The lanes for :func:`batched_layer_norm_backward` on ``z`` (S, B, H) where it is
+        verified exact here (CPU, this kernel, this shape), else None: the per-member calls."""
+        if not self.batched_layer_norm or z.device.type != "cpu":
+            return None
+        return kernel_lanes() if batched_layer_norm_exact(*z.shape) else None
 
     def adam_step(self, learners: list[int]) -> None:
         """FlatAdam's step (torch's fused Adam kernel) on each learner's row, one call per
@@ -345,10 +360,11 @@ def layer_norm_backward(
     shift: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """dL/dz, dL/dgain, dL/dshift of each member's LayerNorm (eq. 4.5): torch's kernel once per
-    member, as the single run calls it. One call for all members (the gain folded into the
-    incoming gradient) differs from it in the last bits (the kernel's own order of sums), and a
-    ReLU's kink turns such a bit into a different run (measured: 1 of 16 members off by 1e-2
-    after 300 updates); per member every bit is the single run's."""
+    member, as the single run calls it (the exact reference of :func:`batched_layer_norm_backward`,
+    and the path wherever that one is not verified exact). One call for all members with the
+    gain folded into the incoming gradient differs from it in the last bits (the kernel's own
+    order of products and sums), and a ReLU's kink turns such a bit into a different run
+    (measured: 1 of 16 members off by 1e-2 after 300 updates)."""
     size = (z.shape[-1],)
     mask = [True, True, True]
     parts = [
@@ -365,6 +381,99 @@ def layer_norm_backward(
     ]
     d_z, d_gain, d_shift = (torch.stack([p[i] for p in parts]) for i in range(3))
     return d_z, d_gain, d_shift
+
+
+#: Lanes of torch's CPU vector type for float32 by the kernels' dispatch level: the width of the
+#: horizontal sums in the LayerNorm backward kernel (``vec_reduce_all``).
+_LANES = {"AVX512": 16, "AVX2": 8}
+
+
+def kernel_lanes() -> int | None:
+    """The float32 lanes torch's CPU kernels run with here; None where unknown."""
+    return _LANES.get(torch.backends.cpu.get_cpu_capability())
+
+
+def batched_layer_norm_backward(
+    grad: torch.Tensor,
+    z: torch.Tensor,
+    mean: torch.Tensor,
+    rstd: torch.Tensor,
+    gain: torch.Tensor,
+    lanes: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`layer_norm_backward` for all S members at once, operation for operation the CPU
+    kernel's (aten/src/ATen/native/cpu/layer_norm_kernel.cpp, ``layer_norm_backward_frame``,
+    float32, its multiply-adds contracted to FMAs, which ``torch.addcmul`` is too):
+
+    - per row, ds = sum_j dy x gain and db = sum_j dy gain, the butterfly of ``vec_reduce_all``
+      over the ``lanes`` of the row's one vector (H = ``lanes``: the chain's 2x16 networks on
+      AVX512; a wider row's chunks are accumulated in an order not reproduced here, so it
+      keeps the per-member calls);
+    - b = fma(db, mean, -ds) a^3 / H, c = fma(-b, mean, -db a / H) and
+      dz = fma(b, z, a dy gain) + c, with a = 1/std;
+    - dgain_j and dshift_j: fma-accumulated over the rows in order, dy fma(a, z, -a mean): the
+      kernel itself does that, on the S members side by side as one (B, S H) LayerNorm whose
+      input is the normalized fma(a, z, -a mean) (mean 0, 1/std 1: the same products).
+
+    Bit for bit the per-member calls only where :func:`batched_layer_norm_exact` says so (it
+    checks this machine's kernel); ``grad``, ``z``: (S, B, H); ``mean``, ``rstd``: (S, B, 1)."""
+    s, n, h = z.shape
+    g = gain.unsqueeze(1)
+    assert h == lanes, "one vector per row: the case reproduced (and checked) here"
+    acc = torch.stack((grad * z * g, grad * g))  # ds's and db's terms, (2, S, B, H)
+    width = lanes
+    while width > 1:
+        width //= 2
+        acc = acc[..., :width] + acc[..., width : 2 * width]
+    ds, db = acc
+    scale = 1.0 / h
+    b = torch.addcmul(-ds, db, mean).mul_(rstd).mul_(rstd).mul_(rstd).mul_(scale)
+    c = torch.addcmul(db.mul(rstd).mul_(scale).neg_(), -b, mean)
+    d_z = torch.addcmul((rstd * grad).mul_(g), b, z).add_(c)
+    normed = torch.addcmul(-rstd * mean, rstd, z)
+    rows = (n, s * h)
+    _, d_gain, d_shift = _layer_norm_backward(
+        grad.transpose(0, 1).reshape(rows),
+        normed.transpose(0, 1).reshape(rows),
+        (s * h,),
+        z.new_zeros(n),
+        z.new_ones(n),
+        z.new_ones(s * h),
+        z.new_zeros(s * h),
+        [False, True, True],
+    )
+    return d_z, d_gain.view(s, h), d_shift.view(s, h)
+
+
+_EXACT: dict[tuple[int, int, int], bool] = {}
+
+
+def batched_layer_norm_exact(members: int, batch: int, width: int, trials: int = 8) -> bool:
+    """Whether :func:`batched_layer_norm_backward` gives, on this machine and shape (on CPU),
+    exactly what the per-member kernel calls give: checked once per shape on random inputs from
+    a private generator (the members' streams are not touched)."""
+    key = (members, batch, width)
+    if key not in _EXACT:
+        _EXACT[key] = _check_exact(members, batch, width, trials)
+    return _EXACT[key]
+
+
+def _check_exact(members: int, batch: int, width: int, trials: int) -> bool:
+    if kernel_lanes() != width:
+        return False
+    lanes = width
+    rng = torch.Generator().manual_seed(0)
+    for _ in range(trials):
+        z = torch.randn(members, batch, width, generator=rng) * 3
+        gain = 1 + 0.3 * torch.randn(members, width, generator=rng)
+        shift = 0.1 * torch.randn(members, width, generator=rng)
+        grad = torch.randn(members, batch, width, generator=rng) * 0.01
+        _, mean, rstd = torch.native_layer_norm(z, (width,), None, None, 1e-5)
+        reference = layer_norm_backward(grad, z, mean, rstd, gain, shift)
+        batched = batched_layer_norm_backward(grad, z, mean, rstd, gain, lanes)
+        if not all(torch.equal(x, y) for x, y in zip(reference, batched, strict=True)):
+            return False
+    return True
 
 
 def flat_adam(member: DQNAgent) -> FlatAdam:
@@ -391,8 +500,14 @@ class PopulationReplay:
                 array[i, :size] = getattr(m.replay, name)[:size]
                 setattr(m.replay, name, array[i])
             self.arrays[name] = array
+        self.capacity = first.capacity
+        # The same memory as (K * capacity, ...) tensors: one index_select per field gathers
+        # every learner's batch (numpy's two-array fancy indexing costs ~5x more here).
+        self.flat = [torch.from_numpy(a.reshape(-1, *a.shape[2:])) for a in self.arrays.values()]
 
     def gather(self, learners: list[int], indices: np.ndarray) -> tuple[torch.Tensor, ...]:
         """The learners' batches, (S, B, ...) per field, one indexing per field."""
-        rows = np.asarray(learners)[:, None]
-        return tuple(torch.from_numpy(self.arrays[name][rows, indices]) for name in self.FIELDS)
+        rows = np.asarray(learners, dtype=np.int64)[:, None] * self.capacity
+        flat = torch.from_numpy((rows + indices).reshape(-1))
+        shape = indices.shape
+        return tuple(t.index_select(0, flat).view(*shape, *t.shape[1:]) for t in self.flat)
