@@ -42,6 +42,10 @@ from pnoise_cli.agents.flat import FlatAdam, bind_flat
 _layer_norm_backward = torch.ops.aten.native_layer_norm_backward
 _relu_backward = torch.ops.aten.threshold_backward
 
+#: One ``_fused_adam_`` call: lr, its tensor lists (params, grads, exp_avgs, exp_avg_sqs,
+#: max_exp_avg_sqs, steps), betas, eps.
+AdamGroup = tuple[float, tuple[list[torch.Tensor], ...], tuple[float, float], float]
+
 
 class MemberDQN(DQNAgent):
     """A DQN agent trained inside a population: ``learn`` samples its batch from its replay (its
@@ -209,6 +213,7 @@ class PopulationQ:
         self.q_net = Net.of(self.layout, self.params)
         self.target_net = Net.of(self.layout, self.target)
         self.replay = PopulationReplay(members)
+        self._adam_groups: dict[tuple[int, ...], list[AdamGroup]] = {}
 
     # -- acting -----------------------------------------------------------------------------
 
@@ -268,7 +273,7 @@ class PopulationQ:
         saved: list[tuple[torch.Tensor, ...]] = []
         q_all = batched_forward(q_net, obs, saved)
         q = q_all.gather(2, actions.unsqueeze(2)).squeeze(2)  # (S, B)
-        next_q = batched_forward(target_net, next_obs).max(dim=2).values
+        next_q = batched_forward(target_net, next_obs).amax(dim=2)  # max's values, without indices
         td_target = rewards + gammas.unsqueeze(1) * (1.0 - dones) * next_q
         error = q - td_target
         n = error.shape[1]
@@ -279,11 +284,11 @@ class PopulationQ:
             loss = error.square().mean(dim=1)
             d_q = error * (2.0 / n)
         d_out = torch.zeros_like(q_all).scatter_(2, actions.unsqueeze(2), d_q.unsqueeze(2))
-        flat_grad = torch.cat([g.reshape(g.shape[0], -1) for g in self.backward(q_net, saved, d_out)], dim=1)
+        grads = [g.reshape(g.shape[0], -1) for g in self.backward(q_net, saved, d_out)]
         if len(learners) == len(self.members):
-            self.grad.copy_(flat_grad)
+            torch.cat(grads, dim=1, out=self.grad)
         else:
-            self.grad.index_copy_(0, rows, flat_grad)
+            self.grad.index_copy_(0, rows, torch.cat(grads, dim=1))
         self.adam_step(learners)
         return loss
 
@@ -327,28 +332,45 @@ class PopulationQ:
     def adam_step(self, learners: list[int]) -> None:
         """FlatAdam's step (torch's fused Adam kernel) on each learner's row, one call per
         learning rate; each member keeps its own step count."""
+        groups = self._adam_groups.get(tuple(learners))
+        if groups is None:
+            groups = self._adam_groups[tuple(learners)] = self.adam_groups(learners)
+        for lr, tensors, (beta1, beta2), eps in groups:
+            torch._foreach_add_(tensors[5], 1)  # the step counts
+            torch._fused_adam_(
+                *tensors,
+                lr=lr,
+                beta1=beta1,
+                beta2=beta2,
+                weight_decay=0.0,
+                eps=eps,
+                amsgrad=False,
+                maximize=False,
+            )
+
+    def adam_groups(self, learners: list[int]) -> list[AdamGroup]:
+        """The learners' Adam tensors grouped by learning rate, as ``_fused_adam_`` takes them
+        (kept per set of learners: the lists cost more to build than the kernel takes)."""
         by_lr: dict[float, list[FlatAdam]] = {}
         for i in learners:
             adam = flat_adam(self.members[i])
             by_lr.setdefault(adam.lr, []).append(adam)
-        for lr, adams in by_lr.items():
-            steps = [a.step_count for a in adams]
-            torch._foreach_add_(steps, 1)
-            torch._fused_adam_(
-                [a.param for a in adams],
-                [a.grad for a in adams],
-                [a.exp_avg for a in adams],
-                [a.exp_avg_sq for a in adams],
-                [],
-                steps,
-                lr=lr,
-                beta1=adams[0].betas[0],
-                beta2=adams[0].betas[1],
-                weight_decay=0.0,
-                eps=adams[0].eps,
-                amsgrad=False,
-                maximize=False,
+        return [
+            (
+                lr,
+                (
+                    [a.param for a in adams],
+                    [a.grad for a in adams],
+                    [a.exp_avg for a in adams],
+                    [a.exp_avg_sq for a in adams],
+                    [],
+                    [a.step_count for a in adams],
+                ),
+                adams[0].betas,
+                adams[0].eps,
             )
+            for lr, adams in by_lr.items()
+        ]
 
 
 def layer_norm_backward(
@@ -482,32 +504,43 @@ def flat_adam(member: DQNAgent) -> FlatAdam:
 
 
 class PopulationReplay:
-    """The members' replay memories as one array per field with a leading member dimension;
-    each member's ``ReplayBuffer`` writes into (and samples indices from) its own row."""
+    """The members' replay memories as one array per group of fields with a leading member
+    dimension; each member's ``ReplayBuffer`` writes into (and samples indices from) its own,
+    contiguous, row."""
 
+    #: Fields of one shape and dtype share an array (field, member, slot, ...), so that one
+    #: index_select gathers the group for every learner (each call costs ~25 us here).
+    GROUPS = (("obs", "next_obs"), ("actions",), ("rewards", "dones"))
     FIELDS = ("obs", "actions", "rewards", "next_obs", "dones")
 
     def __init__(self, members: list[MemberDQN]) -> None:
         first = members[0].replay
         assert all(m.replay.capacity == first.capacity for m in members), "one replay size"
         assert all(m.replay.masks is None for m in members), "DQN stores no bootstrap masks"
-        self.arrays: dict[str, np.ndarray] = {}
-        for name in self.FIELDS:
-            template = getattr(first, name)
-            array = np.zeros((len(members), *template.shape), template.dtype)
-            for i, m in enumerate(members):
-                size = m.replay.size
-                array[i, :size] = getattr(m.replay, name)[:size]
-                setattr(m.replay, name, array[i])
-            self.arrays[name] = array
         self.capacity = first.capacity
-        # The same memory as (K * capacity, ...) tensors: one index_select per field gathers
-        # every learner's batch (numpy's two-array fancy indexing costs ~5x more here).
-        self.flat = [torch.from_numpy(a.reshape(-1, *a.shape[2:])) for a in self.arrays.values()]
+        self.arrays: dict[str, np.ndarray] = {}
+        self.flat: list[torch.Tensor] = []
+        for group in self.GROUPS:
+            template = getattr(first, group[0])
+            assert all(getattr(first, name).dtype == template.dtype for name in group), group
+            array = np.zeros((len(group), len(members), *template.shape), template.dtype)
+            for f, name in enumerate(group):
+                for i, m in enumerate(members):
+                    size = m.replay.size
+                    array[f, i, :size] = getattr(m.replay, name)[:size]
+                    setattr(m.replay, name, array[f, i])
+                self.arrays[name] = array[f]
+            # The same memory as (fields, K * capacity, ...): rows of member i start at i * capacity.
+            self.flat.append(torch.from_numpy(array.reshape(len(group), -1, *template.shape[1:])))
 
     def gather(self, learners: list[int], indices: np.ndarray) -> tuple[torch.Tensor, ...]:
-        """The learners' batches, (S, B, ...) per field, one indexing per field."""
+        """The learners' batches, (S, B, ...) per field (``FIELDS`` order), one indexing per group."""
         rows = np.asarray(learners, dtype=np.int64)[:, None] * self.capacity
         flat = torch.from_numpy((rows + indices).reshape(-1))
         shape = indices.shape
-        return tuple(t.index_select(0, flat).view(*shape, *t.shape[1:]) for t in self.flat)
+        fields: dict[str, torch.Tensor] = {}
+        for group, array in zip(self.GROUPS, self.flat, strict=True):
+            picked = array.index_select(1, flat)
+            for f, name in enumerate(group):
+                fields[name] = picked[f].view(*shape, *array.shape[2:])
+        return tuple(fields[name] for name in self.FIELDS)
