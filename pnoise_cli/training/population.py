@@ -32,7 +32,6 @@ import contextlib
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import partial
 from typing import Any
 
 import numpy as np
@@ -157,6 +156,8 @@ class MemberTrainer(Trainer):
         self.action: Any = None
         self.transition: tuple[Any, ...] = ()
         self.result: TrainResult | None = None
+        # Fixed for the run (parameter noise perturbs its copy in place): looked up once.
+        self.policy = self.acting_policy()
 
     def acting_policy(self) -> nn.Module:
         """The network this member's explorer acts with: parameter noise's perturbed copy, else
@@ -172,13 +173,16 @@ class MemberTrainer(Trainer):
 
     def act(self, action: int) -> None:
         """The explorer's choice, given the population's greedy ``action`` of its acting network."""
-        self.member.acting = (self.acting_policy(), action)
+        member = self.member
+        member.acting = (self.policy, action)
         self.action = self.explorer.select_actions(self.obs)[0]
-        self.member.acting = None
+        member.acting = None
 
-    def act_and_step(self, action: int) -> None:
+    def act_and_step(self, action: int) -> bool:
+        """``act`` and ``step_env``; True where the member sampled a batch to learn from."""
         self.act(action)
         self.step_env()
+        return self.member.pending is not None
 
     def step_env(self) -> None:
         """``Trainer.vector_step`` up to the update: the env step (with the vector env's same-step
@@ -288,16 +292,29 @@ class Population:
     def step(self, running: list[MemberTrainer]) -> list[MemberTrainer]:
         """One env step of every running member; returns those still running."""
         greedy = self.greedy_actions()
-        alive = []
+        alive, learners = [], []
         for m in running:
-            if self.guard(m, partial(m.act_and_step, greedy[m.position])):
-                alive.append(m)
-        learners = [i for i, m in enumerate(self.members) if m.member.pending is not None]
+            # ``guard`` inlined: this loop runs K times a step.
+            try:
+                learns = m.act_and_step(greedy[m.position])
+            except Exception as exc:
+                self.fail(m, exc)
+                continue
+            alive.append(m)
+            if learns:
+                learners.append(m.position)  # in member order, as ``running`` is
         losses = self.q.update(learners)
         if losses is not None:
             for i, loss in zip(learners, losses.tolist(), strict=True):
                 self.members[i].report_loss(loss)
-        return [m for m in alive if self.guard(m, m.after_update)]
+        still = []
+        for m in alive:
+            try:
+                if m.after_update():
+                    still.append(m)
+            except Exception as exc:
+                self.fail(m, exc)
+        return still
 
     def guard(self, member: MemberTrainer, work: Callable[[], object]) -> bool:
         """Run ``work`` for ``member``; if it raises, the member alone ends failed. False when
@@ -305,16 +322,20 @@ class Population:
         try:
             result = work()
         except Exception as exc:
-            member.member.pending, member.member.pending_target = None, False
-            # close stored what it could (a full disk raises once the row says so); the others go on.
-            with contextlib.suppress(Exception):
-                member.end("failed", run_error(exc, self.db), fault=exc)
-            if member.result is None:
-                member.result = TrainResult(
-                    member.run_id, "failed", member.train_episodes, member.global_step, False, None, None
-                )
+            self.fail(member, exc)
             return False
         return result is not False
+
+    def fail(self, member: MemberTrainer, exc: Exception) -> None:
+        """``member`` raised ``exc``: it alone ends failed."""
+        member.member.pending, member.member.pending_target = None, False
+        # close stored what it could (a full disk raises once the row says so); the others go on.
+        with contextlib.suppress(Exception):
+            member.end("failed", run_error(exc, self.db), fault=exc)
+        if member.result is None:
+            member.result = TrainResult(
+                member.run_id, "failed", member.train_episodes, member.global_step, False, None, None
+            )
 
     def run(self) -> list[TrainResult]:
         running = list(self.members)
