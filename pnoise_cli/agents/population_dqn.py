@@ -56,6 +56,7 @@ class MemberDQN(DQNAgent):
 
     pending: np.ndarray | None
     pending_target: bool
+    loss_due: bool  # this gradient step's loss is reported (DQNAgent.learn: every 100th)
     acting: tuple[nn.Module, int] | None
 
     @classmethod
@@ -64,6 +65,7 @@ class MemberDQN(DQNAgent):
         agent.__class__ = cls
         assert isinstance(agent, MemberDQN)
         agent.pending, agent.pending_target, agent.acting = None, False, None
+        agent.loss_due = False
         return agent
 
     def learn(self, global_step: int, completed_episodes: int) -> dict[str, float] | None:
@@ -75,6 +77,7 @@ class MemberDQN(DQNAgent):
         if global_step % c.train_frequency == 0:
             self.pending = self.replay.sample_indices(c.batch_size)
             self.gradient_steps += 1
+            self.loss_due = self.gradient_steps % 100 == 0
         self.pending_target = global_step % c.target_update_interval == 0
         return None
 
@@ -196,8 +199,13 @@ class PopulationQ:
         assert members, "a population has members"
         self.members = members
         self.layout = Layout.of(members[0])
-        self.params = torch.stack([m._flat["q_net"] for m in members])
-        self.target = torch.stack([m._flat["target_net"] for m in members])
+        k = len(members)
+        # Q-networks and targets in one (2K, P) tensor: with every member learning, the
+        # forward on s (Q-network) and on s' (target) is one batched pass (``gradient_step``).
+        self.both = torch.stack(
+            [m._flat["q_net"] for m in members] + [m._flat["target_net"] for m in members]
+        )
+        self.params, self.target = self.both[:k], self.both[k:]
         self.grad = torch.zeros_like(self.params)
         self.exp_avg = torch.stack([flat_adam(m).exp_avg for m in members])
         self.exp_avg_sq = torch.stack([flat_adam(m).exp_avg_sq for m in members])
@@ -212,6 +220,7 @@ class PopulationQ:
             m._bind()
         self.q_net = Net.of(self.layout, self.params)
         self.target_net = Net.of(self.layout, self.target)
+        self.both_net = Net.of(self.layout, self.both)
         self.replay = PopulationReplay(members)
         self._adam_groups: dict[tuple[int, ...], list[AdamGroup]] = {}
 
@@ -240,12 +249,16 @@ class PopulationQ:
         losses = None
         if learners:
             indices = []
+            loss_due = False
             for i in learners:
-                pending = self.members[i].pending
+                member = self.members[i]
+                pending = member.pending
                 assert pending is not None, "a learner has sampled its batch"
                 indices.append(pending)
-                self.members[i].pending = None
-            losses = self.gradient_step(learners, *self.replay.gather(learners, np.stack(indices)))
+                member.pending = None
+                loss_due = loss_due or member.loss_due
+            # The loss itself only where a learner reports it (its gradient does not need it).
+            losses = self.gradient_step(learners, self.replay.gather(learners, np.stack(indices)), loss_due)
         for i, m in enumerate(self.members):
             if m.pending_target:
                 # "update the target network every 100 timesteps" (thesis 5.1.1)
@@ -254,34 +267,39 @@ class PopulationQ:
         return losses
 
     def gradient_step(
-        self,
-        learners: list[int],
-        obs: torch.Tensor,
-        actions: torch.Tensor,
-        rewards: torch.Tensor,
-        next_obs: torch.Tensor,
-        dones: torch.Tensor,
-    ) -> torch.Tensor:
-        """``DQNAgent.td_gradients`` and FlatAdam's step for each learner, batched."""
-        if len(learners) == len(self.members):
-            q_net, target_net, gammas = self.q_net, self.target_net, self.gammas
+        self, learners: list[int], batch: Gathered, with_loss: bool = True
+    ) -> torch.Tensor | None:
+        """``DQNAgent.td_gradients`` and FlatAdam's step for each learner, batched; the
+        learners' losses if ``with_loss``."""
+        obs, actions, rewards, next_obs, dones = batch.fields
+        s = len(learners)
+        saved: list[tuple[torch.Tensor, ...]] = []
+        if s == len(self.members):
+            q_net, gammas = self.q_net, self.gammas
+            # s on the Q-networks and s' on the targets as one pass over 2K networks; the
+            # backward takes the Q-networks' half of what it saved.
+            both = batched_forward(self.both_net, batch.obs_pairs.view(2 * s, *obs.shape[1:]), saved)
+            saved = [tuple(t[:s] for t in block) for block in saved]
+            q_all, next_q = both[:s], both[s:].amax(dim=2)  # max's values, without indices
         else:
             rows = torch.tensor(learners)
             q_net = Net.of(self.layout, self.params.index_select(0, rows))
             target_net = Net.of(self.layout, self.target.index_select(0, rows))
             gammas = self.gammas.index_select(0, rows)
-        saved: list[tuple[torch.Tensor, ...]] = []
-        q_all = batched_forward(q_net, obs, saved)
+            q_all = batched_forward(q_net, obs, saved)
+            next_q = batched_forward(target_net, next_obs).amax(dim=2)
         q = q_all.gather(2, actions.unsqueeze(2)).squeeze(2)  # (S, B)
-        next_q = batched_forward(target_net, next_obs).amax(dim=2)  # max's values, without indices
         td_target = rewards + gammas.unsqueeze(1) * (1.0 - dones) * next_q
         error = q - td_target
         n = error.shape[1]
+        loss = None
         if self.huber:
-            loss = F.smooth_l1_loss(q, td_target, reduction="none").mean(dim=1)
+            if with_loss:
+                loss = F.smooth_l1_loss(q, td_target, reduction="none").mean(dim=1)
             d_q = error.clamp(-1.0, 1.0).mul_(1.0 / n)  # smooth_l1' (beta 1), then the mean
         else:
-            loss = error.square().mean(dim=1)
+            if with_loss:
+                loss = error.square().mean(dim=1)
             d_q = error * (2.0 / n)
         d_out = torch.zeros_like(q_all).scatter_(2, actions.unsqueeze(2), d_q.unsqueeze(2))
         grads = [g.reshape(g.shape[0], -1) for g in self.backward(q_net, saved, d_out)]
@@ -533,14 +551,25 @@ class PopulationReplay:
             # The same memory as (fields, K * capacity, ...): rows of member i start at i * capacity.
             self.flat.append(torch.from_numpy(array.reshape(len(group), -1, *template.shape[1:])))
 
-    def gather(self, learners: list[int], indices: np.ndarray) -> tuple[torch.Tensor, ...]:
+    def gather(self, learners: list[int], indices: np.ndarray) -> Gathered:
         """The learners' batches, (S, B, ...) per field (``FIELDS`` order), one indexing per group."""
         rows = np.asarray(learners, dtype=np.int64)[:, None] * self.capacity
         flat = torch.from_numpy((rows + indices).reshape(-1))
         shape = indices.shape
         fields: dict[str, torch.Tensor] = {}
+        pairs = []
         for group, array in zip(self.GROUPS, self.flat, strict=True):
             picked = array.index_select(1, flat)
+            pairs.append(picked)
             for f, name in enumerate(group):
                 fields[name] = picked[f].view(*shape, *array.shape[2:])
-        return tuple(fields[name] for name in self.FIELDS)
+        return Gathered(tuple(fields[name] for name in self.FIELDS), pairs[0])
+
+
+@dataclass(frozen=True)
+class Gathered:
+    """The learners' batches: ``fields`` (obs, actions, rewards, next_obs, dones), (S, B, ...)
+    each, and ``obs_pairs``, obs and next_obs as one (2, S B, obs_dim) tensor."""
+
+    fields: tuple[torch.Tensor, ...]
+    obs_pairs: torch.Tensor
