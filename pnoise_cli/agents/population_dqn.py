@@ -81,8 +81,9 @@ class MemberDQN(DQNAgent):
         self.pending_target = global_step % c.target_update_interval == 0
         return None
 
-    @torch.no_grad()
     def act_with(self, policy: nn.Module, obs: np.ndarray) -> int:
+        # No no_grad here (K calls a step, ~1 us each): the precomputed action needs none, and
+        # DQNAgent.act_with has its own.
         if self.acting is not None and self.acting[0] is policy:
             action = self.acting[1]
             self.acting = None
