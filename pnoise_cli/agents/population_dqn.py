@@ -473,17 +473,29 @@ def batched_layer_norm_backward(
     d_z = torch.addcmul((rstd * grad).mul_(g), b, z).add_(c)
     normed = torch.addcmul(-rstd * mean, rstd, z)
     rows = (n, s * h)
+    zero_mean, unit_rstd, unit_gain, zero_shift = _constants(n, s * h)
     _, d_gain, d_shift = _layer_norm_backward(
         grad.transpose(0, 1).reshape(rows),
         normed.transpose(0, 1).reshape(rows),
         (s * h,),
-        z.new_zeros(n),
-        z.new_ones(n),
-        z.new_ones(s * h),
-        z.new_zeros(s * h),
+        zero_mean,
+        unit_rstd,
+        unit_gain,
+        zero_shift,
         [False, True, True],
     )
     return d_z, d_gain.view(s, h), d_shift.view(s, h)
+
+
+_CONSTANTS: dict[tuple[int, int], tuple[torch.Tensor, ...]] = {}
+
+
+def _constants(rows: int, width: int) -> tuple[torch.Tensor, ...]:
+    """Mean 0, 1/std 1 per row, gain 1 and shift 0 per column (read only), made once per shape."""
+    key = (rows, width)
+    if key not in _CONSTANTS:
+        _CONSTANTS[key] = (torch.zeros(rows), torch.ones(rows), torch.ones(width), torch.zeros(width))
+    return _CONSTANTS[key]
 
 
 _EXACT: dict[tuple[int, int, int], bool] = {}
