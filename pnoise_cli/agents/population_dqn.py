@@ -344,7 +344,7 @@ class PopulationQ:
     def layer_norm_lanes(self, z: torch.Tensor) -> int | None:
         """The lanes for :func:`batched_layer_norm_backward` on ``z`` (S, B, H) where it is
         verified exact here (CPU, this kernel, this shape), else None: the per-member calls."""
-        if not self.batched_layer_norm or z.device.type != "cpu":
+        if not self.batched_layer_norm or z.device.type != "cpu" or z.shape[0] < BATCHED_LAYER_NORM_FROM:
             return None
         return kernel_lanes() if batched_layer_norm_exact(*z.shape) else None
 
@@ -423,6 +423,11 @@ def layer_norm_backward(
     d_z, d_gain, d_shift = (torch.stack([p[i] for p in parts]) for i in range(3))
     return d_z, d_gain, d_shift
 
+
+#: Members from which the batched LayerNorm backward is the cheaper one (2x16 chain networks,
+#: batch 32, one thread, 2026-12-16: per layer 28 us against 68 us for 2 members, 87 against
+#: 75 for 8, 161 against 91 for 16; its ~45 calls cost ~65 us whatever K).
+BATCHED_LAYER_NORM_FROM = 8
 
 #: Lanes of torch's CPU vector type for float32 by the kernels' dispatch level: the width of the
 #: horizontal sums in the LayerNorm backward kernel (``vec_reduce_all``).
