@@ -75,6 +75,28 @@ def test_members_store_the_single_runs_episodes_and_parameters(db: Database, exp
         assert rows[2] is not None and rows[2].package_versions["population"]["first_run"] == rows[0].id
 
 
+def test_a_population_of_eight_trains_through_the_batched_layer_norm_as_single_runs(db: Database) -> None:
+    """From 8 learners the update takes the batched LayerNorm backward (where it is verified
+    exact here): the members still end bit for bit as their single runs."""
+    from pnoise_cli.agents.population_dqn import BATCHED_LAYER_NORM_FROM
+
+    configs = [
+        chain_config("eps-greedy" if seed % 2 else "param", seed=seed, episodes=14) for seed in range(8)
+    ]
+    assert len(configs) >= BATCHED_LAYER_NORM_FROM
+    singles = single_runs(db, configs)
+    population = Population(configs, db)
+    z = torch.zeros(len(configs), 32, 16)
+    batched = population.q.layer_norm_lanes(z) is not None
+    population.run()
+    for single, member in zip(singles, population.members, strict=True):
+        assert single.agent.gradient_steps == member.agent.gradient_steps > 100
+        assert torch.equal(single.agent._flat["q_net"], member.agent._flat["q_net"])
+        assert episode_rows(db, single.run_id) == episode_rows(db, member.run_id)
+    if not batched:
+        pytest.skip("the batched LayerNorm backward is not exact here: the per-member path ran")
+
+
 def test_mixed_explorers_and_budgets_members_that_stop_leave_the_others_running(db: Database) -> None:
     configs = [
         chain_config("param-eps", seed=0, episodes=8),
