@@ -45,8 +45,8 @@ from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.errors import UsageError
 from pnoise_cli.explorers.param_noise import VectorParamNoise
 from pnoise_cli.registry import ENVS, EXPLORERS, env_key
-from pnoise_cli.training import provenance
 from pnoise_cli.training.loop import INTERRUPTED, Trainer, TrainResult, run_error
+from pnoise_cli.training.run_row import create_run_store
 from pnoise_cli.training.stopping import DeferredStop
 from storage.db import Database
 from storage.run_store import RunStore
@@ -110,25 +110,9 @@ def check_population_memory(configs: Sequence[RunConfig], available: int | None 
 def create_member_store(
     db: Database, config: RunConfig, *, tag: str | None, population: dict[str, Any]
 ) -> RunStore:
-    """The member's run row: ``run_row.create_run_store``'s, with the population it trains in
-    recorded beside the package versions (``package_versions["population"]``)."""
-    return RunStore.create(
-        db,
-        name=None,
-        tag=tag,
-        agent=config.agent_name,
-        explorer=config.explorer_name,
-        env_id=config.env.id,
-        env_family=ENVS[config.env.id].family,
-        env_kwargs=config.env.kwargs,
-        env_key=env_key(config.env.id, config.env.kwargs),
-        seed=config.seed,
-        config=config.to_dict(),
-        config_hash=config.config_hash(),
-        code_version=provenance.code_version(),
-        package_versions={**provenance.package_versions(), "population": population},
-        host=provenance.host(),
-    )
+    """The member's run row: a single run's, with the population it trains in recorded beside
+    the package versions (``package_versions["population"]``)."""
+    return create_run_store(db, config, name=None, tag=tag, provenance_extra={"population": population})
 
 
 def population_record(configs: Sequence[RunConfig], index: int, first_run: int | None) -> dict[str, Any]:

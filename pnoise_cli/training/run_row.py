@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.registry import ENVS, env_key
 from pnoise_cli.training import provenance
@@ -9,9 +11,17 @@ from storage.db import Database
 from storage.run_store import RunStore
 
 
-def create_run_store(db: Database, config: RunConfig, *, name: str | None, tag: str | None) -> RunStore:
+def create_run_store(
+    db: Database,
+    config: RunConfig,
+    *,
+    name: str | None,
+    tag: str | None,
+    provenance_extra: dict[str, Any] | None = None,
+) -> RunStore:
     """The run's row, with its config and hash, env with its family and key, code version,
-    package versions and host."""
+    package versions and host; ``provenance_extra`` is stored beside the package versions (a
+    population member's population)."""
     return RunStore.create(
         db,
         name=name,
@@ -26,6 +36,6 @@ def create_run_store(db: Database, config: RunConfig, *, name: str | None, tag: 
         config=config.to_dict(),
         config_hash=config.config_hash(),
         code_version=provenance.code_version(),
-        package_versions=provenance.package_versions(),
+        package_versions={**provenance.package_versions(), **(provenance_extra or {})},
         host=provenance.host(),
     )
