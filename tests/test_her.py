@@ -346,3 +346,18 @@ def test_vector_param_noise_adapts_every_50_env_steps_over_all_envs() -> None:
         explorer.current = step
         explorer.after_step(step)
     assert adapted == [4, 7, 10, 13, 16]  # 16 * 16 = 256 env steps: 5 multiples of 50
+
+
+def test_raw_observations_are_clipped_before_the_statistics_and_the_networks() -> None:
+    """The HER reference's clip_obs = 200: a reading of 1e6 counts as 200 in the running
+    statistics and reaches the networks as 200; values inside the range are left as they are."""
+    clipped, plain = GoalNormalizer(2, 1, clip=5.0, raw_clip=200.0), GoalNormalizer(2, 1, clip=5.0)
+    rows = np.array([[1e6, 1.0], [3.0, -2.0]]), np.array([[-1e6], [0.5]])
+    clipped.update_parts(*rows)
+    plain.update_parts(np.array([[200.0, 1.0], [3.0, -2.0]]), np.array([[-200.0], [0.5]]))
+    np.testing.assert_allclose(clipped.obs.mean, plain.obs.mean)
+    np.testing.assert_allclose(clipped.goal.mean, plain.goal.mean)
+    states = torch.tensor([[1e6, 1.0, -1e6], [3.0, -2.0, 0.5]])
+    expected = plain(torch.tensor([[200.0, 1.0, -200.0], [3.0, -2.0, 0.5]]))
+    torch.testing.assert_close(clipped(states), expected)
+    torch.testing.assert_close(clipped(states[1:]), plain(states[1:]))  # in range: unchanged

@@ -37,15 +37,25 @@ GOAL_OBSERVATION_KEYS = ("observation", "achieved_goal", "desired_goal")
 
 class GoalNormalizer:
     """Normalizes observation || goal with separate running statistics for the two parts, each
-    clipped to [-clip, clip] (the HER reference's o_stats and g_stats)."""
+    clipped to [-clip, clip] (the HER reference's o_stats and g_stats). With ``raw_clip`` the
+    raw values are first clipped to [-raw_clip, raw_clip], for the statistics and the networks
+    alike (the reference's clip_obs = 200): one absurd reading cannot wreck the statistics."""
 
-    def __init__(self, obs_dim: int, goal_dim: int, clip: float, enabled: bool = True) -> None:
+    def __init__(
+        self, obs_dim: int, goal_dim: int, clip: float, enabled: bool = True, raw_clip: float | None = None
+    ) -> None:
         kind = RunningNormalizer if enabled else IdentityNormalizer
         self.obs_dim = obs_dim
         self.obs = kind((obs_dim,), clip=clip)
         self.goal = kind((goal_dim,), clip=clip)
+        self.raw_clip = raw_clip
 
     def update_parts(self, obs: np.ndarray, goals: np.ndarray) -> None:
+        if self.raw_clip is not None:
+            obs, goals = (
+                np.clip(obs, -self.raw_clip, self.raw_clip),
+                np.clip(goals, -self.raw_clip, self.raw_clip),
+            )
         self.obs.update(obs)
         self.goal.update(goals)
 
@@ -55,6 +65,8 @@ class GoalNormalizer:
         self.update_parts(batch[:, : self.obs_dim], batch[:, self.obs_dim :])
 
     def __call__(self, states: torch.Tensor) -> torch.Tensor:
+        if self.raw_clip is not None:
+            states = states.clamp(-self.raw_clip, self.raw_clip)
         return torch.cat([self.obs(states[..., : self.obs_dim]), self.goal(states[..., self.obs_dim :])], -1)
 
     def state_dict(self) -> dict[str, Any]:
@@ -113,7 +125,11 @@ class GoalDDPGAgent(DDPGAgent):
         self.obs_dim, self.goal_dim = obs_dim, goal_dim
         # DDPG's update reads ``self.normalizer``; here it normalizes the two parts apart.
         self.goal_normalizer = GoalNormalizer(
-            obs_dim, goal_dim, config.observation_clip, config.normalize_observations
+            obs_dim,
+            goal_dim,
+            config.observation_clip,
+            config.normalize_observations,
+            config.raw_observation_clip,
         )
         self.normalizer = self.goal_normalizer  # type: ignore[assignment]
         self.replay = EpisodeGoalReplay(  # type: ignore[assignment]

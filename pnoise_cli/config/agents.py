@@ -234,6 +234,9 @@ class GoalDDPGConfig(DDPGConfig):
     action_l2: float = 1.0
     clip_return: bool = True
     output_init: float | None = None  # the HER reference keeps its framework's default init
+    # Raw observations and goals clipped to [-200, 200] before normalizing (the reference's
+    # clip_obs): Fetch's stay within a few units, so this guards, it does not change a run.
+    raw_observation_clip: float | None = 200.0
     # Goal replay (pnoise_cli/agents/goal_replay.py): "none" for DDPG; the "her" agent uses
     # "future" with replay_k = 4, i.e. a sampled transition is relabelled with probability
     # k / (k + 1) = 0.8 (the 4:1 ratio of Table 5.4).
@@ -263,6 +266,10 @@ class GoalDDPGConfig(DDPGConfig):
                 ),
                 "replay_k": (self.replay_k >= 0, "the relabelling ratio k must be >= 0"),
                 "horizon": (self.horizon >= 1, "must be >= 1"),
+                "raw_observation_clip": (
+                    self.raw_observation_clip is None or self.raw_observation_clip > 0,
+                    "must be > 0 or null",
+                ),
                 "buffer_size": (
                     self.buffer_size >= max(self.batch_size, self.horizon),
                     "must be >= agent.batch_size and >= agent.horizon (one whole episode)",
