@@ -1,10 +1,15 @@
-"""Runs inserted by hand into a real SQLite database, for the tests of what reads them back
-(compare, aggregate, report): each test sets the columns its arithmetic needs, the rest are filler."""
+"""Helpers the tests share: runs inserted by hand into a real SQLite database, for the tests of
+what reads them back (compare, aggregate, report: each test sets the columns its arithmetic
+needs, the rest are filler), and reading a database a child process writes (the fault, sweep
+and resume tests)."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import sqlite3
+import time
+from collections.abc import Callable, Mapping
 from itertools import count
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy.orm import Session
@@ -58,3 +63,28 @@ def add_run(
     session.add(run)
     session.flush()
     return run
+
+
+def read_only_query(db: Path, sql: str) -> list[tuple]:
+    """``sql``'s rows, read through a read-only connection (the test never writes the file a
+    child process is writing)."""
+    conn = sqlite3.connect(f"{db.as_uri()}?mode=ro", uri=True)
+    try:
+        return conn.execute(sql).fetchall()
+    finally:
+        conn.close()
+
+
+def wait_for(condition: Callable[[], bool], timeout: float, what: str, poll: float = 0.05) -> None:
+    """Poll ``condition`` every ``poll`` seconds until it holds; AssertionError "``what`` within
+    ``timeout`` s" if it never does. An OperationalError counts as "not yet": the file may exist
+    before its tables do, or a writer may hold the lock."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            if condition():
+                return
+        except sqlite3.OperationalError:
+            pass
+        time.sleep(poll)
+    raise AssertionError(f"{what} within {timeout} s")

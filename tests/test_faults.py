@@ -30,6 +30,8 @@ from typer.testing import CliRunner
 from pnoise_cli.cli.app import app
 from storage.db import DISK_FULL, open_database
 from storage.models import Run
+from tests.helpers import read_only_query as query
+from tests.helpers import wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 runner = CliRunner()
@@ -65,14 +67,6 @@ def one_error_line(stderr: str) -> str:
     assert len(lines) == 1, stderr
     assert lines[0].startswith("error: "), stderr
     return lines[0]
-
-
-def query(db: Path, sql: str) -> list[tuple]:
-    conn = sqlite3.connect(f"{db.as_uri()}?mode=ro", uri=True)
-    try:
-        return conn.execute(sql).fetchall()
-    finally:
-        conn.close()
 
 
 def failing_problems(db: Path) -> list[str]:
@@ -246,18 +240,6 @@ def test_no_room_at_all_says_the_run_is_left_for_reap(tmp_path: Path) -> None:
 
 
 # -- SIGKILL mid-write ---------------------------------------------------------------------------
-
-
-def wait_for(condition: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            if condition():
-                return
-        except sqlite3.OperationalError:
-            pass  # the file may exist before its tables do
-        time.sleep(0.05)
-    raise AssertionError(f"{what} within {timeout} s")
 
 
 #: A run long enough to be killed in, checkpointing every 5 episodes.

@@ -11,11 +11,9 @@ from __future__ import annotations
 
 import random
 import signal
-import sqlite3
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from datetime import timedelta
 from pathlib import Path
 
@@ -24,6 +22,8 @@ import pytest
 from pnoise_cli.training.provenance import code_version
 from storage.db import open_database
 from storage.models import Run
+from tests.helpers import read_only_query as query
+from tests.helpers import wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -62,30 +62,10 @@ def pnoise(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]
     )
 
 
-def query(db: Path, sql: str) -> list[tuple]:
-    conn = sqlite3.connect(f"{db.as_uri()}?mode=ro", uri=True)
-    try:
-        return conn.execute(sql).fetchall()
-    finally:
-        conn.close()
-
-
 def episodes(db: Path) -> list[tuple]:
     return query(
         db, f'SELECT {EPISODE_COLUMNS} FROM episodes WHERE evaluation_id IS NULL ORDER BY phase, "index"'
     )
-
-
-def wait_for(condition: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            if condition():
-                return
-        except sqlite3.OperationalError:
-            pass  # the file may exist before its tables do
-        time.sleep(0.02)
-    raise AssertionError(f"{what} within {timeout} s")
 
 
 def age_heartbeat(db: Path, run_id: int) -> None:
@@ -108,7 +88,7 @@ def kill_after_first_resume_point(db: Path, args: list[str], delay: float) -> in
     )
     try:
         resume_rows = "SELECT count(*) FROM checkpoints WHERE kind = 'resume'"
-        wait_for(lambda: query(db, resume_rows)[0][0] >= 1, 180, "no resume checkpoint")
+        wait_for(lambda: query(db, resume_rows)[0][0] >= 1, 180, "no resume checkpoint", poll=0.02)
         time.sleep(delay)
         child.send_signal(signal.SIGKILL)
         child.communicate(timeout=30)
@@ -176,7 +156,7 @@ def test_a_kill_during_a_checkpoint_write_resumes_from_the_previous_one(tmp_path
     caught: list[Path] = []
     try:
         resume_rows = "SELECT count(*) FROM checkpoints WHERE kind = 'resume'"
-        wait_for(lambda: query(killed, resume_rows)[0][0] >= 1, 180, "no resume checkpoint")
+        wait_for(lambda: query(killed, resume_rows)[0][0] >= 1, 180, "no resume checkpoint", poll=0.02)
         deadline = time.monotonic() + 120
         while not caught and child.poll() is None and time.monotonic() < deadline:
             caught = [p for p in folder.glob(".resume-*") if "tmp" in p.name]

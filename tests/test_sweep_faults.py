@@ -7,12 +7,9 @@ from __future__ import annotations
 
 import os
 import signal
-import sqlite3
 import subprocess
 import sys
 import threading
-import time
-from collections.abc import Callable
 from datetime import timedelta
 from pathlib import Path
 
@@ -22,6 +19,7 @@ from sqlalchemy.orm import Session
 
 from storage.db import open_database
 from storage.models import Claim, Run
+from tests.helpers import wait_for
 from tests.test_cli import invoke, query, snapshot
 
 #: Bounded waits: a sweep's worker starts in a few seconds on an idle machine; CI may be slower.
@@ -37,18 +35,6 @@ def start_sweep(db: Path, *args: str) -> subprocess.Popen[str]:
         stderr=subprocess.PIPE,
         text=True,
     )
-
-
-def wait_for(condition: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            if condition():
-                return
-        except sqlite3.OperationalError:  # the tables may not exist yet, or a writer holds the lock
-            pass
-        time.sleep(0.05)
-    raise AssertionError(f"{what} within {timeout:.0f} s")
 
 
 def alive(pid: int) -> bool:
