@@ -29,13 +29,14 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, cast
 
-from sqlalchemy import ColumnElement, case, func, select, update
+from sqlalchemy import select, update
 from sqlalchemy.engine import CursorResult
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from storage.db import Database
-from storage.models import Claim, Episode, Run, utcnow
+from storage.models import Claim, Run, utcnow
+from storage.recount import stored_steps, stored_train_episodes
 
 #: How often a worker's thread heartbeats its claim. A thread, not the training loop: the loop
 #: only gets to heartbeat between episodes, and a claim must look alive all the way through.
@@ -152,29 +153,12 @@ def _take_over(session: Session, row: Claim, host: str, pid: int) -> CellClaim:
                 status="failed",
                 error=error,
                 ended=Run.heartbeat,
-                train_episodes=_stored_train_episodes(),
-                total_steps=_stored_steps(),
+                train_episodes=stored_train_episodes(Run.id),
+                total_steps=stored_steps(),
             )
         )
     row.host, row.pid, row.heartbeat = host, pid, utcnow()
     return CellClaim(row.id, row.config_hash, row.seed, host, pid)
-
-
-def _stored_train_episodes() -> ColumnElement[int]:
-    """The run's stored training episodes (as ``storage.run_store.stored_train_episodes``, which
-    this module cannot import: run_store imports it)."""
-    return (
-        select(func.count())
-        .select_from(Episode)
-        .where(Episode.run_id == Run.id, Episode.phase == "train")
-        .scalar_subquery()
-    )
-
-
-def _stored_steps() -> ColumnElement[int]:
-    """The run's steps as far as its rows tell (as ``storage.reap`` recounts them)."""
-    last = select(func.max(Episode.global_step)).where(Episode.run_id == Run.id).scalar_subquery()
-    return case((last > Run.total_steps, last), else_=Run.total_steps)
 
 
 def holder_of(db: Database, config_hash: str) -> Taken | None:

@@ -22,13 +22,13 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any, cast
 
-from sqlalchemy import ColumnElement, case, exists, func, select, update
+from sqlalchemy import ColumnElement, exists, select, update
 from sqlalchemy.engine import CursorResult
 from sqlalchemy.orm import Session
 
 from storage.db import Database
-from storage.models import Claim, Episode, Run, utcnow
-from storage.run_store import stored_train_episodes
+from storage.models import Claim, Run, utcnow
+from storage.recount import stored_steps, stored_train_episodes
 
 
 @dataclass(frozen=True)
@@ -69,17 +69,6 @@ def _claim_alive(cutoff: datetime) -> ColumnElement[bool]:
     return exists().where(Claim.run_id == Run.id, Claim.state == "active", Claim.heartbeat >= cutoff)
 
 
-def _stored_train_episodes() -> ColumnElement[int]:
-    return stored_train_episodes(Run.id)
-
-
-def _stored_steps() -> ColumnElement[int]:
-    """The run's steps as far as its rows tell: the last stored episode's, when past the
-    heartbeat's count."""
-    last = select(func.max(Episode.global_step)).where(Episode.run_id == Run.id).scalar_subquery()
-    return case((last > Run.total_steps, last), else_=Run.total_steps)
-
-
 def reap_error(heartbeat: datetime) -> str:
     return f"no heartbeat since {format_utc(heartbeat)} (process gone?); marked by pnoise reap"
 
@@ -111,8 +100,8 @@ def mark_failed(db: Database, runs: list[StaleRun], cutoff: datetime) -> list[St
                     status="failed",
                     error=reap_error(run.heartbeat),
                     ended=run.heartbeat,
-                    train_episodes=_stored_train_episodes(),
-                    total_steps=_stored_steps(),
+                    train_episodes=stored_train_episodes(Run.id),
+                    total_steps=stored_steps(),
                 )
             )
             # Cast: Session.execute is typed as returning Result, but an UPDATE gives a

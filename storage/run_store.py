@@ -18,7 +18,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, TypeVar, cast
 
-from sqlalchemy import ColumnElement, delete, func, insert, select, update
+from sqlalchemy import delete, insert, select, update
 from sqlalchemy.engine import CursorResult
 from sqlalchemy.orm import Session
 
@@ -26,6 +26,7 @@ from storage import claims
 from storage.db import Database
 from storage.models import PHASES, Checkpoint, Episode, Evaluation, Metric, Recording, Run, utcnow
 from storage.recording import RecordingInfo
+from storage.recount import stored_train_episodes
 
 T = TypeVar("T")
 
@@ -133,17 +134,6 @@ def file_sha256(path: Path) -> str:
         while block := f.read(1 << 20):
             digest.update(block)
     return digest.hexdigest()
-
-
-def stored_train_episodes(run_id: Any) -> ColumnElement[int]:
-    """The number of training episodes stored for ``run_id`` (an id, or ``Run.id`` for a
-    correlated subquery): what a run's ``train_episodes`` should say."""
-    return (
-        select(func.count())
-        .select_from(Episode)
-        .where(Episode.run_id == run_id, Episode.phase == "train")
-        .scalar_subquery()
-    )
 
 
 class RunStore:
