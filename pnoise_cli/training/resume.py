@@ -31,7 +31,7 @@ from pnoise_cli.training.checkpoint import (
     is_leftover,
     load_resume_point,
 )
-from pnoise_cli.training.loop import RESUME_FORMAT, Trainer, TrainResult
+from pnoise_cli.training.loop import RESUME_FORMAT, Trainer
 from pnoise_cli.training.record_policy import RecordPolicy
 from storage.db import Database
 from storage.heartbeat import DEFAULT_OLDER_THAN_MINUTES
@@ -190,20 +190,6 @@ def remove_leftovers(db: Database, run_id: int, keep: Path) -> None:
         stray = path.name.startswith(RESUME_PREFIX) and path.resolve() != keep.resolve()
         if is_leftover(path.name) or stray:
             path.unlink(missing_ok=True)
-
-
-def resume_run(
-    db: Database,
-    run_id: int,
-    *,
-    force: bool = False,
-    older_than_minutes: float = DEFAULT_OLDER_THAN_MINUTES,
-    show_progress: bool = True,
-) -> TrainResult:
-    """Resume run ``run_id`` and train it to its end (see the module docstring)."""
-    return start_resumed(
-        db, run_id, force=force, older_than_minutes=older_than_minutes, show_progress=show_progress
-    ).run()
 
 
 def start_resumed(
