@@ -665,7 +665,10 @@ class Trainer:
         except BaseException as exc:  # SystemExit and the like: the run did not get to its end
             self.close("failed", f"{type(exc).__name__}: {exc}")
             raise
-        status = self.close("finished", None)
+        return self.result_of(self.close("finished", None))
+
+    def result_of(self, status: str) -> TrainResult:
+        """What the run reports once ``status`` is stored."""
         return TrainResult(
             run_id=self.run_id,
             status=status,

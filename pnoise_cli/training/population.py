@@ -207,16 +207,7 @@ class MemberTrainer(Trainer):
             self.last_losses = {"loss": loss}
 
     def end(self, status: str, error: str | None, fault: BaseException | None = None) -> None:
-        stored = self.close(status, error, fault)
-        self.result = TrainResult(
-            run_id=self.run_id,
-            status=stored,
-            train_episodes=self.train_episodes,
-            total_steps=self.global_step,
-            solved=self.solved,
-            episodes_to_solve=self.episodes_to_solve,
-            final_eval_return=self.final_eval_return,
-        )
+        self.result = self.result_of(self.close(status, error, fault))
 
 
 @dataclass
