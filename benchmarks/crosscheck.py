@@ -35,11 +35,9 @@ from typing import Any
 
 ENVS = ("FetchReach-v4", "FetchPush-v4")
 LIBRARIES = ("pnoise", "sb3")
-HIDDEN = [64, 64, 64]  # Table 5.4's 3 x 64 ReLU, actor and critic
 GAMMA = 0.98
 LEARNING_RATE = 1e-3  # actor and critic (SB3 has one rate for both; Table 5.4 sets 1e-3 for both)
 REPLAY_K = 4  # HER "future", 4:1 (SB3: n_sampled_goal=4 -> her_ratio 0.8)
-SIGMA = 0.1  # Gaussian action noise on the [-1, 1] actions (Table 5.4)
 OBS_CLIP = 5.0  # normalized observations clipped to [-5, 5] in both
 HORIZON = 50  # T of every Fetch task
 
@@ -76,7 +74,9 @@ class Job:
     epoch: int
     eval_episodes: int
     schedule: str
+    setup: str = "thesis"
     pnoise_overrides: dict[str, Any] = field(default_factory=dict)
+    keep: str | None = None  # a folder for pnoise's database (else a throwaway one)
 
 
 @dataclass
@@ -90,6 +90,25 @@ class Curve:
     seconds: float
     env_steps: int
     parameters: tuple[int, int]  # (actor, critic)
+
+
+@dataclass(frozen=True)
+class Setup:
+    """The networks and the exploration, the same for both libraries."""
+
+    hidden: tuple[int, ...]  # ReLU layers of actor and critic
+    random_eps: float  # probability of a uniformly random action (0: Gaussian noise only)
+    sigma: float  # Gaussian action noise on the [-1, 1] actions
+
+
+SETUPS = {
+    # Table 5.4's 3 x 64 ReLU and N(0, 0.1^2) action noise (the random actions of its eps-Gaussian
+    # explorer left out: SB3 has no such noise, see sb3_model's note for `reference`).
+    "thesis": Setup((64, 64, 64), 0.0, 0.1),
+    # The HER reference (baselines her, experiment/config.py): 3 x 256 ReLU, random_eps 0.3,
+    # noise_eps 0.2 (pnoise's eps-gaussian explorer with eps 0.3, sigma 0.2).
+    "reference": Setup((256, 256, 256), 0.3, 0.2),
+}
 
 
 def learning_starts(schedule: Schedule) -> int:
@@ -106,11 +125,11 @@ def learning_starts(schedule: Schedule) -> int:
 
 def pnoise_settings(job: Job) -> dict[str, Any]:
     """The ``--set`` overrides of the matched pnoise run (the `her` agent, `gaussian` explorer)."""
-    s = SCHEDULES[job.schedule]
+    s, setup = SCHEDULES[job.schedule], SETUPS[job.setup]
     return {
         "agent.num_envs": 1,  # SB3 runs one env
-        "agent.actor_hidden_sizes": HIDDEN,
-        "agent.critic_hidden_sizes": HIDDEN,
+        "agent.actor_hidden_sizes": list(setup.hidden),
+        "agent.critic_hidden_sizes": list(setup.hidden),
         "agent.critic_action_layer": 1,  # SB3's critic takes obs || action at its input
         "agent.layer_norm": False,  # SB3's MlpPolicy has none (pnoise's Table 5.4 default: on)
         "agent.action_l2": 0.0,  # SB3 has no action penalty (pnoise's HER default: 1.0)
@@ -129,7 +148,8 @@ def pnoise_settings(job: Job) -> dict[str, Any]:
         "agent.replay_k": float(REPLAY_K),
         "agent.normalize_observations": True,
         "agent.observation_clip": OBS_CLIP,
-        "explorer.sigma": SIGMA,
+        "explorer.sigma": setup.sigma,
+        **({"explorer.eps": setup.random_eps} if setup.random_eps else {}),
         "protocol.steps": job.steps,
         "protocol.eval_every_steps": job.epoch,
         "protocol.eval_episodes": job.eval_episodes,
@@ -139,24 +159,38 @@ def pnoise_settings(job: Job) -> dict[str, Any]:
     }
 
 
+def pnoise_config(job: Job, overrides: dict[str, Any] | None = None) -> Any:
+    """The matched pnoise run's resolved config (the `her` agent; `eps-gaussian` where the setup
+    takes random actions, else `gaussian`), with ``overrides`` on top."""
+    from pnoise_cli.registry import resolve_config
+
+    # gymnasium-robotics' env as SB3 gets it: no penetration penalty (pnoise's Push option), stated
+    # explicitly so that a changed default cannot make the two envs differ.
+    env_kwargs = {} if job.env == "FetchReach-v4" else {"penetration_penalty": 0.0}
+    explorer = "eps-gaussian" if SETUPS[job.setup].random_eps else "gaussian"
+    settings = {**pnoise_settings(job), **(overrides or {})}
+    config = resolve_config("her", explorer, job.env, env_kwargs, job.seed, settings)
+    # The default init is what SB3 uses too (torch's nn.Linear default for both networks).
+    assert config.agent.output_init is None, config.agent.output_init
+    return config
+
+
 def pnoise_curve(job: Job) -> Curve:
     """pnoise's own path: resolve_config -> Trainer(...).run() into a throwaway SQLite file; the
     curve is the ``eval_success_rate`` metric the loop stores after each epoch's block."""
     import torch
 
-    from pnoise_cli.registry import resolve_config
     from pnoise_cli.training.loop import Trainer
     from storage.db import open_database
 
     torch.set_num_threads(1)
-    # gymnasium-robotics' env as SB3 gets it: no penetration penalty (pnoise's Push option), stated
-    # explicitly so that a changed default cannot make the two envs differ.
-    env_kwargs = {} if job.env == "FetchReach-v4" else {"penetration_penalty": 0.0}
-    config = resolve_config("her", "gaussian", job.env, env_kwargs, job.seed, pnoise_settings(job))
-    # The default init is what SB3 uses too (torch's nn.Linear default for both networks).
-    assert config.agent.output_init is None, config.agent.output_init
+    config = pnoise_config(job)
     with tempfile.TemporaryDirectory(prefix="pnoise-crosscheck-") as tmp:
-        path = Path(tmp) / "crosscheck.db"
+        # --keep: the run stays readable while it trains (pnoise compare --db) and after.
+        folder = Path(job.keep) if job.keep else Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        name = f"pnoise-{job.env}-{job.setup}-{job.schedule}-s{job.seed}.db"
+        path = folder / (name if job.keep else "crosscheck.db")
         with open_database(str(path)) as db:
             trainer = Trainer(config, db, show_progress=False)
             agent = trainer.agent
@@ -188,12 +222,29 @@ def count(module: Any) -> int:
 
 
 def sb3_curve(job: Job) -> Curve:
+    """SB3 DDPG + HerReplayBuffer (``sb3_model``), evaluated by ``EpochEval``."""
+    import gymnasium as gym
+
+    model, env = sb3_model(job)
+    eval_env = gym.make(job.env)
+    live = job.keep is not None
+    callback = epoch_eval_callback()(job.epoch, job.eval_episodes, eval_env, env, job.seed, live)
+    start = time.perf_counter()
+    model.learn(total_timesteps=job.steps, callback=callback)
+    seconds = time.perf_counter() - start
+    env.close()
+    eval_env.close()
+    parameters = (count(model.actor), count(model.critic))
+    steps, success = zip(*callback.points, strict=True) if callback.points else ((), ())
+    return Curve("sb3", job.seed, list(steps), list(success), seconds, int(model.num_timesteps), parameters)
+
+
+def sb3_model(job: Job) -> tuple[Any, Any]:
     """SB3 DDPG + HerReplayBuffer on gymnasium-robotics' env (not pnoise's registration), with
-    VecNormalize for the observations, evaluated by ``EpochEval``."""
+    VecNormalize for the observations: the model and its (normalizing) env."""
     import gymnasium as gym
     import numpy as np
     import torch
-    from stable_baselines3 import DDPG
     from stable_baselines3.common.noise import NormalActionNoise
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
     from stable_baselines3.her import HerReplayBuffer
@@ -202,7 +253,7 @@ def sb3_curve(job: Job) -> Curve:
 
     torch.set_num_threads(1)
     import_robotics()
-    s = SCHEDULES[job.schedule]
+    s, setup = SCHEDULES[job.schedule], SETUPS[job.setup]
     # VecNormalize: running mean/std per key of the Dict observation, clipped to [-5, 5]; the
     # replay keeps raw observations and normalizes sampled (and HER-relabelled) batches, as pnoise.
     env = VecNormalize(
@@ -213,7 +264,8 @@ def sb3_curve(job: Job) -> Curve:
         gamma=GAMMA,
     )
     act_dim = int(np.prod(env.action_space.shape))
-    model = DDPG(
+    model = random_action_ddpg()(
+        setup.random_eps,
         "MultiInputPolicy",
         env,
         learning_rate=LEARNING_RATE,
@@ -224,24 +276,45 @@ def sb3_curve(job: Job) -> Curve:
         gamma=GAMMA,
         train_freq=(s.train_frequency, "step"),
         gradient_steps=s.gradient_steps,
-        action_noise=NormalActionNoise(np.zeros(act_dim), SIGMA * np.ones(act_dim)),
+        action_noise=NormalActionNoise(np.zeros(act_dim), setup.sigma * np.ones(act_dim)),
         replay_buffer_class=HerReplayBuffer,
         replay_buffer_kwargs={"n_sampled_goal": REPLAY_K, "goal_selection_strategy": "future"},
-        policy_kwargs={"net_arch": HIDDEN, "features_extractor_class": observation_goal_extractor()},
+        policy_kwargs={
+            "net_arch": list(setup.hidden),
+            "features_extractor_class": observation_goal_extractor(),
+        },
         seed=job.seed,
         device="cpu",
         verbose=0,
     )
-    eval_env = gym.make(job.env)
-    callback = epoch_eval_callback()(job.epoch, job.eval_episodes, eval_env, env, job.seed)
-    start = time.perf_counter()
-    model.learn(total_timesteps=job.steps, callback=callback)
-    seconds = time.perf_counter() - start
-    env.close()
-    eval_env.close()
-    parameters = (count(model.actor), count(model.critic))
-    steps, success = zip(*callback.points, strict=True) if callback.points else ((), ())
-    return Curve("sb3", job.seed, list(steps), list(success), seconds, int(model.num_timesteps), parameters)
+    return model, env
+
+
+def random_action_ddpg() -> type:
+    """SB3's DDPG, but with probability ``random_eps`` an exploration action is replaced by a
+    uniformly random one (the HER reference's random_eps; pnoise's eps-gaussian explorer: uniform
+    over [-1, 1]^d with probability eps, else clip(pi(s) + N(0, sigma^2), -1, 1)). SB3 has no
+    such noise; only the choice of the action is changed, not its learning."""
+    import numpy as np
+    from stable_baselines3 import DDPG
+
+    class RandomActionDDPG(DDPG):
+        def __init__(self, random_eps: float, *args: Any, **kwargs: Any) -> None:
+            self.random_eps = random_eps
+            super().__init__(*args, **kwargs)
+            self.random_actions = np.random.default_rng(kwargs.get("seed"))
+
+        def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1) -> Any:
+            action, buffer_action = super()._sample_action(learning_starts, action_noise, n_envs)
+            if self.random_eps and self.num_timesteps >= learning_starts:
+                for i in range(n_envs):
+                    if self.random_actions.random() < self.random_eps:
+                        # Fetch's actions are [-1, 1]^4: the buffer's scaled action is the action.
+                        buffer_action[i] = self.random_actions.uniform(-1.0, 1.0, buffer_action.shape[1:])
+                        action[i] = self.policy.unscale_action(buffer_action[i])
+            return action, buffer_action
+
+    return RandomActionDDPG
 
 
 def observation_goal_extractor() -> type:
@@ -268,12 +341,16 @@ def epoch_eval_callback() -> type:
     from stable_baselines3.common.callbacks import BaseCallback
 
     class EpochEval(BaseCallback):
-        def __init__(self, epoch: int, episodes: int, eval_env: Any, vec_normalize: Any, seed: int) -> None:
+        def __init__(
+            self, epoch: int, episodes: int, eval_env: Any, vec_normalize: Any, seed: int, live: bool
+        ) -> None:
             super().__init__()
+            self.live = live  # print each block as it ends (a long run shows its curve)
             self.epoch, self.episodes = epoch, episodes
             self.eval_env, self.vec_normalize = eval_env, vec_normalize
             self.next_eval = epoch
             self.reset_seed: int | None = seed + 1  # seeds the eval env's first reset only
+            self.seed = seed
             self.points: list[tuple[int, float]] = []
 
         def _on_step(self) -> bool:
@@ -290,6 +367,9 @@ def epoch_eval_callback() -> type:
                 return
             successes = [self.episode() for _ in range(self.episodes)]
             self.points.append((self.num_timesteps, sum(successes) / len(successes)))
+            if self.live:
+                step, success = self.points[-1]
+                print(f"sb3 seed {self.seed} step {step}: success {success:.2f}", flush=True)
             while self.next_eval <= self.num_timesteps:
                 self.next_eval += self.epoch
 
@@ -413,6 +493,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--epoch", type=int, default=2500, help="env steps between evaluation blocks")
     parser.add_argument("--eval-episodes", type=int, default=10, help="noise-free episodes per block")
     parser.add_argument("--schedule", choices=list(SCHEDULES), default="thesis")
+    parser.add_argument(
+        "--setup",
+        choices=list(SETUPS),
+        default="thesis",
+        help="networks and exploration: thesis (3x64, N(0, 0.1^2)) or reference (baselines her: 3x256, "
+        "30%% random actions, else N(0, 0.2^2))",
+    )
+    parser.add_argument(
+        "--keep",
+        type=Path,
+        help="keep pnoise's databases in this folder and print SB3's blocks as they end (long runs)",
+    )
     parser.add_argument("--jobs", type=int, default=1, help="runs in parallel processes")
     parser.add_argument(
         "--pnoise-set",
@@ -441,14 +533,25 @@ def main(argv: list[str] | None = None) -> None:
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     # Interleaved (pnoise, sb3, pnoise, ...) so that drifting machine load hits both alike.
     jobs = [
-        Job(lib, args.env, seed, args.steps, args.epoch, args.eval_episodes, args.schedule, extra)
+        Job(
+            lib,
+            args.env,
+            seed,
+            args.steps,
+            args.epoch,
+            args.eval_episodes,
+            args.schedule,
+            args.setup,
+            extra,
+            str(args.keep) if args.keep else None,
+        )
         for seed in seeds
         for lib in LIBRARIES
     ]
     print(
         f"crosscheck {args.env}: {args.seeds} seed(s) x {args.steps} env steps, epoch {args.epoch}, "
-        f"{args.eval_episodes} eval episodes, schedule {args.schedule} {SCHEDULES[args.schedule]}"
-        + (f", pnoise extra {extra}" if extra else ""),
+        f"{args.eval_episodes} eval episodes, schedule {args.schedule} {SCHEDULES[args.schedule]}, "
+        f"setup {args.setup} {SETUPS[args.setup]}" + (f", pnoise extra {extra}" if extra else ""),
         flush=True,
     )
     curves = run_jobs(jobs, args.jobs)

@@ -743,11 +743,90 @@ def case_dqn_atari(args: argparse.Namespace) -> float:
         return run_case(title, variants, args.steps, args.repeats, args.warmup)
 
 
+# --- case her-fetch -----------------------------------------------------------------------------
+
+HER_ENV = "FetchPush-v4"
+
+
+def her_job(steps: int, seed: int, library: str) -> Any:
+    """crosscheck.py's matched run (thesis schedule and setup: 3x64, batch 128, 1 update per env
+    step, tau 1e-3, N(0, 0.1^2) noise, one env), evaluation off."""
+    import crosscheck
+
+    return crosscheck.Job(library, HER_ENV, seed, steps, steps, 0, "thesis")
+
+
+def pnoise_her_matched(db_dir: Path) -> Callable[[int, int], tuple[int, float]]:
+    def run(steps: int, seed: int) -> tuple[int, float]:
+        import crosscheck
+
+        config = crosscheck.pnoise_config(
+            her_job(steps, seed, "pnoise"),
+            {"protocol.eval_every_steps": 0},
+        )
+        return time_trainer(config, db_dir)
+
+    return run
+
+
+def sb3_her_matched() -> Callable[[int, int], tuple[int, float]]:
+    def run(steps: int, seed: int) -> tuple[int, float]:
+        import crosscheck
+
+        model, env = crosscheck.sb3_model(her_job(steps, seed, "sb3"))
+        return time_sb3_learn(model, env, steps)
+
+    return run
+
+
+def pnoise_her_defaults(agent: str, db_dir: Path) -> Callable[[int, int], tuple[int, float]]:
+    """pnoise's own defaults for ``agent`` (16 envs, eps-gaussian, LayerNorm, the action penalty,
+    the return clip), evaluation off."""
+    from pnoise_cli.registry import resolve_config
+
+    def run(steps: int, seed: int) -> tuple[int, float]:
+        overrides = {"protocol.steps": steps, "protocol.eval_every_steps": 0, "protocol.threads": 1}
+        config = resolve_config(agent, "eps-gaussian", HER_ENV, {}, seed, overrides)
+        return time_trainer(config, db_dir)
+
+    return run
+
+
+def case_her_fetch(args: argparse.Namespace) -> float:
+    """DDPG + HER on FetchPush: pnoise and SB3's HerReplayBuffer at crosscheck.py's matched
+    settings; pnoise's own `her` and `her-baselines` defaults as information."""
+    torch.set_num_threads(1)
+    sys.path.insert(0, str(Path(__file__).resolve().parent))  # crosscheck.py beside this file
+    with tempfile.TemporaryDirectory(prefix="pnoise-bench-") as tmp:
+        info = args.info_repeats
+        variants = [
+            Variant(
+                "pnoise her, matched (1 env, 3x64, no LayerNorm)", pnoise_her_matched(Path(tmp)), "pnoise"
+            ),
+            Variant("sb3 ddpg + HerReplayBuffer, matched", sb3_her_matched(), "sb3"),
+            Variant(
+                "pnoise her, its defaults (16 envs)",
+                pnoise_her_defaults("her", Path(tmp)),
+                "info",
+                max_repeats=info,
+            ),
+            Variant(
+                "pnoise her-baselines, its defaults (16 envs)",
+                pnoise_her_defaults("her-baselines", Path(tmp)),
+                "info",
+                max_repeats=info,
+            ),
+        ]
+        title = f"her-fetch {HER_ENV}, {args.steps} steps"
+        return run_case(title, variants, args.steps, args.repeats, args.warmup)
+
+
 CASES: dict[str, Callable[[argparse.Namespace], float]] = {
     "dqn-chain": case_dqn_chain,
     "ddpg-halfcheetah": case_ddpg_halfcheetah,
     "dqn-atari": case_dqn_atari,
     "population": case_population,
+    "her-fetch": case_her_fetch,
 }
 #: Per-case defaults of --steps and --warmup (HalfCheetah DDPG is ~50x slower per step than the chain).
 CASE_DEFAULTS: dict[str, dict[str, int]] = {
@@ -755,6 +834,7 @@ CASE_DEFAULTS: dict[str, dict[str, int]] = {
     "ddpg-halfcheetah": {"steps": 4000, "warmup": 1200},
     "dqn-atari": {"steps": 3000, "warmup": 600},
     "population": {"steps": 10_000, "warmup": 1200},
+    "her-fetch": {"steps": 3000, "warmup": 600},
 }
 
 

@@ -118,6 +118,11 @@ BAD_INPUTS = [
     ),
     (["train", "--episodes", "-5"], "--episodes must be >= 1, got -5"),
     (["train", "--steps", "0"], "--steps must be >= 1"),
+    # Was accepted and crashed the loop at its first step (a modulo by zero).
+    (
+        ["train", "--set", "protocol.metrics_every_steps=0"],
+        "--set protocol.metrics_every_steps=0 is out of range: it must be >= 1",
+    ),
     (["train", "--seed", "-1"], "--seed must be >= 0"),
     (["train", "--record", "sometimes"], "malformed --record 'sometimes'"),
     (["sweep", "--agent", "dqn,ppo"], "unknown agent 'ppo'"),
