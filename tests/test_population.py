@@ -16,6 +16,7 @@ from pnoise_cli.agents.population_dqn import MemberDQN, PopulationQ
 from pnoise_cli.config.agents import DQNConfig
 from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.errors import UsageError
+from pnoise_cli.registry import resolve_config
 from pnoise_cli.training.loop import Trainer
 from pnoise_cli.training.population import Population, check_population
 from storage.db import Database
@@ -87,7 +88,7 @@ def test_a_population_of_eight_trains_through_the_batched_layer_norm_as_single_r
     singles = single_runs(db, configs)
     population = Population(configs, db)
     z = torch.zeros(len(configs), 32, 16)
-    batched = population.q.layer_norm_lanes(z) is not None
+    batched = population.learner.q.layer_norm_lanes(z) is not None
     population.run()
     for single, member in zip(singles, population.members, strict=True):
         assert single.agent.gradient_steps == member.agent.gradient_steps > 100
@@ -180,8 +181,12 @@ def test_cells_that_cannot_share_a_population_are_refused_in_one_line() -> None:
         check_population([chain_config(n=10), chain_config(n=12)])
     with pytest.raises(UsageError, match="must share"):
         check_population([chain_config(), chain_config(**{"agent.hidden_sizes": [8, 8]})])
-    with pytest.raises(UsageError, match="flat observations only"):
+    with pytest.raises(UsageError, match="not bootstrapped-dqn on Chain-v0"):
         check_population([chain_config("none", agent="bootstrapped-dqn")])
+    # Fetch's DDPG is the goal agent, which has no population form.
+    fetch = resolve_config("ddpg", "gaussian", "FetchReach-v4", {}, 0, {"protocol.steps": 100})
+    with pytest.raises(UsageError, match="not ddpg on FetchReach-v4"):
+        check_population([fetch])
 
 
 def test_a_population_too_large_for_memory_is_refused_before_training() -> None:
@@ -249,7 +254,7 @@ def test_sweep_population_stores_what_the_per_process_sweep_stores(tmp_path: Any
         ["sweep", "--agent", "bootstrapped-dqn", "--explore", "none", "--population", "2", "--db", together],
     )
     assert refused.exit_code == 2
-    assert "--population trains dqn on flat observations only" in refused.output
+    assert "--population trains dqn on the chain and ddpg on the MuJoCo and sparse tasks" in refused.output
 
 
 def test_batched_layer_norm_backward_is_the_per_member_kernel_bit_for_bit() -> None:

@@ -81,6 +81,12 @@ class MemberDQN(DQNAgent):
         self.pending_target = global_step % c.target_update_interval == 0
         return None
 
+    def has_pending(self) -> bool:
+        return self.pending is not None
+
+    def drop_pending(self) -> None:
+        self.pending, self.pending_target = None, False
+
     def act_with(self, policy: nn.Module, obs: np.ndarray) -> int:
         # No no_grad here (K calls a step, ~1 us each): the precomputed action needs none, and
         # DQNAgent.act_with has its own.

@@ -1,5 +1,6 @@
-"""Population training (issue #13): K runs of DQN in one process, stepped together, their
-networks trained as one computation (``agents/population_dqn.py``).
+"""Population training (issue #13): K runs of DQN or DDPG in one process, stepped together,
+their networks trained as one computation (``agents/population_dqn.py``,
+``agents/population_ddpg.py``, through ``training/population_learners.py``).
 
 Each member is a :class:`MemberTrainer`, a ``Trainer`` built exactly as the single run of its
 config is (its env, evaluation env, agent, explorer, solve tracker and run row, from its own
@@ -7,14 +8,15 @@ config is (its env, evaluation env, agent, explorer, solve tracker and run row, 
 population replaces only the loop: one step of the population is one env step of every member
 still running, in the order of the single run's ``Trainer.vector_step`` (K = 1):
 
-1. act: one batched forward gives every member's greedy action under its acting network (its
-   Q-network, or parameter noise's perturbed copy theta~ of eq. 4.4); each member's explorer
-   then decides as it would alone, drawing from its own generator (``MemberDQN.act_with``
-   hands it the precomputed action);
+1. act: one batched forward gives every member's action under its acting network (DQN's greedy
+   action of its Q-network, DDPG's actor output; or of parameter noise's perturbed copy theta~
+   of eq. 4.4); each member's explorer then decides as it would alone, drawing from its own
+   generator (the member's ``act_with`` hands it the precomputed action);
 2. each member steps its own env (reset where its episode ended, as the vector env's
    same-step autoreset does), stores the transition and, where an update is due, samples its
-   batch (``MemberDQN.learn``);
-3. one batched update for every member that sampled (eq. 2.10), and the target copies due;
+   batch (the member's ``learn``);
+3. one batched update for every member that sampled (DQN: eq. 2.10 and the target copies due;
+   DDPG: eqs. 2.11 and 2.12 and the soft target updates);
 4. each member goes on alone: its explorer's step (parameter noise adapts its own sigma from
    its own distance every T_adapt = 50 steps, eq. 4.7), metrics, the end of its episode with
    the evaluation rollout (thesis 5.1.1), its budget and solve rule, its policy checkpoints.
@@ -31,40 +33,46 @@ from __future__ import annotations
 import contextlib
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import torch
 from gymnasium.vector import SyncVectorEnv
 from torch import nn
 
-from pnoise_cli.agents.population_dqn import MemberDQN, Net, PopulationQ
 from pnoise_cli.config import memory
 from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.errors import UsageError
 from pnoise_cli.explorers.param_noise import VectorParamNoise
 from pnoise_cli.registry import ENVS, EXPLORERS, env_key
 from pnoise_cli.training.loop import INTERRUPTED, Trainer, TrainResult, run_error
+from pnoise_cli.training.population_learners import adopt, learner_for
 from pnoise_cli.training.run_row import create_run_store
 from pnoise_cli.training.stopping import DeferredStop
 from storage.db import Database
 from storage.run_store import RunStore
 
-#: Agent settings that shape the batched computation, so members must share them; every other
-#: agent setting (gamma, learning rate, update and target schedules, ...) may differ per member.
+#: DQN settings that shape the batched computation, so members must share them; every other DQN
+#: setting (gamma, learning rate, update and target schedules, ...) may differ per member. DDPG
+#: members share their whole agent config (one form of the batched update).
 SHARED_AGENT_SETTINGS = ("hidden_sizes", "layer_norm", "batch_size", "buffer_size", "loss")
-POPULATION_AGENTS = ("dqn",)
+POPULATION_AGENTS = ("dqn", "ddpg")
+#: The families whose agent is the population's DQN or DDPG (Atari's DQN is the CNN agent, Fetch's
+#: DDPG the goal agent).
+POPULATION_FAMILIES = {"dqn": ("chain",), "ddpg": ("dense", "sparse")}
 #: Seconds between calls of ``Population.on_heartbeat`` (the sweep beats its cells' claims there).
 HEARTBEAT_SECONDS = 5.0
 
 
 def population_key(config: RunConfig) -> tuple[Any, ...] | None:
     """The cells with equal keys can train in one population; None: this cell cannot (so far:
-    DQN on flat observations only)."""
-    if config.agent_name not in POPULATION_AGENTS or ENVS[config.env.id].family == "atari":
+    DQN and DDPG on flat observations)."""
+    family = ENVS[config.env.id].family
+    if family not in POPULATION_FAMILIES.get(config.agent_name, ()):
         return None
-    shared = tuple(repr(getattr(config.agent, name)) for name in SHARED_AGENT_SETTINGS)
+    if config.agent_name == "ddpg":
+        shared: tuple[str, ...] = (repr(config.agent),)
+    else:
+        shared = tuple(repr(getattr(config.agent, name)) for name in SHARED_AGENT_SETTINGS)
     return (config.agent_name, env_key(config.env.id, config.env.kwargs), shared, config.protocol.threads)
 
 
@@ -74,13 +82,13 @@ def check_population(configs: Sequence[RunConfig], available: int | None = None)
     if None in keys:
         bad = next(c for c in configs if population_key(c) is None)
         raise UsageError(
-            f"--population trains {', '.join(POPULATION_AGENTS)} on flat observations only (so far):"
+            "--population trains dqn on the chain and ddpg on the MuJoCo and sparse tasks (so far):"
             f" not {bad.agent_name} on {bad.env.id}"
         )
     if len(keys) > 1:
         raise UsageError(
             "a population's cells must share agent, env with its kwargs, protocol.threads and the"
-            f" agent settings {', '.join(SHARED_AGENT_SETTINGS)}"
+            f" agent settings {', '.join(SHARED_AGENT_SETTINGS)} (dqn) or every agent setting (ddpg)"
         )
     check_population_memory(configs, available)
 
@@ -133,7 +141,7 @@ class MemberTrainer(Trainer):
         super().__init__(config, db, store=store, show_progress=False)
         self.position = position
         assert self.num_envs == 1, "a member runs one env"
-        self.member = MemberDQN.adopt(self.agent)  # type: ignore[arg-type]
+        self.member = adopt(self.agent)
         assert isinstance(self.envs, SyncVectorEnv), "a member's env is stepped in this process"
         self.env = self.envs.envs[0]
         self.obs: np.ndarray = np.zeros(0)
@@ -145,7 +153,7 @@ class MemberTrainer(Trainer):
 
     def acting_policy(self) -> nn.Module:
         """The network this member's explorer acts with: parameter noise's perturbed copy, else
-        the Q-network itself (eps-greedy, none)."""
+        the agent's policy itself (eps-greedy, Gaussian, OU, none)."""
         if isinstance(self.explorer, VectorParamNoise):
             return self.explorer.perturbed_policies[0]
         return self.agent.policy
@@ -155,18 +163,18 @@ class MemberTrainer(Trainer):
         self.obs = obs
         self.start_episode(0)
 
-    def act(self, action: int) -> None:
-        """The explorer's choice, given the population's greedy ``action`` of its acting network."""
+    def act(self, action: Any) -> None:
+        """The explorer's choice, given the population's ``action`` of its acting network."""
         member = self.member
         member.acting = (self.policy, action)
         self.action = self.explorer.select_actions(self.obs)[0]
         member.acting = None
 
-    def act_and_step(self, action: int) -> bool:
+    def act_and_step(self, action: Any) -> bool:
         """``act`` and ``step_env``; True where the member sampled a batch to learn from."""
         self.act(action)
         self.step_env()
-        return self.member.pending is not None
+        return self.member.has_pending()
 
     def step_env(self) -> None:
         """``Trainer.vector_step`` up to the update: the env step (with the vector env's same-step
@@ -201,23 +209,8 @@ class MemberTrainer(Trainer):
             self.checkpoint()
         return True
 
-    def report_loss(self, loss: float) -> None:
-        # DQNAgent.learn reports every 100th gradient step's loss.
-        if self.agent.gradient_steps % 100 == 0:
-            self.last_losses = {"loss": loss}
-
     def end(self, status: str, error: str | None, fault: BaseException | None = None) -> None:
         self.result = self.result_of(self.close(status, error, fault))
-
-
-@dataclass
-class Acting:
-    """Which networks the population evaluates to act: the Q-networks, the perturbed copies
-    (rows of ``perturbed``), or both, and per member which one it acts with."""
-
-    q_net: Net
-    perturbed: Net | None
-    uses_perturbed: list[bool]
 
 
 class Population:
@@ -232,8 +225,7 @@ class Population:
             store = self.create_store(config, tag, population_record(configs, i, first_run))
             first_run = first_run if first_run is not None else store.run_id
             self.members.append(MemberTrainer(config, db, store, i))
-        self.q = PopulationQ([m.member for m in self.members])
-        self.acting = self.bind_acting()
+        self.learner = learner_for([m.member for m in self.members], [m.policy for m in self.members])
         self.stop = DeferredStop()
         self.on_heartbeat: Callable[[], None] | None = None
         self._beat = time.monotonic()
@@ -242,46 +234,27 @@ class Population:
         """Overridden by the sweep to link each member's row to its cell's claim."""
         return create_member_store(self.db, config, tag=tag, population=population)
 
-    def bind_acting(self) -> Acting:
-        perturbed_rows = torch.zeros_like(self.q.params)
-        uses = []
-        for i, m in enumerate(self.members):
-            policy = m.acting_policy()
-            uses.append(policy is not m.agent.policy)
-            if uses[-1]:
-                self.q.bind_policy(i, policy, perturbed_rows)
-        perturbed = Net.of(self.q.layout, perturbed_rows) if any(uses) else None
-        return Acting(self.q.q_net, perturbed, uses)
-
-    def greedy_actions(self) -> list[int]:
-        """Every member's greedy action under its acting network (finished members' too: one
-        batched forward of all K costs what one of the running ones would)."""
-        obs = torch.from_numpy(np.concatenate([m.obs for m in self.members]))
-        acting = self.acting
-        greedy = self.q.greedy(acting.q_net, obs) if not all(acting.uses_perturbed) else []
-        if acting.perturbed is None:
-            return greedy
-        perturbed = self.q.greedy(acting.perturbed, obs)
-        return [perturbed[i] if p else greedy[i] for i, p in enumerate(acting.uses_perturbed)]
+    def actions(self) -> list[Any]:
+        """Every member's action under its acting network (finished members' too: one batched
+        forward of all K costs what one of the running ones would)."""
+        return self.learner.actions(np.concatenate([m.obs for m in self.members]))
 
     def step(self, running: list[MemberTrainer]) -> list[MemberTrainer]:
         """One env step of every running member; returns those still running."""
-        greedy = self.greedy_actions()
+        actions = self.actions()
         alive, learners = [], []
         for m in running:
             # ``guard`` inlined: this loop runs K times a step.
             try:
-                learns = m.act_and_step(greedy[m.position])
+                learns = m.act_and_step(actions[m.position])
             except Exception as exc:
                 self.fail(m, exc)
                 continue
             alive.append(m)
             if learns:
                 learners.append(m.position)  # in member order, as ``running`` is
-        losses = self.q.update(learners)
-        if losses is not None:
-            for i, loss in zip(learners, losses.tolist(), strict=True):
-                self.members[i].report_loss(loss)
+        for i, losses in self.learner.update(learners).items():
+            self.members[i].last_losses = losses
         still = []
         for m in alive:
             try:
@@ -303,7 +276,7 @@ class Population:
 
     def fail(self, member: MemberTrainer, exc: Exception) -> None:
         """``member`` raised ``exc``: it alone ends failed."""
-        member.member.pending, member.member.pending_target = None, False
+        member.member.drop_pending()
         # close stored what it could (a full disk raises once the row says so); the others go on.
         with contextlib.suppress(Exception):
             member.end("failed", run_error(exc, self.db), fault=exc)

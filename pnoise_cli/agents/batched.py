@@ -1,0 +1,157 @@
+"""The per-member tensor calls of a population (issue #13) as one batched call each, where the
+batched call gives every member exactly what its own call gives it.
+
+A population stacks K members' flat buffers as (K, P) tensors; each member's layer is then a
+(K, ...) view, and K calls of ``F.linear`` (or ``mm``, or a row sum) can be one ``baddbmm``
+(``bmm``, ``sum(dim=1)``). Usually that is the same arithmetic per member, bit for bit, but not
+always: with one output unit (a critic's Q, a one-dimensional action) ``F.linear`` is a
+matrix-vector product whose accumulation order ``bmm`` does not share (measured: 7.6e-6 apart on
+(128, 64) @ (64, 1)). Whether it is exact depends on the shapes, the layout, the CPU and the BLAS,
+so it is not assumed: :func:`exact_or_reference` runs both on the first ``CHECKS`` calls of each
+kind of call (its shapes and strides) on the population's own inputs, returns the per-member
+result, and from then on uses the batched call only where all checks were equal (and it was the
+faster); one difference sends that kind of call to the per-member calls for good. A member's
+arithmetic is therefore its single run's, and the batched call is only a faster way to it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TypeVar
+
+import torch
+import torch.nn.functional as F
+
+#: Calls of one kind compared (and timed) before the choice between the two is made; the first
+#: call's times are left out (first-call costs).
+CHECKS = 5
+
+_layer_norm_backward = torch.ops.aten.native_layer_norm_backward
+
+
+@dataclass
+class Verdict:
+    """Per kind of call: the checks so far, whether all were equal, and both ways' seconds."""
+
+    checks: int = 0
+    exact: bool = True
+    batched_seconds: float = 0.0
+    reference_seconds: float = 0.0
+    use_batched: bool | None = None  # decided after CHECKS calls
+
+
+_VERDICTS: dict[tuple[object, ...], Verdict] = {}
+
+Result = TypeVar("Result", torch.Tensor, tuple[torch.Tensor, ...])
+
+
+def kind_of(name: str, *tensors: torch.Tensor) -> tuple[object, ...]:
+    return (name, *(t.shape for t in tensors), *(t.stride() for t in tensors), tensors[0].device.type)
+
+
+def exact_or_reference(
+    kind: tuple[object, ...], batched: Callable[[], Result], reference: Callable[[], Result]
+) -> Result:
+    """``reference()`` (the per-member calls, stacked), or ``batched()`` where the first
+    ``CHECKS`` calls of this ``kind`` found it equal to ``reference()`` every time and faster:
+    the two are exact alternatives, so the choice is only about speed (at K = 8, batch 128 and 64
+    units, torch's LayerNorm kernel costs the same per row either way, and the per-member calls
+    save the batched form's extra gain pass)."""
+    verdict = _VERDICTS.get(kind)
+    if verdict is None:
+        verdict = _VERDICTS[kind] = Verdict()
+    if verdict.use_batched is not None:
+        return batched() if verdict.use_batched else reference()
+    start = time.perf_counter()
+    result = reference()
+    middle = time.perf_counter()
+    candidate = batched()
+    end = time.perf_counter()
+    verdict.exact = verdict.exact and _equal(candidate, result)
+    if verdict.checks:
+        verdict.reference_seconds += middle - start
+        verdict.batched_seconds += end - middle
+    verdict.checks += 1
+    if not verdict.exact or verdict.checks >= CHECKS:
+        verdict.use_batched = verdict.exact and verdict.batched_seconds <= verdict.reference_seconds
+    return result
+
+
+def _equal(a: torch.Tensor | tuple[torch.Tensor, ...], b: torch.Tensor | tuple[torch.Tensor, ...]) -> bool:
+    if isinstance(a, torch.Tensor) and isinstance(b, torch.Tensor):
+        return torch.equal(a, b)
+    assert isinstance(a, tuple) and isinstance(b, tuple)
+    return all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """Per member ``F.linear(x[k], weight[k], bias[k])``: x (K, B, in), weight (K, out, in),
+    bias (K, out) -> (K, B, out)."""
+    return exact_or_reference(
+        kind_of("linear", x, weight, bias),
+        lambda: torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2)),
+        lambda: torch.stack([F.linear(a, w, b) for a, w, b in zip(x, weight, bias, strict=True)]),
+    )
+
+
+def mm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Per member ``torch.mm(a[k], b[k])``."""
+    return exact_or_reference(
+        kind_of("mm", a, b),
+        lambda: torch.bmm(a, b),
+        lambda: torch.stack([torch.mm(x, y) for x, y in zip(a, b, strict=True)]),
+    )
+
+
+def column_sums(a: torch.Tensor) -> torch.Tensor:
+    """Per member ``torch.sum(a[k], 0)`` (a bias gradient): (K, B, n) -> (K, n)."""
+    return exact_or_reference(
+        kind_of("sum", a),
+        lambda: a.sum(dim=1),
+        lambda: torch.stack([torch.sum(x, 0) for x in a]),
+    )
+
+
+def layer_norm(
+    z: torch.Tensor, gain: torch.Tensor, shift: torch.Tensor, eps: float
+) -> tuple[torch.Tensor, ...]:
+    """Per member ``torch.native_layer_norm(z[k], (H,), gain[k], shift[k], eps)`` (output, mean,
+    1/std): one normalization of all rows, then the members' gains and shifts."""
+    width = (z.shape[-1],)
+
+    def batched() -> tuple[torch.Tensor, ...]:
+        normed, mean, rstd = torch.native_layer_norm(z, width, None, None, eps)
+        return torch.addcmul(shift.unsqueeze(1), normed, gain.unsqueeze(1)), mean, rstd
+
+    def reference() -> tuple[torch.Tensor, ...]:
+        parts = [torch.native_layer_norm(x, width, g, s, eps) for x, g, s in zip(z, gain, shift, strict=True)]
+        return tuple(torch.stack([p[i] for p in parts]) for i in range(3))
+
+    return exact_or_reference(kind_of("layer_norm", z, gain, shift), batched, reference)
+
+
+def layer_norm_backward(
+    grad: torch.Tensor,
+    z: torch.Tensor,
+    mean: torch.Tensor,
+    rstd: torch.Tensor,
+    gain: torch.Tensor,
+    shift: torch.Tensor,
+    parameter_grads: bool,
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    """Per member torch's LayerNorm backward kernel, as the single run calls it (with
+    ``parameter_grads`` the gain's and shift's gradients too): one call per member, the kernel's
+    own order of sums (a batched rewrite is exact only for rows of one vector:
+    ``population_dqn.batched_layer_norm_backward``)."""
+    width = (z.shape[-1],)
+    mask = [True, parameter_grads, parameter_grads]
+    parts = [
+        _layer_norm_backward(g, x, width, m, r, w, b, mask)
+        for g, x, m, r, w, b in zip(grad, z, mean, rstd, gain, shift, strict=True)
+    ]
+    d_z = torch.stack([p[0] for p in parts])
+    if not parameter_grads:
+        return d_z, None, None
+    return d_z, torch.stack([p[1] for p in parts]), torch.stack([p[2] for p in parts])

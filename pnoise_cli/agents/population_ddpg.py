@@ -1,0 +1,541 @@
+"""DDPG for a population: K members' actors, critics and their targets trained as one
+computation (issue #13), as ``population_dqn`` does for DQN.
+
+Each member is an ordinary :class:`~pnoise_cli.agents.ddpg.DDPGAgent` built as its single run
+builds it; :class:`PopulationDDPG` moves its four flat buffers, both gradients and both Adam
+states into (K, P) tensors and makes the member's parameters views of its row, so whatever a
+member does alone (parameter noise perturbing from its actor and measuring its distance,
+evaluation, checkpoints) sees its row. What every member does at every step runs once:
+
+- the update of ``DDPGAgent.update``: the critic's step on eq. 2.11 (+ its L2), then the actor's
+  on eq. 2.12 (+ the action penalty) through the updated critic, then the soft target updates;
+  the hand-written backward of ``DDPGAgent._critic_gradients``/``_actor_gradients`` over
+  (K, B, ...) tensors, each member normalizing its batch with its own running statistics;
+- the actions of every member's acting network (its actor, or parameter noise's perturbed copy
+  of eq. 4.4), one batched forward on the K observations.
+
+Every per-member call has its batched form in ``agents/batched.py``, used only where it is found
+to give each member exactly its own call's result; the LayerNorm backward stays one kernel call
+per member. Members sample their replay with their own generators when the single run would
+(``MemberDDPG.learn``), so each member's random streams, and its arithmetic, are its single
+run's: it stores the single run's episodes.
+
+Members share their whole agent config (``training.population.population_key``): one network
+shape, one schedule, one set of learning rates, so the batched update has one form.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from pnoise_cli.agents import batched
+from pnoise_cli.agents.ddpg import DDPGAgent
+from pnoise_cli.agents.flat import FlatAdam, bind_flat
+from pnoise_cli.agents.networks import Dense
+from pnoise_cli.agents.population_dqn import PopulationReplay, Slot
+
+_relu_backward = torch.ops.aten.threshold_backward
+
+
+class MemberDDPG(DDPGAgent):
+    """A DDPG agent trained inside a population: ``learn`` draws its batches' indices from its
+    replay (its own generator, when ``DDPGAgent.learn`` would) and leaves the updates to
+    :class:`PopulationDDPG`; ``act_with`` returns the action the population computed for this
+    member's acting network when there is one. Made from a built ``DDPGAgent`` by :meth:`adopt`."""
+
+    pending: list[np.ndarray]
+    acting: tuple[nn.Module, np.ndarray] | None
+
+    @classmethod
+    def adopt(cls, agent: DDPGAgent) -> MemberDDPG:
+        assert type(agent) is DDPGAgent, "a population trains DDPG on flat observations"
+        agent.__class__ = cls
+        assert isinstance(agent, MemberDDPG)
+        agent.pending, agent.acting = [], None
+        return agent
+
+    def learn(self, global_step: int, completed_episodes: int) -> dict[str, float] | None:
+        # DDPGAgent.learn's schedule: every train_frequency env steps, gradient_steps_per_train
+        # batches (their indices drawn now, in the single run's order: updates draw nothing).
+        c = self.config
+        if global_step < c.learning_starts_steps or len(self.replay) < c.batch_size:
+            return None
+        if global_step % c.train_frequency:
+            return None
+        self.pending = [self.replay.sample_indices(c.batch_size) for _ in range(c.gradient_steps_per_train)]
+        return None
+
+    def has_pending(self) -> bool:
+        return bool(self.pending)
+
+    def drop_pending(self) -> None:
+        self.pending = []
+
+    def act_with(self, policy: nn.Module, obs: np.ndarray) -> np.ndarray:
+        if self.acting is not None and self.acting[0] is policy:
+            action = self.acting[1]
+            self.acting = None
+            return action
+        return super().act_with(policy, obs)
+
+
+BlockSlots = list[tuple[Slot, Slot, Slot | None, Slot | None, float]]
+
+
+def slot_of(tensor: torch.Tensor, base: torch.Tensor) -> Slot:
+    """Where ``tensor`` (a view of the flat buffer ``base``) lies in it."""
+    return Slot((tensor.data_ptr() - base.data_ptr()) // tensor.element_size(), tuple(tensor.shape))
+
+
+def slots_of(blocks: Sequence[Dense], base: torch.Tensor) -> BlockSlots:
+    """Where each hidden block's tensors lie in the flat buffer ``base``."""
+    return [
+        (
+            slot_of(w, base),
+            slot_of(b, base),
+            None if g is None else slot_of(g, base),
+            None if s is None else slot_of(s, base),
+            eps,
+        )
+        for w, b, g, s, eps in blocks
+    ]
+
+
+@dataclass(frozen=True)
+class Block:
+    """One hidden block (Linear -> LayerNorm? -> ReLU) of S members: (S, ...) views."""
+
+    weight: torch.Tensor  # (S, out, in)
+    bias: torch.Tensor  # (S, out)
+    gain: torch.Tensor | None  # (S, out)
+    shift: torch.Tensor | None
+    eps: float
+
+
+def blocks_of(slots: BlockSlots, flat: torch.Tensor) -> list[Block]:
+    return [
+        Block(
+            w.view(flat),
+            b.view(flat),
+            None if g is None else g.view(flat),
+            None if s is None else s.view(flat),
+            eps,
+        )
+        for w, b, g, s, eps in slots
+    ]
+
+
+#: A block's saved forward: its input, linear output, ReLU input, LayerNorm mean and 1/std.
+Saved = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]
+
+
+def forward_blocks(x: torch.Tensor, blocks: list[Block], saved: list[Saved] | None = None) -> torch.Tensor:
+    """``flat.forward_saving`` (``networks.run_blocks`` without ``saved``) of every member."""
+    for block in blocks:
+        z = batched.linear(x, block.weight, block.bias)
+        if block.gain is None or block.shift is None:
+            pre, mean, rstd = z, None, None
+        else:
+            pre, mean, rstd = batched.layer_norm(z, block.gain, block.shift, block.eps)
+        if saved is not None:
+            saved.append((x, z, pre, mean, rstd))
+        x = torch.relu(pre)
+    return x
+
+
+def backward_blocks(
+    grad: torch.Tensor, blocks: list[Block], saved: list[Saved], grads: list[Block] | None
+) -> torch.Tensor:
+    """``flat.backward_blocks`` of every member: with ``grads`` (the blocks' gradient views) the
+    parameters' gradients are written there; returns dL/d(first linear output)."""
+    for i in range(len(blocks) - 1, -1, -1):
+        block = blocks[i]
+        x, z, pre, mean, rstd = saved[i]
+        grad = _relu_backward(grad, pre, 0.0)
+        if block.gain is not None and block.shift is not None:
+            assert mean is not None and rstd is not None
+            grad, d_gain, d_shift = batched.layer_norm_backward(
+                grad, z, mean, rstd, block.gain, block.shift, grads is not None
+            )
+            if grads is not None:
+                block_grads = grads[i]
+                assert block_grads.gain is not None and block_grads.shift is not None
+                assert d_gain is not None and d_shift is not None
+                block_grads.gain.copy_(d_gain)
+                block_grads.shift.copy_(d_shift)
+        if grads is not None:
+            grads[i].weight.copy_(batched.mm(grad.transpose(1, 2), x))
+            grads[i].bias.copy_(batched.column_sums(grad))
+        if i:
+            grad = batched.mm(grad, block.weight)
+    return grad
+
+
+@dataclass(frozen=True)
+class ActorLayout:
+    hidden: BlockSlots
+    output: tuple[Slot, Slot]
+
+
+@dataclass(frozen=True)
+class CriticLayout:
+    state: BlockSlots
+    joint: BlockSlots
+    output: tuple[Slot, Slot]
+
+
+@dataclass(frozen=True)
+class ActorNet:
+    """S members' actors as views of (S, P_actor)."""
+
+    hidden: list[Block]
+    weight: torch.Tensor  # output layer (S, act, in)
+    bias: torch.Tensor
+
+    @classmethod
+    def of(cls, layout: ActorLayout, flat: torch.Tensor) -> ActorNet:
+        return cls(blocks_of(layout.hidden, flat), layout.output[0].view(flat), layout.output[1].view(flat))
+
+    def forward(
+        self, obs: torch.Tensor, saved: list[Saved] | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(pi(s), the last hidden output) of every member: tanh of the output layer."""
+        hidden = forward_blocks(obs, self.hidden, saved)
+        return torch.tanh(batched.linear(hidden, self.weight, self.bias)), hidden
+
+
+@dataclass(frozen=True)
+class CriticNet:
+    """S members' critics as views of (S, P_critic)."""
+
+    state: list[Block]
+    joint: list[Block]
+    weight: torch.Tensor  # output layer (S, 1, in)
+    bias: torch.Tensor
+
+    @classmethod
+    def of(cls, layout: CriticLayout, flat: torch.Tensor) -> CriticNet:
+        return cls(
+            blocks_of(layout.state, flat),
+            blocks_of(layout.joint, flat),
+            layout.output[0].view(flat),
+            layout.output[1].view(flat),
+        )
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Q(s, a) of every member, (S, B) (``Critic.fast_forward``)."""
+        features = torch.cat([forward_blocks(obs, self.state), actions], dim=2)
+        return batched.linear(forward_blocks(features, self.joint), self.weight, self.bias).squeeze(-1)
+
+
+class PopulationDDPG:
+    """The K members' four networks, gradients and Adam states as (K, P) tensors."""
+
+    def __init__(self, members: list[MemberDDPG]) -> None:
+        assert members, "a population has members"
+        self.members = members
+        first = members[0]
+        self.config = c = first.config
+        self.act_dim = first.act_dim
+        actor_base, critic_base = first._flat["actor"], first._flat["critic"]
+        w_pi, b_pi = first.actor.body.output_tensors
+        self.actor_layout = ActorLayout(
+            slots_of(first.actor.body.hidden_tensors, actor_base),
+            (slot_of(w_pi, actor_base), slot_of(b_pi, actor_base)),
+        )
+        w_q, b_q = first.critic.output_tensors
+        self.critic_layout = CriticLayout(
+            slots_of(first.critic.state_tensors, critic_base),
+            slots_of(first.critic.joint_tensors, critic_base),
+            (slot_of(w_q, critic_base), slot_of(b_q, critic_base)),
+        )
+        self.n_l2 = first._n_l2
+        self.flat = {name: torch.stack([m._flat[name] for m in members]) for name in first._flat}
+        self.grad = {name: torch.zeros_like(self.flat[name]) for name in ("actor", "critic")}
+        self.adams: dict[str, list[FlatAdam]] = {
+            "actor": [m.actor_optimizer for m in members],
+            "critic": [m.critic_optimizer for m in members],
+        }
+        moments = {
+            name: (torch.stack([a.exp_avg for a in adams]), torch.stack([a.exp_avg_sq for a in adams]))
+            for name, adams in self.adams.items()
+        }
+        for i, m in enumerate(members):
+            m._flat = {name: flat[i] for name, flat in self.flat.items()}
+            m._grad = {name: grad[i] for name, grad in self.grad.items()}
+            for name, adams in self.adams.items():
+                adam = adams[i]
+                adam.param, adam.grad = self.flat[name][i], self.grad[name][i]
+                adam.exp_avg, adam.exp_avg_sq = moments[name][0][i], moments[name][1][i]
+            m._bind()
+        self.moments = moments
+        self.replay = PopulationReplay(members)  # type: ignore[arg-type]
+        self.target_range = first.target_range
+        self.mean = torch.zeros(len(members), 1, first.normalizer.mean.shape[0])
+        self.std = torch.ones_like(self.mean)
+        self.normalizes = c.normalize_observations
+        self.seen = [-1.0] * len(members)  # each member's normalizer count at the last copy
+        # Every member's networks and gradients as views, made once (updates are in place): the
+        # update of all members uses these; one of some members gathers their rows.
+        self.nets: dict[str, ActorNet | CriticNet] = {
+            "actor": self.actor_net(self.flat["actor"]),
+            "target_actor": self.actor_net(self.flat["target_actor"]),
+            "critic": CriticNet.of(self.critic_layout, self.flat["critic"]),
+            "target_critic": CriticNet.of(self.critic_layout, self.flat["target_critic"]),
+            "actor_grad": self.actor_net(self.grad["actor"]),
+            "critic_grad": CriticNet.of(self.critic_layout, self.grad["critic"]),
+        }
+        self._adam_lists: dict[str, tuple[list[torch.Tensor], ...]] = {
+            name: (
+                [a.param for a in adams],
+                [a.grad for a in adams],
+                [a.exp_avg for a in adams],
+                [a.exp_avg_sq for a in adams],
+                [],
+                [a.step_count for a in adams],
+            )
+            for name, adams in self.adams.items()
+        }
+
+    # -- normalization ----------------------------------------------------------------------
+
+    def refresh_normalizers(self) -> None:
+        """Each member's running statistics, as its normalizer would use them now (eq. 5.1)."""
+        if not self.normalizes:
+            return
+        for i, m in enumerate(self.members):
+            normalizer = m.normalizer
+            # The count tells new statistics (the member's own calls refresh its tensors too).
+            if normalizer.count != self.seen[i]:
+                if normalizer._stale:
+                    normalizer._refresh()
+                self.mean[i, 0].copy_(normalizer._mean_t)
+                self.std[i, 0].copy_(normalizer._std_t)
+                self.seen[i] = normalizer.count
+
+    def normalize(self, obs: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """``RunningNormalizer.__call__`` of each member on its rows of ``obs`` (S, B, D)."""
+        if not self.normalizes:
+            return obs
+        mean, std = (self.mean, self.std) if rows is None else (self.mean[rows], self.std[rows])
+        clip = self.config.observation_clip
+        return torch.clamp((obs - mean) / std, -clip, clip)
+
+    # -- acting -----------------------------------------------------------------------------
+
+    def bind_policy(self, index: int, module: nn.Module, rows: torch.Tensor) -> None:
+        """Make ``module`` (a copy of member ``index``'s actor) a view of ``rows[index]``."""
+        names = self.members[index]._actor_names
+        params = dict(module.named_parameters())
+        rows[index].copy_(torch.cat([params[n].detach().reshape(-1) for n in names]))
+        bind_flat(module, names, rows[index], None)
+
+    def actor_net(self, flat: torch.Tensor) -> ActorNet:
+        return ActorNet.of(self.actor_layout, flat)
+
+    @torch.no_grad()
+    def actions(self, net: ActorNet, obs: np.ndarray) -> np.ndarray:
+        """pi(s) of each member's actor in ``net`` on its observation: (K, act_dim) float32, what
+        ``DDPGAgent.act_with`` returns for each."""
+        self.refresh_normalizers()
+        obs_t = torch.from_numpy(np.asarray(obs, dtype=np.float32)).reshape(len(self.members), 1, -1)
+        return net.forward(self.normalize(obs_t))[0][:, 0].numpy()
+
+    # -- learning ---------------------------------------------------------------------------
+
+    @torch.no_grad()
+    def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
+        """``DDPGAgent.learn``'s updates for each member in ``learners`` on the batches it drew;
+        returns the losses of the learners that report them (every 100th gradient step)."""
+        if not learners:
+            return {}
+        c = self.config
+        self.refresh_normalizers()
+        steps = len(self.members[learners[0]].pending)
+        assert all(len(self.members[i].pending) == steps for i in learners), "one schedule"
+        rows = None if len(learners) == len(self.members) else torch.tensor(learners)
+        reported: dict[int, dict[str, float]] = {}
+        per_update = c.target_update == "update"
+        for g in range(steps):
+            indices = np.stack([self.members[i].pending[g] for i in learners])
+            fields = self.replay.gather(learners, indices).fields
+            due = []  # (position among the learners, member) of those reporting this step's loss
+            for j, i in enumerate(learners):
+                member = self.members[i]
+                member.gradient_steps += 1
+                if member.gradient_steps % 100 == 0:
+                    due.append((j, i))
+            losses = self.gradient_step(learners, rows, fields, per_update, [j for j, _ in due])
+            for (_, i), loss in zip(due, losses, strict=True):
+                reported[i] = loss
+        for i in learners:
+            self.members[i].pending = []
+        if c.target_update != "update":
+            self.move_targets(rows)  # once per cycle: the reference's polyak step
+        return reported
+
+    def select(self, name: str, rows: torch.Tensor | None) -> torch.Tensor:
+        flat = self.flat[name]
+        return flat if rows is None else flat.index_select(0, rows)
+
+    def move_targets(self, rows: torch.Tensor | None) -> None:
+        """theta_target <- (1 - tau) theta_target + tau theta (``DDPGAgent.move_targets``)."""
+        tau = self.config.tau
+        for online, target in (("critic", "target_critic"), ("actor", "target_actor")):
+            if rows is None:
+                self.flat[target].lerp_(self.flat[online], tau)
+            else:
+                moved = (
+                    self.flat[target]
+                    .index_select(0, rows)
+                    .lerp_(self.flat[online].index_select(0, rows), tau)
+                )
+                self.flat[target].index_copy_(0, rows, moved)
+
+    def gradient_step(
+        self,
+        learners: list[int],
+        rows: torch.Tensor | None,
+        fields: tuple[torch.Tensor, ...],
+        move_targets: bool,
+        due: list[int],
+    ) -> list[dict[str, float]]:
+        """``DDPGAgent.update`` of every learner on its batch ``fields`` (obs, actions, rewards,
+        next_obs, dones; (S, B, ...) each); returns the losses of the learners at positions
+        ``due``, each computed as its single run computes it."""
+        c = self.config
+        raw_obs, actions, rewards, raw_next, dones = fields
+        obs, next_obs = self.normalize(raw_obs, rows), self.normalize(raw_next, rows)
+        next_q = self.critic_of("target_critic", rows).forward(
+            next_obs, self.actor_of("target_actor", rows).forward(next_obs)[0]
+        )
+        target = rewards + c.gamma * (1.0 - dones) * next_q
+        if self.target_range is not None:
+            target.clamp_(*self.target_range)
+        critic_grad = self.gradient_buffer("critic", rows)
+        error = self.critic_gradients(self.critic_of("critic", rows), critic_grad, rows, obs, actions, target)
+        self.adam_step("critic", learners, rows, critic_grad)
+        actor_grad = self.gradient_buffer("actor", rows)
+        # The actor's step goes through the critic as just updated (as DDPGAgent.update).
+        q, pi = self.actor_gradients(
+            self.actor_of("actor", rows), self.critic_of("critic", rows), actor_grad, obs
+        )
+        self.adam_step("actor", learners, rows, actor_grad)
+        if move_targets:
+            self.move_targets(rows)
+        losses = []
+        for j in due:
+            actor_loss = -q[j].mean()
+            if c.action_l2:
+                actor_loss = actor_loss + c.action_l2 * pi[j].square().mean()
+            losses.append({"critic_loss": float(error[j].square().mean()), "actor_loss": float(actor_loss)})
+        return losses
+
+    def actor_of(self, name: str, rows: torch.Tensor | None) -> ActorNet:
+        """An actor network of the learners (``rows``; None: every member)."""
+        net = self.nets[name]
+        assert isinstance(net, ActorNet)
+        return net if rows is None else self.actor_net(self.flat[name].index_select(0, rows))
+
+    def critic_of(self, name: str, rows: torch.Tensor | None) -> CriticNet:
+        """A critic network of the learners (``rows``; None: every member)."""
+        net = self.nets[name]
+        assert isinstance(net, CriticNet)
+        return (
+            net if rows is None else CriticNet.of(self.critic_layout, self.flat[name].index_select(0, rows))
+        )
+
+    def gradient_buffer(self, name: str, rows: torch.Tensor | None) -> torch.Tensor:
+        """Where the learners' gradients go: every member's row itself when all learn, else a
+        buffer that ``adam_step`` copies into their rows (every slot is written: no zeroing)."""
+        grad = self.grad[name]
+        return grad if rows is None else torch.empty(len(rows), grad.shape[1])
+
+    def critic_gradients(
+        self,
+        critic: CriticNet,
+        grad_flat: torch.Tensor,
+        rows: torch.Tensor | None,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        target: torch.Tensor,
+    ) -> torch.Tensor:
+        """``DDPGAgent._critic_gradients`` of every learner into ``grad_flat`` (S, P_critic);
+        returns the TD errors Q(s, a) - y (S, B)."""
+        grads = (
+            self.nets["critic_grad"]
+            if grad_flat is self.grad["critic"]
+            else CriticNet.of(self.critic_layout, grad_flat)
+        )
+        assert isinstance(grads, CriticNet)
+        state_saved: list[Saved] = []
+        joint_saved: list[Saved] = []
+        features = forward_blocks(obs, critic.state, state_saved)
+        hidden = forward_blocks(torch.cat([features, actions], dim=2), critic.joint, joint_saved)
+        error = batched.linear(hidden, critic.weight, critic.bias).squeeze(-1) - target
+        d_q = (error * (2.0 / error.shape[1])).unsqueeze(2)  # (S, B, 1)
+        grads.weight.copy_(batched.mm(d_q.transpose(1, 2), hidden))
+        grads.bias.copy_(batched.column_sums(d_q))
+        grad = backward_blocks(batched.mm(d_q, critic.weight), critic.joint, joint_saved, grads.joint)
+        if critic.state:
+            d_features = batched.mm(grad, critic.joint[0].weight[:, :, : -self.act_dim])
+            backward_blocks(d_features, critic.state, state_saved, grads.state)
+        params = self.select("critic", rows)
+        grad_flat[:, : self.n_l2].add_(params[:, : self.n_l2], alpha=self.config.critic_l2)
+        return error
+
+    def actor_gradients(
+        self, actor: ActorNet, critic: CriticNet, grad_flat: torch.Tensor, obs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``DDPGAgent._actor_gradients`` of every learner into ``grad_flat`` (S, P_actor);
+        returns Q(s, pi(s)) (S, B, 1) and pi(s) (S, B, A), for the losses."""
+        grads = self.nets["actor_grad"] if grad_flat is self.grad["actor"] else self.actor_net(grad_flat)
+        assert isinstance(grads, ActorNet)
+        actor_saved: list[Saved] = []
+        joint_saved: list[Saved] = []
+        pi, hidden = actor.forward(obs, actor_saved)
+        features = torch.cat([forward_blocks(obs, critic.state), pi], dim=2)
+        q_hidden = forward_blocks(features, critic.joint, joint_saved)
+        q = batched.linear(q_hidden, critic.weight, critic.bias)
+        batch = obs.shape[1]
+        grad = backward_blocks(
+            (critic.weight * (-1.0 / batch)).expand(-1, batch, -1), critic.joint, joint_saved, None
+        )
+        d_pi = batched.mm(grad, critic.joint[0].weight[:, :, -self.act_dim :])
+        action_l2 = self.config.action_l2
+        if action_l2:
+            d_pi.add_(pi, alpha=2.0 * action_l2 / pi[0].numel())
+        d_pre = d_pi.mul_(1.0 - pi * pi)  # tanh'
+        grads.weight.copy_(batched.mm(d_pre.transpose(1, 2), hidden))
+        grads.bias.copy_(batched.column_sums(d_pre))
+        if actor.hidden:
+            backward_blocks(batched.mm(d_pre, actor.weight), actor.hidden, actor_saved, grads.hidden)
+        return q, pi
+
+    def adam_step(
+        self, name: str, learners: list[int], rows: torch.Tensor | None, grad: torch.Tensor
+    ) -> None:
+        """FlatAdam's step (the fused Adam kernel, one call over the learners' rows, each with its
+        own step count) on the gradients ``grad`` (S, P)."""
+        if rows is None:
+            tensors = self._adam_lists[name]  # ``grad`` is self.grad[name] itself
+        else:
+            self.grad[name].index_copy_(0, rows, grad)
+            tensors = tuple([t[i] for i in learners] if t else [] for t in self._adam_lists[name])
+        adam = self.adams[name][learners[0]]
+        torch._foreach_add_(tensors[5], 1)
+        torch._fused_adam_(
+            *tensors,
+            lr=adam.lr,
+            beta1=adam.betas[0],
+            beta2=adam.betas[1],
+            weight_decay=0.0,
+            eps=adam.eps,
+            amsgrad=False,
+            maximize=False,
+        )

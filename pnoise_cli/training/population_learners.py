@@ -1,0 +1,134 @@
+"""What a population (``training/population.py``) runs once for all its members, per agent: the
+batched acting forward and the batched update, over ``agents/population_dqn.py`` (DQN) or
+``agents/population_ddpg.py`` (DDPG). The population loop itself does not know which."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import nn
+
+from pnoise_cli.agents.ddpg import DDPGAgent
+from pnoise_cli.agents.dqn import DQNAgent
+from pnoise_cli.agents.population_ddpg import ActorNet, MemberDDPG, PopulationDDPG
+from pnoise_cli.agents.population_dqn import MemberDQN, Net, PopulationQ
+
+
+class Member(Protocol):
+    """The agent of a member (``MemberDQN``, ``MemberDDPG``)."""
+
+    acting: Any
+    gradient_steps: int
+
+    def has_pending(self) -> bool: ...
+
+    def drop_pending(self) -> None: ...
+
+
+def adopt(agent: Any) -> MemberDQN | MemberDDPG:
+    """The member form of a single run's built agent (the same object, its class swapped)."""
+    if type(agent) is DQNAgent:
+        return MemberDQN.adopt(agent)
+    if type(agent) is DDPGAgent:
+        return MemberDDPG.adopt(agent)
+    raise TypeError(f"no population form of {type(agent).__name__}")
+
+
+class Learner(Protocol):
+    def actions(self, obs: np.ndarray) -> list[Any]:
+        """Every member's action under its acting network, on its observation (row of ``obs``)."""
+
+    def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
+        """The updates of the members that drew batches; the losses of those that report them."""
+
+
+def learner_for(members: Sequence[Any], policies: Sequence[nn.Module]) -> Learner:
+    """The batched part of a population of ``members`` acting with ``policies`` (each its agent's
+    policy, or parameter noise's perturbed copy of it)."""
+    if isinstance(members[0], MemberDQN):
+        return DQNLearner(list(members), policies)
+    return DDPGLearner(list(members), policies)
+
+
+class Acting:
+    """Which networks are evaluated to act: the members' own (``own``), the perturbed copies
+    (rows of ``perturbed``), or both, and per member which one it acts with."""
+
+    def __init__(self, own: Any, perturbed: Any, uses_perturbed: list[bool]) -> None:
+        self.own, self.perturbed, self.uses_perturbed = own, perturbed, uses_perturbed
+
+    def pick(self, run: Any) -> list[Any]:
+        """Each member's action from ``run(net)`` (one row per member) of the network it uses."""
+        own = run(self.own) if not all(self.uses_perturbed) else []
+        if self.perturbed is None:
+            return list(own)
+        perturbed = run(self.perturbed)
+        return [perturbed[i] if p else own[i] for i, p in enumerate(self.uses_perturbed)]
+
+
+def bind_acting(
+    policies: Sequence[nn.Module],
+    agents: Sequence[Any],
+    rows: torch.Tensor,
+    bind: Any,
+    net_of: Any,
+    own: Any,
+) -> Acting:
+    """The perturbed copies among ``policies`` made views of ``rows`` (``bind(i, policy, rows)``)."""
+    uses = []
+    for i, (policy, agent) in enumerate(zip(policies, agents, strict=True)):
+        uses.append(policy is not agent.policy)
+        if uses[-1]:
+            bind(i, policy, rows)
+    return Acting(own, net_of(rows) if any(uses) else None, uses)
+
+
+class DQNLearner:
+    def __init__(self, members: list[MemberDQN], policies: Sequence[nn.Module]) -> None:
+        self.q = PopulationQ(members)
+        rows = torch.zeros_like(self.q.params)
+        self.acting = bind_acting(
+            policies, members, rows, self.q.bind_policy, lambda r: Net.of(self.q.layout, r), self.q.q_net
+        )
+
+    def actions(self, obs: np.ndarray) -> list[Any]:
+        obs_t = torch.from_numpy(obs)
+        return self.acting.pick(lambda net: self.q.greedy(net, obs_t))
+
+    def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
+        losses = self.q.update(learners)
+        if losses is None:
+            return {}
+        # DQNAgent.learn reports every 100th gradient step's loss.
+        members = self.q.members
+        return {
+            i: {"loss": loss}
+            for i, loss in zip(learners, losses.tolist(), strict=True)
+            if members[i].gradient_steps % 100 == 0
+        }
+
+
+class DDPGLearner:
+    def __init__(self, members: list[MemberDDPG], policies: Sequence[nn.Module]) -> None:
+        self.ddpg = PopulationDDPG(members)
+        rows = torch.zeros_like(self.ddpg.flat["actor"])
+        self.acting = bind_acting(
+            policies,
+            members,
+            rows,
+            self.ddpg.bind_policy,
+            self.ddpg.actor_net,
+            self.ddpg.actor_net(self.ddpg.flat["actor"]),
+        )
+
+    def actions(self, obs: np.ndarray) -> list[Any]:
+        return self.acting.pick(lambda net: self.ddpg.actions(net, obs))
+
+    def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
+        return self.ddpg.update(learners)
+
+
+__all__ = ["ActorNet", "Learner", "Member", "adopt", "learner_for"]

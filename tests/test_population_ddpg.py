@@ -1,0 +1,170 @@
+"""DDPG populations (issue #13): members trained as one computation store exactly what their
+single runs store, and the batched calls are used only where they are the per-member calls' exact
+equal (``agents/batched.py``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+from sqlalchemy import select
+
+from pnoise_cli.agents import batched
+from pnoise_cli.registry import resolve_config
+from pnoise_cli.training.loop import Trainer
+from pnoise_cli.training.population import Population
+from storage.db import Database
+from storage.models import Episode, Metric, Run
+
+
+def ddpg_config(explorer: str, env: str, seed: int, steps: int) -> Any:
+    # Learning from step 200: a thousand-odd updates per member within the budget.
+    overrides = {
+        "protocol.steps": steps,
+        "protocol.eval_every_steps": steps // 2,
+        "protocol.eval_episodes": 1,
+        "protocol.metrics_every_steps": 100,
+        "agent.learning_starts_steps": 200,
+    }
+    return resolve_config("ddpg", explorer, env, {}, seed, overrides)
+
+
+def stored(db: Database, run_id: int) -> tuple[list[tuple[Any, ...]], list[tuple[Any, ...]]]:
+    """The run's episode rows (returns, lengths, sigma, distance, ...) and its losses."""
+    with db.session() as session:
+        episodes = session.scalars(
+            select(Episode).where(Episode.run_id == run_id).order_by(Episode.phase, Episode.index)
+        )
+        rows = [
+            (e.phase, e.index, e.global_step, e.return_, e.length, e.solved, e.sigma, e.distance)
+            for e in episodes
+        ]
+        metrics = session.scalars(
+            select(Metric).where(Metric.run_id == run_id, Metric.key != "steps_per_second")
+        )
+        return rows, sorted((m.key, m.step, m.value) for m in metrics)
+
+
+@pytest.mark.parametrize(
+    ("env", "explorers", "steps"),
+    [
+        # A one-dimensional action: the actor's output layer is one of the calls that batched
+        # is not exact for (checked below), so it runs per member.
+        ("SparseMountainCar-v0", ["param", "gaussian", "ou"], 1500),
+        ("HalfCheetah-v5", ["gaussian", "param"], 700),
+    ],
+)
+def test_ddpg_members_store_the_single_runs_bit_for_bit(
+    db: Database, env: str, explorers: list[str], steps: int
+) -> None:
+    configs = [ddpg_config(explorer, env, seed, steps) for seed, explorer in enumerate(explorers)]
+    singles = []
+    for config in configs:
+        trainer = Trainer(config, db, show_progress=False)
+        trainer.run()
+        singles.append(trainer)
+    population = Population(configs, db)
+    results = population.run()
+    assert [r.status for r in results] == ["finished"] * len(configs)
+    for single, member in zip(singles, population.members, strict=True):
+        assert single.agent.gradient_steps == member.agent.gradient_steps >= 500
+        for name in ("actor", "critic", "target_actor", "target_critic"):
+            assert torch.equal(single.agent._flat[name], member.agent._flat[name]), name
+        for name in ("actor_optimizer", "critic_optimizer"):
+            mine, theirs = getattr(member.agent, name), getattr(single.agent, name)
+            assert torch.equal(mine.exp_avg_sq, theirs.exp_avg_sq) and mine.step_count == theirs.step_count
+        episodes, metrics = stored(db, member.run_id)
+        assert (episodes, metrics) == stored(db, single.run_id)
+        assert len(episodes) >= 2 and any(key == "critic_loss" for key, _, _ in metrics)
+        if member.config.explorer_name == "param":
+            assert any(row[7] is not None for row in episodes)  # its own distance, stored
+    with db.session() as session:
+        row, single_row = session.get(Run, population.members[0].run_id), session.get(Run, singles[0].run_id)
+        assert row is not None and single_row is not None
+        assert row.config_hash == single_row.config_hash
+        assert row.package_versions["population"]["size"] == len(configs)
+
+
+def test_the_batched_call_is_used_only_where_it_equals_the_per_member_calls() -> None:
+    """A batched form that differs in a last bit is never used: every call of that kind returns
+    the per-member result, and after the checks the batched form is not even run."""
+    calls = {"batched": 0}
+    reference = torch.ones(3, 2)
+
+    def off_by_a_bit() -> torch.Tensor:
+        calls["batched"] += 1
+        return torch.nextafter(reference, torch.tensor(2.0))
+
+    kind = ("test-kind", id(calls))
+    for _ in range(batched.CHECKS + 5):
+        assert torch.equal(batched.exact_or_reference(kind, off_by_a_bit, lambda: reference), reference)
+    assert calls["batched"] == 1  # checked once, then dropped for good
+    # An exact batched form that is not slower is taken after the checks.
+    exact_kind = ("test-exact", id(calls))
+    used = {"n": 0}
+
+    def exact() -> torch.Tensor:
+        used["n"] += 1
+        return reference.clone()
+
+    def slow_reference() -> torch.Tensor:
+        torch.ones(300, 300) @ torch.ones(300, 300)
+        return reference
+
+    for _ in range(batched.CHECKS + 5):
+        batched.exact_or_reference(exact_kind, exact, slow_reference)
+    assert used["n"] == batched.CHECKS + 5
+
+
+def test_the_batched_forms_are_the_per_member_calls_where_chosen(tmp_path: Path) -> None:
+    """Each public form against its per-member definition on random inputs (whichever way it
+    decides, the result is the per-member one)."""
+    gen = torch.Generator().manual_seed(0)
+    for k, b, n_in, n_out in [(4, 128, 17, 64), (4, 128, 64, 1), (3, 1, 64, 6), (2, 5, 3, 3)]:
+        x = torch.randn(k, b, n_in, generator=gen)
+        w = torch.randn(k, n_out, n_in, generator=gen)
+        bias = torch.randn(k, n_out, generator=gen)
+        for _ in range(batched.CHECKS + 2):
+            expected = torch.stack([torch.nn.functional.linear(x[i], w[i], bias[i]) for i in range(k)])
+            assert torch.equal(batched.linear(x, w, bias), expected)
+            g = torch.randn(k, b, n_out, generator=gen)
+            assert torch.equal(batched.mm(g, w), torch.stack([torch.mm(g[i], w[i]) for i in range(k)]))
+            assert torch.equal(batched.column_sums(g), torch.stack([g[i].sum(0) for i in range(k)]))
+            gain, shift = torch.randn(k, n_out, generator=gen), torch.randn(k, n_out, generator=gen)
+            normed = batched.layer_norm(x @ w.transpose(1, 2), gain, shift, 1e-5)
+            for i in range(k):
+                single = torch.native_layer_norm(
+                    (x @ w.transpose(1, 2))[i], (n_out,), gain[i], shift[i], 1e-5
+                )
+                assert all(torch.equal(a[i], c) for a, c in zip(normed, single, strict=True))
+
+
+def test_sweep_population_of_ddpg_cells_stores_what_the_per_process_sweep_stores(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from pnoise_cli.cli.app import app
+    from tests.test_population import stored_cells
+
+    def sweep(db: Path, *extra: str) -> Any:
+        args = ["sweep", "--agent", "ddpg", "--explore", "gaussian,param", "--env", "SparseMountainCar-v0"]
+        args += [
+            "--seeds",
+            "2",
+            "--steps",
+            "400",
+            "--set",
+            "agent.learning_starts_steps=150",
+            "--db",
+            str(db),
+        ]
+        return CliRunner().invoke(app, [*args, *extra], catch_exceptions=False)
+
+    single, together = tmp_path / "single.db", tmp_path / "population.db"
+    assert sweep(single).exit_code == 0
+    result = sweep(together, "--population", "4")
+    assert result.exit_code == 0, result.output
+    assert result.output.count(" finished: ddpg+") == 4, result.output
+    cells = stored_cells(str(together))
+    assert len(cells) == 4 and cells == stored_cells(str(single))
