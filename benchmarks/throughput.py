@@ -376,35 +376,40 @@ def pnoise_ddpg(
 
     ``patch(trainer)``, if given, runs after construction and before timing (to try speedups
     without touching pnoise_cli)."""
-    from pnoise_cli.registry import resolve_config
 
     def run(steps: int, seed: int) -> tuple[int, float]:
-        overrides: dict[str, Any] = {
-            "agent.actor_hidden_sizes": DDPG_HIDDEN,
-            "agent.critic_hidden_sizes": DDPG_HIDDEN,
-            "agent.layer_norm": True,
-            "agent.critic_action_layer": 2,
-            "agent.batch_size": DDPG_BATCH_SIZE,
-            "agent.buffer_size": DDPG_BUFFER_SIZE,
-            "agent.gamma": DDPG_GAMMA,
-            "agent.tau": DDPG_TAU,
-            "agent.actor_learning_rate": DDPG_ACTOR_LR,
-            "agent.critic_learning_rate": DDPG_CRITIC_LR,
-            "agent.critic_l2": DDPG_CRITIC_L2,
-            "agent.normalize_observations": True,
-            "agent.observation_clip": DDPG_OBS_CLIP,
-            "agent.learning_starts_steps": DDPG_LEARNING_STARTS,
-            "agent.train_frequency": 1,
-            "explorer.sigma": DDPG_SIGMA,
-            "protocol.steps": steps,
-            "protocol.eval_every_steps": 0,
-            "protocol.stop_when_solved": False,
-            "protocol.threads": 1,
-        }
-        config = resolve_config("ddpg", "gaussian", DDPG_ENV, {}, seed, overrides)
-        return time_trainer(config, db_dir, patch)
+        return time_trainer(ddpg_config(steps, seed), db_dir, patch)
 
     return run
+
+
+def ddpg_config(steps: int, seed: int) -> Any:
+    """pnoise's DDPG + Gaussian action noise on HalfCheetah-v5 at Table 5.3's settings, evaluation off."""
+    from pnoise_cli.registry import resolve_config
+
+    overrides: dict[str, Any] = {
+        "agent.actor_hidden_sizes": DDPG_HIDDEN,
+        "agent.critic_hidden_sizes": DDPG_HIDDEN,
+        "agent.layer_norm": True,
+        "agent.critic_action_layer": 2,
+        "agent.batch_size": DDPG_BATCH_SIZE,
+        "agent.buffer_size": DDPG_BUFFER_SIZE,
+        "agent.gamma": DDPG_GAMMA,
+        "agent.tau": DDPG_TAU,
+        "agent.actor_learning_rate": DDPG_ACTOR_LR,
+        "agent.critic_learning_rate": DDPG_CRITIC_LR,
+        "agent.critic_l2": DDPG_CRITIC_L2,
+        "agent.normalize_observations": True,
+        "agent.observation_clip": DDPG_OBS_CLIP,
+        "agent.learning_starts_steps": DDPG_LEARNING_STARTS,
+        "agent.train_frequency": 1,
+        "explorer.sigma": DDPG_SIGMA,
+        "protocol.steps": steps,
+        "protocol.eval_every_steps": 0,
+        "protocol.stop_when_solved": False,
+        "protocol.threads": 1,
+    }
+    return resolve_config("ddpg", "gaussian", DDPG_ENV, {}, seed, overrides)
 
 
 def sb3_ddpg_policy() -> type:
@@ -584,6 +589,53 @@ def case_ddpg_halfcheetah(args: argparse.Namespace) -> float:
         ]
         title = f"ddpg-halfcheetah, {args.steps} steps"
         return run_case(title, variants, args.steps, args.repeats, args.warmup)
+
+
+# --- case population-ddpg -----------------------------------------------------------------------
+
+DDPG_POPULATION_SIZE = 8
+
+
+def pnoise_ddpg_population(size: int, db_dir: Path) -> Callable[[int, int], tuple[int, float]]:
+    """``size`` runs of ``ddpg_config`` (seeds seed .. seed + size - 1) as one population; the env
+    steps of all members together and the seconds of ``Population.run()``."""
+    from pnoise_cli.training.population import Population
+    from storage.db import open_database
+
+    def run(steps: int, seed: int) -> tuple[int, float]:
+        db = open_database(str(db_dir / "bench.db"))
+        try:
+            population = Population([ddpg_config(steps, seed + i) for i in range(size)], db)
+            start = time.perf_counter()
+            population.run()
+            seconds = time.perf_counter() - start
+            return sum(m.global_step for m in population.members), seconds
+        finally:
+            db.close()
+
+    return run
+
+
+def case_population_ddpg(args: argparse.Namespace) -> float:
+    """DDPG + Gaussian noise on HalfCheetah: a population of 8 against one pnoise run and SB3 (#13)."""
+    torch.set_num_threads(1)
+    with tempfile.TemporaryDirectory(prefix="pnoise-bench-") as tmp:
+        single = Variant("pnoise ddpg gaussian, one run", pnoise_ddpg(Path(tmp)), "info")
+        variants = [
+            Variant(
+                f"pnoise ddpg gaussian, population of {DDPG_POPULATION_SIZE} (all members)",
+                pnoise_ddpg_population(DDPG_POPULATION_SIZE, Path(tmp)),
+                "pnoise",
+            ),
+            single,
+            Variant("sb3 ddpg, same nets + obs norm + L2", sb3_ddpg(matched=True), "sb3"),
+        ]
+
+        def ratio_vs_single(variants: list[Variant]) -> None:
+            print(f"ratio_vs_single={variants[0].median / single.median:.2f}")
+
+        title = f"population ddpg-halfcheetah, K={DDPG_POPULATION_SIZE}, {args.steps} steps per member"
+        return run_case(title, variants, args.steps, args.repeats, args.warmup, before_ratio=ratio_vs_single)
 
 
 # --- case dqn-atari -----------------------------------------------------------------------------
@@ -827,6 +879,7 @@ CASES: dict[str, Callable[[argparse.Namespace], float]] = {
     "dqn-atari": case_dqn_atari,
     "population": case_population,
     "her-fetch": case_her_fetch,
+    "population-ddpg": case_population_ddpg,
 }
 #: Per-case defaults of --steps and --warmup (HalfCheetah DDPG is ~50x slower per step than the chain).
 CASE_DEFAULTS: dict[str, dict[str, int]] = {
@@ -835,6 +888,7 @@ CASE_DEFAULTS: dict[str, dict[str, int]] = {
     "dqn-atari": {"steps": 3000, "warmup": 600},
     "population": {"steps": 10_000, "warmup": 1200},
     "her-fetch": {"steps": 3000, "warmup": 600},
+    "population-ddpg": {"steps": 4000, "warmup": 1200},
 }
 
 
