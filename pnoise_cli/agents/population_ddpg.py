@@ -48,6 +48,9 @@ class MemberDDPG(DDPGAgent):
     :class:`PopulationDDPG`; ``act_with`` returns the action the population computed for this
     member's acting network when there is one. Made from a built ``DDPGAgent`` by :meth:`adopt`."""
 
+    #: What a member has beyond its single run's agent (``single_run_form`` takes it off).
+    MEMBER_ATTRIBUTES = ("pending", "acting")
+
     pending: list[np.ndarray]
     acting: tuple[nn.Module, np.ndarray] | None
 
@@ -270,7 +273,9 @@ class PopulationDDPG:
             m._grad = {name: grad[i] for name, grad in self.grad.items()}
             for name, adams in self.adams.items():
                 adam = adams[i]
-                adam.param, adam.grad = self.flat[name][i], self.grad[name][i]
+                # The very views the agent holds, as in a single run (where the optimizer's
+                # param is the agent's flat buffer): a resume checkpoint has the same sharing.
+                adam.param, adam.grad = m._flat[name], m._grad[name]
                 adam.exp_avg, adam.exp_avg_sq = moments[name][0][i], moments[name][1][i]
             m._bind()
         self.moments = moments

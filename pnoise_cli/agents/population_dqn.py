@@ -54,6 +54,9 @@ class MemberDQN(DQNAgent):
     when there is one. Made from a built ``DQNAgent`` by :meth:`adopt` (so its construction, and
     every draw it made, is the single run's)."""
 
+    #: What a member has beyond its single run's agent (``single_run_form`` takes it off).
+    MEMBER_ATTRIBUTES = ("pending", "pending_target", "loss_due", "acting")
+
     pending: np.ndarray | None
     pending_target: bool
     loss_due: bool  # this gradient step's loss is reported (DQNAgent.learn: every 100th)
@@ -222,7 +225,9 @@ class PopulationQ:
             adam = flat_adam(m)
             m._flat = {"q_net": self.params[i], "target_net": self.target[i]}
             m._grad = self.grad[i]
-            adam.param, adam.grad = self.params[i], self.grad[i]
+            # The very views the agent holds, as in a single run (where the optimizer's param is
+            # the agent's flat buffer): a resume checkpoint has the same sharing.
+            adam.param, adam.grad = m._flat["q_net"], m._grad
             adam.exp_avg, adam.exp_avg_sq = self.exp_avg[i], self.exp_avg_sq[i]
             m._bind()
         self.q_net = Net.of(self.layout, self.params)

@@ -2,9 +2,10 @@
 per worker task (``training/population.py``), each cell still claimed, skipped, finished and
 reported on its own as ``sweep_worker`` does for one.
 
-A cell whose interrupted or failed run has a resume checkpoint (a single run's) is resumed on
-its own first, as without ``--population``; the population's members take no resume
-checkpoints, so a stopped member's cell starts over in the next sweep."""
+A cell whose interrupted or failed run has a resume checkpoint is resumed on its own first, as
+without ``--population``: a population's members take single-run resume checkpoints
+(``training/population.py``), so a member stopped by a crash or a signal continues as a single
+run, to the episodes its uninterrupted run stores."""
 
 from __future__ import annotations
 

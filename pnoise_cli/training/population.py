@@ -23,9 +23,10 @@ still running, in the order of the single run's ``Trainer.vector_step`` (K = 1):
 
 A member that is solved or out of budget is closed ``finished`` and the rest go on; one that
 raises is closed ``failed`` with its error, alone. Ctrl-C or SIGTERM (at a step boundary)
-closes every running member ``interrupted``. Members take no resume checkpoints (#12 restores a
-single run's ``Trainer``, not a population): a stopped member is started over by the next
-sweep (``pnoise resume`` of a member refuses, having nothing to resume from).
+closes every running member ``interrupted``. Each member takes the resume checkpoints a single
+run takes (every ``protocol.checkpoint_every_steps`` and when stopped), in the single run's
+format: its state is its single run's, so ``pnoise resume`` (or the next sweep) continues a
+stopped member as a single run, to the episodes the uninterrupted run stores.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ from pnoise_cli.errors import UsageError
 from pnoise_cli.explorers.param_noise import VectorParamNoise
 from pnoise_cli.registry import ENVS, EXPLORERS, env_key
 from pnoise_cli.training.loop import INTERRUPTED, Trainer, TrainResult, run_error
-from pnoise_cli.training.population_learners import adopt, learner_for
+from pnoise_cli.training.population_learners import adopt, learner_for, single_run_form
 from pnoise_cli.training.run_row import create_run_store
 from pnoise_cli.training.stopping import DeferredStop
 from storage.db import Database
@@ -207,7 +208,25 @@ class MemberTrainer(Trainer):
         if self._policy_checkpoint_due:
             self._policy_checkpoint_due = False
             self.checkpoint()
+        self.resume_point_if_due()
         return True
+
+    def resume_point_if_due(self) -> None:
+        """``Trainer.at_boundary``'s periodic resume checkpoint, between two steps."""
+        every = self.config.protocol.checkpoint_every_steps
+        due = bool(every) and self.global_step // every > self._resume_step // every
+        if due and self.budget_left() and self.resume_point_affordable():
+            self.save_resume_point(self.obs)
+
+    def save_own_resume_point(self) -> None:
+        self.save_resume_point(self.obs)
+
+    def save_resume_point(self, obs: Any) -> None:
+        """A single run's resume checkpoint: the member's state is its single run's (the agent
+        saved in its single-run form), so ``pnoise resume`` continues it as a single run, to the
+        episodes the uninterrupted single run stores."""
+        with single_run_form(self.member):
+            super().save_resume_point(obs)
 
     def end(self, status: str, error: str | None, fault: BaseException | None = None) -> None:
         self.result = self.result_of(self.close(status, error, fault))
@@ -229,6 +248,7 @@ class Population:
         self.stop = DeferredStop()
         self.on_heartbeat: Callable[[], None] | None = None
         self._beat = time.monotonic()
+        self._in_step = False
 
     def create_store(self, config: RunConfig, tag: str | None, population: dict[str, Any]) -> RunStore:
         """Overridden by the sweep to link each member's row to its cell's claim."""
@@ -293,14 +313,22 @@ class Population:
         try:
             with self.stop:
                 while running:
+                    self._in_step = True
                     running = self.step(running)
+                    self._in_step = False
                     self.heartbeat()
                     if self.stop.requested:
                         raise KeyboardInterrupt
         except KeyboardInterrupt:
+            # At a step boundary (a stop asked for; not a second, impatient signal in mid-step)
+            # every running member first saves its resume checkpoint, as a single run does.
+            at_boundary = self.stop.requested and not self._in_step
             for m in running:
                 if m.result is None:
-                    m.end("interrupted", INTERRUPTED)
+                    if at_boundary:
+                        self.guard(m, m.save_own_resume_point)
+                    if m.result is None:
+                        m.end("interrupted", INTERRUPTED)
             raise
         except BaseException as exc:
             for m in running:

@@ -4,7 +4,8 @@ batched acting forward and the batched update, over ``agents/population_dqn.py``
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any, Protocol
 
 import numpy as np
@@ -26,6 +27,20 @@ class Member(Protocol):
     def has_pending(self) -> bool: ...
 
     def drop_pending(self) -> None: ...
+
+
+@contextmanager
+def single_run_form(member: MemberDQN | MemberDDPG) -> Iterator[None]:
+    """While entered, ``member`` is its single run's agent again: its class and attributes, so
+    that a resume checkpoint of it is a single run's (restored into a fresh single run)."""
+    cls = type(member)
+    extra = {name: member.__dict__.pop(name) for name in cls.MEMBER_ATTRIBUTES}
+    member.__class__ = DQNAgent if isinstance(member, MemberDQN) else DDPGAgent  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        member.__class__ = cls
+        member.__dict__.update(extra)
 
 
 def adopt(agent: Any) -> MemberDQN | MemberDDPG:
