@@ -306,12 +306,19 @@ POPULATION_SIZE = 16
 
 def pnoise_dqn_chain_population(n: int, size: int, db_dir: Path) -> Callable[[int, int], tuple[int, float]]:
     """``size`` DQN eps-greedy runs of ``pnoise_dqn_chain``'s settings (seeds seed .. seed + size
-    - 1) trained as one population (pnoise_cli/training/population.py); returns the env steps of
+    - 1) trained as one population (pnoise_cli/training/population.py)."""
+    return population_runner(
+        pnoise_dqn_chain(n, "eps-greedy", False, db_dir, configs_only=True), size, db_dir
+    )
+
+
+def population_runner(
+    configs_of: Callable[[int, int], Any], size: int, db_dir: Path
+) -> Callable[[int, int], tuple[int, float]]:
+    """A population of ``configs_of(steps, seed + i)`` for i < ``size``; returns the env steps of
     all members together and the seconds of ``Population.run()``."""
     from pnoise_cli.training.population import Population
     from storage.db import open_database
-
-    configs_of = pnoise_dqn_chain(n, "eps-greedy", False, db_dir, configs_only=True)
 
     def run(steps: int, seed: int) -> tuple[int, float]:
         db = open_database(str(db_dir / "bench.db"))
@@ -597,23 +604,8 @@ DDPG_POPULATION_SIZE = 8
 
 
 def pnoise_ddpg_population(size: int, db_dir: Path) -> Callable[[int, int], tuple[int, float]]:
-    """``size`` runs of ``ddpg_config`` (seeds seed .. seed + size - 1) as one population; the env
-    steps of all members together and the seconds of ``Population.run()``."""
-    from pnoise_cli.training.population import Population
-    from storage.db import open_database
-
-    def run(steps: int, seed: int) -> tuple[int, float]:
-        db = open_database(str(db_dir / "bench.db"))
-        try:
-            population = Population([ddpg_config(steps, seed + i) for i in range(size)], db)
-            start = time.perf_counter()
-            population.run()
-            seconds = time.perf_counter() - start
-            return sum(m.global_step for m in population.members), seconds
-        finally:
-            db.close()
-
-    return run
+    """``size`` runs of ``ddpg_config`` (seeds seed .. seed + size - 1) as one population."""
+    return population_runner(ddpg_config, size, db_dir)
 
 
 def case_population_ddpg(args: argparse.Namespace) -> float:

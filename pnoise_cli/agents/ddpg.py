@@ -249,11 +249,16 @@ class DDPGAgent(FlatBound, Agent):
         self.replay.add(obs, np.clip(action, -1.0, 1.0), reward, next_obs, done)
         self.normalizer.update(obs)
 
+    def train_due(self, global_step: int) -> bool:
+        """Whether this env step trains: learning has started (and the replay holds a batch),
+        and it is a multiple of train_frequency."""
+        c = self.config
+        started = global_step >= c.learning_starts_steps and len(self.replay) >= c.batch_size
+        return started and global_step % c.train_frequency == 0
+
     def learn(self, global_step: int, completed_episodes: int) -> dict[str, float] | None:
         c = self.config
-        if global_step < c.learning_starts_steps or len(self.replay) < c.batch_size:
-            return None
-        if global_step % c.train_frequency:
+        if not self.train_due(global_step):
             return None
         # Every train_frequency env steps, gradient_steps_per_train updates: 1 and 1 is the
         # thesis' schedule; the HER reference trains 40 batches every 100 transitions (her-baselines).

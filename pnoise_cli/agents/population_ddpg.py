@@ -66,9 +66,7 @@ class MemberDDPG(DDPGAgent):
         # DDPGAgent.learn's schedule: every train_frequency env steps, gradient_steps_per_train
         # batches (their indices drawn now, in the single run's order: updates draw nothing).
         c = self.config
-        if global_step < c.learning_starts_steps or len(self.replay) < c.batch_size:
-            return None
-        if global_step % c.train_frequency:
+        if not self.train_due(global_step):
             return None
         self.pending = [self.replay.sample_indices(c.batch_size) for _ in range(c.gradient_steps_per_train)]
         return None

@@ -36,6 +36,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pnoise_cli.agents import batched
 from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.agents.flat import FlatAdam, bind_flat
 
@@ -417,21 +418,8 @@ def layer_norm_backward(
     gain folded into the incoming gradient differs from it in the last bits (the kernel's own
     order of products and sums), and a ReLU's kink turns such a bit into a different run
     (measured: 1 of 16 members off by 1e-2 after 300 updates)."""
-    size = (z.shape[-1],)
-    mask = [True, True, True]
-    parts = [
-        _layer_norm_backward(g, x, size, m, r, w, b, mask)
-        for g, x, m, r, w, b in zip(
-            grad.unbind(0),
-            z.unbind(0),
-            mean.unbind(0),
-            rstd.unbind(0),
-            gain.unbind(0),
-            shift.unbind(0),
-            strict=True,
-        )
-    ]
-    d_z, d_gain, d_shift = (torch.stack([p[i] for p in parts]) for i in range(3))
+    d_z, d_gain, d_shift = batched.layer_norm_backward(grad, z, mean, rstd, gain, shift, True)
+    assert d_gain is not None and d_shift is not None
     return d_z, d_gain, d_shift
 
 
