@@ -118,6 +118,10 @@ BAD_INPUTS = [
     ),
     (["train", "--episodes", "-5"], "--episodes must be >= 1, got -5"),
     (["train", "--steps", "0"], "--steps must be >= 1"),
+    (
+        ["train", "--set", "protocol.checkpoint_every_episodes=-2"],
+        "--set protocol.checkpoint_every_episodes=-2 is out of range: it must be >= 0",
+    ),
     # Was accepted and crashed the loop at its first step (a modulo by zero).
     (
         ["train", "--set", "protocol.metrics_every_steps=0"],

@@ -53,6 +53,11 @@ class ProtocolConfig:
             raise UsageError("protocol.solve_window must be >= 1 and eval settings >= 0")
         if self.threads < 1:
             raise UsageError(f"protocol.threads must be >= 1, got {self.threads}")
+        if self.checkpoint_every_episodes < 0:
+            raise UsageError(
+                f"--set protocol.checkpoint_every_episodes={self.checkpoint_every_episodes} is out of"
+                " range: it must be >= 0 (0: only the final checkpoint)"
+            )
         if self.metrics_every_steps < 1:
             raise UsageError(
                 f"--set protocol.metrics_every_steps={self.metrics_every_steps} is out of range:"
