@@ -7,6 +7,7 @@ sweeps that overlap, on one machine or many, train each cell once."""
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from enum import StrEnum
 from typing import TYPE_CHECKING, Annotated, Any
@@ -142,8 +143,7 @@ def sweep(
     elif population != 1:
         from pnoise_cli.cli.sweep_population import run_populations
 
-        parts = (sweep_progress(), report_cell, cell_label, stop_workers)
-        failures = run_populations(todo, db, tag, jobs, restart, population, parts)
+        failures = run_populations(todo, db, tag, jobs, restart, population, run_in_workers)
     else:
         failures = run_cells(todo, db, tag, jobs, restart)
     if failures:
@@ -297,9 +297,25 @@ def run_cells(
 ) -> int:
     """Train the cells in ``jobs`` worker processes, one line per cell as it ends; returns how
     many failed. A cell whose run was interrupted or failed resumes it unless ``restart``."""
+    from pnoise_cli.cli.sweep_worker import run_one_cell
+
+    tasks = [(run_one_cell, (c, db, tag, restart), [c]) for c in todo]
+    return run_in_workers(tasks, jobs, lambda future, cells: [future])
+
+
+#: One task for a worker process: the function, its arguments, and the cells it trains.
+WorkerTask = tuple[Callable[..., Any], tuple[Any, ...], list["RunConfig"]]
+
+
+def run_in_workers(
+    tasks: list[WorkerTask], jobs: int, cell_outcomes: Callable[[Future[Any], int], list[Future[Any]]]
+) -> int:
+    """Run ``tasks`` in ``jobs`` spawned worker processes under the sweep's progress bar, one
+    line per cell as its task ends (``cell_outcomes(future, cells)``: one finished future per
+    cell of the task); returns how many cells failed. Ctrl-C or SIGTERM stops the workers."""
     import multiprocessing
 
-    from pnoise_cli.cli.sweep_worker import init_sweep_worker, run_one_cell
+    from pnoise_cli.cli.sweep_worker import init_sweep_worker
 
     failures = 0
     progress = sweep_progress()
@@ -309,14 +325,16 @@ def run_cells(
         max_workers=jobs, mp_context=context, initializer=init_sweep_worker, initargs=(stopped,)
     )
     with progress, pool:
-        task = progress.add_task("sweep", total=len(todo), last="")
-        futures = {pool.submit(run_one_cell, c, db, tag, restart): c for c in todo}
+        task = progress.add_task("sweep", total=sum(len(cells) for _, _, cells in tasks), last="")
+        futures = {pool.submit(function, *args): cells for function, args, cells in tasks}
         try:
             for future in as_completed(futures):
-                label = cell_label(futures[future])
-                if not report_cell(progress, future, label):
-                    failures += 1
-                progress.update(task, advance=1, last=label)
+                cells = futures[future]
+                for config, done in zip(cells, cell_outcomes(future, len(cells)), strict=True):
+                    label = cell_label(config)
+                    if not report_cell(progress, done, label):
+                        failures += 1
+                    progress.update(task, advance=1, last=label)
         except KeyboardInterrupt:
             stop_workers(pool, stopped)
             raise

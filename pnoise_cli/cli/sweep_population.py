@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 from collections import defaultdict
 from collections.abc import Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from concurrent.futures import Future
 from contextlib import suppress
 from typing import TYPE_CHECKING, Any
 
@@ -21,22 +21,10 @@ from pnoise_cli.errors import UsageError
 if TYPE_CHECKING:
     from collections.abc import Callable
 
-    from rich.progress import Progress
-
     from pnoise_cli.cli.sweep_worker import CellOutcome
     from pnoise_cli.config.run_config import RunConfig
     from storage.claims import CellClaim
     from storage.db import Database
-
-
-#: From ``cli/sweep.py`` (which imports this module): the progress bar, ``report_cell``,
-#: ``cell_label`` and ``stop_workers``.
-SweepParts = tuple[
-    "Progress",
-    "Callable[[Progress, Future[Any], str], bool]",
-    "Callable[[RunConfig], str]",
-    "Callable[[ProcessPoolExecutor, Any], None]",
-]
 
 
 def populations(todo: Sequence[RunConfig], size: int) -> list[list[RunConfig]]:
@@ -63,39 +51,13 @@ def run_populations(
     jobs: int,
     restart: bool,
     size: int,
-    sweep: SweepParts,
+    run_in_workers: Callable[..., int],
 ) -> int:
-    """``sweep.run_cells`` for populations: ``jobs`` worker processes, each training one
-    population at a time; one line per cell as its population ends. Returns the failed cells.
-    ``sweep``: the sweep's progress bar and how it reports a cell and stops its workers."""
-    import multiprocessing
-
-    from pnoise_cli.cli.sweep_worker import init_sweep_worker
-
-    chunks = populations(todo, size)
-    failures = 0
-    progress, report_cell, cell_label, stop_workers = sweep
-    context = multiprocessing.get_context("spawn")
-    stopped = context.Event()
-    pool = ProcessPoolExecutor(
-        max_workers=jobs, mp_context=context, initializer=init_sweep_worker, initargs=(stopped,)
-    )
-    with progress, pool:
-        task = progress.add_task("sweep", total=len(todo), last="")
-        futures = {pool.submit(run_population_cells, c, db, tag, restart): c for c in chunks}
-        try:
-            for future in as_completed(futures):
-                for config, done in zip(
-                    futures[future], cell_futures(future, len(futures[future])), strict=True
-                ):
-                    label = cell_label(config)
-                    if not report_cell(progress, done, label):
-                        failures += 1
-                    progress.update(task, advance=1, last=label)
-        except KeyboardInterrupt:
-            stop_workers(pool, stopped)
-            raise
-    return failures
+    """``sweep.run_cells`` for populations: each worker process trains one population at a
+    time; one line per cell as its population ends. Returns the failed cells.
+    ``run_in_workers``: ``sweep.run_in_workers`` (``cli/sweep.py`` imports this module)."""
+    tasks = [(run_population_cells, (chunk, db, tag, restart), chunk) for chunk in populations(todo, size)]
+    return run_in_workers(tasks, jobs, cell_futures)
 
 
 def cell_futures(future: Future[Any], cells: int) -> list[Future[Any]]:
