@@ -87,6 +87,28 @@ def test_ddpg_members_store_the_single_runs_bit_for_bit(
         assert row.package_versions["population"]["size"] == len(configs)
 
 
+def test_members_that_finish_early_leave_the_others_learning_as_their_single_runs(db: Database) -> None:
+    """Budgets of 800, 1500 and 1200 steps: once the first member is done, the others' updates
+    run on a subset of the rows (gathered, stepped and copied back), still bit for bit."""
+    configs = [
+        ddpg_config(explorer, "SparseMountainCar-v0", seed, steps)
+        for seed, (explorer, steps) in enumerate([("param", 800), ("gaussian", 1500), ("ou", 1200)])
+    ]
+    singles = []
+    for config in configs:
+        trainer = Trainer(config, db, show_progress=False)
+        trainer.run()
+        singles.append(trainer)
+    population = Population(configs, db)
+    population.run()
+    for single, member in zip(singles, population.members, strict=True):
+        assert single.agent.gradient_steps == member.agent.gradient_steps
+        for name in ("actor", "critic", "target_actor", "target_critic"):
+            assert torch.equal(single.agent._flat[name], member.agent._flat[name]), name
+        assert stored(db, member.run_id) == stored(db, single.run_id)
+    assert [m.agent.gradient_steps for m in population.members] == [601, 1301, 1001]
+
+
 def test_the_batched_call_is_used_only_where_it_equals_the_per_member_calls() -> None:
     """A batched form that differs in a last bit is never used: every call of that kind returns
     the per-member result, and after the checks the batched form is not even run."""

@@ -194,13 +194,16 @@ class CriticLayout:
 class ActorNet:
     """S members' actors as views of (S, P_actor)."""
 
+    flat: torch.Tensor  # (S, P_actor), what the rest views
     hidden: list[Block]
     weight: torch.Tensor  # output layer (S, act, in)
     bias: torch.Tensor
 
     @classmethod
     def of(cls, layout: ActorLayout, flat: torch.Tensor) -> ActorNet:
-        return cls(blocks_of(layout.hidden, flat), layout.output[0].view(flat), layout.output[1].view(flat))
+        return cls(
+            flat, blocks_of(layout.hidden, flat), layout.output[0].view(flat), layout.output[1].view(flat)
+        )
 
     def forward(
         self, obs: torch.Tensor, saved: list[Saved] | None = None
@@ -214,6 +217,7 @@ class ActorNet:
 class CriticNet:
     """S members' critics as views of (S, P_critic)."""
 
+    flat: torch.Tensor  # (S, P_critic), what the rest views
     state: list[Block]
     joint: list[Block]
     weight: torch.Tensor  # output layer (S, 1, in)
@@ -222,6 +226,7 @@ class CriticNet:
     @classmethod
     def of(cls, layout: CriticLayout, flat: torch.Tensor) -> CriticNet:
         return cls(
+            flat,
             blocks_of(layout.state, flat),
             blocks_of(layout.joint, flat),
             layout.output[0].view(flat),
@@ -276,7 +281,6 @@ class PopulationDDPG:
                 adam.param, adam.grad = m._flat[name], m._grad[name]
                 adam.exp_avg, adam.exp_avg_sq = moments[name][0][i], moments[name][1][i]
             m._bind()
-        self.moments = moments
         self.replay = PopulationReplay(members)  # type: ignore[arg-type]
         self.target_range = first.target_range
         self.mean = torch.zeros(len(members), 1, first.normalizer.mean.shape[0])
@@ -285,14 +289,10 @@ class PopulationDDPG:
         self.seen = [-1.0] * len(members)  # each member's normalizer count at the last copy
         # Every member's networks and gradients as views, made once (updates are in place): the
         # update of all members uses these; one of some members gathers their rows.
-        self.nets: dict[str, ActorNet | CriticNet] = {
-            "actor": self.actor_net(self.flat["actor"]),
-            "target_actor": self.actor_net(self.flat["target_actor"]),
-            "critic": CriticNet.of(self.critic_layout, self.flat["critic"]),
-            "target_critic": CriticNet.of(self.critic_layout, self.flat["target_critic"]),
-            "actor_grad": self.actor_net(self.grad["actor"]),
-            "critic_grad": CriticNet.of(self.critic_layout, self.grad["critic"]),
-        }
+        self.actors = {name: self.actor_net(self.flat[name]) for name in ("actor", "target_actor")}
+        self.actors["grad"] = self.actor_net(self.grad["actor"])
+        self.critics = {name: self.critic_net(self.flat[name]) for name in ("critic", "target_critic")}
+        self.critics["grad"] = self.critic_net(self.grad["critic"])
         self._adam_lists: dict[str, tuple[list[torch.Tensor], ...]] = {
             name: (
                 [a.param for a in adams],
@@ -341,6 +341,9 @@ class PopulationDDPG:
     def actor_net(self, flat: torch.Tensor) -> ActorNet:
         return ActorNet.of(self.actor_layout, flat)
 
+    def critic_net(self, flat: torch.Tensor) -> CriticNet:
+        return CriticNet.of(self.critic_layout, flat)
+
     @torch.no_grad()
     def actions(self, net: ActorNet, obs: np.ndarray) -> np.ndarray:
         """pi(s) of each member's actor in ``net`` on its observation: (K, act_dim) float32, what
@@ -378,13 +381,9 @@ class PopulationDDPG:
                 reported[i] = loss
         for i in learners:
             self.members[i].pending = []
-        if c.target_update != "update":
+        if not per_update:
             self.move_targets(rows)  # once per cycle: the reference's polyak step
         return reported
-
-    def select(self, name: str, rows: torch.Tensor | None) -> torch.Tensor:
-        flat = self.flat[name]
-        return flat if rows is None else flat.index_select(0, rows)
 
     def move_targets(self, rows: torch.Tensor | None) -> None:
         """theta_target <- (1 - tau) theta_target + tau theta (``DDPGAgent.move_targets``)."""
@@ -420,15 +419,19 @@ class PopulationDDPG:
         target = rewards + c.gamma * (1.0 - dones) * next_q
         if self.target_range is not None:
             target.clamp_(*self.target_range)
-        critic_grad = self.gradient_buffer("critic", rows)
-        error = self.critic_gradients(self.critic_of("critic", rows), critic_grad, rows, obs, actions, target)
-        self.adam_step("critic", learners, rows, critic_grad)
-        actor_grad = self.gradient_buffer("actor", rows)
+        critic_grad = (
+            self.critics["grad"] if rows is None else self.critic_net(self.gradient_rows("critic", rows))
+        )
+        error = self.critic_gradients(self.critic_of("critic", rows), critic_grad, obs, actions, target)
+        self.adam_step("critic", learners, rows, critic_grad.flat)
+        actor_grad = (
+            self.actors["grad"] if rows is None else self.actor_net(self.gradient_rows("actor", rows))
+        )
         # The actor's step goes through the critic as just updated (as DDPGAgent.update).
         q, pi = self.actor_gradients(
             self.actor_of("actor", rows), self.critic_of("critic", rows), actor_grad, obs
         )
-        self.adam_step("actor", learners, rows, actor_grad)
+        self.adam_step("actor", learners, rows, actor_grad.flat)
         if move_targets:
             self.move_targets(rows)
         losses = []
@@ -440,42 +443,28 @@ class PopulationDDPG:
         return losses
 
     def actor_of(self, name: str, rows: torch.Tensor | None) -> ActorNet:
-        """An actor network of the learners (``rows``; None: every member)."""
-        net = self.nets[name]
-        assert isinstance(net, ActorNet)
-        return net if rows is None else self.actor_net(self.flat[name].index_select(0, rows))
+        """An actor network of the learners (``rows``; None: every member's, in place)."""
+        return self.actors[name] if rows is None else self.actor_net(self.flat[name].index_select(0, rows))
 
     def critic_of(self, name: str, rows: torch.Tensor | None) -> CriticNet:
-        """A critic network of the learners (``rows``; None: every member)."""
-        net = self.nets[name]
-        assert isinstance(net, CriticNet)
-        return (
-            net if rows is None else CriticNet.of(self.critic_layout, self.flat[name].index_select(0, rows))
-        )
+        """A critic network of the learners (``rows``; None: every member's, in place)."""
+        return self.critics[name] if rows is None else self.critic_net(self.flat[name].index_select(0, rows))
 
-    def gradient_buffer(self, name: str, rows: torch.Tensor | None) -> torch.Tensor:
-        """Where the learners' gradients go: every member's row itself when all learn, else a
-        buffer that ``adam_step`` copies into their rows (every slot is written: no zeroing)."""
-        grad = self.grad[name]
-        return grad if rows is None else torch.empty(len(rows), grad.shape[1])
+    def gradient_rows(self, name: str, rows: torch.Tensor) -> torch.Tensor:
+        """Where some learners' gradients go before ``adam_step`` copies them into their rows
+        (every slot is written: no zeroing); when all learn, the rows themselves are used."""
+        return torch.empty(len(rows), self.grad[name].shape[1])
 
     def critic_gradients(
         self,
         critic: CriticNet,
-        grad_flat: torch.Tensor,
-        rows: torch.Tensor | None,
+        grads: CriticNet,
         obs: torch.Tensor,
         actions: torch.Tensor,
         target: torch.Tensor,
     ) -> torch.Tensor:
-        """``DDPGAgent._critic_gradients`` of every learner into ``grad_flat`` (S, P_critic);
-        returns the TD errors Q(s, a) - y (S, B)."""
-        grads = (
-            self.nets["critic_grad"]
-            if grad_flat is self.grad["critic"]
-            else CriticNet.of(self.critic_layout, grad_flat)
-        )
-        assert isinstance(grads, CriticNet)
+        """``DDPGAgent._critic_gradients`` of every learner into ``grads`` (the critics' shape
+        over a gradient buffer); returns the TD errors Q(s, a) - y (S, B)."""
         state_saved: list[Saved] = []
         joint_saved: list[Saved] = []
         features = forward_blocks(obs, critic.state, state_saved)
@@ -488,17 +477,14 @@ class PopulationDDPG:
         if critic.state:
             d_features = batched.mm(grad, critic.joint[0].weight[:, :, : -self.act_dim])
             backward_blocks(d_features, critic.state, state_saved, grads.state)
-        params = self.select("critic", rows)
-        grad_flat[:, : self.n_l2].add_(params[:, : self.n_l2], alpha=self.config.critic_l2)
+        grads.flat[:, : self.n_l2].add_(critic.flat[:, : self.n_l2], alpha=self.config.critic_l2)
         return error
 
     def actor_gradients(
-        self, actor: ActorNet, critic: CriticNet, grad_flat: torch.Tensor, obs: torch.Tensor
+        self, actor: ActorNet, critic: CriticNet, grads: ActorNet, obs: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``DDPGAgent._actor_gradients`` of every learner into ``grad_flat`` (S, P_actor);
-        returns Q(s, pi(s)) (S, B, 1) and pi(s) (S, B, A), for the losses."""
-        grads = self.nets["actor_grad"] if grad_flat is self.grad["actor"] else self.actor_net(grad_flat)
-        assert isinstance(grads, ActorNet)
+        """``DDPGAgent._actor_gradients`` of every learner into ``grads`` (the actors' shape over
+        a gradient buffer); returns Q(s, pi(s)) (S, B, 1) and pi(s) (S, B, A), for the losses."""
         actor_saved: list[Saved] = []
         joint_saved: list[Saved] = []
         pi, hidden = actor.forward(obs, actor_saved)

@@ -136,7 +136,7 @@ class DDPGLearner:
             rows,
             self.ddpg.bind_policy,
             self.ddpg.actor_net,
-            self.ddpg.actor_net(self.ddpg.flat["actor"]),
+            self.ddpg.actors["actor"],
         )
 
     def actions(self, obs: np.ndarray) -> list[Any]:
