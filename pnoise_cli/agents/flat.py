@@ -185,6 +185,13 @@ def flat_copy(module: nn.Module, names: list[str]) -> torch.Tensor:
     return torch.cat([params[name].detach().reshape(-1) for name in names])
 
 
+def bind_keeping_values(module: nn.Module, names: list[str], flat: torch.Tensor) -> None:
+    """``bind_flat`` without gradients, ``module``'s values copied into ``flat`` first (a
+    population binds parameter noise's acting copies to rows of its batched tensors this way)."""
+    flat.copy_(flat_copy(module, names))
+    bind_flat(module, names, flat, None)
+
+
 def _grad_view(param: torch.Tensor) -> torch.Tensor:
     assert param.grad is not None, "bind_flat gives the parameters their gradient views first"
     return param.grad

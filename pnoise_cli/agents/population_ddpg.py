@@ -35,7 +35,7 @@ from torch import nn
 
 from pnoise_cli.agents import batched
 from pnoise_cli.agents.ddpg import DDPGAgent
-from pnoise_cli.agents.flat import FlatAdam, bind_flat
+from pnoise_cli.agents.flat import FlatAdam, bind_keeping_values
 from pnoise_cli.agents.networks import Dense
 from pnoise_cli.agents.population_dqn import PopulationReplay, Slot
 
@@ -333,10 +333,7 @@ class PopulationDDPG:
 
     def bind_policy(self, index: int, module: nn.Module, rows: torch.Tensor) -> None:
         """Make ``module`` (a copy of member ``index``'s actor) a view of ``rows[index]``."""
-        names = self.members[index]._actor_names
-        params = dict(module.named_parameters())
-        rows[index].copy_(torch.cat([params[n].detach().reshape(-1) for n in names]))
-        bind_flat(module, names, rows[index], None)
+        bind_keeping_values(module, self.members[index]._actor_names, rows[index])
 
     def actor_net(self, flat: torch.Tensor) -> ActorNet:
         return ActorNet.of(self.actor_layout, flat)

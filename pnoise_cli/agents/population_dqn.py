@@ -38,7 +38,7 @@ from torch import nn
 
 from pnoise_cli.agents import batched
 from pnoise_cli.agents.dqn import DQNAgent
-from pnoise_cli.agents.flat import FlatAdam, bind_flat
+from pnoise_cli.agents.flat import FlatAdam, bind_keeping_values
 
 _layer_norm_backward = torch.ops.aten.native_layer_norm_backward
 _relu_backward = torch.ops.aten.threshold_backward
@@ -242,10 +242,7 @@ class PopulationQ:
     def bind_policy(self, index: int, module: nn.Module, rows: torch.Tensor) -> None:
         """Make ``module`` (a copy of member ``index``'s policy, e.g. parameter noise's acting
         copy) a view of ``rows[index]``, keeping its values, so that it is evaluated batched."""
-        names = self.members[index]._names
-        params = dict(module.named_parameters())
-        rows[index].copy_(torch.cat([params[n].detach().reshape(-1) for n in names]))
-        bind_flat(module, names, rows[index], None)
+        bind_keeping_values(module, self.members[index]._names, rows[index])
 
     @torch.no_grad()
     def greedy(self, net: Net, obs: torch.Tensor) -> list[int]:

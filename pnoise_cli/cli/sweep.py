@@ -55,7 +55,8 @@ def sweep(
         int,
         typer.Option(
             help="Train up to K cells that share agent, env and network shapes in one process, as"
-            " one computation (DQN so far); each is stored as its own run.",
+            " one computation (DQN on the chain, DDPG on the MuJoCo and sparse tasks); each is"
+            " stored as its own run.",
             show_default=False,
         ),
     ] = 1,
@@ -125,10 +126,11 @@ def sweep(
         highlight=False,
         soft_wrap=True,
     )
+    chunks = None
     if population != 1:
         from pnoise_cli.cli.sweep_population import populations
 
-        populations(todo, population)  # refuses what cannot train (or fit) as populations, before any runs
+        chunks = populations(todo, population)  # refuses what cannot train (or fit), before any runs
     if dry_run or not todo:
         for c in todo:
             stdout.print(
@@ -140,10 +142,10 @@ def sweep(
         from pnoise_cli.cli import sweep_ray
 
         failures = sweep_ray.run_cells(cluster, todo, tag, restart, sweep_progress(), report_cell, cell_label)
-    elif population != 1:
+    elif chunks is not None:
         from pnoise_cli.cli.sweep_population import run_populations
 
-        failures = run_populations(todo, db, tag, jobs, restart, population, run_in_workers)
+        failures = run_populations(chunks, db, tag, jobs, restart, run_in_workers)
     else:
         failures = run_cells(todo, db, tag, jobs, restart)
     if failures:

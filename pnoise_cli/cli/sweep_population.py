@@ -45,18 +45,18 @@ def populations(todo: Sequence[RunConfig], size: int) -> list[list[RunConfig]]:
 
 
 def run_populations(
-    todo: list[RunConfig],
+    chunks: list[list[RunConfig]],
     db: str | None,
     tag: str | None,
     jobs: int,
     restart: bool,
-    size: int,
     run_in_workers: Callable[..., int],
 ) -> int:
-    """``sweep.run_cells`` for populations: each worker process trains one population at a
-    time; one line per cell as its population ends. Returns the failed cells.
-    ``run_in_workers``: ``sweep.run_in_workers`` (``cli/sweep.py`` imports this module)."""
-    tasks = [(run_population_cells, (chunk, db, tag, restart), chunk) for chunk in populations(todo, size)]
+    """``sweep.run_cells`` for the populations ``chunks`` (from ``populations``): each worker
+    process trains one population at a time; one line per cell as its population ends. Returns
+    the failed cells. ``run_in_workers``: ``sweep.run_in_workers`` (``cli/sweep.py`` imports this
+    module)."""
+    tasks = [(run_population_cells, (chunk, db, tag, restart), chunk) for chunk in chunks]
     return run_in_workers(tasks, jobs, cell_futures)
 
 

@@ -459,12 +459,17 @@ class Trainer:
         if self._policy_checkpoint_due:
             self._policy_checkpoint_due = False
             self.checkpoint()
-        every = self.config.protocol.checkpoint_every_steps
-        due = bool(every) and self.global_step // every > self._resume_step // every
-        if self.stop.requested or (due and self.budget_left() and self.resume_point_affordable()):
+        if self.stop.requested or self.resume_point_due():
             self.save_resume_point(obs)
         if self.stop.requested:
             raise KeyboardInterrupt
+
+    def resume_point_due(self) -> bool:
+        """A periodic resume checkpoint is due: ``checkpoint_every_steps`` more env steps since
+        the last, budget left to resume into, and affordable (MAX_CHECKPOINT_SHARE)."""
+        every = self.config.protocol.checkpoint_every_steps
+        due = bool(every) and self.global_step // every > self._resume_step // every
+        return due and self.budget_left() and self.resume_point_affordable()
 
     def resume_point_affordable(self) -> bool:
         """Whether a periodic resume checkpoint keeps their cost within MAX_CHECKPOINT_SHARE."""

@@ -213,9 +213,7 @@ class MemberTrainer(Trainer):
 
     def resume_point_if_due(self) -> None:
         """``Trainer.at_boundary``'s periodic resume checkpoint, between two steps."""
-        every = self.config.protocol.checkpoint_every_steps
-        due = bool(every) and self.global_step // every > self._resume_step // every
-        if due and self.budget_left() and self.resume_point_affordable():
+        if self.resume_point_due():
             self.save_resume_point(self.obs)
 
     def save_own_resume_point(self) -> None:
