@@ -4,8 +4,8 @@
     python benchmarks/crosscheck.py --smoke        # 300 steps, 1 seed, FetchReach (the test's mode)
 
 Both libraries train the same algorithm (DDPG + HER "future" k = 4) with the same networks,
-batch, buffer, gamma, learning rates, tau, updates per env step, Gaussian action noise and
-observation normalization, one env each, for the same env steps and seeds; both are evaluated
+batch, buffer, gamma, learning rates, tau, updates per env step, action noise (``--setup``:
+Gaussian, or the HER reference's random actions plus Gaussian) and observation normalization, one env each, for the same env steps and seeds; both are evaluated
 the same way: every epoch (``--epoch`` env steps) ``--eval-episodes`` noise-free episodes in a
 separate env, success = ``info["is_success"]`` at the final step. pnoise runs through its own
 training loop (``resolve_config`` + ``Trainer`` into a throwaway SQLite database; the curve is
@@ -103,7 +103,7 @@ class Setup:
 
 SETUPS = {
     # Table 5.4's 3 x 64 ReLU and N(0, 0.1^2) action noise (the random actions of its eps-Gaussian
-    # explorer left out: SB3 has no such noise, see sb3_model's note for `reference`).
+    # explorer left out: SB3 has no such noise; `reference` adds them through random_action_ddpg).
     "thesis": Setup((64, 64, 64), 0.0, 0.1),
     # The HER reference (baselines her, experiment/config.py): 3 x 256 ReLU, random_eps 0.3,
     # noise_eps 0.2 (pnoise's eps-gaussian explorer with eps 0.3, sigma 0.2).
