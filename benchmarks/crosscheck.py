@@ -3,13 +3,14 @@
     python benchmarks/crosscheck.py --env FetchReach-v4 --seeds 2 --steps 20000 --out reach.png
     python benchmarks/crosscheck.py --smoke        # 300 steps, 1 seed, FetchReach (the test's mode)
 
-Both libraries train the same algorithm (DDPG + HER "future" k = 4) with the same networks,
-batch, buffer, gamma, learning rates, tau, updates per env step, action noise (``--setup``:
-Gaussian, or the HER reference's random actions plus Gaussian) and observation normalization, one env each, for the same env steps and seeds; both are evaluated
-the same way: every epoch (``--epoch`` env steps) ``--eval-episodes`` noise-free episodes in a
-separate env, success = ``info["is_success"]`` at the final step. pnoise runs through its own
-training loop (``resolve_config`` + ``Trainer`` into a throwaway SQLite database; the curve is
-the stored ``eval_success_rate`` metric), SB3 through ``model.learn`` with an evaluation callback.
+Both libraries train the same algorithm (DDPG + HER "future" k = 4) with the same networks, batch,
+buffer, gamma, learning rates, tau, updates per env step, action noise (``--setup``: Gaussian, or
+the HER reference's random actions plus Gaussian) and observation normalization, one env each, for
+the same env steps and seeds; both are evaluated the same way: every epoch (``--epoch`` env steps)
+``--eval-episodes`` noise-free episodes in a separate env, success = ``info["is_success"]`` at the
+final step. pnoise runs through its own training loop (``resolve_config`` + ``Trainer`` into a
+throwaway SQLite database; the curve is the stored ``eval_success_rate`` metric), SB3 through
+``model.learn`` with an evaluation callback.
 
 Prints a table of both success-rate curves per epoch (per seed and the mean), per-run timings,
 and as its last line ``crosscheck <env> pnoise=<x> sb3=<y>`` (final success rates, mean over
