@@ -13,10 +13,10 @@ from sqlalchemy import select
 
 from pnoise_cli.agents import batched
 from pnoise_cli.registry import resolve_config
-from pnoise_cli.training.loop import Trainer
 from pnoise_cli.training.population import Population
 from storage.db import Database
 from storage.models import Episode, Metric, Run
+from tests.test_population import single_runs
 
 
 def ddpg_config(explorer: str, env: str, seed: int, steps: int) -> Any:
@@ -60,11 +60,7 @@ def test_ddpg_members_store_the_single_runs_bit_for_bit(
     db: Database, env: str, explorers: list[str], steps: int
 ) -> None:
     configs = [ddpg_config(explorer, env, seed, steps) for seed, explorer in enumerate(explorers)]
-    singles = []
-    for config in configs:
-        trainer = Trainer(config, db, show_progress=False)
-        trainer.run()
-        singles.append(trainer)
+    singles = single_runs(db, configs)
     population = Population(configs, db)
     results = population.run()
     assert [r.status for r in results] == ["finished"] * len(configs)
@@ -94,11 +90,7 @@ def test_members_that_finish_early_leave_the_others_learning_as_their_single_run
         ddpg_config(explorer, "SparseMountainCar-v0", seed, steps)
         for seed, (explorer, steps) in enumerate([("param", 800), ("gaussian", 1500), ("ou", 1200)])
     ]
-    singles = []
-    for config in configs:
-        trainer = Trainer(config, db, show_progress=False)
-        trainer.run()
-        singles.append(trainer)
+    singles = single_runs(db, configs)
     population = Population(configs, db)
     population.run()
     for single, member in zip(singles, population.members, strict=True):
