@@ -487,6 +487,28 @@ def test_shared_objects_stay_shared_and_distinct_ones_distinct() -> None:
     assert fresh["q"][0] is not fresh["q"][1] and same(fresh["q"], holder["q"])
 
 
+def test_a_tensor_the_run_shares_but_the_state_holds_twice_is_an_error() -> None:
+    """A fresh optimizer stepping the agent's own buffer, restored from a state where it held a
+    second tensor: a fresh copy would detach the optimizer from the parameters (the population
+    bug of issue #13), so restore refuses in one line instead."""
+    state, _ = saved(capture({"params": torch.ones(4), "optimizer_params": torch.full((4,), 2.0)}))
+    flat = torch.zeros(4)
+    with pytest.raises(TypeError, match=r"one tensor .* where the saved state has two"):
+        restore({"params": flat, "optimizer_params": flat}, state)
+
+
+def test_a_view_that_cannot_be_written_in_place_is_an_error() -> None:
+    """A parameter inside a flat buffer (agents/flat.py) must be written in place: a state of
+    another shape is refused, not swapped in as a detached tensor."""
+    state, _ = saved(capture({"weight": torch.ones(3)}))
+    flat = torch.zeros(10)
+    with pytest.raises(TypeError, match="view tensor"):
+        restore({"weight": flat[2:6]}, state)
+    plain = {"weight": torch.zeros(4)}
+    restore(plain, state)  # a tensor of its own may take the saved one's shape
+    assert torch.equal(plain["weight"], torch.ones(3))
+
+
 def test_an_unknown_type_is_an_error() -> None:
     class Opaque:
         __slots__ = ("x",)

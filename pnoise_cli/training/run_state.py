@@ -59,7 +59,10 @@ Each object is visited once (memo by ``id``): a second reference is stored as a 
 first, and restored as the very object restored there (an explorer holds the agent; parameter
 noise's ``perturbed_policies[0]`` is its ``perturbed_policy``). A target object met a second
 time where the captured graph had two distinct objects (``FrameStackObservation`` after reset
-holds one array four times in its deque) gets a new object, never a second in-place write.
+holds one array four times in its deque) gets a new object, never a second in-place write;
+except a tensor: there the fresh graph's sharing is meant (an optimizer stepping the agent's
+flat buffer), and a new tensor would silently detach one holder from the other, so ``restore``
+raises, as it does where a view (a parameter inside a flat buffer) cannot be written in place.
 
 Memory contract: ``capture`` copies nothing big. Arrays and tensors in its result share memory
 with the live objects, so the result is valid only until those objects change again: serialize
@@ -396,12 +399,23 @@ class _Restore:
 
     def restore_tensor(self, target: Any, node: dict[str, Any]) -> Any:
         saved: torch.Tensor = node["data"]
-        if (
-            isinstance(target, torch.Tensor)
-            and target.shape == saved.shape
-            and target.dtype == saved.dtype
-            and self.claim(target, node)
-        ):
+        if isinstance(target, torch.Tensor):
+            if target.shape != saved.shape or target.dtype != saved.dtype:
+                if target._base is not None:
+                    # A view (a parameter of a flat buffer, agents/flat.py): a new tensor here
+                    # would leave whoever holds it working on a detached copy.
+                    raise TypeError(
+                        f"a view tensor {tuple(target.shape)} {target.dtype} cannot take a saved "
+                        f"{tuple(saved.shape)} {saved.dtype}"
+                    )
+                return self.done(node, saved.clone())
+            if not self.claim(target, node):
+                # The fresh graph holds one tensor where the captured one held two distinct
+                # tensors. A fresh copy would silently detach one holder from the other (an
+                # optimizer from the parameters it steps): refuse instead of guessing.
+                raise TypeError(
+                    f"the run holds one tensor {tuple(target.shape)} where the saved state has two"
+                )
             with torch.no_grad():
                 target.copy_(saved)
             return self.done(node, target)
