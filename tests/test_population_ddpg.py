@@ -134,25 +134,59 @@ def test_the_batched_call_is_used_only_where_it_equals_the_per_member_calls() ->
 
 def test_the_batched_forms_are_the_per_member_calls_where_chosen(tmp_path: Path) -> None:
     """Each public form against its per-member definition on random inputs (whichever way it
-    decides, the result is the per-member one)."""
+    decides, the result is the per-member one), computed where a single run's tensors lie: each
+    in a fresh (64-byte aligned) tensor of its own. The members' slices of (k, b, n) inputs start
+    off that alignment for b * n not a multiple of 16 (the (3, 1, 17, 6) and (2, 5, 3, 3) cases)."""
     gen = torch.Generator().manual_seed(0)
-    for k, b, n_in, n_out in [(4, 128, 17, 64), (4, 128, 64, 1), (3, 1, 64, 6), (2, 5, 3, 3)]:
+
+    def own(t: torch.Tensor) -> torch.Tensor:
+        return t.clone()  # a fresh allocation, as the single run's activations are
+
+    for k, b, n_in, n_out in [(4, 128, 17, 64), (4, 128, 64, 1), (3, 1, 17, 6), (3, 1, 64, 6), (2, 5, 3, 3)]:
         x = torch.randn(k, b, n_in, generator=gen)
-        w = torch.randn(k, n_out, n_in, generator=gen)
-        bias = torch.randn(k, n_out, generator=gen)
+        # Parameters in aligned rows, as a population holds them (PopulationDDPG).
+        w = batched.aligned_stack(list(torch.randn(k, n_out * n_in, generator=gen))).view(k, n_out, n_in)
+        bias = batched.aligned_stack(list(torch.randn(k, n_out, generator=gen)))
         for _ in range(batched.CHECKS + 2):
-            expected = torch.stack([torch.nn.functional.linear(x[i], w[i], bias[i]) for i in range(k)])
+            expected = torch.stack(
+                [torch.nn.functional.linear(own(x[i]), own(w[i]), own(bias[i])) for i in range(k)]
+            )
             assert torch.equal(batched.linear(x, w, bias), expected)
             g = torch.randn(k, b, n_out, generator=gen)
-            assert torch.equal(batched.mm(g, w), torch.stack([torch.mm(g[i], w[i]) for i in range(k)]))
-            assert torch.equal(batched.column_sums(g), torch.stack([g[i].sum(0) for i in range(k)]))
-            gain, shift = torch.randn(k, n_out, generator=gen), torch.randn(k, n_out, generator=gen)
-            normed = batched.layer_norm(x @ w.transpose(1, 2), gain, shift, 1e-5)
+            assert torch.equal(
+                batched.mm(g, w, b_is_parameter=True),
+                torch.stack([torch.mm(own(g[i]), own(w[i])) for i in range(k)]),
+            )
+            assert torch.equal(
+                batched.mm(g.transpose(1, 2), x, b_is_parameter=False),
+                torch.stack([torch.mm(own(g[i]).t(), own(x[i])) for i in range(k)]),
+            )
+            assert torch.equal(batched.column_sums(g), torch.stack([own(g[i]).sum(0) for i in range(k)]))
+            gain = batched.aligned_stack(list(torch.randn(k, n_out, generator=gen)))
+            shift = batched.aligned_stack(list(torch.randn(k, n_out, generator=gen)))
+            z = x @ w.transpose(1, 2)
+            normed = batched.layer_norm(z, gain, shift, 1e-5)
             for i in range(k):
-                single = torch.native_layer_norm(
-                    (x @ w.transpose(1, 2))[i], (n_out,), gain[i], shift[i], 1e-5
-                )
+                single = torch.native_layer_norm(own(z[i]), (n_out,), own(gain[i]), own(shift[i]), 1e-5)
                 assert all(torch.equal(a[i], c) for a, c in zip(normed, single, strict=True))
+
+
+def test_a_members_rows_start_where_a_single_runs_buffer_does() -> None:
+    """BLAS kernels split their loops by a pointer's alignment, so a member's parameters keep the
+    alignment they have in the single run's (64-byte aligned) flat buffer, and a misaligned
+    activation is read from an aligned copy."""
+    rows = batched.aligned_stack([torch.randn(4673) for _ in range(3)])  # 4673: not a multiple of 16
+    assert all(row.data_ptr() % batched.ALIGNMENT == 0 for row in rows)
+    assert torch.equal(batched.aligned_rows(rows, torch.tensor([2, 0])), rows[[2, 0]])
+    assert all(
+        row.data_ptr() % batched.ALIGNMENT == 0 for row in batched.aligned_rows(rows, torch.tensor([2, 0]))
+    )
+    off = torch.randn(3, 1, 17)[1]  # 68 bytes into its storage
+    assert off.data_ptr() % batched.ALIGNMENT != 0
+    moved = batched.realigned(off)
+    assert moved.data_ptr() % batched.ALIGNMENT == 0 and torch.equal(moved, off)
+    transposed = batched.realigned(torch.randn(3, 5, 1)[1].t())
+    assert transposed.stride() == (1, 1) and transposed.data_ptr() % batched.ALIGNMENT == 0
 
 
 def test_sweep_population_of_ddpg_cells_stores_what_the_per_process_sweep_stores(tmp_path: Path) -> None:

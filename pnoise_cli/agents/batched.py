@@ -12,6 +12,15 @@ kind of call (its shapes and strides) on the population's own inputs, returns th
 result, and from then on uses the batched call only where all checks were equal (and it was the
 faster); one difference sends that kind of call to the per-member calls for good. A member's
 arithmetic is therefore its single run's, and the batched call is only a faster way to it.
+
+Alignment is part of the arithmetic. A BLAS kernel splits its loops by where a pointer falls
+(measured on an AMD EPYC with AVX2: ``F.linear`` on one row, or with one to six output units,
+gives other last bits when the weight or the input starts 4, 8 or 12 bytes off a 16-byte
+boundary). A single run's tensors lie where torch's allocator puts them (64-byte aligned) or at
+their offset in the run's flat buffer, so a member's must too: its rows of the (K, P) tensors
+start 64-byte aligned (:func:`aligned_stack`, :func:`aligned_empty`), and the per-member calls
+that the batched ones are checked against read their inputs (activations, which the single run
+computes into fresh tensors) from 64-byte aligned copies (:func:`realigned`).
 """
 
 from __future__ import annotations
@@ -43,6 +52,45 @@ class Verdict:
 
 
 _VERDICTS: dict[tuple[object, ...], Verdict] = {}
+
+#: torch's CPU allocator aligns every tensor to this many bytes (c10's ``gAlignment``): where a
+#: single run's flat buffer, and every tensor it computes, starts.
+ALIGNMENT = 64
+
+
+def _padded(width: int, dtype: torch.dtype) -> int:
+    per_row = ALIGNMENT // torch.empty((), dtype=dtype).element_size()
+    return -(-width // per_row) * per_row
+
+
+def aligned_empty(rows: int, width: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """A (rows, width) tensor whose every row starts ``ALIGNMENT``-byte aligned (a view of a
+    wider one): a member's row holds its tensors at the alignment of its single run's."""
+    return torch.empty(rows, _padded(width, dtype), dtype=dtype)[:, :width]
+
+
+def aligned_stack(tensors: list[torch.Tensor]) -> torch.Tensor:
+    """``torch.stack`` of 1-d tensors into rows of :func:`aligned_empty`."""
+    stacked = aligned_empty(len(tensors), tensors[0].numel(), tensors[0].dtype)
+    for row, tensor in zip(stacked, tensors, strict=True):
+        row.copy_(tensor)
+    return stacked
+
+
+def aligned_rows(tensor: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """``tensor.index_select(0, rows)`` into rows of :func:`aligned_empty`."""
+    selected = aligned_empty(len(rows), tensor.shape[1], tensor.dtype)
+    selected.copy_(tensor.index_select(0, rows))
+    return selected
+
+
+def realigned(x: torch.Tensor) -> torch.Tensor:
+    """``x`` where it starts ``ALIGNMENT``-byte aligned, else a copy that does, with x's strides
+    (a transposed view stays one): a member's activation where the single run's would lie."""
+    if x.data_ptr() % ALIGNMENT == 0:
+        return x
+    return torch.empty_strided(x.shape, x.stride(), dtype=x.dtype).copy_(x)
+
 
 Result = TypeVar("Result", torch.Tensor, tuple[torch.Tensor, ...])
 
@@ -92,16 +140,22 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.T
     return exact_or_reference(
         kind_of("linear", x, weight, bias),
         lambda: torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2)),
-        lambda: torch.stack([F.linear(a, w, b) for a, w, b in zip(x, weight, bias, strict=True)]),
+        lambda: torch.stack([F.linear(realigned(a), w, b) for a, w, b in zip(x, weight, bias, strict=True)]),
     )
 
 
-def mm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Per member ``torch.mm(a[k], b[k])``."""
+def mm(a: torch.Tensor, b: torch.Tensor, *, b_is_parameter: bool) -> torch.Tensor:
+    """Per member ``torch.mm(a[k], b[k])``; ``a`` is an activation (or its gradient), ``b`` one
+    too or a parameter (where it lies in the member's row is where it lies in the single run's
+    flat buffer, so it is not moved)."""
+
+    def second(y: torch.Tensor) -> torch.Tensor:
+        return y if b_is_parameter else realigned(y)
+
     return exact_or_reference(
         kind_of("mm", a, b),
         lambda: torch.bmm(a, b),
-        lambda: torch.stack([torch.mm(x, y) for x, y in zip(a, b, strict=True)]),
+        lambda: torch.stack([torch.mm(realigned(x), second(y)) for x, y in zip(a, b, strict=True)]),
     )
 
 
@@ -110,7 +164,7 @@ def column_sums(a: torch.Tensor) -> torch.Tensor:
     return exact_or_reference(
         kind_of("sum", a),
         lambda: a.sum(dim=1),
-        lambda: torch.stack([torch.sum(x, 0) for x in a]),
+        lambda: torch.stack([torch.sum(realigned(x), 0) for x in a]),
     )
 
 
@@ -126,7 +180,10 @@ def layer_norm(
         return torch.addcmul(shift.unsqueeze(1), normed, gain.unsqueeze(1)), mean, rstd
 
     def reference() -> tuple[torch.Tensor, ...]:
-        parts = [torch.native_layer_norm(x, width, g, s, eps) for x, g, s in zip(z, gain, shift, strict=True)]
+        parts = [
+            torch.native_layer_norm(realigned(x), width, g, s, eps)
+            for x, g, s in zip(z, gain, shift, strict=True)
+        ]
         return tuple(torch.stack([p[i] for p in parts]) for i in range(3))
 
     return exact_or_reference(kind_of("layer_norm", z, gain, shift), batched, reference)
@@ -148,7 +205,7 @@ def layer_norm_backward(
     width = (z.shape[-1],)
     mask = [True, parameter_grads, parameter_grads]
     parts = [
-        _layer_norm_backward(g, x, width, m, r, w, b, mask)
+        _layer_norm_backward(realigned(g), realigned(x), width, realigned(m), realigned(r), w, b, mask)
         for g, x, m, r, w, b in zip(grad, z, mean, rstd, gain, shift, strict=True)
     ]
     d_z = torch.stack([p[0] for p in parts])

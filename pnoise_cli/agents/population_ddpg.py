@@ -170,10 +170,10 @@ def backward_blocks(
                 block_grads.gain.copy_(d_gain)
                 block_grads.shift.copy_(d_shift)
         if grads is not None:
-            grads[i].weight.copy_(batched.mm(grad.transpose(1, 2), x))
+            grads[i].weight.copy_(batched.mm(grad.transpose(1, 2), x, b_is_parameter=False))
             grads[i].bias.copy_(batched.column_sums(grad))
         if i:
-            grad = batched.mm(grad, block.weight)
+            grad = batched.mm(grad, block.weight, b_is_parameter=True)
     return grad
 
 
@@ -261,14 +261,21 @@ class PopulationDDPG:
             (slot_of(w_q, critic_base), slot_of(b_q, critic_base)),
         )
         self.n_l2 = first._n_l2
-        self.flat = {name: torch.stack([m._flat[name] for m in members]) for name in first._flat}
-        self.grad = {name: torch.zeros_like(self.flat[name]) for name in ("actor", "critic")}
+        # Rows 64-byte aligned, as the single run's flat buffers are (batched.ALIGNMENT).
+        self.flat = {name: batched.aligned_stack([m._flat[name] for m in members]) for name in first._flat}
+        self.grad = {
+            name: batched.aligned_empty(len(members), self.flat[name].shape[1]).zero_()
+            for name in ("actor", "critic")
+        }
         self.adams: dict[str, list[FlatAdam]] = {
             "actor": [m.actor_optimizer for m in members],
             "critic": [m.critic_optimizer for m in members],
         }
         moments = {
-            name: (torch.stack([a.exp_avg for a in adams]), torch.stack([a.exp_avg_sq for a in adams]))
+            name: (
+                batched.aligned_stack([a.exp_avg for a in adams]),
+                batched.aligned_stack([a.exp_avg_sq for a in adams]),
+            )
             for name, adams in self.adams.items()
         }
         for i, m in enumerate(members):
@@ -441,16 +448,22 @@ class PopulationDDPG:
 
     def actor_of(self, name: str, rows: torch.Tensor | None) -> ActorNet:
         """An actor network of the learners (``rows``; None: every member's, in place)."""
-        return self.actors[name] if rows is None else self.actor_net(self.flat[name].index_select(0, rows))
+        return (
+            self.actors[name] if rows is None else self.actor_net(batched.aligned_rows(self.flat[name], rows))
+        )
 
     def critic_of(self, name: str, rows: torch.Tensor | None) -> CriticNet:
         """A critic network of the learners (``rows``; None: every member's, in place)."""
-        return self.critics[name] if rows is None else self.critic_net(self.flat[name].index_select(0, rows))
+        return (
+            self.critics[name]
+            if rows is None
+            else self.critic_net(batched.aligned_rows(self.flat[name], rows))
+        )
 
     def gradient_rows(self, name: str, rows: torch.Tensor) -> torch.Tensor:
         """Where some learners' gradients go before ``adam_step`` copies them into their rows
         (every slot is written: no zeroing); when all learn, the rows themselves are used."""
-        return torch.empty(len(rows), self.grad[name].shape[1])
+        return batched.aligned_empty(len(rows), self.grad[name].shape[1])
 
     def critic_gradients(
         self,
@@ -468,11 +481,13 @@ class PopulationDDPG:
         hidden = forward_blocks(torch.cat([features, actions], dim=2), critic.joint, joint_saved)
         error = batched.linear(hidden, critic.weight, critic.bias).squeeze(-1) - target
         d_q = (error * (2.0 / error.shape[1])).unsqueeze(2)  # (S, B, 1)
-        grads.weight.copy_(batched.mm(d_q.transpose(1, 2), hidden))
+        grads.weight.copy_(batched.mm(d_q.transpose(1, 2), hidden, b_is_parameter=False))
         grads.bias.copy_(batched.column_sums(d_q))
-        grad = backward_blocks(batched.mm(d_q, critic.weight), critic.joint, joint_saved, grads.joint)
+        grad = backward_blocks(
+            batched.mm(d_q, critic.weight, b_is_parameter=True), critic.joint, joint_saved, grads.joint
+        )
         if critic.state:
-            d_features = batched.mm(grad, critic.joint[0].weight[:, :, : -self.act_dim])
+            d_features = batched.mm(grad, critic.joint[0].weight[:, :, : -self.act_dim], b_is_parameter=True)
             backward_blocks(d_features, critic.state, state_saved, grads.state)
         grads.flat[:, : self.n_l2].add_(critic.flat[:, : self.n_l2], alpha=self.config.critic_l2)
         return error
@@ -492,15 +507,17 @@ class PopulationDDPG:
         grad = backward_blocks(
             (critic.weight * (-1.0 / batch)).expand(-1, batch, -1), critic.joint, joint_saved, None
         )
-        d_pi = batched.mm(grad, critic.joint[0].weight[:, :, -self.act_dim :])
+        d_pi = batched.mm(grad, critic.joint[0].weight[:, :, -self.act_dim :], b_is_parameter=True)
         action_l2 = self.config.action_l2
         if action_l2:
             d_pi.add_(pi, alpha=2.0 * action_l2 / pi[0].numel())
         d_pre = d_pi.mul_(1.0 - pi * pi)  # tanh'
-        grads.weight.copy_(batched.mm(d_pre.transpose(1, 2), hidden))
+        grads.weight.copy_(batched.mm(d_pre.transpose(1, 2), hidden, b_is_parameter=False))
         grads.bias.copy_(batched.column_sums(d_pre))
         if actor.hidden:
-            backward_blocks(batched.mm(d_pre, actor.weight), actor.hidden, actor_saved, grads.hidden)
+            backward_blocks(
+                batched.mm(d_pre, actor.weight, b_is_parameter=True), actor.hidden, actor_saved, grads.hidden
+            )
         return q, pi
 
     def adam_step(

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from pnoise_cli.agents import batched
 from pnoise_cli.agents.ddpg import DDPGAgent
 from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.agents.population_ddpg import ActorNet, MemberDDPG, PopulationDDPG
@@ -129,7 +130,7 @@ class DQNLearner:
 class DDPGLearner:
     def __init__(self, members: list[MemberDDPG], policies: Sequence[nn.Module]) -> None:
         self.ddpg = PopulationDDPG(members)
-        rows = torch.zeros_like(self.ddpg.flat["actor"])
+        rows = batched.aligned_empty(*self.ddpg.flat["actor"].shape).zero_()
         self.acting = bind_acting(
             policies,
             members,
