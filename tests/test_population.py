@@ -136,6 +136,43 @@ def test_a_member_that_fails_fails_alone(db: Database) -> None:
     assert episode_rows(db, single.run_id) == episode_rows(db, population.members[2].run_id)
 
 
+def test_members_evaluate_side_by_side_and_one_that_fails_there_fails_alone(db: Database) -> None:
+    """The chain's evaluation after every episode runs for all members at once (one batched
+    forward per step, ``Population.evaluate``): the others still store their single runs'
+    episodes when one member's evaluation env breaks in mid-rollout."""
+    configs = [chain_config("param", seed=seed, episodes=10) for seed in range(3)]
+    population = Population(configs, db)
+    broken = population.members[0]
+    steps = {"n": 0}
+    real_step = broken.eval_env.step
+
+    def failing_step(action: Any) -> Any:
+        steps["n"] += 1
+        if steps["n"] == 45:  # the 3rd evaluation (19 steps each at n = 10)
+            raise RuntimeError("the eval env broke")
+        return real_step(action)
+
+    broken.eval_env.step = failing_step  # type: ignore[method-assign]
+    batched = {"calls": 0}
+    learner = population.learner
+    real_greedy = learner.greedy_actions
+
+    def counting(obs: Any) -> Any:
+        batched["calls"] += 1
+        return real_greedy(obs)
+
+    learner.greedy_actions = counting  # type: ignore[method-assign]
+    results = population.run()
+    assert [r.status for r in results] == ["failed", "finished", "finished"]
+    # 10 evaluations of 19 steps for the two that finish, all in the population's batched forward.
+    assert batched["calls"] == 10 * 19
+    with db.session() as session:
+        row = session.get(Run, broken.run_id)
+        assert row is not None and row.status == "failed" and row.error == "RuntimeError: the eval env broke"
+    for single, member in zip(single_runs(db, configs[1:]), population.members[1:], strict=True):
+        assert episode_rows(db, single.run_id) == episode_rows(db, member.run_id)
+
+
 @pytest.mark.parametrize("batched_layer_norm", [True, False])
 def test_batched_update_is_the_single_update_bit_for_bit(
     monkeypatch: pytest.MonkeyPatch, batched_layer_norm: bool

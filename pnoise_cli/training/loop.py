@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+from collections.abc import Generator
 from dataclasses import dataclass
 from functools import partial
 from typing import Any
@@ -46,7 +47,7 @@ import torch
 
 from pnoise_cli.agents.base import Agent
 from pnoise_cli.config.run_config import RunConfig
-from pnoise_cli.evaluation.rollout import rollout
+from pnoise_cli.evaluation.rollout import drive, rollout_steps
 from pnoise_cli.evaluation.solve import EpisodeOutcome, SolveRule, SolveTracker
 from pnoise_cli.evaluation.success import step_success
 from pnoise_cli.explorers.vector import env_slice
@@ -242,7 +243,7 @@ class Trainer:
         self.store_episode(fields, episode.trace)
         p = self.config.protocol
         if p.eval_every_episodes and self.train_episodes % p.eval_every_episodes == 0:
-            self.evaluate()
+            self.evaluate_after_episode()
         if p.checkpoint_every_episodes and self.train_episodes % p.checkpoint_every_episodes == 0:
             # Written once the vector step is over (``at_boundary``), where the state is whole.
             self._policy_checkpoint_due = True
@@ -334,13 +335,22 @@ class Trainer:
     def evaluate(self) -> list[bool]:
         """``eval_episodes`` noise-free rollouts in the evaluation env, each stored and judged by
         the solve rule; the tracker sees them as one block. Returns the solved flags."""
+        return drive(self.evaluation(), self.agent.eval_action)
+
+    def evaluate_after_episode(self) -> None:
+        """The evaluation due after a training episode (thesis 5.1.1); a population's member
+        leaves it to the population, which steps its members' evaluations side by side."""
+        self.evaluate()
+
+    def evaluation(self) -> Generator[Any, Any, list[bool]]:
+        """``evaluate`` as steps: yields each observation for the caller to answer with the
+        agent's ``eval_action`` (``rollout_steps``), returns the solved flags."""
         flags, returns = [], []
         for _ in range(self.config.protocol.eval_episodes):
             index = self.eval_episodes
             trace = self.recorder.new_trace("eval", index)
-            outcome = rollout(
+            outcome = yield from rollout_steps(
                 self.eval_env,
-                self.agent.eval_action,
                 self.agent.env_action,
                 seed=self.seeds.env + self.num_envs if index == 0 else None,
                 trace=trace,

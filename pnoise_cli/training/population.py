@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Generator, Sequence
 from typing import Any
 
 import numpy as np
@@ -43,6 +43,7 @@ from torch import nn
 from pnoise_cli.config import memory
 from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.errors import UsageError
+from pnoise_cli.evaluation.rollout import drive
 from pnoise_cli.explorers.param_noise import VectorParamNoise
 from pnoise_cli.registry import ENVS, EXPLORERS, env_key
 from pnoise_cli.training.loop import INTERRUPTED, Trainer, TrainResult, run_error
@@ -60,6 +61,8 @@ POPULATION_AGENTS = ("dqn", "ddpg")
 #: The families whose agent is the population's DQN or DDPG (Atari's DQN is the CNN agent, Fetch's
 #: DDPG the goal agent).
 POPULATION_FAMILIES = {"dqn": ("chain",), "ddpg": ("dense", "sparse")}
+#: A member's evaluation as steps (``Trainer.evaluation``): yields observations, takes actions.
+Evaluation = Generator[Any, Any, list[bool]]
 #: Seconds between calls of ``Population.on_heartbeat`` (the sweep beats its cells' claims there).
 HEARTBEAT_SECONDS = 5.0
 
@@ -149,6 +152,7 @@ class MemberTrainer(Trainer):
         self.action: Any = None
         self.transition: tuple[Any, ...] = ()
         self.result: TrainResult | None = None
+        self.evaluation_due: Evaluation | None = None
         # Fixed for the run (parameter noise perturbs its copy in place): looked up once.
         self.policy = self.acting_policy()
 
@@ -194,11 +198,27 @@ class MemberTrainer(Trainer):
 
     def after_update(self) -> bool:
         """The rest of the vector step and of the loop's turn; False once the run is done."""
+        self.after_update_to_evaluation()
+        if self.evaluation_due is not None:
+            drive(self.evaluation_due, self.agent.eval_action)
+            self.evaluation_due = None
+        return self.after_evaluation()
+
+    def after_update_to_evaluation(self) -> None:
+        """``after_update`` up to the evaluation due after a training episode, which it leaves in
+        ``evaluation_due`` (not started) for the population to step."""
         (over,) = self.transition
         self.explorer.after_step(self.vector_steps)
         self.after_env_step()
         if over:
             self.finish_episode(0)
+
+    def evaluate_after_episode(self) -> None:
+        self.evaluation_due = self.evaluation()
+
+    def after_evaluation(self) -> bool:
+        """The rest of ``after_update``; False once the run is done."""
+        (over,) = self.transition
         if not self.budget_left():
             self.end("finished", None)
             return False
@@ -273,14 +293,50 @@ class Population:
                 learners.append(m.position)  # in member order, as ``running`` is
         for i, losses in self.learner.update(learners).items():
             self.members[i].last_losses = losses
-        still = []
+        evaluating = []
         for m in alive:
+            if self.guard(m, m.after_update_to_evaluation) and m.evaluation_due is not None:
+                evaluating.append(m)
+        if evaluating:
+            self.evaluate(evaluating)
+        return [m for m in alive if m.result is None and self.guard(m, m.after_evaluation)]
+
+    def evaluate(self, members: list[MemberTrainer]) -> None:
+        """The members' due evaluations (``Trainer.evaluation``) stepped side by side: at each
+        step one batched forward gives every member's noise-free action (its ``eval_action``
+        takes it, as ``act_with`` takes the acting network's), and each member's rollout steps
+        its own evaluation env. The chain evaluates after every training episode, and all its
+        episodes have N + 9 steps, so the members' evaluations fall on the same env step."""
+        asking: dict[int, tuple[Evaluation, Any]] = {}  # position -> (its steps, the obs asked)
+        for m in members:
+            assert m.evaluation_due is not None
+            steps, m.evaluation_due = m.evaluation_due, None
+            self.advance(m, steps, None, asking)
+        while asking:
+            # Members not evaluating fill their rows with their training observation.
+            rows = [asking[m.position][1] if m.position in asking else m.obs[0] for m in self.members]
+            actions = self.learner.greedy_actions(np.stack(rows))
+            for position, (steps, obs) in list(asking.items()):
+                m = self.members[position]
+                m.member.acting = (m.agent.policy, actions[position])
+                self.advance(m, steps, obs, asking)
+
+    def advance(
+        self, member: MemberTrainer, steps: Evaluation, obs: Any, asking: dict[int, tuple[Evaluation, Any]]
+    ) -> None:
+        """One step of ``member``'s evaluation: its answer to ``obs`` (None: the start); it stays
+        in ``asking`` while it asks for actions. If it raises, the member alone ends failed."""
+
+        def work() -> None:
             try:
-                if m.after_update():
-                    still.append(m)
-            except Exception as exc:
-                self.fail(m, exc)
-        return still
+                asked = steps.send(None if obs is None else member.agent.eval_action(obs))
+            except StopIteration:
+                asking.pop(member.position, None)
+            else:
+                asking[member.position] = (steps, asked)
+
+        if not self.guard(member, work):
+            asking.pop(member.position, None)
 
     def guard(self, member: MemberTrainer, work: Callable[[], object]) -> bool:
         """Run ``work`` for ``member``; if it raises, the member alone ends failed. False when

@@ -57,6 +57,9 @@ class Learner(Protocol):
     def actions(self, obs: np.ndarray) -> list[Any]:
         """Every member's action under its acting network, on its observation (row of ``obs``)."""
 
+    def greedy_actions(self, obs: np.ndarray) -> list[Any]:
+        """Every member's noise-free action (its own policy's, as ``eval_action``), on its row."""
+
     def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
         """The updates of the members that drew batches; the losses of those that report them."""
 
@@ -114,6 +117,9 @@ class DQNLearner:
         obs_t = torch.from_numpy(obs)
         return self.acting.pick(lambda net: self.q.greedy(net, obs_t))
 
+    def greedy_actions(self, obs: np.ndarray) -> list[Any]:
+        return self.q.greedy(self.q.q_net, torch.from_numpy(obs))
+
     def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
         losses = self.q.update(learners)
         if losses is None:
@@ -142,6 +148,9 @@ class DDPGLearner:
 
     def actions(self, obs: np.ndarray) -> list[Any]:
         return self.acting.pick(lambda net: self.ddpg.actions(net, obs))
+
+    def greedy_actions(self, obs: np.ndarray) -> list[Any]:
+        return list(self.ddpg.actions(self.ddpg.actors["actor"], obs))
 
     def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
         return self.ddpg.update(learners)
