@@ -433,7 +433,7 @@ def test_console_script_exits_2_without_traceback(tmp_path: Path) -> None:
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [
         "error: unknown agent 'nope'; choose one of:"
-        " dqn, bootstrapped-dqn, ddpg, dqn-policy-head, her, her-baselines"
+        " dqn, bootstrapped-dqn, ddpg, dqn-policy-head, her, her-baselines, her-reference"
     ]
     assert not (tmp_path / "x.db").exists()
 

@@ -458,6 +458,24 @@ def test_her_baselines_is_the_reference_schedule() -> None:
     assert (DDPGConfig().gradient_steps_per_train, DDPGConfig().target_update) == (1, "update")
 
 
+def test_her_reference_has_the_reference_networks_and_exploration() -> None:
+    """``her-reference``: the baselines schedule, 3 x 256 networks, and with eps-gaussian the
+    reference's 30 % random actions and N(0, 0.2^2); ``--set`` still wins, and other explorers
+    (and ``her``) keep their own defaults."""
+    from pnoise_cli.registry import resolve_config
+
+    config = resolve_config("her-reference", "eps-gaussian", "FetchPush-v4", {}, 0)
+    assert config.agent.actor_hidden_sizes == config.agent.critic_hidden_sizes == [256, 256, 256]
+    assert (config.agent.gradient_steps_per_train, config.agent.batch_size) == (40, 256)
+    assert (config.explorer.eps, config.explorer.sigma) == (0.3, 0.2)
+    overridden = resolve_config("her-reference", "eps-gaussian", "FetchPush-v4", {}, 0, {"explorer.eps": 0.1})
+    assert (overridden.explorer.eps, overridden.explorer.sigma) == (0.1, 0.2)
+    her = resolve_config("her", "eps-gaussian", "FetchPush-v4", {}, 0)
+    assert (her.explorer.eps, her.explorer.sigma) == (0.2, 0.1)  # Table 5.4
+    param = resolve_config("her-reference", "param", "FetchPush-v4", {}, 0)
+    assert param.explorer.eps == 0.0
+
+
 def test_her_targets_stay_inside_the_return_range() -> None:
     """Goal tasks: rewards -1/0, so clip_return keeps every TD target in [-1/(1 - gamma), 0]."""
     config = GoalDDPGConfig()

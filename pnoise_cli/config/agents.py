@@ -304,3 +304,16 @@ class HERBaselinesConfig(HERConfig):
     gradient_steps_per_train: int = 40
     target_update: str = "cycle"
     tau: float = 0.05
+
+
+@dataclass
+class HERReferenceConfig(HERBaselinesConfig):
+    """``her-baselines`` with the HER reference's networks too: 3 x 256 ReLU layers for actor and
+    critic (openai/baselines ``her``, experiment/config.py: hidden 256, layers 3); LayerNorm, the
+    action penalty and the return clip stay as in ``her``. With these networks and the
+    reference's exploration (``AgentSpec.explorer_defaults``) FetchPush learns here, where Table
+    5.4's 3 x 64 and 20 % / N(0, 0.1^2) stayed at the base rate for 300 000 steps
+    (docs/results/fetch.md)."""
+
+    actor_hidden_sizes: list[int] = field(default_factory=lambda: [256, 256, 256])
+    critic_hidden_sizes: list[int] = field(default_factory=lambda: [256, 256, 256])

@@ -15,6 +15,7 @@ from pnoise_cli.config.agents import (
     GoalDDPGConfig,
     HERBaselinesConfig,
     HERConfig,
+    HERReferenceConfig,
 )
 from pnoise_cli.registry.specs import AgentSpec
 
@@ -68,5 +69,15 @@ AGENTS: dict[str, AgentSpec] = {
         HERBaselinesConfig,
         GoalDDPGAgent,
         families=("fetch",),
+    ),
+    "her-reference": AgentSpec(
+        "her-reference",
+        "her-baselines with the reference's 3x256 nets; eps-gaussian explores as the reference (30 %, 0.2)",
+        "continuous",
+        HERReferenceConfig,
+        GoalDDPGAgent,
+        families=("fetch",),
+        # openai/baselines her (experiment/config.py): random_eps 0.3, noise_eps 0.2.
+        explorer_defaults={"eps-gaussian": {"eps": 0.3, "sigma": 0.2}},
     ),
 }

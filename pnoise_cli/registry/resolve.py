@@ -184,6 +184,8 @@ def default_config(
         explorer=explorer_config(explorer, env_entry.family),
         protocol=protocol_config(env_entry.family),
     )
+    for name, value in AGENTS[agent].explorer_defaults.get(explorer, {}).items():
+        setattr(config.explorer, name, value)
     if episodes is not None:
         config.protocol.episodes = episodes
     if steps is not None:

@@ -95,3 +95,6 @@ class AgentSpec:
     family_variants: Mapping[str, tuple[type, Callable[..., Agent]]] = field(default_factory=dict)
     #: the only env families the agent runs on; empty: every family of its action kind
     families: tuple[str, ...] = ()
+    #: explorer -> settings this agent's runs give it before any ``--set`` (a preset that
+    #: reproduces a reference's exploration too, e.g. ``her-reference``'s 30 % random actions)
+    explorer_defaults: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
