@@ -111,6 +111,11 @@ def test_mixed_explorers_and_budgets_members_that_stop_leave_the_others_running(
     for single, member in zip(singles, population.members, strict=True):
         assert episode_rows(db, single.run_id) == episode_rows(db, member.run_id)
         assert torch.equal(single.agent._flat["q_net"], member.agent._flat["q_net"])
+    # Rebuilt as members stopped (after 8 and 11 episodes): the last learner held only the
+    # 14-episode member; the stopped ones took their tensors and replay along as their own.
+    assert population.active == [population.members[1]] and len(population.learner.q.members) == 1
+    for stopped in (population.members[0], population.members[2]):
+        assert stopped.agent._flat["q_net"]._base is None and stopped.agent.replay.obs.base is None
 
 
 def test_a_member_that_fails_fails_alone(db: Database) -> None:
@@ -136,7 +141,11 @@ def test_a_member_that_fails_fails_alone(db: Database) -> None:
     assert episode_rows(db, single.run_id) == episode_rows(db, population.members[2].run_id)
 
 
-def test_members_evaluate_side_by_side_and_one_that_fails_there_fails_alone(db: Database) -> None:
+def test_members_evaluate_side_by_side_and_one_that_fails_there_fails_alone(
+    db: Database, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from pnoise_cli.training.population_learners import DQNLearner
+
     """The chain's evaluation after every episode runs for all members at once (one batched
     forward per step, ``Population.evaluate``): the others still store their single runs'
     episodes when one member's evaluation env breaks in mid-rollout."""
@@ -154,14 +163,13 @@ def test_members_evaluate_side_by_side_and_one_that_fails_there_fails_alone(db: 
 
     broken.eval_env.step = failing_step  # type: ignore[method-assign]
     batched = {"calls": 0}
-    learner = population.learner
-    real_greedy = learner.greedy_actions
+    real_greedy = DQNLearner.greedy_actions
 
-    def counting(obs: Any) -> Any:
+    def counting(learner: DQNLearner, obs: Any) -> Any:
         batched["calls"] += 1
-        return real_greedy(obs)
+        return real_greedy(learner, obs)
 
-    learner.greedy_actions = counting  # type: ignore[method-assign]
+    monkeypatch.setattr(DQNLearner, "greedy_actions", counting)  # the learner is rebuilt as members stop
     results = population.run()
     assert [r.status for r in results] == ["failed", "finished", "finished"]
     # 10 evaluations of 19 steps for the two that finish, all in the population's batched forward.
@@ -308,12 +316,17 @@ def test_batched_layer_norm_backward_is_the_per_member_kernel_bit_for_bit() -> N
     if lanes is None:
         pytest.skip("torch's CPU kernel width is unknown here: the per-member path is used")
     rng = torch.Generator().manual_seed(1)
-    # Rows of one vector only (H = lanes, the chain's 2x16 on AVX512); wider ones keep the
-    # per-member calls.
-    assert not batched_layer_norm_exact(5, 32, 2 * lanes)
-    width = lanes
-    for members, batch in [(16, 32), (3, 7), (5, 64), (1, 32)]:
-        assert batched_layer_norm_exact(members, batch, width)
+    assert not batched_layer_norm_exact(5, 32, lanes + 1)  # not whole vectors: per member
+    # Rows of one vector (the chain's 2x16 on AVX512) are exact; rows of several (16 units on
+    # AVX2's 8 lanes) are where this machine's kernel adds them in the order reproduced, which
+    # the check at start decides; wherever it says so, they must be exact on every input.
+    assert batched_layer_norm_exact(16, 32, lanes)
+    shapes = [
+        (m, b, w) for w in (lanes, 2 * lanes, 4 * lanes) for m, b in [(16, 32), (3, 7), (5, 64), (1, 32)]
+    ]
+    for members, batch, width in shapes:
+        if not batched_layer_norm_exact(members, batch, width):
+            continue
         for _ in range(50):
             z = torch.randn(members, batch, width, generator=rng) * 4
             gain = 1 + 0.5 * torch.randn(members, width, generator=rng)

@@ -447,10 +447,11 @@ def batched_layer_norm_backward(
     kernel's (aten/src/ATen/native/cpu/layer_norm_kernel.cpp, ``layer_norm_backward_frame``,
     float32, its multiply-adds contracted to FMAs, which ``torch.addcmul`` is too):
 
-    - per row, ds = sum_j dy x gain and db = sum_j dy gain, the butterfly of ``vec_reduce_all``
-      over the ``lanes`` of the row's one vector (H = ``lanes``: the chain's 2x16 networks on
-      AVX512; a wider row's chunks are accumulated in an order not reproduced here, so it
-      keeps the per-member calls);
+    - per row, ds = sum_j dy x gain and db = sum_j dy gain: the row's vectors of ``lanes``
+      added in order, then the butterfly of ``vec_reduce_all`` over the lanes (H a multiple of
+      ``lanes``: the chain's 2x16 networks are one vector per row on AVX512 and two on AVX2,
+      where this order was found exact too, 2026-12-18; wherever the check below finds it is
+      not, the per-member calls run);
     - b = fma(db, mean, -ds) a^3 / H, c = fma(-b, mean, -db a / H) and
       dz = fma(b, z, a dy gain) + c, with a = 1/std;
     - dgain_j and dshift_j: fma-accumulated over the rows in order, dy fma(a, z, -a mean): the
@@ -461,8 +462,11 @@ def batched_layer_norm_backward(
     checks this machine's kernel); ``grad``, ``z``: (S, B, H); ``mean``, ``rstd``: (S, B, 1)."""
     s, n, h = z.shape
     g = gain.unsqueeze(1)
-    assert h == lanes, "one vector per row: the case reproduced (and checked) here"
-    acc = torch.stack((grad * z * g, grad * g))  # ds's and db's terms, (2, S, B, H)
+    assert h % lanes == 0, "whole vectors per row: the case reproduced (and checked) here"
+    terms = torch.stack((grad * z * g, grad * g))  # ds's and db's terms, (2, S, B, H)
+    acc = terms[..., :lanes]
+    for start in range(lanes, h, lanes):  # the row's vectors added in order, then the butterfly
+        acc = acc + terms[..., start : start + lanes]
     width = lanes
     while width > 1:
         width //= 2
@@ -513,9 +517,9 @@ def batched_layer_norm_exact(members: int, batch: int, width: int, trials: int =
 
 
 def _check_exact(members: int, batch: int, width: int, trials: int) -> bool:
-    if kernel_lanes() != width:
+    lanes = kernel_lanes()
+    if lanes is None or width % lanes:
         return False
-    lanes = width
     rng = torch.Generator().manual_seed(0)
     for _ in range(trials):
         z = torch.randn(members, batch, width, generator=rng) * 3

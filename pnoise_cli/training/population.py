@@ -262,6 +262,9 @@ class Population:
             store = self.create_store(config, tag, population_record(configs, i, first_run))
             first_run = first_run if first_run is not None else store.run_id
             self.members.append(MemberTrainer(config, db, store, i))
+        #: The members in ``learner`` (each at its ``position``): all of them, then, where the
+        #: learner compacts, those still running.
+        self.active = list(self.members)
         self.learner = learner_for([m.member for m in self.members], [m.policy for m in self.members])
         self.stop = DeferredStop()
         self.on_heartbeat: Callable[[], None] | None = None
@@ -273,9 +276,10 @@ class Population:
         return create_member_store(self.db, config, tag=tag, population=population)
 
     def actions(self) -> list[Any]:
-        """Every member's action under its acting network (finished members' too: one batched
-        forward of all K costs what one of the running ones would)."""
-        return self.learner.actions(np.concatenate([m.obs for m in self.members]))
+        """Every active member's action under its acting network (stopped members' too where
+        the learner keeps them: one batched forward of all K costs what one of the running
+        ones would)."""
+        return self.learner.actions(np.concatenate([m.obs for m in self.active]))
 
     def step(self, running: list[MemberTrainer]) -> list[MemberTrainer]:
         """One env step of every running member; returns those still running."""
@@ -292,14 +296,28 @@ class Population:
             if learns:
                 learners.append(m.position)  # in member order, as ``running`` is
         for i, losses in self.learner.update(learners).items():
-            self.members[i].last_losses = losses
+            self.active[i].last_losses = losses
         evaluating = []
         for m in alive:
             if self.guard(m, m.after_update_to_evaluation) and m.evaluation_due is not None:
                 evaluating.append(m)
         if evaluating:
             self.evaluate(evaluating)
-        return [m for m in alive if m.result is None and self.guard(m, m.after_evaluation)]
+        still = [m for m in alive if m.result is None and self.guard(m, m.after_evaluation)]
+        if self.learner.COMPACTS and still and len(still) < len(self.active):
+            self.compact(still)
+        return still
+
+    def compact(self, running: list[MemberTrainer]) -> None:
+        """Rebuild the learner for the ``running`` members only (each keeps its values, in the
+        same order); the stopped ones take their tensors along as their own."""
+        stopped = [m for m in self.active if m.result is not None]
+        for m in stopped:
+            self.learner.detach(m.position, m.policy)
+        for position, m in enumerate(running):
+            m.position = position
+        self.active = running
+        self.learner = learner_for([m.member for m in running], [m.policy for m in running])
 
     def evaluate(self, members: list[MemberTrainer]) -> None:
         """The members' due evaluations (``Trainer.evaluation``) stepped side by side: at each
@@ -314,10 +332,10 @@ class Population:
             self.advance(m, steps, None, asking)
         while asking:
             # Members not evaluating fill their rows with their training observation.
-            rows = [asking[m.position][1] if m.position in asking else m.obs[0] for m in self.members]
+            rows = [asking[m.position][1] if m.position in asking else m.obs[0] for m in self.active]
             actions = self.learner.greedy_actions(np.stack(rows))
             for position, (steps, obs) in list(asking.items()):
-                m = self.members[position]
+                m = self.active[position]
                 m.member.acting = (m.agent.policy, actions[position])
                 self.advance(m, steps, obs, asking)
 

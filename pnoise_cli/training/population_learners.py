@@ -15,8 +15,9 @@ from torch import nn
 from pnoise_cli.agents import batched
 from pnoise_cli.agents.ddpg import DDPGAgent
 from pnoise_cli.agents.dqn import DQNAgent
+from pnoise_cli.agents.flat import bind_keeping_values
 from pnoise_cli.agents.population_ddpg import ActorNet, MemberDDPG, PopulationDDPG
-from pnoise_cli.agents.population_dqn import MemberDQN, Net, PopulationQ
+from pnoise_cli.agents.population_dqn import MemberDQN, Net, PopulationQ, PopulationReplay, flat_adam
 
 
 class Member(Protocol):
@@ -54,6 +55,8 @@ def adopt(agent: Any) -> MemberDQN | MemberDDPG:
 
 
 class Learner(Protocol):
+    COMPACTS: bool  # whether it is rebuilt for the running members when one stops
+
     def actions(self, obs: np.ndarray) -> list[Any]:
         """Every member's action under its acting network, on its observation (row of ``obs``)."""
 
@@ -62,6 +65,10 @@ class Learner(Protocol):
 
     def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
         """The updates of the members that drew batches; the losses of those that report them."""
+
+    def detach(self, index: int, policy: nn.Module) -> None:
+        """Member ``index`` (acting with ``policy``) leaves: what it holds of the batched tensors
+        becomes its own, as its single run's, so the population can be rebuilt without it."""
 
 
 def learner_for(members: Sequence[Any], policies: Sequence[nn.Module]) -> Learner:
@@ -106,6 +113,12 @@ def bind_acting(
 
 
 class DQNLearner:
+    #: Rebuilt for the members still running whenever one stops (``Population.compact``): on the
+    #: chain members stop when solved, at very different episodes, and a batched computation
+    #: over stopped members' rows (or a gather of the running ones' at every step) made a
+    #: population slower than its single runs (measured at n = 20: 0.79x their CPU time).
+    COMPACTS = True
+
     def __init__(self, members: list[MemberDQN], policies: Sequence[nn.Module]) -> None:
         self.q = PopulationQ(members)
         rows = torch.zeros_like(self.q.params)
@@ -119,6 +132,19 @@ class DQNLearner:
 
     def greedy_actions(self, obs: np.ndarray) -> list[Any]:
         return self.q.greedy(self.q.q_net, torch.from_numpy(obs))
+
+    def detach(self, index: int, policy: nn.Module) -> None:
+        member = self.q.members[index]
+        adam = flat_adam(member)
+        member._flat = {name: flat.clone() for name, flat in member._flat.items()}
+        member._grad = member._grad.clone()
+        adam.param, adam.grad = member._flat["q_net"], member._grad
+        adam.exp_avg, adam.exp_avg_sq = adam.exp_avg.clone(), adam.exp_avg_sq.clone()
+        member._bind()
+        for name in PopulationReplay.FIELDS:
+            setattr(member.replay, name, getattr(member.replay, name).copy())
+        if policy is not member.policy:  # parameter noise's copy, bound to the acting rows
+            bind_keeping_values(policy, member._names, torch.empty_like(member._flat["q_net"]))
 
     def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
         losses = self.q.update(learners)
@@ -134,6 +160,10 @@ class DQNLearner:
 
 
 class DDPGLearner:
+    #: Members with the same budget stop together; with a replay of 10^5-10^6 transitions per
+    #: member a rebuild would copy it, so the population keeps its rows to the end.
+    COMPACTS = False
+
     def __init__(self, members: list[MemberDDPG], policies: Sequence[nn.Module]) -> None:
         self.ddpg = PopulationDDPG(members)
         rows = batched.aligned_empty(*self.ddpg.flat["actor"].shape).zero_()
@@ -151,6 +181,9 @@ class DDPGLearner:
 
     def greedy_actions(self, obs: np.ndarray) -> list[Any]:
         return list(self.ddpg.actions(self.ddpg.actors["actor"], obs))
+
+    def detach(self, index: int, policy: nn.Module) -> None:
+        raise NotImplementedError("a DDPG population keeps its members to the end (COMPACTS)")
 
     def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
         return self.ddpg.update(learners)
