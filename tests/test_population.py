@@ -118,20 +118,25 @@ def test_mixed_explorers_and_budgets_members_that_stop_leave_the_others_running(
         assert stopped.agent._flat["q_net"]._base is None and stopped.agent.replay.obs.base is None
 
 
+def break_at(env: Any, call: int, message: str) -> None:
+    """Make ``env.step`` raise ``RuntimeError(message)`` at its ``call``-th call."""
+    calls = {"n": 0}
+    real_step = env.step
+
+    def failing_step(action: Any) -> Any:
+        calls["n"] += 1
+        if calls["n"] == call:
+            raise RuntimeError(message)
+        return real_step(action)
+
+    env.step = failing_step
+
+
 def test_a_member_that_fails_fails_alone(db: Database) -> None:
     configs = [chain_config("param", seed=seed, episodes=10) for seed in range(3)]
     population = Population(configs, db)
     broken = population.members[1]
-    steps = {"n": 0}
-    real_step = broken.env.step
-
-    def failing_step(action: Any) -> Any:
-        steps["n"] += 1
-        if steps["n"] == 60:
-            raise RuntimeError("the env broke")
-        return real_step(action)
-
-    broken.env.step = failing_step  # type: ignore[method-assign]
+    break_at(broken.env, 60, "the env broke")
     results = population.run()
     assert [r.status for r in results] == ["finished", "failed", "finished"]
     with db.session() as session:
@@ -144,24 +149,15 @@ def test_a_member_that_fails_fails_alone(db: Database) -> None:
 def test_members_evaluate_side_by_side_and_one_that_fails_there_fails_alone(
     db: Database, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from pnoise_cli.training.population_learners import DQNLearner
-
     """The chain's evaluation after every episode runs for all members at once (one batched
     forward per step, ``Population.evaluate``): the others still store their single runs'
     episodes when one member's evaluation env breaks in mid-rollout."""
+    from pnoise_cli.training.population_learners import DQNLearner
+
     configs = [chain_config("param", seed=seed, episodes=10) for seed in range(3)]
     population = Population(configs, db)
     broken = population.members[0]
-    steps = {"n": 0}
-    real_step = broken.eval_env.step
-
-    def failing_step(action: Any) -> Any:
-        steps["n"] += 1
-        if steps["n"] == 45:  # the 3rd evaluation (19 steps each at n = 10)
-            raise RuntimeError("the eval env broke")
-        return real_step(action)
-
-    broken.eval_env.step = failing_step  # type: ignore[method-assign]
+    break_at(broken.eval_env, 45, "the eval env broke")  # in its 3rd evaluation (19 steps each at n = 10)
     batched = {"calls": 0}
     real_greedy = DQNLearner.greedy_actions
 
