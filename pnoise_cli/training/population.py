@@ -43,7 +43,6 @@ from torch import nn
 from pnoise_cli.config import memory
 from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.errors import UsageError
-from pnoise_cli.evaluation.rollout import drive
 from pnoise_cli.explorers.param_noise import VectorParamNoise
 from pnoise_cli.registry import ENVS, EXPLORERS, env_key
 from pnoise_cli.training.loop import INTERRUPTED, Trainer, TrainResult, run_error
@@ -196,17 +195,9 @@ class MemberTrainer(Trainer):
         self.obs = np.asarray(next_obs)[None]
         self.transition = (over,)
 
-    def after_update(self) -> bool:
-        """The rest of the vector step and of the loop's turn; False once the run is done."""
-        self.after_update_to_evaluation()
-        if self.evaluation_due is not None:
-            drive(self.evaluation_due, self.agent.eval_action)
-            self.evaluation_due = None
-        return self.after_evaluation()
-
     def after_update_to_evaluation(self) -> None:
-        """``after_update`` up to the evaluation due after a training episode, which it leaves in
-        ``evaluation_due`` (not started) for the population to step."""
+        """The rest of the vector step up to the evaluation due after a training episode, which
+        it leaves in ``evaluation_due`` (not started) for the population to step."""
         (over,) = self.transition
         self.explorer.after_step(self.vector_steps)
         self.after_env_step()
@@ -217,7 +208,7 @@ class MemberTrainer(Trainer):
         self.evaluation_due = self.evaluation()
 
     def after_evaluation(self) -> bool:
-        """The rest of ``after_update``; False once the run is done."""
+        """The rest of the loop's turn after the evaluation; False once the run is done."""
         (over,) = self.transition
         if not self.budget_left():
             self.end("finished", None)
