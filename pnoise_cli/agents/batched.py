@@ -59,7 +59,7 @@ ALIGNMENT = 64
 
 
 def _padded(width: int, dtype: torch.dtype) -> int:
-    per_row = ALIGNMENT // torch.empty((), dtype=dtype).element_size()
+    per_row = ALIGNMENT // dtype.itemsize
     return -(-width // per_row) * per_row
 
 
