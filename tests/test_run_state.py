@@ -252,6 +252,9 @@ class Run:
 
     def start(self, seed: int) -> None:
         obs, _ = self.envs.reset(seed=seed)
+        # Seeded as the loop seeds its first evaluation; never reset, a goal env's RNG would be
+        # made from OS entropy at the first evaluation, in the original and the fresh run alike.
+        self.eval_env.reset(seed=seed + self.envs.num_envs)
         self.counters = {"obs": obs, "global_step": 0, "vector_steps": 0, "episodes": 0, "started": 0}
         for k in range(self.envs.num_envs):
             self.start_episode(k)
@@ -295,8 +298,14 @@ class Run:
                     c["episodes"] += 1
                     self.start_episode(k)
                 if eval_at is not None and c["global_step"] == eval_at:
-                    outcome = rollout(self.eval_env, self.agent.eval_action, self.agent.env_action, seed=None)
-                    record.append(("eval", outcome.episode_return, outcome.length))
+                    seen: list[Any] = []  # every observation: a return alone rarely tells two goals apart
+
+                    def act(observation: Any, seen: list[Any] = seen) -> Any:
+                        seen.append(observation)
+                        return self.agent.eval_action(observation)
+
+                    outcome = rollout(self.eval_env, act, self.agent.env_action, seed=None)
+                    record.append(("eval", outcome.episode_return, outcome.length, seen))
             c["obs"] = next_obs
         return record
 
