@@ -486,6 +486,19 @@ def test_her_targets_stay_inside_the_return_range() -> None:
     assert (GoalDDPGConfig().action_l2, DDPGConfig().action_l2) == (1.0, 0.0)
 
 
+def test_on_fetch_only_her_takes_the_action_penalty_and_both_clip_the_return() -> None:
+    """``her`` keeps the HER reference's penalty; ``ddpg`` on Fetch is the thesis' DDPG without
+    it (it cost parameter noise on Reach, docs/results/fetch.md); both clip their targets."""
+    penalties = {}
+    for agent in ("ddpg", "her", "her-baselines", "her-reference"):
+        config = resolve_config(agent, "param", "FetchReach-v4", {}, 0)
+        assert config.agent.target_range() == pytest.approx((-50.0, 0.0)), agent
+        penalties[agent] = config.agent.action_l2
+    assert penalties == {"ddpg": 0.0, "her": 1.0, "her-baselines": 1.0, "her-reference": 1.0}
+    on = resolve_config("ddpg", "param", "FetchReach-v4", {}, 0, {"agent.action_l2": 1.0})
+    assert on.agent.action_l2 == 1.0
+
+
 def test_critic_l2_is_on_hidden_weights_only() -> None:
     # Against autograd on the explicit term 0.5 * l2 * sum over hidden weights of ||w||^2 (lr 0).
     agent = random_agent(critic_learning_rate=0.0)

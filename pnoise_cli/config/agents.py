@@ -284,6 +284,18 @@ class GoalDDPGConfig(DDPGConfig):
 
 
 @dataclass
+class FetchDDPGConfig(GoalDDPGConfig):
+    """``ddpg`` on Fetch (thesis 5.4's DDPG: the goal agent without relabelling). As the thesis'
+    DDPG (5.3.2) it has no action penalty (``action_l2 = 0``); the return clip stays, since the
+    rewards are still -1 / 0. Measured on FetchReach, DDPG + parameter noise at 150 000 steps,
+    seeds 0-2 (docs/results/fetch.md): final success 0.2, 1.0, 0.7 with the penalty, 0.9, 1.0,
+    1.0 without (the cost is measured, its mechanism is not). With HER (``her``) the penalty
+    stays on, as in the reference, where Reach and Push learn with it."""
+
+    action_l2: float = 0.0
+
+
+@dataclass
 class HERConfig(GoalDDPGConfig):
     """DDPG + Hindsight Experience Replay (Andrychowicz et al. 2017; thesis 2.3.4, 5.4): the
     "future" strategy with ratio 4:1, rewards recomputed with the env's ``compute_reward``."""

@@ -12,7 +12,7 @@ from pnoise_cli.config.agents import (
     AtariDQNConfig,
     DDPGConfig,
     DQNConfig,
-    GoalDDPGConfig,
+    FetchDDPGConfig,
     HERBaselinesConfig,
     HERConfig,
     HERReferenceConfig,
@@ -43,8 +43,8 @@ AGENTS: dict[str, AgentSpec] = {
         DDPGConfig,
         DDPGAgent,
         # On Fetch, the same goal-conditioned agent as `her` without relabelling (thesis 5.4's
-        # "DDPG"): Table 5.4's setup, replay_strategy "none".
-        family_variants={"fetch": (GoalDDPGConfig, GoalDDPGAgent)},
+        # "DDPG"): Table 5.4's setup, replay_strategy "none", no action penalty.
+        family_variants={"fetch": (FetchDDPGConfig, GoalDDPGAgent)},
     ),
     "dqn-policy-head": AgentSpec(
         "dqn-policy-head",
