@@ -87,6 +87,12 @@ def test_a_name_is_registered_once() -> None:
             "--set explorer.sigma_init=-1.0 is out of range: the initial perturbation scale must be > 0",
         ),
         (
+            "param",
+            "alpha=0.99",  # eq. 4.7 turned around: sigma would move away from delta
+            "--set explorer.alpha=0.99 is out of range: the adaptation factor alpha (eq. 4.7) must be "
+            ">= 1 (1: sigma stays fixed)",
+        ),
+        (
             "param-eps",
             "explorer.eps=1.5",
             "--set explorer.eps=1.5 is out of range: eps is a probability, in [0, 1]",

@@ -178,6 +178,16 @@ def test_sigma_direction(delta: float, direction: str) -> None:
     assert explorer.sigma == pytest.approx(expected, rel=1e-12)
 
 
+def test_alpha_one_keeps_sigma_fixed_while_the_distance_is_still_measured() -> None:
+    """The non-adaptive ablation: alpha = 1 is accepted and leaves sigma where it started."""
+    env, agent, explorer = build(**{"explorer.alpha": 1.0})
+    fill_replay(agent, env)
+    sigma0 = explorer.sigma
+    for step in range(1, 201):
+        explorer.after_step(step)
+    assert explorer.sigma == sigma0 and explorer.last_distance is not None
+
+
 def test_no_adaptation_before_the_replay_holds_a_batch() -> None:
     _, _, explorer = build()
     sigma0 = explorer.sigma

@@ -64,7 +64,12 @@ class ParamNoiseConfig:
             {
                 "sigma_init": (self.sigma_init > 0, "the initial perturbation scale must be > 0"),
                 "adapt_interval": (self.adapt_interval >= 1, "T_adapt must be >= 1 env step"),
-                "alpha": (self.alpha > 0, "the adaptation factor alpha (eq. 4.7) must be > 0"),
+                # alpha < 1 would turn eq. 4.7 around (shrink sigma while d <= delta), moving
+                # sigma away from its target; alpha = 1 keeps sigma fixed (a non-adaptive ablation).
+                "alpha": (
+                    self.alpha >= 1,
+                    "the adaptation factor alpha (eq. 4.7) must be >= 1 (1: sigma stays fixed)",
+                ),
                 "delta": (self.delta is None or self.delta > 0, "the distance threshold must be > 0 or null"),
                 "delta_eps": (0 < self.delta_eps <= 1, "the eps of eq. 4.11 must be in (0, 1]"),
                 "action_sigma": (self.action_sigma > 0, "the matched action-noise std must be > 0"),
