@@ -132,6 +132,7 @@ BAD_INPUTS = [
     (["sweep", "--agent", "dqn,ppo"], "unknown agent 'ppo'"),
     (["sweep", "--env-kwarg", "n=10,,"], "malformed --env-kwarg n= '10,,'"),
     (["sweep", "--seeds", "0"], "--seeds must be >= 1"),
+    (["sweep", "--population", "0"], "--population must be >= 1, got 0"),
     (["sweep", "--env-kwarg", "n=10", "--env-kwarg", "n=12"], "--env-kwarg n is given twice"),
     (["eval", "999"], "no run with id 999"),
     (["eval", "2"], "run 2 has no checkpoint"),
@@ -163,6 +164,7 @@ def test_bad_input_is_one_line_exit_2_and_leaves_the_database_untouched(stored: 
     assert message in lines[0]
     assert lines[0].startswith("error:")
     assert "Traceback" not in result.output
+    assert not result.stdout.strip(), "refused before anything is printed"
     assert snapshot(stored.parent) == before
 
 

@@ -86,13 +86,19 @@ def report(
     passed = True
     with open_database(db, create=False, read_only=True) as database, database.session() as session:
         check_filter_names(session, filters)
-        show(render_summary(database_summary(session)))
+        summary = render_summary(database_summary(session))
         try:
+            # What can fail (a folder that cannot be written, nothing to save) before anything
+            # is printed: a refusal is its one line, not a summary followed by an error.
+            path = None
             if out is not None:
                 path = write_html(session, database.data_dir, out, filters, fields, reading=reading)
-                stdout.print(f"report written to {path}", markup=False, highlight=False, soft_wrap=True)
             if baseline_file is not None:
                 write_baseline(session, baseline_file, filters, fields)
+            show(summary)
+            if path is not None:
+                stdout.print(f"report written to {path}", markup=False, highlight=False, soft_wrap=True)
+            if baseline_file is not None:
                 stdout.print(
                     f"baseline saved to {save_baseline}", markup=False, highlight=False, soft_wrap=True
                 )

@@ -98,6 +98,8 @@ def sweep(
     check_seeds(first_seed, seeds)
     if jobs < 1:
         raise UsageError(f"--jobs must be >= 1, got {jobs}")
+    if population < 1:  # before the grid is read: nothing printed, nothing opened
+        raise UsageError(f"--population must be >= 1, got {population}")
     check_backend(on, address, jobs)
     if population != 1 and on is Backend.ray:
         raise UsageError("--population runs on --on local only (so far)")
