@@ -1,0 +1,133 @@
+"""How often each explorer's behaviour moves the block, from one stored FetchPush policy.
+
+    python docs/results/scripts/push_exploration.py DB RUN_ID [--episodes 200] [--seed 0]
+
+HER learns Push from the episodes in which the block moves (thesis 5.4.2: "it always learns
+something from each interaction with the block"). This rolls out the run's latest checkpoint
+under several behaviour policies, the same policy for all, and prints per explorer: the share of
+episodes in which the block moved more than 1 cm, the mean distance it moved, the success rate,
+and the RMS action distance of the behaviour from pi(s) on the states visited (what parameter
+noise's delta measures, thesis eq. 4.8, in the normalized action space). The explorers:
+
+- none: pi(s) itself;
+- param x m: the run's perturbation (its stored sigma; ``--set``-free: eps = 0) with sigma
+  scaled by m, one perturbation per episode as in training;
+- eps-gaussian e/s: with probability e a uniform random action, else pi(s) + N(0, s^2).
+
+Nothing is written to the database.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
+
+from pnoise_cli.evaluation.evaluate_run import explorer_action, load_checkpoint
+from pnoise_cli.registry import (
+    ENVS,
+    Seeds,
+    build_agent,
+    build_explorer,
+    config_from_dict,
+    explorer_config,
+    make_env,
+)
+from pnoise_cli.training.checkpoint import checked_checkpoint_file
+from storage.db import open_database
+from storage.run_store import get_run, latest_checkpoint
+
+MOVED = 0.01  # metres: more than the block's jitter when untouched
+
+
+def behaviours(config: Any, agent: Any, seeds: Seeds, state: dict[str, Any]) -> dict[str, Any]:
+    """name -> explorer (None: pi itself)."""
+    family = ENVS[config.env.id].family
+    out: dict[str, Any] = {"none": None}
+    if config.explorer_name == "param":
+        for scale in (1, 2, 4):
+            param = replace(config.explorer, eps=0.0)
+            explorer = build_explorer(replace(config, explorer=param), agent, seeds, 1)
+            explorer.load_state_dict(state["explorer"])
+            inner: Any = getattr(explorer, "explorer", explorer)  # the warm-up wrapper, if any
+            inner.sigma *= scale
+            out[f"param x{scale} (sigma {inner.sigma:.3f})"] = explorer
+    for eps, sigma in ((0.2, 0.1), (0.3, 0.2), (0.0, 0.2)):
+        settings = replace(explorer_config("eps-gaussian", family), eps=eps, sigma=sigma)
+        other = replace(config, explorer_name="eps-gaussian", explorer=settings)
+        out[f"eps-gaussian {eps}/{sigma}"] = build_explorer(other, agent, seeds, 1)
+    return out
+
+
+def roll(env: Any, agent: Any, explorer: Any, episodes: int, seed: int) -> dict[str, float]:
+    moved, distances, successes, action_gaps = 0, [], 0, []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed if i == 0 else None)
+        start = np.asarray(obs["achieved_goal"]).copy()
+        if explorer is not None:
+            agent.on_episode_start()
+            explorer.on_env_episode_start(0, i)
+        done, info = False, {}
+        while not done:
+            greedy = np.asarray(agent.eval_action(obs))
+            action = greedy if explorer is None else np.asarray(explorer_action(explorer, obs))
+            action_gaps.append(float(np.mean((np.clip(action, -1, 1) - greedy) ** 2)))
+            obs, _, terminated, truncated, info = env.step(agent.env_action(action))
+            done = bool(terminated or truncated)
+        distance = float(np.linalg.norm(np.asarray(obs["achieved_goal"]) - start))
+        distances.append(distance)
+        moved += distance > MOVED
+        successes += bool(info.get("is_success", False))
+    return {
+        "moved": moved / episodes,
+        "distance": float(np.mean(distances)),
+        "success": successes / episodes,
+        "rms_gap": float(np.sqrt(np.mean(action_gaps))),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("db")
+    parser.add_argument("run_id", type=int)
+    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    with open_database(args.db, create=False, read_only=True) as db:
+        run = get_run(db, args.run_id)
+        checkpoint = latest_checkpoint(db, args.run_id)
+        if run is None or checkpoint is None:
+            sys.exit(f"run {args.run_id} has no checkpoint in {args.db}")
+        path = checked_checkpoint_file(db, args.run_id, checkpoint)
+        config = config_from_dict(run.config)
+    state = load_checkpoint(args.run_id, path)
+    seeds = Seeds.from_seed(args.seed + 7_000_001)
+    env = make_env(config)
+    agent = build_agent(config, env, seeds)
+    agent.load_state_dict(state["agent"])
+    print(
+        f"run {args.run_id} ({run.agent}+{run.explorer} {run.env_id} seed {run.seed}), checkpoint at step "
+        f"{checkpoint.step}, {args.episodes} episodes per behaviour"
+    )
+    print("| behaviour | block moved > 1 cm | mean block distance (m) | success | RMS action gap from pi |")
+    print("|---|---:|---:|---:|---:|")
+    for name, explorer in behaviours(config, agent, seeds, state).items():
+        r = roll(env, agent, explorer, args.episodes, args.seed)
+        print(
+            f"| {name} | {r['moved']:.2f} | {r['distance']:.3f} | {r['success']:.2f} | {r['rms_gap']:.3f} |"
+        )
+    env.close()
+
+
+if __name__ == "__main__":
+    main()
