@@ -1,6 +1,11 @@
 """How often each explorer's behaviour moves the block, from one stored FetchPush policy.
 
     python docs/results/scripts/push_exploration.py DB RUN_ID [--episodes 200] [--seed 0]
+        [--resume-file PATH]
+
+The policy is the run's latest policy checkpoint (the final one), or, with ``--resume-file``, the
+agent and sigma of a resume checkpoint of the run (``runs/<id>/resume-<step>.pt`` in its data
+folder: the run keeps only its newest one, so copy one aside to read it later).
 
 HER learns Push from the episodes in which the block moves (thesis 5.4.2: "it always learns
 something from each interaction with the block"). This rolls out the run's latest checkpoint
@@ -10,8 +15,8 @@ and the RMS action distance of the behaviour from pi(s) on the states visited (w
 noise's delta measures, thesis eq. 4.8, in the normalized action space). The explorers:
 
 - none: pi(s) itself;
-- param x m: the run's perturbation (its stored sigma; ``--set``-free: eps = 0) with sigma
-  scaled by m, one perturbation per episode as in training;
+- param x m: the run's perturbation (its stored sigma; eps = 0) with sigma scaled by m, one
+  perturbation per episode as in training;
 - eps-gaussian e/s: with probability e a uniform random action, else pi(s) + N(0, s^2).
 
 Nothing is written to the database.
@@ -39,25 +44,27 @@ from pnoise_cli.registry import (
     config_from_dict,
     explorer_config,
     make_env,
+    solve_rule,
 )
-from pnoise_cli.training.checkpoint import checked_checkpoint_file
+from pnoise_cli.training import run_state
+from pnoise_cli.training.checkpoint import checked_checkpoint_file, load_resume_point
+from pnoise_cli.training.loop import num_envs_of
 from storage.db import open_database
 from storage.run_store import get_run, latest_checkpoint
 
 MOVED = 0.01  # metres: more than the block's jitter when untouched
 
 
-def behaviours(config: Any, agent: Any, seeds: Seeds, state: dict[str, Any]) -> dict[str, Any]:
+def behaviours(config: Any, agent: Any, seeds: Seeds, sigma: float | None) -> dict[str, Any]:
     """name -> explorer (None: pi itself)."""
     family = ENVS[config.env.id].family
     out: dict[str, Any] = {"none": None}
-    if config.explorer_name == "param":
+    if sigma is not None:
         for scale in (1, 2, 4):
             param = replace(config.explorer, eps=0.0)
             explorer = build_explorer(replace(config, explorer=param), agent, seeds, 1)
-            explorer.load_state_dict(state["explorer"])
             inner: Any = getattr(explorer, "explorer", explorer)  # the warm-up wrapper, if any
-            inner.sigma *= scale
+            inner.sigma = sigma * scale
             out[f"param x{scale} (sigma {inner.sigma:.3f})"] = explorer
     for eps, sigma in ((0.2, 0.1), (0.3, 0.2), (0.0, 0.2)):
         settings = replace(explorer_config("eps-gaussian", family), eps=eps, sigma=sigma)
@@ -101,32 +108,57 @@ def main() -> None:
     parser.add_argument("run_id", type=int)
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resume-file", help="a resume checkpoint of the run, read instead")
     args = parser.parse_args()
     torch.set_num_threads(1)
     with open_database(args.db, create=False, read_only=True) as db:
         run = get_run(db, args.run_id)
         checkpoint = latest_checkpoint(db, args.run_id)
-        if run is None or checkpoint is None:
-            sys.exit(f"run {args.run_id} has no checkpoint in {args.db}")
-        path = checked_checkpoint_file(db, args.run_id, checkpoint)
+        if run is None or (checkpoint is None and args.resume_file is None):
+            sys.exit(f"run {args.run_id} has no policy checkpoint in {args.db}")
         config = config_from_dict(run.config)
-    state = load_checkpoint(args.run_id, path)
-    seeds = Seeds.from_seed(args.seed + 7_000_001)
+        path = None if args.resume_file else checked_checkpoint_file(db, args.run_id, checkpoint)
     env = make_env(config)
-    agent = build_agent(config, env, seeds)
-    agent.load_state_dict(state["agent"])
+    if args.resume_file:
+        agent, sigma, step = from_resume_file(config, env, Path(args.resume_file))
+    else:
+        assert checkpoint is not None and path is not None
+        state = load_checkpoint(args.run_id, path)
+        agent = build_agent(config, env, Seeds.from_seed(config.seed))
+        agent.load_state_dict(state["agent"])
+        sigma = state["explorer"].get("sigma") if config.explorer_name == "param" else None
+        step = checkpoint.step
+    seeds = Seeds.from_seed(args.seed + 7_000_001)  # the behaviours' own streams
     print(
-        f"run {args.run_id} ({run.agent}+{run.explorer} {run.env_id} seed {run.seed}), checkpoint at step "
-        f"{checkpoint.step}, {args.episodes} episodes per behaviour"
+        f"run {args.run_id} ({run.agent}+{run.explorer} {run.env_id} seed {run.seed}), policy at step "
+        f"{step}, {args.episodes} episodes per behaviour"
     )
     print("| behaviour | block moved > 1 cm | mean block distance (m) | success | RMS action gap from pi |")
     print("|---|---:|---:|---:|---:|")
-    for name, explorer in behaviours(config, agent, seeds, state).items():
+    for name, explorer in behaviours(config, agent, seeds, sigma).items():
         r = roll(env, agent, explorer, args.episodes, args.seed)
-        print(
-            f"| {name} | {r['moved']:.2f} | {r['distance']:.3f} | {r['success']:.2f} | {r['rms_gap']:.3f} |"
-        )
+        cells = f"{r['moved']:.2f} | {r['distance']:.3f} | {r['success']:.2f} | {r['rms_gap']:.3f}"
+        print(f"| {name} | {cells} |")
     env.close()
+
+
+def from_resume_file(config: Any, env: Any, path: Path) -> tuple[Any, float | None, int]:
+    """The agent and sigma a resume checkpoint holds: the run's parts built as the Trainer builds
+    them, then restored (training/loop.py ``Trainer.parts`` / ``restore_state``)."""
+    state = load_resume_point(path)
+    seeds = Seeds.from_seed(config.seed)
+    agent = build_agent(config, env, seeds)
+    explorer = build_explorer(config, agent, seeds, num_envs_of(config))
+    rule = solve_rule(config)
+    parts = {
+        "agent": agent,
+        "explorer": explorer,
+        "tracker": rule.tracker() if rule else None,
+        "seeds": seeds,
+    }
+    run_state.restore(parts, state["parts"])
+    inner: Any = getattr(explorer, "explorer", explorer)
+    return agent, getattr(inner, "sigma", None), int(state["step"])
 
 
 if __name__ == "__main__":
