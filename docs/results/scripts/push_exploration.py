@@ -16,7 +16,8 @@ noise's delta measures, thesis eq. 4.8, in the normalized action space). The exp
 
 - none: pi(s) itself;
 - param x m: the run's perturbation (its stored sigma; eps = 0) with sigma scaled by m, one
-  perturbation per episode as in training;
+  perturbation per episode as in training; where the run also took random actions, its own
+  behaviour too (param x1 + eps);
 - eps-gaussian e/s: with probability e a uniform random action, else pi(s) + N(0, s^2).
 
 Nothing is written to the database.
@@ -66,6 +67,11 @@ def behaviours(config: Any, agent: Any, seeds: Seeds, sigma: float | None) -> di
             inner: Any = getattr(explorer, "explorer", explorer)  # the warm-up wrapper, if any
             inner.sigma = sigma * scale
             out[f"param x{scale} (sigma {inner.sigma:.3f})"] = explorer
+        if config.explorer.eps > 0:  # the run's own behaviour: the perturbation plus random actions
+            explorer = build_explorer(config, agent, seeds, 1)
+            inner = getattr(explorer, "explorer", explorer)
+            inner.sigma = sigma
+            out[f"param x1 + eps {config.explorer.eps} (the run's)"] = explorer
     for eps, sigma in ((0.2, 0.1), (0.3, 0.2), (0.0, 0.2)):
         settings = replace(explorer_config("eps-gaussian", family), eps=eps, sigma=sigma)
         other = replace(config, explorer_name="eps-gaussian", explorer=settings)
