@@ -20,6 +20,9 @@ noise's delta measures, thesis eq. 4.8, in the normalized action space). The exp
   behaviour too (param x1 + eps);
 - eps-gaussian e/s: with probability e a uniform random action, else pi(s) + N(0, s^2).
 
+``--param-sigma S [--param-eps E]`` adds the param rows to a run that explored otherwise (sigma S,
+and the row with random actions where E > 0): both kinds of exploration on one policy.
+
 Nothing is written to the database.
 """
 
@@ -56,8 +59,17 @@ from storage.run_store import get_run, latest_checkpoint
 MOVED = 0.01  # metres: more than the block's jitter when untouched
 
 
-def behaviours(config: Any, agent: Any, seeds: Seeds, sigma: float | None) -> dict[str, Any]:
-    """name -> explorer (None: pi itself)."""
+def as_param_run(config: Any, eps: float) -> Any:
+    """``config`` with the family's parameter-noise explorer (random-action probability ``eps``):
+    to perturb the policy of a run that explored otherwise."""
+    settings = replace(explorer_config("param", ENVS[config.env.id].family), eps=eps)
+    return replace(config, explorer_name="param", explorer=settings)
+
+
+def behaviours(
+    config: Any, agent: Any, seeds: Seeds, sigma: float | None, own: bool = True
+) -> dict[str, Any]:
+    """name -> explorer (None: pi itself); ``own``: the param rows are the run's own explorer."""
     family = ENVS[config.env.id].family
     out: dict[str, Any] = {"none": None}
     if sigma is not None:
@@ -71,7 +83,7 @@ def behaviours(config: Any, agent: Any, seeds: Seeds, sigma: float | None) -> di
             explorer = build_explorer(config, agent, seeds, 1)
             inner = getattr(explorer, "explorer", explorer)
             inner.sigma = sigma
-            out[f"param x1 + eps {config.explorer.eps} (the run's)"] = explorer
+            out[f"param x1 + eps {config.explorer.eps}" + (" (the run's)" if own else "")] = explorer
     for eps, sigma in ((0.2, 0.1), (0.3, 0.2), (0.0, 0.2)):
         settings = replace(explorer_config("eps-gaussian", family), eps=eps, sigma=sigma)
         other = replace(config, explorer_name="eps-gaussian", explorer=settings)
@@ -115,6 +127,15 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resume-file", help="a resume checkpoint of the run, read instead")
+    parser.add_argument(
+        "--param-sigma",
+        type=float,
+        help="perturb with this sigma (x1, x2, x4) although the run did not: the same exploration on"
+        " another run's policy",
+    )
+    parser.add_argument(
+        "--param-eps", type=float, default=0.0, help="with --param-sigma: random actions on top, as a row too"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     with open_database(args.db, create=False, read_only=True) as db:
@@ -134,6 +155,8 @@ def main() -> None:
         agent.load_state_dict(state["agent"])
         sigma = state["explorer"].get("sigma") if config.explorer_name == "param" else None
         step = checkpoint.step
+    if args.param_sigma is not None:
+        config, sigma = as_param_run(config, args.param_eps), args.param_sigma
     seeds = Seeds.from_seed(args.seed + 7_000_001)  # the behaviours' own streams
     print(
         f"run {args.run_id} ({run.agent}+{run.explorer} {run.env_id} seed {run.seed}), policy at step "
@@ -141,7 +164,7 @@ def main() -> None:
     )
     print("| behaviour | block moved > 1 cm | mean block distance (m) | success | RMS action gap from pi |")
     print("|---|---:|---:|---:|---:|")
-    for name, explorer in behaviours(config, agent, seeds, sigma).items():
+    for name, explorer in behaviours(config, agent, seeds, sigma, own=args.param_sigma is None).items():
         r = roll(env, agent, explorer, args.episodes, args.seed)
         cells = f"{r['moved']:.2f} | {r['distance']:.3f} | {r['success']:.2f} | {r['rms_gap']:.3f}"
         print(f"| {name} | {cells} |")
