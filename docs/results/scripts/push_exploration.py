@@ -59,18 +59,17 @@ from storage.run_store import get_run, latest_checkpoint
 MOVED = 0.01  # metres: more than the block's jitter when untouched
 
 
-def as_param_run(config: Any, eps: float) -> Any:
-    """``config`` with the family's parameter-noise explorer (random-action probability ``eps``):
-    to perturb the policy of a run that explored otherwise."""
-    settings = replace(explorer_config("param", ENVS[config.env.id].family), eps=eps)
-    return replace(config, explorer_name="param", explorer=settings)
+def with_explorer(config: Any, name: str, **settings: float) -> Any:
+    """``config`` with the family's ``name`` explorer, ``settings`` changed: another behaviour
+    on the same policy."""
+    explorer = replace(explorer_config(name, ENVS[config.env.id].family), **settings)
+    return replace(config, explorer_name=name, explorer=explorer)
 
 
 def behaviours(
     config: Any, agent: Any, seeds: Seeds, sigma: float | None, own: bool = True
 ) -> dict[str, Any]:
     """name -> explorer (None: pi itself); ``own``: the param rows are the run's own explorer."""
-    family = ENVS[config.env.id].family
     out: dict[str, Any] = {"none": None}
     if sigma is not None:
         for scale in (1, 2, 4):
@@ -85,8 +84,7 @@ def behaviours(
             inner.sigma = sigma
             out[f"param x1 + eps {config.explorer.eps}" + (" (the run's)" if own else "")] = explorer
     for eps, sigma in ((0.2, 0.1), (0.3, 0.2), (0.0, 0.2)):
-        settings = replace(explorer_config("eps-gaussian", family), eps=eps, sigma=sigma)
-        other = replace(config, explorer_name="eps-gaussian", explorer=settings)
+        other = with_explorer(config, "eps-gaussian", eps=eps, sigma=sigma)
         out[f"eps-gaussian {eps}/{sigma}"] = build_explorer(other, agent, seeds, 1)
     return out
 
@@ -156,7 +154,7 @@ def main() -> None:
         sigma = state["explorer"].get("sigma") if config.explorer_name == "param" else None
         step = checkpoint.step
     if args.param_sigma is not None:
-        config, sigma = as_param_run(config, args.param_eps), args.param_sigma
+        config, sigma = with_explorer(config, "param", eps=args.param_eps), args.param_sigma
     seeds = Seeds.from_seed(args.seed + 7_000_001)  # the behaviours' own streams
     print(
         f"run {args.run_id} ({run.agent}+{run.explorer} {run.env_id} seed {run.seed}), policy at step "
