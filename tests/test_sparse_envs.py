@@ -160,6 +160,42 @@ def test_double_pendulum_observation_and_base_actuation() -> None:
     assert elbow.model.actuator_trnid[0, 0] == elbow.model.joint("elbow").id
 
 
+def test_double_pendulum_keeps_box2d_speed_limit() -> None:
+    """box2d's rotation limit (pi/2 per 0.01 s step) holds per link: without it, this smooth
+    random policy (seed 25) spun the links up until MuJoCo diverged at step 402 and reset the
+    state under the agent."""
+    import mujoco
+
+    from envs.sparse.double_pendulum import MAX_ANGULAR_SPEED
+
+    assert round(MAX_ANGULAR_SPEED, 2) == 157.08  # 0.5 pi / 0.01 s
+    env = gym.make("SparseDoublePendulum-v0")
+    pend = env.unwrapped
+    warn = mujoco.mjtWarning
+    unstable = (warn.mjWARN_BADQACC, warn.mjWARN_BADQVEL, warn.mjWARN_BADQPOS)
+    rng = np.random.default_rng(25)
+    w1, w2 = rng.normal(size=(6, 8)), rng.normal(size=8)
+    obs, _ = env.reset(seed=25)
+    fastest = 0.0
+    for _ in range(500):
+        action = 50 * np.tanh(np.tanh(obs @ w1) @ w2 * 3)
+        obs, *_ = env.step(np.array([action], dtype=np.float32))
+        fastest = max(fastest, float(np.abs(obs[[2, 5]]).max()))  # absolute angular velocities
+        assert sum(pend.data.warning[w].number for w in unstable) == 0
+    assert MAX_ANGULAR_SPEED - 1 < fastest <= MAX_ANGULAR_SPEED + 1e-9  # it reached the limit, not beyond
+
+
+def test_double_pendulum_speed_limit_scales_absolute_velocities() -> None:
+    pend = make("SparseDoublePendulum-v0").unwrapped
+    pend.set_state(np.zeros(2), np.array([300.0, -100.0]))  # w1 = 300, w2 = 200 (absolute)
+    pend.limit_angular_speed()
+    limit = 0.5 * np.pi / 0.01
+    np.testing.assert_allclose(pend.data.qvel, [limit, 0.0], rtol=1e-12, atol=1e-9)
+    pend.set_state(np.zeros(2), np.array([-20.0, 5.0]))  # under the limit: untouched
+    pend.limit_angular_speed()
+    np.testing.assert_array_equal(pend.data.qvel, [-20.0, 5.0])
+
+
 # -- SparseHalfCheetah ------------------------------------------------------------------------------
 @pytest.mark.parametrize(("x", "paid"), [(6.0, True), (5.2, True), (4.0, False), (0.0, False)])
 def test_half_cheetah_pays_past_5m(x: float, paid: bool) -> None:

@@ -15,6 +15,13 @@ two 1 m links of 0.5 kg under a fixed pivot, gravity 10, 0.02 s control period.
   (0, 2 * link length) above the pivot, else 0 (VIME: ``dist < 1``). No termination.
   ``info["is_success"]`` is set exactly when the reward is 1. (rllab computes the tip x with a
   mirrored sign, ``x - L sin(a2)``; the true tip position is used here.)
+- Speed limit (box2d's ``b2_maxRotation``): box2d never turns a body by more than pi/2 in one
+  world step, so in rllab's 0.01 s steps no link spins faster than 157 rad/s. Full torque held
+  for a few seconds spins the links up to that, and MuJoCo, which has no such limit, went on to
+  diverge (|w| ~ 1e20, "the simulation is unstable") in 2 of 100 episodes of random smooth
+  policies; it then resets the state silently, after the agent has seen the diverged
+  observation. So each 0.01 s step scales a link's absolute angular velocity down to the limit,
+  as box2d's solver does.
 """
 
 from __future__ import annotations
@@ -32,6 +39,8 @@ LINK_LENGTH = 1.0
 TIP_DISTANCE = 1.0
 FRAME_SKIP = 2  # rllab: frame_skip 2 of 0.01 s box2d steps
 RESET_STD = np.array([0.1, 0.1, 0.01, 0.01])  # a1, a2, w1, w2
+# box2d's b2_maxRotation (0.5 pi per world step) over rllab's 0.01 s step: rad/s per link.
+MAX_ANGULAR_SPEED = 0.5 * np.pi / 0.01
 # Any: MujocoEnv annotates default_camera_config as dict[str, float], but its renderer takes arrays too.
 CAMERA: dict[str, Any] = {
     "distance": 7.0,
@@ -96,6 +105,22 @@ class SparseDoublePendulumEnv(MujocoEnv, utils.EzPickle):
             self.render()
         info = {"is_success": bool(success), "tip_distance": dist}
         return self._get_obs(), float(success), False, False, info
+
+    def _step_mujoco_simulation(self, ctrl: np.ndarray, n_frames: int) -> None:
+        """MujocoEnv's stepping, one 0.01 s step at a time with box2d's speed limit after each."""
+        self.data.ctrl[:] = ctrl
+        for _ in range(n_frames):
+            mujoco.mj_step(self.model, self.data)
+            self.limit_angular_speed()
+        mujoco.mj_rnePostConstraint(self.model, self.data)
+
+    def limit_angular_speed(self) -> None:
+        """Scale each link's absolute angular velocity to at most MAX_ANGULAR_SPEED (box2d's
+        b2Island::Solve: ``if rotation^2 > maxRotation^2: w *= maxRotation / |rotation|``)."""
+        v1, v2 = self.data.qvel
+        w1, w2 = v1, v1 + v2  # absolute: the elbow's joint velocity is relative to link 1
+        w1, w2 = (w * min(1.0, MAX_ANGULAR_SPEED / abs(w)) if w else w for w in (w1, w2))
+        self.data.qvel[:] = (w1, w2 - w1)
 
     def reset_model(self) -> np.ndarray:
         a1, a2, w1, w2 = self.np_random.normal(size=4) * RESET_STD
