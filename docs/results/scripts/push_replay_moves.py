@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -40,8 +41,7 @@ STEP_MOVED = 0.001  # metres per step: a transition that pushed the block
 
 
 def episode_table(db: str, run_id: int, resume_file: Path) -> dict[str, np.ndarray]:
-    """Per stored episode, in slot order: its length, whether and how far the block moved, how
-    many of its transitions moved it, and whether it ended at the goal."""
+    """The table of ``replay_table`` for the replay of run ``run_id``'s resume checkpoint."""
     with open_database(db, create=False, read_only=True) as handle:
         run = get_run(handle, run_id)
         if run is None:
@@ -50,10 +50,16 @@ def episode_table(db: str, run_id: int, resume_file: Path) -> dict[str, np.ndarr
     env = make_env(config)
     agent, _sigma, _step = from_resume_file(config, env, resume_file)
     env.close()
-    replay = agent.replay
-    n = replay.stored_episodes
-    if n >= replay.max_episodes:
+    if agent.replay.stored_episodes >= agent.replay.max_episodes:
         sys.exit(f"{resume_file}: the replay has wrapped; its slots are no longer in episode order")
+    return replay_table(agent.replay)
+
+
+def replay_table(replay: Any) -> dict[str, np.ndarray]:
+    """Per stored episode of a FetchPush goal replay that has not wrapped, in slot order: its
+    length, whether and how far the block moved, how many of its transitions moved it, whether it
+    ended at the goal, the gripper's path and reach."""
+    n = replay.stored_episodes
     achieved = replay.achieved[:n]  # (E, T + 1, goal_dim): the block's position (Push's achieved goal)
     lengths = replay.lengths[:n]
     steps = np.arange(achieved.shape[1])[None, :]
@@ -74,6 +80,36 @@ def episode_table(db: str, run_id: int, resume_file: Path) -> dict[str, np.ndarr
     }
 
 
+def print_windows(tables: dict[str, dict[str, np.ndarray]], window: int, start_at: int = 0) -> None:
+    """The markdown table per window of env steps (from ``start_at``), then one line per run."""
+    names = list(tables)
+    header = " | ".join(f"{n}: moved / moving steps / success / gripper path / reach (m)" for n in names)
+    print(f"| env steps | {header} |")
+    print("|---|" + "---:|" * len(names))
+    ends = {n: np.cumsum(t["length"]) for n, t in tables.items()}
+    last = max(int(e[-1]) for e in ends.values())
+    for start in range(start_at, last, window):
+        cells = []
+        for n in names:
+            t, end = tables[n], ends[n]
+            rows = (end > start) & (end <= start + window)
+            if not rows.any():
+                cells.append("-")
+                continue
+            moved = t["moved"][rows].mean()
+            moving = t["moving_steps"][rows].sum() / t["length"][rows].sum()
+            travel, reach = t["gripper_travel"][rows].mean(), t["gripper_reach"][rows].mean()
+            success = t["success"][rows].mean()
+            cells.append(f"{moved:.3f} / {moving:.4f} / {success:.3f} / {travel:.2f} / {reach:.2f}")
+        print(f"| {start // 1000}-{(start + window) // 1000}k | " + " | ".join(cells) + " |")
+    for n in names:
+        t = tables[n]
+        print(
+            f"{n}: {len(t['length'])} episodes, {t['length'].sum()} steps; block moved in "
+            f"{t['moved'].mean():.3f} of them, {t['moving_steps'].sum()} moving transitions"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -90,32 +126,7 @@ def main() -> None:
         if not (name and db and resume):
             sys.exit(f"expected NAME=DB:RESUME_FILE, got {spec!r}")
         tables[name] = episode_table(db, args.run_id, Path(resume))
-    names = list(tables)
-    header = " | ".join(f"{n}: moved / moving steps / success / gripper path / reach (m)" for n in names)
-    print(f"| env steps | {header} |")
-    print("|---|" + "---:|" * len(names))
-    ends = {n: np.cumsum(t["length"]) for n, t in tables.items()}
-    last = max(int(e[-1]) for e in ends.values())
-    for start in range(0, last, args.window):
-        cells = []
-        for n in names:
-            t, end = tables[n], ends[n]
-            rows = (end > start) & (end <= start + args.window)
-            if not rows.any():
-                cells.append("-")
-                continue
-            moved = t["moved"][rows].mean()
-            moving = t["moving_steps"][rows].sum() / t["length"][rows].sum()
-            travel, reach = t["gripper_travel"][rows].mean(), t["gripper_reach"][rows].mean()
-            success = t["success"][rows].mean()
-            cells.append(f"{moved:.3f} / {moving:.4f} / {success:.3f} / {travel:.2f} / {reach:.2f}")
-        print(f"| {start // 1000}-{(start + args.window) // 1000}k | " + " | ".join(cells) + " |")
-    for n in names:
-        t = tables[n]
-        print(
-            f"{n}: {len(t['length'])} episodes, {t['length'].sum()} steps; block moved in "
-            f"{t['moved'].mean():.3f} of them, {t['moving_steps'].sum()} moving transitions"
-        )
+    print_windows(tables, args.window)
 
 
 if __name__ == "__main__":
