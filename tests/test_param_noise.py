@@ -229,3 +229,62 @@ def test_param_eps_keeps_a_small_eps_greedy() -> None:
     explorer.on_episode_start(0)
     obs, _ = env.reset(seed=0)
     assert {explorer.select_action(obs) for _ in range(50)} == {0, 1}
+
+
+# -- calibrate: the first measurement searches sigma so the distance starts at delta ------------
+def test_calibration_finds_the_sigma_whose_distance_is_delta() -> None:
+    """On the chain sigma_init = 0.01 gives a KL of ~1e-6 against delta = 0.0513 (eq. 4.11), which
+    eq. 4.7 alone needs thousands of steps to close; the search closes it at the first measurement."""
+    env, agent, explorer = build(**{"explorer.calibrate": True})
+    fill_replay(agent, env)
+    start = explorer.sigma
+    explorer.after_step(50)
+    assert explorer.calibrated
+    assert explorer.sigma > 4 * start  # far beyond one step of eq. 4.7 (x1.01)
+    states = agent.replay.sample_states(32)
+    distances = [explorer.measure(states) for _ in range(20)]
+    # A fresh perturbation per measurement: the distance is noisy, its median sits near delta.
+    assert explorer.delta / 2 < float(np.median(distances)) < 2 * explorer.delta
+
+
+def test_calibration_happens_once_then_eq_4_7_goes_on() -> None:
+    env, agent, explorer = build(**{"explorer.calibrate": True})
+    fill_replay(agent, env)
+    explorer.after_step(50)
+    found = explorer.sigma
+    explorer.after_step(100)
+    one_step = (pytest.approx(found * 1.01, rel=1e-12), pytest.approx(found / 1.01, rel=1e-12))
+    assert explorer.sigma in one_step
+
+
+def test_without_calibration_the_first_measurement_is_one_step_of_eq_4_7() -> None:
+    env, agent, explorer = build()
+    assert explorer.calibrated  # nothing to search for
+    fill_replay(agent, env)
+    sigma0 = explorer.sigma
+    explorer.after_step(50)
+    one_step = (pytest.approx(sigma0 * 1.01, rel=1e-12), pytest.approx(sigma0 / 1.01, rel=1e-12))
+    assert explorer.sigma in one_step
+
+
+def test_calibration_waits_for_states_and_survives_a_checkpoint() -> None:
+    env, agent, explorer = build(**{"explorer.calibrate": True})
+    explorer.after_step(50)  # an empty replay: nothing measured, nothing searched yet
+    assert not explorer.calibrated and explorer.sigma == explorer.config.sigma_init
+    assert explorer.state_dict()["calibrated"] is False
+    fill_replay(agent, env)
+    explorer.after_step(100)
+    state = explorer.state_dict()
+    _, _, fresh = build(**{"explorer.calibrate": True})
+    fresh.load_state_dict(state)
+    assert fresh.calibrated and fresh.sigma == explorer.sigma
+
+
+def test_calibrate_off_keeps_the_config_hash_of_runs_stored_before_it_existed() -> None:
+    from pnoise_cli.registry import config_from_dict
+
+    config = chain_config("param")
+    stored = config.to_dict()
+    del stored["explorer"]["calibrate"]  # a run stored before the setting was added
+    assert config_from_dict(stored).config_hash() == config.config_hash()
+    assert chain_config("param", **{"explorer.calibrate": True}).config_hash() != config.config_hash()

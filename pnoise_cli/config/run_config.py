@@ -104,6 +104,9 @@ class RunConfig:
         config = self.to_dict()
         for section, key in RESULT_NEUTRAL:
             config[section].pop(key, None)
+        for (section, key), earlier in ADDED_LATER.items():
+            if config[section].get(key, earlier) == earlier:
+                config[section].pop(key, None)
         canonical = json.dumps(config, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(canonical.encode()).hexdigest()
 
@@ -112,6 +115,11 @@ SECTIONS = ("agent", "explorer", "protocol")
 #: (section, key) of settings left out of the config hash: where a run checkpoints to resume
 #: changes nothing it stores (a resumed run stores what the uninterrupted one would).
 RESULT_NEUTRAL = (("protocol", "checkpoint_every_steps"),)
+#: (section, key) -> value of settings added after runs were stored, with the value that does
+#: what those runs did: left out of the hash at that value, so the earlier runs keep their
+#: hashes (a sweep skips them, `pnoise resume` accepts them) and only a run that sets another
+#: value hashes differently.
+ADDED_LATER: dict[tuple[str, str], object] = {("explorer", "calibrate"): False}
 
 #: Other names ``--set`` accepts for a setting: the parallel-env settings of the goal-based agents
 #: live in their agent section (they size the agent's rollout), but read naturally as ``envs.*``.

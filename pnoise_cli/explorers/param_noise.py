@@ -15,6 +15,15 @@ episode, thesis 4.1), and one shared sigma is adapted on the measuring copy ever
 ``adapt_interval`` env steps counted over all K envs (Algorithm 5: T_adapt = 50 transitions, as
 for a single env; with 16 envs, every 3 or 4 vector steps).
 
+sigma0 is left open by the thesis. ``calibrate`` (off by default) makes the first distance
+measurement a search instead of one step of eq. 4.7: sigma is doubled or halved until the
+median distance of a few fresh perturbations brackets delta, then bisected in log space; eq. 4.7
+goes on from the sigma found. The median, because that is where eq. 4.7 itself settles (sigma
+stops drifting where d <= delta half of the time), and one perturbation's distance is noisy
+(on the chain it spreads over a factor of ten at one sigma). Why: started at 0.1, the distance
+of FetchPush's 3x256 actor is 0.6 (3x delta = 0.2) and takes ~10 000 env steps to come down by
+eq. 4.7, and that start set a HER run back (docs/results/fetch.md, "sigma's start").
+
 Two explorers share this module: ``param`` (pure parameter noise) and ``param-eps`` (with the
 eps = 0.01 of thesis 5.2.2 on top, "to avoid getting stuck").
 """
@@ -56,6 +65,8 @@ class ParamNoiseConfig:
     action_sigma: float = 0.2  # the Gaussian action noise this is matched with (DDPG)
     distance_batch_size: int = 32  # replay states per distance estimate (eq. 4.8)
     eps: float = 0.0  # eps-greedy kept alongside the perturbed policy (Atari: 0.01)
+    # Search sigma at the first measurement so the distance starts at delta (module docstring).
+    calibrate: bool = False
 
     def check(self) -> None:
         check_settings(
@@ -77,6 +88,13 @@ class ParamNoiseConfig:
                 "eps": (0 <= self.eps <= 1, "eps is a probability, in [0, 1]"),
             },
         )
+
+
+#: The one-off search of ``calibrate``: sigmas tried (doubling/halving until delta is bracketed,
+#: then log-bisection: after b bracketing tries sigma is within a factor 2^(2^-(P - b)) of where
+#: the median crosses delta), and fresh perturbations whose median distance each try compares.
+CALIBRATION_PROBES = 14
+CALIBRATION_PERTURBATIONS = 5
 
 
 def kl_threshold_from_eps(eps: float, n_actions: int) -> float:
@@ -116,6 +134,7 @@ class AdaptiveParamNoise(Explorer):
         self.sigma = config.sigma_init
         self.delta = self.distance_threshold()
         self.last_distance: float | None = None
+        self.calibrated = not config.calibrate  # nothing to search for when calibration is off
         self.mask = perturbable_mask(agent.policy)
         # Two copies, never the same object: measuring must not change the acting policy mid-episode.
         self.perturbed_policy = copy.deepcopy(agent.policy).requires_grad_(False)
@@ -169,9 +188,37 @@ class AdaptiveParamNoise(Explorer):
         states = self.agent.sample_states(self.config.distance_batch_size)
         if states is None:
             return
-        self.perturb(self.measuring_policy)
-        self.last_distance = self.agent.policy_distance(self.measuring_policy, states)
+        if not self.calibrated:
+            self.calibrate(states)
+            return
+        self.last_distance = self.measure(states)
         self.adapt_sigma(self.last_distance)
+
+    def measure(self, states: torch.Tensor) -> float:
+        """d(pi, pi~) on ``states`` (eq. 4.8) for a fresh perturbation at the current sigma."""
+        self.perturb(self.measuring_policy)
+        return self.agent.policy_distance(self.measuring_policy, states)
+
+    def calibrate(self, states: torch.Tensor) -> None:
+        """Once: the sigma whose perturbations' median distance is delta, by doubling/halving
+        until delta is bracketed, then bisecting log(sigma); sigma is left at the last midpoint."""
+        low: float | None = None  # largest sigma tried with median d <= delta
+        high: float | None = None  # smallest sigma tried with median d > delta
+        for _ in range(CALIBRATION_PROBES):
+            distances = [self.measure(states) for _ in range(CALIBRATION_PERTURBATIONS)]
+            self.last_distance = float(np.median(distances))
+            if self.last_distance <= self.delta:
+                low = self.sigma if low is None else max(low, self.sigma)
+            else:
+                high = self.sigma if high is None else min(high, self.sigma)
+            if high is None:
+                assert low is not None
+                self.sigma = 2.0 * low
+            elif low is None:
+                self.sigma = 0.5 * high
+            else:
+                self.sigma = math.sqrt(low * high)
+        self.calibrated = True
 
     def state(self) -> dict[str, float | None]:
         # delta beside the distance: a reader (the report's figure, a recording) sees whether sigma
@@ -186,11 +233,14 @@ class AdaptiveParamNoise(Explorer):
         return state
 
     def state_dict(self) -> dict[str, Any]:
-        return {"sigma": self.sigma, "last_distance": self.last_distance}
+        return {"sigma": self.sigma, "last_distance": self.last_distance, "calibrated": self.calibrated}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.sigma = float(state["sigma"])
         self.last_distance = state["last_distance"]
+        # A checkpoint from before calibration existed: its sigma was never searched, and the
+        # run it belongs to did not ask for it.
+        self.calibrated = bool(state.get("calibrated", True))
 
 
 class VectorParamNoise(AdaptiveParamNoise):
