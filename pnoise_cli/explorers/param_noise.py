@@ -20,9 +20,10 @@ measurement a search instead of one step of eq. 4.7: sigma is doubled or halved 
 median distance of a few fresh perturbations brackets delta, then bisected in log space; eq. 4.7
 goes on from the sigma found. The median, because that is where eq. 4.7 itself settles (sigma
 stops drifting where d <= delta half of the time), and one perturbation's distance is noisy
-(on the chain it spreads over a factor of ten at one sigma). Why: started at 0.1, the distance
-of FetchPush's 3x256 actor is 0.6 (3x delta = 0.2) and takes ~10 000 env steps to come down by
-eq. 4.7, and that start set a HER run back (docs/results/fetch.md, "sigma's start").
+(on the chain it spreads over a factor of ten at one sigma). Why it exists: started at 0.1, the
+distance of FetchPush's 3x256 actor is 0.6 (3x delta = 0.2) and takes ~10 000 env steps to come
+down by eq. 4.7; starting at delta helped one HER seed of two there, so it stays off by default
+(docs/results/fetch.md, "sigma's start").
 
 Two explorers share this module: ``param`` (pure parameter noise) and ``param-eps`` (with the
 eps = 0.01 of thesis 5.2.2 on top, "to avoid getting stuck").
