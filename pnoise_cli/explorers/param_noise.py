@@ -208,10 +208,11 @@ class AdaptiveParamNoise(Explorer):
         for _ in range(CALIBRATION_PROBES):
             distances = [self.measure(states) for _ in range(CALIBRATION_PERTURBATIONS)]
             self.last_distance = float(np.median(distances))
+            # Every try lies between low and high, so the newest on each side is the tightest.
             if self.last_distance <= self.delta:
-                low = self.sigma if low is None else max(low, self.sigma)
+                low = self.sigma
             else:
-                high = self.sigma if high is None else min(high, self.sigma)
+                high = self.sigma
             if high is None:
                 assert low is not None
                 self.sigma = 2.0 * low

@@ -59,6 +59,16 @@ from storage.run_store import get_run, latest_checkpoint
 MOVED = 0.01  # metres: more than the block's jitter when untouched
 
 
+def stored_run(db: str, run_id: int) -> tuple[Any, Any]:
+    """Run ``run_id`` of database ``db`` (read only) and its config; exits with one line when
+    there is no such run."""
+    with open_database(db, create=False, read_only=True) as handle:
+        run = get_run(handle, run_id)
+    if run is None:
+        sys.exit(f"no run {run_id} in {db}")
+    return run, config_from_dict(run.config)
+
+
 def with_explorer(config: Any, name: str, **settings: float) -> Any:
     """``config`` with the family's ``name`` explorer, ``settings`` changed: another behaviour
     on the same policy."""

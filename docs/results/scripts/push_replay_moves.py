@@ -31,27 +31,19 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 
-from push_exploration import MOVED, from_resume_file
+from push_exploration import MOVED, from_resume_file, stored_run
 
-from pnoise_cli.registry import config_from_dict, make_env
-from storage.db import open_database
-from storage.run_store import get_run
+from pnoise_cli.registry import make_env
 
 STEP_MOVED = 0.001  # metres per step: a transition that pushed the block
 
 
 def episode_table(db: str, run_id: int, resume_file: Path) -> dict[str, np.ndarray]:
     """The table of ``replay_table`` for the replay of run ``run_id``'s resume checkpoint."""
-    with open_database(db, create=False, read_only=True) as handle:
-        run = get_run(handle, run_id)
-        if run is None:
-            sys.exit(f"no run {run_id} in {db}")
-        config = config_from_dict(run.config)
+    _run, config = stored_run(db, run_id)
     env = make_env(config)
     agent, _sigma, _step = from_resume_file(config, env, resume_file)
     env.close()
-    if agent.replay.stored_episodes >= agent.replay.max_episodes:
-        sys.exit(f"{resume_file}: the replay has wrapped; its slots are no longer in episode order")
     return replay_table(agent.replay)
 
 
@@ -60,6 +52,8 @@ def replay_table(replay: Any) -> dict[str, np.ndarray]:
     length, whether and how far the block moved, how many of its transitions moved it, whether it
     ended at the goal, the gripper's path and reach."""
     n = replay.stored_episodes
+    if n >= replay.max_episodes:
+        sys.exit("the replay has wrapped: its slots are no longer in episode order")
     achieved = replay.achieved[:n]  # (E, T + 1, goal_dim): the block's position (Push's achieved goal)
     lengths = replay.lengths[:n]
     steps = np.arange(achieved.shape[1])[None, :]

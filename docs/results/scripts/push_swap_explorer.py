@@ -28,14 +28,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[3]))
 
 from push_curves import database_curve
-from push_exploration import with_explorer
+from push_exploration import stored_run, with_explorer
 from push_replay_moves import print_windows, replay_table
 
-from pnoise_cli.registry import build_explorer, config_from_dict
+from pnoise_cli.registry import build_explorer
 from pnoise_cli.training.checkpoint import load_resume_point
 from pnoise_cli.training.loop import Trainer
 from storage.db import open_database
-from storage.run_store import get_run
 
 
 def parse_settings(items: list[str]) -> dict[str, float]:
@@ -62,11 +61,7 @@ def main() -> None:
     parser.add_argument("--window", type=int, default=25_000)
     parser.add_argument("--run-id", type=int, default=1)
     args = parser.parse_args()
-    with open_database(args.db, create=False, read_only=True) as db:
-        run = get_run(db, args.run_id)
-        if run is None:
-            sys.exit(f"no run {args.run_id} in {args.db}")
-        config = config_from_dict(run.config)
+    run, config = stored_run(args.db, args.run_id)
     state = load_resume_point(Path(args.resume_file))
     start = int(state["step"])
     if args.steps <= start:
