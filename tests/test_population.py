@@ -98,6 +98,32 @@ def test_a_population_of_eight_trains_through_the_batched_layer_norm_as_single_r
         pytest.skip("the batched LayerNorm backward is not exact here: the per-member path ran")
 
 
+@pytest.mark.parametrize("members", [4, 8])
+def test_members_on_chains_of_different_lengths_store_the_single_runs_episodes(
+    db: Database, members: int
+) -> None:
+    """The chain's n sizes the observation and the first weight only: cells of several lengths
+    train as one population (first linear per member, the rest batched; from 8 learners through
+    the batched LayerNorm backward), each bit for bit its single run. Their episodes have
+    n + 9 steps, so they start learning, evaluate and stop at different steps."""
+    lengths = (8, 12, 10, 15)
+    configs = [
+        chain_config("param" if i % 2 else "eps-greedy", n=lengths[i % 4], seed=i, episodes=12 + i)
+        for i in range(members)
+    ]
+    singles = single_runs(db, configs)
+    population = Population(configs, db)
+    assert not population.learner.q.layout.uniform
+    results = population.run()
+    assert [r.train_episodes for r in results] == [12 + i for i in range(members)]
+    for single, member in zip(singles, population.members, strict=True):
+        assert single.agent.gradient_steps == member.agent.gradient_steps > 100
+        for name in ("q_net", "target_net"):
+            assert torch.equal(single.agent._flat[name], member.agent._flat[name])
+        assert episode_rows(db, single.run_id) == episode_rows(db, member.run_id)
+        assert loss_rows(db, single.run_id) == loss_rows(db, member.run_id)
+
+
 def test_mixed_explorers_and_budgets_members_that_stop_leave_the_others_running(db: Database) -> None:
     configs = [
         chain_config("param-eps", seed=0, episodes=8),
@@ -178,25 +204,27 @@ def test_members_evaluate_side_by_side_and_one_that_fails_there_fails_alone(
 
 
 @pytest.mark.parametrize("batched_layer_norm", [True, False])
+@pytest.mark.parametrize("lengths", [(20,), (18, 20, 23, 40)])
 def test_batched_update_is_the_single_update_bit_for_bit(
-    monkeypatch: pytest.MonkeyPatch, batched_layer_norm: bool
+    monkeypatch: pytest.MonkeyPatch, batched_layer_norm: bool, lengths: tuple[int, ...]
 ) -> None:
     """PopulationQ's step against DQNAgent.update for 16 members on random replay data, both
-    losses, with the batched LayerNorm backward and with the per-member one."""
+    losses, with the batched LayerNorm backward and with the per-member one; members on one
+    chain length, and on four."""
     import gymnasium as gym
 
     monkeypatch.setattr(PopulationQ, "batched_layer_norm", batched_layer_norm)
 
-    env = gym.make("Chain-v0", n=20)
-
     def agent(seed: int, loss: str) -> DQNAgent:
+        n = lengths[seed % len(lengths)]
+        env = gym.make("Chain-v0", n=n)
         torch.manual_seed(seed)
         made = DQNAgent(
             env.observation_space, env.action_space, DQNConfig(loss=loss), np.random.default_rng(seed)
         )
         data = np.random.default_rng(100 + seed)
         for _ in range(200):
-            obs, next_obs = (data.random((2, 20)) < 0.5).astype(np.float32)
+            obs, next_obs = (data.random((2, n)) < 0.5).astype(np.float32)
             made.observe(
                 obs, int(data.integers(2)), float(data.random()), next_obs, bool(data.random() < 0.1), False
             )
@@ -218,8 +246,7 @@ def test_batched_update_is_the_single_update_bit_for_bit(
 
 
 def test_cells_that_cannot_share_a_population_are_refused_in_one_line() -> None:
-    with pytest.raises(UsageError, match="must share"):
-        check_population([chain_config(n=10), chain_config(n=12)])
+    check_population([chain_config(n=10), chain_config(n=12)])  # the chain's length may differ
     with pytest.raises(UsageError, match="must share"):
         check_population([chain_config(), chain_config(**{"agent.hidden_sizes": [8, 8]})])
     with pytest.raises(UsageError, match="not bootstrapped-dqn on Chain-v0"):

@@ -29,6 +29,7 @@ on this machine finds it bit for bit the per-member calls (``layer_norm_backward
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -116,45 +117,81 @@ class Slot:
 
 @dataclass(frozen=True)
 class Layout:
-    """The MLP's tensors as slots of its flat buffer: hidden blocks (weight, bias, gain, shift,
-    eps), then the output layer."""
+    """The MLP's tensors as slots of the population's rows: hidden blocks (weight, bias, gain,
+    shift, eps), then the output layer, at the offsets of the widest member's flat buffer.
+
+    Members may differ in their input width (the chain's N: the thermometer observation of
+    length N, thesis 5.1) and so in their first weight, (H, N). Each member's flat buffer is
+    right-aligned in its row, so every tensor after the first weight lies at one offset for all
+    (batched as before), and the first weight of member i at ``shift(i)``, its own shape."""
 
     hidden: list[tuple[Slot, Slot, Slot | None, Slot | None, float]]
     output: tuple[Slot, Slot]
-    size: int
+    size: int  # a row: the widest member's flat buffer
+    inputs: tuple[int, ...]  # each member's input width
 
     @classmethod
-    def of(cls, agent: DQNAgent) -> Layout:
-        base = agent._flat["q_net"]
+    def of(cls, agents: Sequence[DQNAgent]) -> Layout:
+        inputs = tuple(int(a.flat_q_net.hidden_tensors[0][0].shape[1]) for a in agents)
+        widest = agents[inputs.index(max(inputs))]
+        base = widest._flat["q_net"]
 
         def slot(t: torch.Tensor) -> Slot:
             return Slot((t.data_ptr() - base.data_ptr()) // t.element_size(), tuple(t.shape))
 
-        q_net = agent.flat_q_net
+        q_net = widest.flat_q_net
         hidden = [
             (slot(w), slot(b), None if g is None else slot(g), None if s is None else slot(s), eps)
             for w, b, g, s, eps in q_net.hidden_tensors
         ]
+        assert hidden[0][0].offset == 0, "the first weight leads the flat buffer"
         w_out, b_out = q_net.output_tensors
-        return cls(hidden, (slot(w_out), slot(b_out)), base.numel())
+        return cls(hidden, (slot(w_out), slot(b_out)), base.numel(), inputs)
+
+    @property
+    def uniform(self) -> bool:
+        """Every member has the same input width: all tensors batched."""
+        return min(self.inputs) == max(self.inputs)
+
+    def shift(self, member: int) -> int:
+        """Where member ``member``'s flat buffer starts in its row."""
+        return (max(self.inputs) - self.inputs[member]) * self.hidden[0][0].shape[0]
+
+    def row(self, rows: torch.Tensor, member: int) -> torch.Tensor:
+        """Member ``member``'s flat buffer in its row of ``rows`` (a view)."""
+        return rows[member, self.shift(member) :]
+
+    def first_weight(self, row: torch.Tensor, member: int) -> torch.Tensor:
+        """Member ``member``'s first weight (H, N_member), a view of ``row`` (a row of its)."""
+        out = self.hidden[0][0].shape[0]
+        start = self.shift(member)
+        return row[start : start + out * self.inputs[member]].view(out, self.inputs[member])
 
 
 @dataclass(frozen=True)
 class Net:
-    """S members' MLPs as (S, ...) views of their flat buffers (S, P), shaped for the batched
-    calls: per hidden block the weight transposed (S, in, out), the bias, gain and shift as
-    (S, 1, out); then the output layer likewise."""
+    """S members' MLPs as (S, ...) views of their rows (S, P), shaped for the batched calls: per
+    hidden block the weight transposed (S, in, out), the bias, gain and shift as (S, 1, out);
+    then the output layer likewise. Where the members' input widths differ, ``first`` holds each
+    row's first weight (H, N) and ``inputs`` its N, and the first linear runs per member."""
 
     hidden: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None, float]]
     weights: list[torch.Tensor]  # the hidden weights untransposed (S, out, in), for the backward
     output: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # W^T, b, W
     gains: list[torch.Tensor | None]  # (S, out), as the LayerNorm kernel takes them per member
     shifts: list[torch.Tensor | None]
+    first: list[torch.Tensor] | None = None
+    inputs: list[int] | None = None
 
     @classmethod
-    def of(cls, layout: Layout, flat: torch.Tensor) -> Net:
+    def of(cls, layout: Layout, flat: torch.Tensor, members: Sequence[int] | None = None) -> Net:
+        """The net of the rows ``flat`` (S, P), row j being member ``members[j]``'s (default:
+        member j's)."""
+        members = range(flat.shape[0]) if members is None else members
         hidden, weights, gains, shifts = [], [], [], []
         for w, b, g, s, eps in layout.hidden:
+            # With input widths that differ, the first weight's (widest) slot is only its
+            # shape's bound: ``first`` has the members' own.
             weight = w.view(flat)
             gain, shift = (None, None) if g is None or s is None else (g.view(flat), s.view(flat))
             hidden.append(
@@ -170,13 +207,37 @@ class Net:
             gains.append(gain)
             shifts.append(shift)
         w_out = layout.output[0].view(flat)
+        first = inputs = None
+        if not layout.uniform:
+            first = [layout.first_weight(flat[j], m) for j, m in enumerate(members)]
+            inputs = [layout.inputs[m] for m in members]
         return cls(
             hidden,
             weights,
             (w_out.transpose(1, 2), layout.output[1].view(flat).unsqueeze(1), w_out),
             gains,
             shifts,
+            first,
+            inputs,
         )
+
+
+def member_inputs(net: Net, x: torch.Tensor) -> list[torch.Tensor]:
+    """Each member's input, its own width, contiguous as its single run's (``x``: (S, B, widest))."""
+    assert net.inputs is not None
+    return [x[j, :, :n].contiguous() for j, n in enumerate(net.inputs)]
+
+
+def first_linear(net: Net, x: torch.Tensor) -> torch.Tensor:
+    """The first block's linear output (S, B, H): batched where the input widths agree, else
+    ``F.linear`` per member on its own width, the single run's call."""
+    w_t, b = net.hidden[0][0], net.hidden[0][1]
+    if net.first is None:
+        return torch.baddbmm(b, x, w_t)
+    inputs = member_inputs(net, x)
+    return torch.stack(
+        [F.linear(x_j, w, b[j, 0]) for j, (x_j, w) in enumerate(zip(inputs, net.first, strict=True))]
+    )
 
 
 def batched_forward(
@@ -186,8 +247,8 @@ def batched_forward(
     (Linear -> LayerNorm -> ReLU) as bmm, bit for bit what ``F.linear`` and ``F.layer_norm``
     give each member; with ``saved``, what the backward needs (block input, linear output,
     mean, 1/std, ReLU input)."""
-    for w_t, b, gain, shift, eps in net.hidden:
-        z = torch.baddbmm(b, x, w_t)
+    for block, (w_t, b, gain, shift, eps) in enumerate(net.hidden):
+        z = first_linear(net, x) if block == 0 else torch.baddbmm(b, x, w_t)
         if gain is None or shift is None:
             mean, rstd, pre = z, z, z
         else:
@@ -209,31 +270,34 @@ class PopulationQ:
     def __init__(self, members: list[MemberDQN]) -> None:
         assert members, "a population has members"
         self.members = members
-        self.layout = Layout.of(members[0])
+        self.layout = layout = Layout.of(members)
         k = len(members)
         # Q-networks and targets in one (2K, P) tensor: with every member learning, the
         # forward on s (Q-network) and on s' (target) is one batched pass (``gradient_step``).
-        self.both = torch.stack(
-            [m._flat["q_net"] for m in members] + [m._flat["target_net"] for m in members]
-        )
+        # Each member's buffers right-aligned in their rows (``Layout``); the rest stays zero.
+        self.both = torch.zeros(2 * k, layout.size)
         self.params, self.target = self.both[:k], self.both[k:]
         self.grad = torch.zeros_like(self.params)
-        self.exp_avg = torch.stack([flat_adam(m).exp_avg for m in members])
-        self.exp_avg_sq = torch.stack([flat_adam(m).exp_avg_sq for m in members])
+        self.exp_avg = torch.zeros_like(self.params)
+        self.exp_avg_sq = torch.zeros_like(self.params)
         self.gammas = torch.tensor([m.config.gamma for m in members], dtype=torch.float32)
         self.huber = members[0].config.loss == "huber"
         for i, m in enumerate(members):
             adam = flat_adam(m)
-            m._flat = {"q_net": self.params[i], "target_net": self.target[i]}
-            m._grad = self.grad[i]
+            layout.row(self.params, i).copy_(m._flat["q_net"])
+            layout.row(self.target, i).copy_(m._flat["target_net"])
+            layout.row(self.exp_avg, i).copy_(adam.exp_avg)
+            layout.row(self.exp_avg_sq, i).copy_(adam.exp_avg_sq)
+            m._flat = {"q_net": layout.row(self.params, i), "target_net": layout.row(self.target, i)}
+            m._grad = layout.row(self.grad, i)
             # The very views the agent holds, as in a single run (where the optimizer's param is
             # the agent's flat buffer): a resume checkpoint has the same sharing.
             adam.param, adam.grad = m._flat["q_net"], m._grad
-            adam.exp_avg, adam.exp_avg_sq = self.exp_avg[i], self.exp_avg_sq[i]
+            adam.exp_avg, adam.exp_avg_sq = layout.row(self.exp_avg, i), layout.row(self.exp_avg_sq, i)
             m._bind()
-        self.q_net = Net.of(self.layout, self.params)
-        self.target_net = Net.of(self.layout, self.target)
-        self.both_net = Net.of(self.layout, self.both)
+        self.q_net = Net.of(layout, self.params)
+        self.target_net = Net.of(layout, self.target)
+        self.both_net = Net.of(layout, self.both, [*range(k), *range(k)])
         self.replay = PopulationReplay(members)
         self._adam_groups: dict[tuple[int, ...], list[AdamGroup]] = {}
 
@@ -242,7 +306,7 @@ class PopulationQ:
     def bind_policy(self, index: int, module: nn.Module, rows: torch.Tensor) -> None:
         """Make ``module`` (a copy of member ``index``'s policy, e.g. parameter noise's acting
         copy) a view of ``rows[index]``, keeping its values, so that it is evaluated batched."""
-        bind_keeping_values(module, self.members[index]._names, rows[index])
+        bind_keeping_values(module, self.members[index]._names, self.layout.row(rows, index))
 
     @torch.no_grad()
     def greedy(self, net: Net, obs: torch.Tensor) -> list[int]:
@@ -293,8 +357,8 @@ class PopulationQ:
             q_all, next_q = both[:s], both[s:].amax(dim=2)  # max's values, without indices
         else:
             rows = torch.tensor(learners)
-            q_net = Net.of(self.layout, self.params.index_select(0, rows))
-            target_net = Net.of(self.layout, self.target.index_select(0, rows))
+            q_net = Net.of(self.layout, self.params.index_select(0, rows), learners)
+            target_net = Net.of(self.layout, self.target.index_select(0, rows), learners)
             gammas = self.gammas.index_select(0, rows)
             q_all = batched_forward(q_net, obs, saved)
             next_q = batched_forward(target_net, next_obs).amax(dim=2)
@@ -312,19 +376,39 @@ class PopulationQ:
                 loss = error.square().mean(dim=1)
             d_q = error * (2.0 / n)
         d_out = torch.zeros_like(q_all).scatter_(2, actions.unsqueeze(2), d_q.unsqueeze(2))
-        grads = [g.reshape(g.shape[0], -1) for g in self.backward(q_net, saved, d_out)]
-        if len(learners) == len(self.members):
-            torch.cat(grads, dim=1, out=self.grad)
+        first_grads: list[torch.Tensor] = []
+        grads = [g.reshape(g.shape[0], -1) for g in self.backward(q_net, saved, d_out, first_grads)]
+        every = len(learners) == len(self.members)
+        if self.layout.uniform:
+            if every:
+                torch.cat(grads, dim=1, out=self.grad)
+            else:
+                self.grad.index_copy_(0, rows, torch.cat(grads, dim=1))
         else:
-            self.grad.index_copy_(0, rows, torch.cat(grads, dim=1))
+            # Right-aligned rows: the tensors after the first weight at one offset for all, each
+            # first weight where its member's buffer puts it.
+            tail = torch.cat(grads, dim=1)
+            tail_rows = self.grad[:, self.grad.shape[1] - tail.shape[1] :]
+            if every:
+                tail_rows.copy_(tail)
+            else:
+                tail_rows.index_copy_(0, rows, tail)
+            for m, first in zip(learners, first_grads, strict=True):
+                self.layout.first_weight(self.grad[m], m).copy_(first)
         self.adam_step(learners)
         return loss
 
     def backward(
-        self, net: Net, saved: list[tuple[torch.Tensor, ...]], d_out: torch.Tensor
+        self,
+        net: Net,
+        saved: list[tuple[torch.Tensor, ...]],
+        d_out: torch.Tensor,
+        first_grads: list[torch.Tensor],
     ) -> list[torch.Tensor]:
         """The gradients of ``DQNAgent.td_gradients`` (``flat.backward_blocks``), per member, in
-        flat-buffer order, from dL/dQ ``d_out`` (S, B, A)."""
+        flat-buffer order, from dL/dQ ``d_out`` (S, B, A). Where the input widths differ the
+        first weight's are not among them but in ``first_grads``, one per member (its own
+        shape), each the single run's ``mm``."""
         layout = self.layout
         hidden = torch.relu(saved[-1][4])
         by_offset: dict[int, torch.Tensor] = {
@@ -344,7 +428,10 @@ class PopulationQ:
                     if lanes is None
                     else batched_layer_norm_backward(grad, z, mean, rstd, gain, lanes)
                 )
-            by_offset[w_slot.offset] = torch.bmm(grad.transpose(1, 2), x)
+            if i == 0 and net.first is not None:
+                first_grads += [torch.mm(grad[j].t(), x_j) for j, x_j in enumerate(member_inputs(net, x))]
+            else:
+                by_offset[w_slot.offset] = torch.bmm(grad.transpose(1, 2), x)
             by_offset[b_slot.offset] = grad.sum(dim=1)
             if i:
                 grad = torch.bmm(grad, net.weights[i])
@@ -557,14 +644,24 @@ class PopulationReplay:
         self.arrays: dict[str, np.ndarray] = {}
         self.flat: list[torch.Tensor] = []
         for group in self.GROUPS:
-            template = getattr(first, group[0])
+            # The widest member's shape: narrower observations (the chain's N) fill the front of
+            # their slots, and each member's buffer is a view of its own part.
+            template = max((getattr(m.replay, group[0]) for m in members), key=lambda a: a.shape)
             assert all(getattr(first, name).dtype == template.dtype for name in group), group
             array = np.zeros((len(group), len(members), *template.shape), template.dtype)
             for f, name in enumerate(group):
                 for i, m in enumerate(members):
                     size = m.replay.size
-                    array[f, i, :size] = getattr(m.replay, name)[:size]
-                    setattr(m.replay, name, array[f, i])
+                    own = getattr(m.replay, name)
+                    index: tuple[int | slice, ...] = (
+                        f,
+                        i,
+                        slice(None),
+                        *(slice(0, n) for n in own.shape[1:]),
+                    )
+                    part = array[index]
+                    part[:size] = own[:size]
+                    setattr(m.replay, name, part)
                 self.arrays[name] = array[f]
             # The same memory as (fields, K * capacity, ...): rows of member i start at i * capacity.
             self.flat.append(torch.from_numpy(array.reshape(len(group), -1, *template.shape[1:])))

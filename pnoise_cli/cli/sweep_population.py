@@ -28,9 +28,14 @@ if TYPE_CHECKING:
 
 
 def populations(todo: Sequence[RunConfig], size: int) -> list[list[RunConfig]]:
-    """The cells grouped by ``population_key`` (in sweep order), cut into populations of at most
-    ``size``; refuses, in one line, cells that cannot train in a population, and a population
-    that would not fit in memory."""
+    """The cells grouped by ``population_key``, cut into populations of at most ``size``;
+    refuses, in one line, cells that cannot train in a population, and a population that would
+    not fit in memory.
+
+    Within a group the cells keep sweep order, explorer by explorer: cells of one explorer tend
+    to run about as long (on the chain, parameter noise solves within a few hundred episodes
+    where eps-greedy runs to the cap from n = 31 on, docs/results/chain.md), so its populations
+    stay full longer; a population runs at the width of its members still running."""
     from pnoise_cli.training.population import check_population, population_key
 
     if size < 1:
@@ -38,6 +43,9 @@ def populations(todo: Sequence[RunConfig], size: int) -> list[list[RunConfig]]:
     groups: dict[Any, list[RunConfig]] = defaultdict(list)
     for config in todo:
         groups[population_key(config)].append(config)
+    explorers = {c.explorer_name: i for i, c in reversed(list(enumerate(todo)))}  # first appearance
+    for cells in groups.values():
+        cells.sort(key=lambda c: explorers[c.explorer_name])
     chunks = [cells[i : i + size] for cells in groups.values() for i in range(0, len(cells), size)]
     for chunk in chunks:
         check_population(chunk)

@@ -32,6 +32,7 @@ stopped member as a single run, to the episodes the uninterrupted run stores.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import time
 from collections.abc import Callable, Generator, Sequence
 from typing import Any
@@ -60,6 +61,9 @@ POPULATION_AGENTS = ("dqn", "ddpg")
 #: The families whose agent is the population's DQN or DDPG (Atari's DQN is the CNN agent, Fetch's
 #: DDPG the goal agent).
 POPULATION_FAMILIES = {"dqn": ("chain",), "ddpg": ("dense", "sparse")}
+#: Env kwargs that change only the observation's width, which DQN members may differ in: the
+#: chain's n (its thermometer observation has n entries, thesis 5.1).
+INPUT_WIDTH_KWARGS = {"chain": ("n",)}
 #: A member's evaluation as steps (``Trainer.evaluation``): yields observations, takes actions.
 Evaluation = Generator[Any, Any, list[bool]]
 #: Seconds between calls of ``Population.on_heartbeat`` (the sweep beats its cells' claims there).
@@ -68,15 +72,30 @@ HEARTBEAT_SECONDS = 5.0
 
 def population_key(config: RunConfig) -> tuple[Any, ...] | None:
     """The cells with equal keys can train in one population; None: this cell cannot (so far:
-    DQN and DDPG on flat observations)."""
+    DQN and DDPG on flat observations). DQN cells on the chain may differ in its length n,
+    which sizes only the observation and so the first weight (``population_dqn.Layout``)."""
     family = ENVS[config.env.id].family
     if family not in POPULATION_FAMILIES.get(config.agent_name, ()):
         return None
+    kwargs = config.env.kwargs
     if config.agent_name == "ddpg":
         shared: tuple[str, ...] = (repr(config.agent),)
     else:
         shared = tuple(repr(getattr(config.agent, name)) for name in SHARED_AGENT_SETTINGS)
-    return (config.agent_name, env_key(config.env.id, config.env.kwargs), shared, config.protocol.threads)
+        kwargs = {k: v for k, v in kwargs.items() if k not in INPUT_WIDTH_KWARGS.get(family, ())}
+    return (config.agent_name, env_key(config.env.id, kwargs), shared, config.protocol.threads)
+
+
+def observation_rows(observations: Sequence[np.ndarray]) -> np.ndarray:
+    """The members' observations as the rows of one array, narrower ones (the chain's shorter
+    lengths) zero-filled to the widest, as the DQN learner's replay rows hold them."""
+    width = max(o.shape[-1] for o in observations)
+    if all(o.shape[-1] == width for o in observations):
+        return np.stack(observations)
+    rows = np.zeros((len(observations), width), dtype=observations[0].dtype)
+    for i, o in enumerate(observations):
+        rows[i, : o.shape[-1]] = o
+    return rows
 
 
 def check_population(configs: Sequence[RunConfig], available: int | None = None) -> None:
@@ -90,7 +109,8 @@ def check_population(configs: Sequence[RunConfig], available: int | None = None)
         )
     if len(keys) > 1:
         raise UsageError(
-            "a population's cells must share agent, env with its kwargs, protocol.threads and the"
+            "a population's cells must share agent, env with its kwargs (dqn on the chain: all but n),"
+            " protocol.threads and the"
             f" agent settings {', '.join(SHARED_AGENT_SETTINGS)} (dqn) or every agent setting (ddpg)"
         )
     check_population_memory(configs, available)
@@ -101,7 +121,11 @@ def check_population_memory(configs: Sequence[RunConfig], available: int | None 
     of one (K, capacity, ...) array, dominate; the (K, P) parameter tensors replace the
     members' own); refuse, in one line, a population that would not fit. Returns the bytes."""
     estimates = [
-        memory.estimate(c, ENVS[c.env.id].family, perturbs_policy=EXPLORERS[c.explorer_name].perturbs_policy)
+        memory.estimate(
+            widest_input(c, configs),
+            ENVS[c.env.id].family,
+            perturbs_policy=EXPLORERS[c.explorer_name].perturbs_policy,
+        )
         for c in configs
     ]
     total = sum(e.total for e in estimates)
@@ -116,6 +140,16 @@ def check_population_memory(configs: Sequence[RunConfig], available: int | None 
             " lower --population or agent.buffer_size"
         )
     return total
+
+
+def widest_input(config: RunConfig, configs: Sequence[RunConfig]) -> RunConfig:
+    """``config`` with the widest input among ``configs``: a member's replay rows are as wide
+    as the widest member's observations (``population_dqn.PopulationReplay``)."""
+    family = ENVS[config.env.id].family
+    kwargs = dict(config.env.kwargs)
+    for name in INPUT_WIDTH_KWARGS.get(family, ()) if config.agent_name == "dqn" else ():
+        kwargs[name] = max(c.env.kwargs[name] for c in configs)
+    return dataclasses.replace(config, env=dataclasses.replace(config.env, kwargs=kwargs))
 
 
 def create_member_store(
@@ -270,7 +304,7 @@ class Population:
         """Every active member's action under its acting network (stopped members' too where
         the learner keeps them: one batched forward of all K costs what one of the running
         ones would)."""
-        return self.learner.actions(np.concatenate([m.obs for m in self.active]))
+        return self.learner.actions(observation_rows([m.obs[0] for m in self.active]))
 
     def step(self, running: list[MemberTrainer]) -> list[MemberTrainer]:
         """One env step of every running member; returns those still running."""
@@ -324,7 +358,7 @@ class Population:
         while asking:
             # Members not evaluating fill their rows with their training observation.
             rows = [asking[m.position][1] if m.position in asking else m.obs[0] for m in self.active]
-            actions = self.learner.greedy_actions(np.stack(rows))
+            actions = self.learner.greedy_actions(observation_rows(rows))
             for position, (steps, obs) in list(asking.items()):
                 m = self.active[position]
                 m.member.acting = (m.agent.policy, actions[position])

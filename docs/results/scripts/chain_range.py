@@ -147,7 +147,9 @@ def draw(runs: list[ChainRun], path: str) -> None:
         shares = [sum(r.solved for r in cells[n, name]) / len(cells[n, name]) for n in lengths]
         (line,) = ax.plot(lengths, medians, label=name, linewidth=1)
         # Filled: every run of the length solved; hollow: none; grey levels between.
-        ax.scatter(lengths, medians, s=16, c=shares, cmap="Greys", vmin=0, vmax=1, edgecolors=line.get_color())
+        ax.scatter(
+            lengths, medians, s=16, c=shares, cmap="Greys", vmin=0, vmax=1, edgecolors=line.get_color()
+        )
     ax.axhline(CAP, color="0.6", linestyle=":", linewidth=1)
     ax.set_xlabel("chain length N")
     ax.set_ylabel("episodes to solve (median; unsolved at the cap)")
