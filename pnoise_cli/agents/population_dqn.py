@@ -161,27 +161,32 @@ class Layout:
         """Member ``member``'s flat buffer in its row of ``rows`` (a view)."""
         return rows[member, self.shift(member) :]
 
-    def first_weight(self, row: torch.Tensor, member: int) -> torch.Tensor:
-        """Member ``member``'s first weight (H, N_member), a view of ``row`` (a row of its)."""
-        out = self.hidden[0][0].shape[0]
-        start = self.shift(member)
-        return row[start : start + out * self.inputs[member]].view(out, self.inputs[member])
+
+@dataclass(frozen=True)
+class WidthGroup:
+    """Rows ``start`` to ``stop`` of a net, members of one input width ``n``: their first weights
+    transposed, (G, n, H), a view of their rows as the uniform case's."""
+
+    start: int
+    stop: int
+    n: int
+    shift: int  # where these members' flat buffers start in their rows
+    w_t: torch.Tensor
 
 
 @dataclass(frozen=True)
 class Net:
     """S members' MLPs as (S, ...) views of their rows (S, P), shaped for the batched calls: per
     hidden block the weight transposed (S, in, out), the bias, gain and shift as (S, 1, out);
-    then the output layer likewise. Where the members' input widths differ, ``first`` holds each
-    row's first weight (H, N) and ``inputs`` its N, and the first linear runs per member."""
+    then the output layer likewise. Where the members' input widths differ, ``widths`` holds
+    the runs of rows of one width, and the first linear is batched per run."""
 
     hidden: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None, float]]
     weights: list[torch.Tensor]  # the hidden weights untransposed (S, out, in), for the backward
     output: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # W^T, b, W
     gains: list[torch.Tensor | None]  # (S, out), as the LayerNorm kernel takes them per member
     shifts: list[torch.Tensor | None]
-    first: list[torch.Tensor] | None = None
-    inputs: list[int] | None = None
+    widths: list[WidthGroup] | None = None
 
     @classmethod
     def of(cls, layout: Layout, flat: torch.Tensor, members: Sequence[int] | None = None) -> Net:
@@ -191,7 +196,7 @@ class Net:
         hidden, weights, gains, shifts = [], [], [], []
         for w, b, g, s, eps in layout.hidden:
             # With input widths that differ, the first weight's (widest) slot is only its
-            # shape's bound: ``first`` has the members' own.
+            # shape's bound: ``widths`` has the members' own.
             weight = w.view(flat)
             gain, shift = (None, None) if g is None or s is None else (g.view(flat), s.view(flat))
             hidden.append(
@@ -207,37 +212,45 @@ class Net:
             gains.append(gain)
             shifts.append(shift)
         w_out = layout.output[0].view(flat)
-        first = inputs = None
-        if not layout.uniform:
-            first = [layout.first_weight(flat[j], m) for j, m in enumerate(members)]
-            inputs = [layout.inputs[m] for m in members]
         return cls(
             hidden,
             weights,
             (w_out.transpose(1, 2), layout.output[1].view(flat).unsqueeze(1), w_out),
             gains,
             shifts,
-            first,
-            inputs,
+            None if layout.uniform else width_groups(layout, flat, list(members)),
         )
 
 
-def member_inputs(net: Net, x: torch.Tensor) -> list[torch.Tensor]:
-    """Each member's input, its own width, contiguous as its single run's (``x``: (S, B, widest))."""
-    assert net.inputs is not None
-    return [x[j, :, :n].contiguous() for j, n in enumerate(net.inputs)]
+def width_groups(layout: Layout, flat: torch.Tensor, members: list[int]) -> list[WidthGroup]:
+    """The runs of consecutive rows of ``flat`` whose members have one input width."""
+    out = layout.hidden[0][0].shape[0]
+    groups = []
+    start = 0
+    for stop in range(1, len(members) + 1):
+        n = layout.inputs[members[start]]
+        if stop == len(members) or layout.inputs[members[stop]] != n:
+            shift = layout.shift(members[start])
+            weight = flat[start:stop, shift : shift + out * n].view(stop - start, out, n)
+            groups.append(WidthGroup(start, stop, n, shift, weight.transpose(1, 2)))
+            start = stop
+    return groups
+
+
+def group_input(group: WidthGroup, x: torch.Tensor) -> torch.Tensor:
+    """The group's rows of ``x`` (S, B, widest) at their own width, contiguous as the single
+    runs' inputs are."""
+    return x[group.start : group.stop, :, : group.n].contiguous()
 
 
 def first_linear(net: Net, x: torch.Tensor) -> torch.Tensor:
-    """The first block's linear output (S, B, H): batched where the input widths agree, else
-    ``F.linear`` per member on its own width, the single run's call."""
+    """The first block's linear output (S, B, H): one ``baddbmm`` where the input widths agree,
+    else one per run of rows of one width (``Net.widths``)."""
     w_t, b = net.hidden[0][0], net.hidden[0][1]
-    if net.first is None:
+    if net.widths is None:
         return torch.baddbmm(b, x, w_t)
-    inputs = member_inputs(net, x)
-    return torch.stack(
-        [F.linear(x_j, w, b[j, 0]) for j, (x_j, w) in enumerate(zip(inputs, net.first, strict=True))]
-    )
+    parts = [torch.baddbmm(b[g.start : g.stop], group_input(g, x), g.w_t) for g in net.widths]
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
 def batched_forward(
@@ -379,22 +392,26 @@ class PopulationQ:
         first_grads: list[torch.Tensor] = []
         grads = [g.reshape(g.shape[0], -1) for g in self.backward(q_net, saved, d_out, first_grads)]
         every = len(learners) == len(self.members)
-        if self.layout.uniform:
+        if q_net.widths is None:
             if every:
                 torch.cat(grads, dim=1, out=self.grad)
             else:
                 self.grad.index_copy_(0, rows, torch.cat(grads, dim=1))
         else:
             # Right-aligned rows: the tensors after the first weight at one offset for all, each
-            # first weight where its member's buffer puts it.
+            # run of one width's first weights where their buffers put them.
             tail = torch.cat(grads, dim=1)
             tail_rows = self.grad[:, self.grad.shape[1] - tail.shape[1] :]
-            if every:
-                tail_rows.copy_(tail)
-            else:
-                tail_rows.index_copy_(0, rows, tail)
-            for m, first in zip(learners, first_grads, strict=True):
-                self.layout.first_weight(self.grad[m], m).copy_(first)
+            parts = [(tail_rows, tail, 0, len(learners))]
+            parts += [
+                (self.grad[:, g.shift : g.shift + first[0].numel()], first, g.start, g.stop)
+                for g, first in zip(q_net.widths, first_grads, strict=True)
+            ]
+            for dest, values, start, stop in parts:
+                if every:
+                    dest[start:stop].copy_(values.reshape(stop - start, -1))
+                else:
+                    dest.index_copy_(0, rows[start:stop], values.reshape(stop - start, -1))
         self.adam_step(learners)
         return loss
 
@@ -407,8 +424,8 @@ class PopulationQ:
     ) -> list[torch.Tensor]:
         """The gradients of ``DQNAgent.td_gradients`` (``flat.backward_blocks``), per member, in
         flat-buffer order, from dL/dQ ``d_out`` (S, B, A). Where the input widths differ the
-        first weight's are not among them but in ``first_grads``, one per member (its own
-        shape), each the single run's ``mm``."""
+        first weight's are not among them but in ``first_grads``, one (G, H, n) per run of rows
+        of one width (``Net.widths``)."""
         layout = self.layout
         hidden = torch.relu(saved[-1][4])
         by_offset: dict[int, torch.Tensor] = {
@@ -428,8 +445,10 @@ class PopulationQ:
                     if lanes is None
                     else batched_layer_norm_backward(grad, z, mean, rstd, gain, lanes)
                 )
-            if i == 0 and net.first is not None:
-                first_grads += [torch.mm(grad[j].t(), x_j) for j, x_j in enumerate(member_inputs(net, x))]
+            if i == 0 and net.widths is not None:
+                first_grads += [
+                    torch.bmm(grad[g.start : g.stop].transpose(1, 2), group_input(g, x)) for g in net.widths
+                ]
             else:
                 by_offset[w_slot.offset] = torch.bmm(grad.transpose(1, 2), x)
             by_offset[b_slot.offset] = grad.sum(dim=1)

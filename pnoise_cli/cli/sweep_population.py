@@ -36,7 +36,7 @@ def populations(todo: Sequence[RunConfig], size: int) -> list[list[RunConfig]]:
     to run about as long (on the chain, parameter noise solves within a few hundred episodes
     where eps-greedy runs to the cap from n = 31 on, docs/results/chain.md), so its populations
     stay full longer; a population runs at the width of its members still running."""
-    from pnoise_cli.training.population import check_population, population_key
+    from pnoise_cli.training.population import check_population, input_width, population_key
 
     if size < 1:
         raise UsageError(f"--population must be >= 1, got {size}")
@@ -47,6 +47,9 @@ def populations(todo: Sequence[RunConfig], size: int) -> list[list[RunConfig]]:
     for cells in groups.values():
         cells.sort(key=lambda c: explorers[c.explorer_name])
     chunks = [cells[i : i + size] for cells in groups.values() for i in range(0, len(cells), size)]
+    # Members of one input width (the chain's n) side by side: the first layer is batched per
+    # run of one width (``population_dqn.Net.widths``).
+    chunks = [sorted(chunk, key=input_width) for chunk in chunks]
     for chunk in chunks:
         check_population(chunk)
     return chunks

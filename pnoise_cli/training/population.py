@@ -86,6 +86,11 @@ def population_key(config: RunConfig) -> tuple[Any, ...] | None:
     return (config.agent_name, env_key(config.env.id, kwargs), shared, config.protocol.threads)
 
 
+def input_width(config: RunConfig) -> tuple[Any, ...]:
+    """The env kwargs of ``config`` that size its observation only (``INPUT_WIDTH_KWARGS``)."""
+    return tuple(config.env.kwargs.get(k) for k in INPUT_WIDTH_KWARGS.get(ENVS[config.env.id].family, ()))
+
+
 def observation_rows(observations: Sequence[np.ndarray]) -> np.ndarray:
     """The members' observations as the rows of one array, narrower ones (the chain's shorter
     lengths) zero-filled to the widest, as the DQN learner's replay rows hold them."""
