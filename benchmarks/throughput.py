@@ -359,6 +359,74 @@ def case_population(args: argparse.Namespace) -> float:
         return run_case(title, variants, args.steps, args.repeats, args.warmup, before_ratio=ratio_vs_single)
 
 
+# --- case bootstrapped-chain --------------------------------------------------------------------
+
+
+def pnoise_bootstrapped_chain(
+    n: int, db_dir: Path, patch: Callable[[Any], None] | None = None
+) -> Callable[[int, int], tuple[int, float]]:
+    """Bootstrapped DQN (20 heads, the thesis' chain settings) through ``Trainer``, evaluation off."""
+    from pnoise_cli.registry import resolve_config
+
+    def run(steps: int, seed: int) -> tuple[int, float]:
+        overrides: dict[str, Any] = {
+            "protocol.steps": steps,
+            "protocol.episodes": 10**9,
+            "protocol.eval_every_episodes": 0,
+            "protocol.stop_when_solved": False,
+            "protocol.threads": 1,
+        }
+        config = resolve_config("bootstrapped-dqn", "none", "Chain-v0", {"n": n}, seed, overrides)
+        return time_trainer(config, db_dir, patch)
+
+    return run
+
+
+def autograd_update_patch(trainer: Any) -> None:
+    """Bootstrapped DQN as it was before its flat path (commit 6a4de06): the autograd update with
+    torch.optim.Adam(fused=True), and module forwards for acting (tests/autograd_reference.py)."""
+    from tests.autograd_reference import autograd_bootstrapped_update
+
+    agent = trainer.agent
+    optimizer = torch.optim.Adam(agent.q_net.parameters(), lr=agent.config.learning_rate, fused=True)
+
+    def update(batch: Any) -> torch.Tensor:
+        return autograd_bootstrapped_update(agent.q_net, agent.target_net, optimizer, agent.config, batch)
+
+    @torch.no_grad()
+    def head_values(obs: Any) -> torch.Tensor:
+        return agent.q_net(torch.as_tensor(obs).unsqueeze(0))[:, 0, :]
+
+    agent.update, agent.head_values = update, head_values
+
+
+def case_bootstrapped_chain(args: argparse.Namespace) -> float:
+    """Bootstrapped DQN on the chain, n = 50: its flat update against the autograd update it
+    replaced (bit for bit the same runs); SB3 has no Bootstrapped DQN, so its DQN (one Q-network,
+    the dqn-chain case's settings) stands in as the scale."""
+    torch.set_num_threads(1)
+    n = args.n
+    with tempfile.TemporaryDirectory(prefix="pnoise-bench-") as tmp:
+        autograd = Variant(
+            "pnoise bootstrapped-dqn, autograd update (before)",
+            pnoise_bootstrapped_chain(n, Path(tmp), autograd_update_patch),
+            "info",
+        )
+        variants = [
+            Variant("pnoise bootstrapped-dqn, 20 heads", pnoise_bootstrapped_chain(n, Path(tmp)), "pnoise"),
+            autograd,
+            Variant("sb3 dqn eps-greedy (one Q-network)", sb3_dqn_chain(n), "sb3"),
+        ]
+
+        def ratio_vs_autograd(variants: list[Variant]) -> None:
+            print(f"ratio_vs_autograd={variants[0].median / autograd.median:.2f}")
+
+        title = f"bootstrapped-chain n={n}, {args.steps} steps"
+        return run_case(
+            title, variants, args.steps, args.repeats, args.warmup, before_ratio=ratio_vs_autograd
+        )
+
+
 # --- case ddpg-halfcheetah ----------------------------------------------------------------------
 
 # Thesis 5.3.2 / Table 5.3 DDPG settings (pnoise's DDPGConfig defaults), shared by both libraries.
@@ -872,6 +940,7 @@ CASES: dict[str, Callable[[argparse.Namespace], float]] = {
     "population": case_population,
     "her-fetch": case_her_fetch,
     "population-ddpg": case_population_ddpg,
+    "bootstrapped-chain": case_bootstrapped_chain,
 }
 #: Per-case defaults of --steps and --warmup (HalfCheetah DDPG is ~50x slower per step than the chain).
 CASE_DEFAULTS: dict[str, dict[str, int]] = {
@@ -881,6 +950,7 @@ CASE_DEFAULTS: dict[str, dict[str, int]] = {
     "population": {"steps": 10_000, "warmup": 1200},
     "her-fetch": {"steps": 3000, "warmup": 600},
     "population-ddpg": {"steps": 4000, "warmup": 1200},
+    "bootstrapped-chain": {"steps": 10_000, "warmup": 1200},
 }
 
 

@@ -14,11 +14,12 @@ from torch import nn
 from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
 from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.agents.flat import FlatAdam
-from pnoise_cli.agents.networks import MultiHeadMLP
+from pnoise_cli.agents.networks import MultiHeadLayerNorm, MultiHeadMLP
 from pnoise_cli.config.agents import DQNConfig
 from pnoise_cli.explorers.boltzmann import Boltzmann
 from pnoise_cli.explorers.eps_greedy import EpsGreedy, linear_schedule
 from pnoise_cli.registry import Seeds, build_agent, build_single_explorer, make_env
+from tests.autograd_reference import autograd_bootstrapped_update
 from tests.conftest import chain_config
 
 
@@ -346,3 +347,104 @@ def test_target_copy_is_a_hard_copy_of_the_flat_buffer() -> None:
         assert torch.equal(a, b)
     agent.update(agent.replay.sample(32))  # the target is a copy, not the same storage
     assert not torch.equal(next(agent.q_net.parameters()), next(agent.target_net.parameters()))
+
+
+# --- Bootstrapped DQN's flat update against the autograd update it replaced -----------------------
+
+
+def random_bootstrapped(hidden: tuple[int, ...], layer_norm: bool, **kw: object) -> BootstrappedDQNAgent:
+    """A BootstrappedDQNAgent (5 heads) on a 12-dimensional observation with 3 actions and 300
+    random transitions with their masks; the target moved off the Q-network, every LayerNorm gain
+    and bias randomized."""
+    config = DQNConfig(hidden_sizes=list(hidden), layer_norm=layer_norm, heads=5, **kw)  # type: ignore[arg-type]
+    torch.manual_seed(0)
+    agent = BootstrappedDQNAgent(
+        gym.spaces.Box(0.0, 1.0, (12,), np.float32), gym.spaces.Discrete(3), config, np.random.default_rng(0)
+    )
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        obs = rng.normal(0.5, 1.0, 12).astype(np.float32)
+        reward = float(rng.normal(0.0, 3.0))
+        agent.observe(obs, int(rng.integers(3)), reward, obs[::-1].copy(), bool(rng.random() < 0.1), False)
+    with torch.no_grad():
+        for net in (agent.q_net, agent.target_net):
+            for m in net.modules():
+                if isinstance(m, (nn.LayerNorm, MultiHeadLayerNorm)):
+                    m.weight.uniform_(0.5, 1.5)
+                    m.bias.uniform_(-0.2, 0.2)
+        for p in agent.target_net.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    return agent
+
+
+class ReferenceBootstrapped:
+    """The update before the flat path (tests/autograd_reference.py) on copies of the agent's
+    networks with their own storage, and its own torch.optim.Adam(fused=True)."""
+
+    def __init__(self, agent: BootstrappedDQNAgent) -> None:
+        self.config = agent.config
+        self.q_net, self.target_net = copy.deepcopy(agent.q_net), copy.deepcopy(agent.target_net)
+        for net in (self.q_net, self.target_net):  # own storage, not views into the agent's buffers
+            for p in net.parameters():
+                p.data = p.data.clone()
+        self.optimizer = torch.optim.Adam(self.q_net.parameters(), lr=agent.config.learning_rate, fused=True)
+
+    def update(self, batch) -> float:
+        loss = autograd_bootstrapped_update(self.q_net, self.target_net, self.optimizer, self.config, batch)
+        return loss.item()
+
+
+BOOTSTRAPPED_SHAPES = [
+    pytest.param((16, 16), True, 1, id="chain"),
+    pytest.param((16, 16), True, 0, id="no-torso"),
+    pytest.param((16, 16), False, 1, id="no-layer-norm"),
+    pytest.param((16, 16), True, 2, id="all-shared"),
+    pytest.param((8, 24, 12), True, 1, id="three-layers"),
+    pytest.param((8, 24, 12), False, 2, id="three-layers-two-shared-no-layer-norm"),
+]
+
+
+@pytest.mark.parametrize("loss", ["mse", "huber"])
+@pytest.mark.parametrize(("hidden", "layer_norm", "shared"), BOOTSTRAPPED_SHAPES)
+def test_bootstrapped_updates_are_bit_for_bit_the_autograd_update(
+    hidden: tuple, layer_norm: bool, shared: int, loss: str
+) -> None:
+    agent = random_bootstrapped(hidden, layer_norm, shared_layers=shared, loss=loss)
+    assert agent.flat_update and isinstance(agent.optimizer, FlatAdam)
+    reference = ReferenceBootstrapped(agent)
+    obs = torch.as_tensor(np.random.default_rng(2).normal(0.5, 1.0, (7, 12)).astype(np.float32))
+    with torch.no_grad():
+        assert torch.equal(agent.heads_q_net.fast_forward(obs), reference.q_net(obs))
+    for step in range(300):
+        batch = agent.replay.sample(32)
+        assert float(agent.update(batch)) == reference.update(batch)
+        if step % 100 == 99:  # the hard target copy, as learn() makes it
+            agent._flat["target_net"].copy_(agent._flat["q_net"])
+            reference.target_net.load_state_dict(reference.q_net.state_dict())
+    theirs = dict(reference.q_net.named_parameters())
+    for key, p in agent.q_net.named_parameters():
+        assert torch.equal(p, theirs[key]), key
+    assert float(agent.optimizer.step_count) == 300
+
+
+def test_bootstrapped_resumes_a_checkpoint_of_the_autograd_update() -> None:
+    """Runs stored before the flat path checkpointed torch.optim.Adam's state: it loads and goes on
+    bit for bit."""
+    agent = random_bootstrapped((16, 16), True)
+    reference = ReferenceBootstrapped(agent)
+    for _ in range(20):
+        reference.update(agent.replay.sample(32))
+    agent.load_state_dict(
+        {
+            "q_net": reference.q_net.state_dict(),
+            "target_net": reference.target_net.state_dict(),
+            "optimizer": reference.optimizer.state_dict(),
+            "gradient_steps": 20,
+        }
+    )
+    for _ in range(20):
+        batch = agent.replay.sample(32)
+        agent.update(batch)
+        reference.update(batch)
+    for (key, p), q in zip(agent.q_net.named_parameters(), reference.q_net.parameters(), strict=True):
+        assert torch.equal(p, q), key

@@ -4,8 +4,9 @@ Speed, for the MLP Q-network (as DDPG, :mod:`pnoise_cli.agents.flat`): the param
 Q-network and of its target are views into one flat buffer each, the Q-network's gradients views
 into one flat gradient buffer. An update is then straight tensor calls: functional forward passes,
 the TD loss's backward written out (the ops autograd would run, without building a graph), one
-Adam kernel (``FlatAdam``); a target copy is one ``copy_``. Other networks (Bootstrapped DQN's
-heads, the Atari CNNs) keep autograd and torch.optim.Adam.
+Adam kernel (``FlatAdam``); a target copy is one ``copy_``. Bootstrapped DQN's multi-head network
+has the same on its own backward (:mod:`pnoise_cli.agents.bootstrapped_dqn`); the Atari CNNs keep
+autograd and torch.optim.Adam.
 """
 
 from __future__ import annotations
@@ -69,14 +70,18 @@ class DQNAgent(FlatBound, Agent):
         obs_dim = int(np.prod(observation_space.shape))
         self.q_net = self.build_network(obs_dim)
         self.target_net = copy.deepcopy(self.q_net).requires_grad_(False)
-        if isinstance(self.q_net, MLP):
+        if self.has_flat_update():
             self.flat_update = True
             self._names = flat_order(self.q_net)
             self._flat = {net: flat_copy(getattr(self, net), self._names) for net in ("q_net", "target_net")}
             self._grad = torch.zeros_like(self._flat["q_net"])
             self._bind()
+            sizes = dict(self.q_net.named_parameters())
             self.optimizer: FlatAdam | torch.optim.Adam = FlatAdam(
-                self._flat["q_net"], self._grad, config.learning_rate
+                self._flat["q_net"],
+                self._grad,
+                config.learning_rate,
+                sizes=[sizes[name].numel() for name in self._names] if self.adam_per_parameter else None,
             )
         else:
             # fused: one kernel for all parameters; ~1.5x faster per update than the default on CPU.
@@ -92,10 +97,21 @@ class DQNAgent(FlatBound, Agent):
         self.rng = rng
         self.gradient_steps = 0
 
+    #: Adam kernel per parameter tensor (bit for bit torch.optim.Adam) rather than one call over
+    #: the flat buffer (see FlatAdam). DQN's MLP has had the one call since its flat update.
+    adam_per_parameter = False
+
+    def has_flat_update(self) -> bool:
+        """Whether the Q-network has the hand-written update on flat buffers."""
+        return isinstance(self.q_net, MLP)
+
     def _bind(self) -> None:
         """Point both networks' parameters (and the Q-network's gradients) at the flat buffers."""
         bind_flat(self.q_net, self._names, self._flat["q_net"], self._grad)
         bind_flat(self.target_net, self._names, self._flat["target_net"], None)
+        self._bind_gradient_views()
+
+    def _bind_gradient_views(self) -> None:
         q_net = self.flat_q_net
         self._hidden_grads = gradient_views(q_net.hidden_tensors)
         self._output_grads = tuple(p.grad for p in q_net.output_tensors)

@@ -45,27 +45,40 @@ class FlatAdam:
     step count, ``torch._fused_adam_``), without Optimizer.step's Python layers (hooks, grouping by
     device and dtype, state lookups: ~10x the kernel's time for networks this small). The kernel
     is a private torch API; tests/test_ddpg.py pins it to torch.optim.Adam. No weight decay here:
-    the critic's L2 goes into its gradient before the step (the same coupled decay)."""
+    the critic's L2 goes into its gradient before the step (the same coupled decay).
+
+    ``sizes`` (the parameters' sizes in flat order) runs the kernel on each parameter's slice, as
+    torch.optim.Adam does: the kernel's vector/scalar split then falls where it falls there, so the
+    result is bit for bit torch's. Without it, one call over the whole buffer (the split moves, and
+    some elements differ in the last bits)."""
 
     def __init__(
-        self, param: torch.Tensor, grad: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999)
+        self,
+        param: torch.Tensor,
+        grad: torch.Tensor,
+        lr: float,
+        betas: tuple[float, float] = (0.9, 0.999),
+        sizes: Sequence[int] | None = None,
     ) -> None:
         self.param, self.grad, self.lr, self.betas, self.eps = param, grad, lr, betas, 1e-8
         self.exp_avg = torch.zeros_like(param)
         self.exp_avg_sq = torch.zeros_like(param)
         self.step_count = torch.zeros((), dtype=torch.float32)  # as torch's fused Adam keeps it
+        split = list(sizes) if sizes is not None else [param.numel()]
+        self._parts = [list(t.split(split)) for t in (param, grad, self.exp_avg, self.exp_avg_sq)]
 
     def step(self) -> None:
         # No autograd to switch off: the flat buffers are plain tensors.
         steps = [self.step_count]
         torch._foreach_add_(steps, 1)
+        params, grads, exp_avgs, exp_avg_sqs = self._parts
         torch._fused_adam_(
-            [self.param],
-            [self.grad],
-            [self.exp_avg],
-            [self.exp_avg_sq],
+            params,
+            grads,
+            exp_avgs,
+            exp_avg_sqs,
             [],
-            steps,
+            steps * len(params),
             lr=self.lr,
             beta1=self.betas[0],
             beta2=self.betas[1],
@@ -154,6 +167,55 @@ def backward_blocks(
         if i:
             grad = torch.mm(grad, w)
     return grad
+
+
+#: What a per-head block's backward needs: its input, linear output, normalized output (before
+#: the gain and shift), ReLU input, LayerNorm mean and 1/std.
+HeadSaved = tuple[
+    torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor | None, torch.Tensor | None
+]
+
+
+def forward_saving_heads(x: torch.Tensor, blocks: list[Dense], saved: list[HeadSaved]) -> torch.Tensor:
+    """``run_head_blocks`` on (K, B, in), keeping what ``backward_heads`` needs."""
+    for w, b, gain, shift, eps in blocks:
+        z = torch.baddbmm(b, x, w)
+        if gain is None or shift is None:
+            normed, pre, mean, rstd = None, z, None, None
+        else:
+            normed, mean, rstd = torch.native_layer_norm(z, (w.shape[2],), None, None, eps)
+            pre = normed * gain + shift
+        saved.append((x, z, normed, pre, mean, rstd))
+        x = torch.relu(pre)
+    return x
+
+
+def backward_heads(
+    grad: torch.Tensor, blocks: list[Dense], saved: list[HeadSaved], grads: list[Dense], input_grad: bool
+) -> torch.Tensor | None:
+    """Back through per-head ``blocks`` from ``grad`` = dL/d(their output), (K, B, out), writing
+    every parameter's gradient into ``grads``; with ``input_grad``, returns dL/d(their input).
+
+    The ops autograd runs for the modules' forwards, in its order: a (K, 1, D) parameter broadcast
+    over the batch gets its gradient summed over dim 1 (autograd's ``sum_to``); the gain's is
+    the incoming gradient times the normalized output."""
+    for i in range(len(blocks) - 1, -1, -1):
+        w, _, gain, _, _ = blocks[i]
+        x, z, normed, pre, mean, rstd = saved[i]
+        grad = _relu_backward(grad, pre, 0.0)
+        block_grads = grads[i]
+        if gain is not None:
+            assert normed is not None and block_grads.gain is not None and block_grads.shift is not None
+            torch.sum(grad * normed, 1, keepdim=True, out=block_grads.gain)
+            torch.sum(grad, 1, keepdim=True, out=block_grads.shift)
+            grad = _layer_norm_backward(
+                grad * gain, z, (w.shape[2],), mean, rstd, None, None, [True, False, False]
+            )[0]
+        torch.sum(grad, 1, keepdim=True, out=block_grads.bias)
+        torch.bmm(x.transpose(1, 2), grad, out=block_grads.weight)
+        if i or input_grad:
+            grad = torch.bmm(grad, w.transpose(1, 2))
+    return grad if input_grad else None
 
 
 def flat_order(module: nn.Module, first: Sequence[torch.Tensor] = ()) -> list[str]:

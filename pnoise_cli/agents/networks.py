@@ -110,6 +110,8 @@ class MultiHeadLinear(nn.Module):
 class MultiHeadLayerNorm(nn.Module):
     """Layer normalization over the last dimension with a separate gain and bias per head."""
 
+    eps = 1e-5  # F.layer_norm's default
+
     def __init__(self, heads: int, dim: int) -> None:
         super().__init__()
         self.weight = nn.Parameter(torch.ones(heads, 1, dim))
@@ -117,7 +119,32 @@ class MultiHeadLayerNorm(nn.Module):
         self.dim = dim
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.layer_norm(x, (self.dim,)) * self.weight + self.bias
+        return F.layer_norm(x, (self.dim,), eps=self.eps) * self.weight + self.bias
+
+
+def head_blocks(layers: nn.Sequential) -> list[Dense]:
+    """The per-head hidden blocks MultiHeadLinear -> [MultiHeadLayerNorm] -> ReLU as ``Dense``
+    tuples of (K, in, out) weights, (K, 1, out) biases and (K, 1, out) gains and shifts."""
+    out: list[Dense] = []
+    for m in layers:
+        if isinstance(m, MultiHeadLinear):
+            out.append(Dense(m.weight, m.bias, None, None, 0.0))
+        elif isinstance(m, MultiHeadLayerNorm) and out and out[-1].gain is None:
+            out[-1] = out[-1]._replace(gain=m.weight, shift=m.bias, eps=m.eps)
+        elif not isinstance(m, nn.ReLU):
+            raise TypeError(f"not a head block layer: {m}")
+    return out
+
+
+def run_head_blocks(x: torch.Tensor, blocks: list[Dense]) -> torch.Tensor:
+    """The forward pass of per-head ``blocks`` on (K, B, in) as straight functional calls: the
+    ops of the modules' forwards, so the same result."""
+    for w, b, gain, shift, eps in blocks:
+        x = torch.baddbmm(b, x, w)
+        if gain is not None and shift is not None:
+            x = F.layer_norm(x, (w.shape[2],), eps=eps) * gain + shift
+        x = torch.relu(x)
+    return x
 
 
 class MultiHeadMLP(nn.Module):
@@ -154,11 +181,24 @@ class MultiHeadMLP(nn.Module):
                 head_layers.append(MultiHeadLayerNorm(heads, size))
             head_layers.append(nn.ReLU())
             width = size
-        head_layers.append(MultiHeadLinear(heads, width, out_dim))
+        output = MultiHeadLinear(heads, width, out_dim)
+        head_layers.append(output)
         self.head_layers = nn.Sequential(*head_layers)
+        # The parameters themselves, as MLP keeps them: for the functional pass and the update's
+        # hand-written backward (pnoise_cli/agents/flat.py).
+        self.torso_tensors = dense_blocks(self.torso)
+        self.head_tensors = head_blocks(cast(nn.Sequential, self.head_layers[:-1]))
+        self.output_tensors: tuple[torch.Tensor, torch.Tensor] = (output.weight, output.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         features = self.torso(x)
         if features.requires_grad and len(self.torso) > 0:
             features.register_hook(lambda grad: grad / self.heads)
         return self.head_layers(features.unsqueeze(0).expand(self.heads, -1, -1))
+
+    def fast_forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``forward`` as functional calls on the same tensors (no gradient hook: for passes
+        without autograd)."""
+        features = run_blocks(x, self.torso_tensors).unsqueeze(0).expand(self.heads, -1, -1)
+        w_out, b_out = self.output_tensors
+        return torch.baddbmm(b_out, run_head_blocks(features, self.head_tensors), w_out)
