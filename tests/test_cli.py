@@ -263,9 +263,11 @@ def test_shell_completion_is_offered() -> None:
     result = invoke("--help")
     assert result.exit_code == 0
     assert "--install-completion" in result.stdout and "--show-completion" in result.stdout
-    script = invoke("--show-completion", "bash")
+    # The script --show-completion prints for bash, asked for by name: --show-completion itself
+    # detects the shell from the parent processes, which a test run in the background lacks.
+    script = runner.invoke(app, [], env={"_PNOISE_COMPLETE": "source_bash"}, prog_name="pnoise")
     assert script.exit_code == 0, script.output
-    assert "complete" in script.stdout and "pnoise" in script.stdout
+    assert "complete" in script.stdout and "_pnoise_completion" in script.stdout
 
 
 def test_a_database_url_hint_keeps_its_brackets(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:

@@ -8,7 +8,8 @@ The update is DQN's flat path (:mod:`pnoise_cli.agents.dqn`) for the multi-head 
 autograd ops of the loss below written out, and Adam run per parameter tensor, so that it is bit
 for bit the autograd update with torch.optim.Adam(fused=True) that it replaced (and that the
 chain results before 2026-12-23 came from): tests/test_agents.py compares them over hundreds of
-updates. It is ~2x faster on the chain (the graph and Optimizer.step's layers were most of it).
+updates. The update is 2x as fast, training on the chain 1.75x (benchmarks/README.md, case
+bootstrapped-chain): autograd's graph and Optimizer.step's layers were half of the time.
 """
 
 from __future__ import annotations

@@ -76,12 +76,12 @@ class DQNAgent(FlatBound, Agent):
             self._flat = {net: flat_copy(getattr(self, net), self._names) for net in ("q_net", "target_net")}
             self._grad = torch.zeros_like(self._flat["q_net"])
             self._bind()
-            sizes = dict(self.q_net.named_parameters())
+            params = dict(self.q_net.named_parameters())
             self.optimizer: FlatAdam | torch.optim.Adam = FlatAdam(
                 self._flat["q_net"],
                 self._grad,
                 config.learning_rate,
-                sizes=[sizes[name].numel() for name in self._names] if self.adam_per_parameter else None,
+                sizes=[params[name].numel() for name in self._names] if self.adam_per_parameter else None,
             )
         else:
             # fused: one kernel for all parameters; ~1.5x faster per update than the default on CPU.

@@ -64,14 +64,25 @@ class FlatAdam:
         self.exp_avg = torch.zeros_like(param)
         self.exp_avg_sq = torch.zeros_like(param)
         self.step_count = torch.zeros((), dtype=torch.float32)  # as torch's fused Adam keeps it
-        split = list(sizes) if sizes is not None else [param.numel()]
-        self._parts = [list(t.split(split)) for t in (param, grad, self.exp_avg, self.exp_avg_sq)]
+        self.sizes = None if sizes is None else list(sizes)
+        self._split: tuple[tuple[torch.Tensor, ...], list[list[torch.Tensor]]] | None = None
+
+    def tensor_lists(self) -> list[list[torch.Tensor]]:
+        """The kernel's params, grads and moments: the whole buffers, or each parameter's slices.
+        A population points these attributes at rows of its own tensors, so the slices are
+        taken again whenever one of them is another tensor than when they were last taken."""
+        buffers = (self.param, self.grad, self.exp_avg, self.exp_avg_sq)
+        if self.sizes is None:
+            return [[t] for t in buffers]
+        if self._split is None or any(a is not b for a, b in zip(self._split[0], buffers, strict=True)):
+            self._split = buffers, [list(t.split(self.sizes)) for t in buffers]
+        return self._split[1]
 
     def step(self) -> None:
         # No autograd to switch off: the flat buffers are plain tensors.
         steps = [self.step_count]
         torch._foreach_add_(steps, 1)
-        params, grads, exp_avgs, exp_avg_sqs = self._parts
+        params, grads, exp_avgs, exp_avg_sqs = self.tensor_lists()
         torch._fused_adam_(
             params,
             grads,
