@@ -191,11 +191,17 @@ def test_majority_vote_at_evaluation() -> None:
 
 
 def random_dqn(hidden: tuple[int, ...] = (16, 16), layer_norm: bool = True, **kw: object) -> DQNAgent:
-    """A DQNAgent on a 12-dimensional observation with 3 actions and 300 random transitions, the
-    target moved away from the Q-network, every LayerNorm gain and bias randomized."""
+    """A DQNAgent on a 12-dimensional observation with 3 actions (see ``randomized``)."""
     config = DQNConfig(hidden_sizes=list(hidden), layer_norm=layer_norm, **kw)  # type: ignore[arg-type]
+    return randomized(DQNAgent, config)
+
+
+def randomized(cls: type[DQNAgent], config: DQNConfig):
+    """``cls`` on a 12-dimensional observation with 3 actions and 300 random transitions (and
+    their bootstrap masks, for Bootstrapped DQN), the target moved away from the Q-network, every
+    LayerNorm gain and bias randomized."""
     torch.manual_seed(0)
-    agent = DQNAgent(
+    agent = cls(
         gym.spaces.Box(0.0, 1.0, (12,), np.float32), gym.spaces.Discrete(3), config, np.random.default_rng(0)
     )
     rng = np.random.default_rng(1)
@@ -206,7 +212,7 @@ def random_dqn(hidden: tuple[int, ...] = (16, 16), layer_norm: bool = True, **kw
     with torch.no_grad():
         for net in (agent.q_net, agent.target_net):
             for m in net.modules():
-                if isinstance(m, nn.LayerNorm):
+                if isinstance(m, (nn.LayerNorm, MultiHeadLayerNorm)):
                     m.weight.uniform_(0.5, 1.5)
                     m.bias.uniform_(-0.2, 0.2)
         for p in agent.target_net.parameters():
@@ -353,27 +359,10 @@ def test_target_copy_is_a_hard_copy_of_the_flat_buffer() -> None:
 
 
 def random_bootstrapped(hidden: tuple[int, ...], layer_norm: bool, **kw: object) -> BootstrappedDQNAgent:
-    """A BootstrappedDQNAgent (5 heads) on a 12-dimensional observation with 3 actions and 300
-    random transitions with their masks; the target moved off the Q-network, every LayerNorm gain
-    and bias randomized."""
+    """A BootstrappedDQNAgent with 5 heads, as ``randomized`` makes it."""
     config = DQNConfig(hidden_sizes=list(hidden), layer_norm=layer_norm, heads=5, **kw)  # type: ignore[arg-type]
-    torch.manual_seed(0)
-    agent = BootstrappedDQNAgent(
-        gym.spaces.Box(0.0, 1.0, (12,), np.float32), gym.spaces.Discrete(3), config, np.random.default_rng(0)
-    )
-    rng = np.random.default_rng(1)
-    for _ in range(300):
-        obs = rng.normal(0.5, 1.0, 12).astype(np.float32)
-        reward = float(rng.normal(0.0, 3.0))
-        agent.observe(obs, int(rng.integers(3)), reward, obs[::-1].copy(), bool(rng.random() < 0.1), False)
-    with torch.no_grad():
-        for net in (agent.q_net, agent.target_net):
-            for m in net.modules():
-                if isinstance(m, (nn.LayerNorm, MultiHeadLayerNorm)):
-                    m.weight.uniform_(0.5, 1.5)
-                    m.bias.uniform_(-0.2, 0.2)
-        for p in agent.target_net.parameters():
-            p.add_(torch.randn_like(p) * 0.3)
+    agent = randomized(BootstrappedDQNAgent, config)
+    assert isinstance(agent, BootstrappedDQNAgent)
     return agent
 
 
