@@ -65,18 +65,27 @@ class FlatAdam:
         self.exp_avg_sq = torch.zeros_like(param)
         self.step_count = torch.zeros((), dtype=torch.float32)  # as torch's fused Adam keeps it
         self.sizes = None if sizes is None else list(sizes)
-        self._split: tuple[tuple[torch.Tensor, ...], list[list[torch.Tensor]]] | None = None
+        if self.sizes is not None:
+            self._parts = self._split()
+
+    def _split(self) -> list[list[torch.Tensor]]:
+        assert self.sizes is not None
+        return [list(t.split(self.sizes)) for t in (self.param, self.grad, self.exp_avg, self.exp_avg_sq)]
+
+    def rebind(
+        self, param: torch.Tensor, grad: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor
+    ) -> None:
+        """Point the optimizer at other buffers of the same size (a population's rows)."""
+        self.param, self.grad, self.exp_avg, self.exp_avg_sq = param, grad, exp_avg, exp_avg_sq
+        if self.sizes is not None:
+            self._parts = self._split()
 
     def tensor_lists(self) -> list[list[torch.Tensor]]:
-        """The kernel's params, grads and moments: the whole buffers, or each parameter's slices.
-        A population points these attributes at rows of its own tensors, so the slices are
-        taken again whenever one of them is another tensor than when they were last taken."""
-        buffers = (self.param, self.grad, self.exp_avg, self.exp_avg_sq)
+        """The kernel's params, grads and moments: the whole buffers, or each parameter's slices
+        (taken once, at construction and ``rebind``: a run state restores them in place)."""
         if self.sizes is None:
-            return [[t] for t in buffers]
-        if self._split is None or any(a is not b for a, b in zip(self._split[0], buffers, strict=True)):
-            self._split = buffers, [list(t.split(self.sizes)) for t in buffers]
-        return self._split[1]
+            return [[self.param], [self.grad], [self.exp_avg], [self.exp_avg_sq]]
+        return self._parts
 
     def step(self) -> None:
         # No autograd to switch off: the flat buffers are plain tensors.

@@ -285,8 +285,7 @@ class PopulationDDPG:
                 adam = adams[i]
                 # The very views the agent holds, as in a single run (where the optimizer's
                 # param is the agent's flat buffer): a resume checkpoint has the same sharing.
-                adam.param, adam.grad = m._flat[name], m._grad[name]
-                adam.exp_avg, adam.exp_avg_sq = moments[name][0][i], moments[name][1][i]
+                adam.rebind(m._flat[name], m._grad[name], moments[name][0][i], moments[name][1][i])
             m._bind()
         self.replay = PopulationReplay(members)  # type: ignore[arg-type]
         self.target_range = first.target_range

@@ -305,8 +305,9 @@ class PopulationQ:
             m._grad = layout.row(self.grad, i)
             # The very views the agent holds, as in a single run (where the optimizer's param is
             # the agent's flat buffer): a resume checkpoint has the same sharing.
-            adam.param, adam.grad = m._flat["q_net"], m._grad
-            adam.exp_avg, adam.exp_avg_sq = layout.row(self.exp_avg, i), layout.row(self.exp_avg_sq, i)
+            adam.rebind(
+                m._flat["q_net"], m._grad, layout.row(self.exp_avg, i), layout.row(self.exp_avg_sq, i)
+            )
             m._bind()
         self.q_net = Net.of(layout, self.params)
         self.target_net = Net.of(layout, self.target)

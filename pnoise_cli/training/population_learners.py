@@ -138,8 +138,7 @@ class DQNLearner:
         adam = flat_adam(member)
         member._flat = {name: flat.clone() for name, flat in member._flat.items()}
         member._grad = member._grad.clone()
-        adam.param, adam.grad = member._flat["q_net"], member._grad
-        adam.exp_avg, adam.exp_avg_sq = adam.exp_avg.clone(), adam.exp_avg_sq.clone()
+        adam.rebind(member._flat["q_net"], member._grad, adam.exp_avg.clone(), adam.exp_avg_sq.clone())
         member._bind()
         for name in PopulationReplay.FIELDS:
             setattr(member.replay, name, getattr(member.replay, name).copy())
