@@ -35,13 +35,19 @@ class Dense(NamedTuple):
     eps: float
 
 
-def dense_blocks(blocks: nn.Sequential) -> list[Dense]:
-    """The hidden blocks of ``hidden_block`` layers, in order, as ``Dense`` tuples."""
+def dense_blocks(
+    blocks: nn.Sequential,
+    linear: type[nn.Linear] | type[MultiHeadLinear] = nn.Linear,
+    norm: type[nn.LayerNorm] | type[MultiHeadLayerNorm] = nn.LayerNorm,
+) -> list[Dense]:
+    """The hidden blocks of ``hidden_block`` layers, in order, as ``Dense`` tuples. With
+    ``MultiHeadLinear`` and ``MultiHeadLayerNorm`` for ``linear`` and ``norm``, the per-head
+    blocks of ``MultiHeadMLP``: (K, in, out) weights, (K, 1, out) biases, gains and shifts."""
     out: list[Dense] = []
     for m in blocks:
-        if isinstance(m, nn.Linear):
+        if isinstance(m, linear):
             out.append(Dense(m.weight, m.bias, None, None, 0.0))
-        elif isinstance(m, nn.LayerNorm) and out and out[-1].gain is None:
+        elif isinstance(m, norm) and out and out[-1].gain is None:
             out[-1] = out[-1]._replace(gain=m.weight, shift=m.bias, eps=m.eps)
         elif not isinstance(m, nn.ReLU):
             raise TypeError(f"not a hidden block layer: {m}")
@@ -122,20 +128,6 @@ class MultiHeadLayerNorm(nn.Module):
         return F.layer_norm(x, (self.dim,), eps=self.eps) * self.weight + self.bias
 
 
-def head_blocks(layers: nn.Sequential) -> list[Dense]:
-    """The per-head hidden blocks MultiHeadLinear -> [MultiHeadLayerNorm] -> ReLU as ``Dense``
-    tuples of (K, in, out) weights, (K, 1, out) biases and (K, 1, out) gains and shifts."""
-    out: list[Dense] = []
-    for m in layers:
-        if isinstance(m, MultiHeadLinear):
-            out.append(Dense(m.weight, m.bias, None, None, 0.0))
-        elif isinstance(m, MultiHeadLayerNorm) and out and out[-1].gain is None:
-            out[-1] = out[-1]._replace(gain=m.weight, shift=m.bias, eps=m.eps)
-        elif not isinstance(m, nn.ReLU):
-            raise TypeError(f"not a head block layer: {m}")
-    return out
-
-
 def run_head_blocks(x: torch.Tensor, blocks: list[Dense]) -> torch.Tensor:
     """The forward pass of per-head ``blocks`` on (K, B, in) as straight functional calls: the
     ops of the modules' forwards, so the same result."""
@@ -187,7 +179,9 @@ class MultiHeadMLP(nn.Module):
         # The parameters themselves, as MLP keeps them: for the functional pass and the update's
         # hand-written backward (pnoise_cli/agents/flat.py).
         self.torso_tensors = dense_blocks(self.torso)
-        self.head_tensors = head_blocks(cast(nn.Sequential, self.head_layers[:-1]))
+        self.head_tensors = dense_blocks(
+            cast(nn.Sequential, self.head_layers[:-1]), MultiHeadLinear, MultiHeadLayerNorm
+        )
         self.output_tensors: tuple[torch.Tensor, torch.Tensor] = (output.weight, output.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
