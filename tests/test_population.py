@@ -249,8 +249,18 @@ def test_cells_that_cannot_share_a_population_are_refused_in_one_line() -> None:
     check_population([chain_config(n=10), chain_config(n=12)])  # the chain's length may differ
     with pytest.raises(UsageError, match="must share"):
         check_population([chain_config(), chain_config(**{"agent.hidden_sizes": [8, 8]})])
-    with pytest.raises(UsageError, match="not bootstrapped-dqn on Chain-v0"):
-        check_population([chain_config("none", agent="bootstrapped-dqn")])
+    check_population([chain_config("none", agent="bootstrapped-dqn", n=n) for n in (10, 12)])
+    with pytest.raises(UsageError, match=r"not bootstrapped-dqn on Chain-v0 with agent\.shared_layers=0"):
+        check_population([chain_config("none", agent="bootstrapped-dqn", **{"agent.shared_layers": 0})])
+    with pytest.raises(UsageError, match="must share"):
+        check_population(
+            [
+                chain_config("none", agent="bootstrapped-dqn"),
+                chain_config("none", agent="bootstrapped-dqn", **{"agent.heads": 5}),
+            ]
+        )
+    with pytest.raises(UsageError, match="must share"):
+        check_population([chain_config("none", agent="bootstrapped-dqn"), chain_config("eps-greedy")])
     # Fetch's DDPG is the goal agent, which has no population form.
     fetch = resolve_config("ddpg", "gaussian", "FetchReach-v4", {}, 0, {"protocol.steps": 100})
     with pytest.raises(UsageError, match="not ddpg on FetchReach-v4"):
@@ -319,10 +329,13 @@ def test_sweep_population_stores_what_the_per_process_sweep_stores(tmp_path: Any
     assert "2 cells, 2 already finished, 0 to run" in again.stdout
     refused = runner.invoke(
         app,
-        ["sweep", "--agent", "bootstrapped-dqn", "--explore", "none", "--population", "2", "--db", together],
+        [
+            *("sweep", "--agent", "bootstrapped-dqn", "--explore", "none", "--population", "2"),
+            *("--set", "agent.shared_layers=0", "--db", together),
+        ],
     )
     assert refused.exit_code == 2
-    assert "--population trains dqn on the chain and ddpg on the MuJoCo and sparse tasks" in refused.output
+    assert "--population trains dqn and bootstrapped-dqn (with agent.shared_layers >= 1)" in refused.output
 
 
 def test_batched_layer_norm_backward_is_the_per_member_kernel_bit_for_bit() -> None:

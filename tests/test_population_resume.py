@@ -133,12 +133,17 @@ def stop_after(count: int, step: Any) -> Any:
 def test_a_stopped_population_saves_each_member_and_resumes_it_as_a_single_run(tmp_path: Path) -> None:
     """SIGTERM at a step boundary (the population's deferred stop): every running member saves a
     resume checkpoint and ends interrupted; each then resumes, as a single run, to the episodes of
-    its uninterrupted single run. Chain DQN members (on two lengths: a member's replay is then a
-    view of wider rows) and DDPG members."""
+    its uninterrupted single run. Chain DQN and Bootstrapped DQN members (on two lengths: a
+    member's replay is then a view of wider rows) and DDPG members."""
     cases = [
         [
             resolve_config("dqn", explorer, "Chain-v0", {"n": n}, seed, {"protocol.episodes": 60})
             for seed, (explorer, n) in enumerate([("param", 10), ("eps-greedy", 13)])
+        ],
+        # Bootstrapped DQN: its replay's masks are rows of the population's too.
+        [
+            resolve_config("bootstrapped-dqn", "none", "Chain-v0", {"n": n}, seed, {"protocol.episodes": 60})
+            for seed, n in enumerate([10, 12])
         ],
         [
             resolve_config(

@@ -50,6 +50,7 @@ class MemberDDPG(DDPGAgent):
 
     #: What a member has beyond its single run's agent (``single_run_form`` takes it off).
     MEMBER_ATTRIBUTES = ("pending", "acting")
+    SINGLE_RUN_CLASS: type[DDPGAgent] = DDPGAgent
 
     pending: list[np.ndarray]
     acting: tuple[nn.Module, np.ndarray] | None

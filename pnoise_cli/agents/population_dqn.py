@@ -29,8 +29,9 @@ on this machine finds it bit for bit the per-member calls (``layer_norm_backward
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -58,6 +59,8 @@ class MemberDQN(DQNAgent):
 
     #: What a member has beyond its single run's agent (``single_run_form`` takes it off).
     MEMBER_ATTRIBUTES = ("pending", "pending_target", "loss_due", "acting")
+    #: The class of its single run's agent (``single_run_form`` puts it back).
+    SINGLE_RUN_CLASS: type[DQNAgent] = DQNAgent
 
     pending: np.ndarray | None
     pending_target: bool
@@ -175,23 +178,22 @@ class WidthGroup:
 
 
 @dataclass(frozen=True)
-class Net:
-    """S members' MLPs as (S, ...) views of their rows (S, P), shaped for the batched calls: per
-    hidden block the weight transposed (S, in, out), the bias, gain and shift as (S, 1, out);
-    then the output layer likewise. Where the members' input widths differ, ``widths`` holds
-    the runs of rows of one width, and the first linear is batched per run."""
+class Blocks:
+    """S members' hidden blocks as (S, ...) views of their rows (S, P), shaped for the batched
+    calls: per block the weight transposed (S, in, out), the bias, gain and shift as (S, 1, out).
+    Where the members' input widths differ, ``widths`` holds the runs of rows of one width, and
+    the first linear is batched per run."""
 
     hidden: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None, float]]
     weights: list[torch.Tensor]  # the hidden weights untransposed (S, out, in), for the backward
-    output: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # W^T, b, W
     gains: list[torch.Tensor | None]  # (S, out), as the LayerNorm kernel takes them per member
     shifts: list[torch.Tensor | None]
     widths: list[WidthGroup] | None = None
 
-    @classmethod
-    def of(cls, layout: Layout, flat: torch.Tensor, members: Sequence[int] | None = None) -> Net:
-        """The net of the rows ``flat`` (S, P), row j being member ``members[j]``'s (default:
-        member j's)."""
+    @staticmethod
+    def views(layout: Layout, flat: torch.Tensor, members: Sequence[int] | None = None) -> dict[str, Any]:
+        """The fields of the blocks of the rows ``flat`` (S, P), row j being member
+        ``members[j]``'s (default: member j's)."""
         members = range(flat.shape[0]) if members is None else members
         hidden, weights, gains, shifts = [], [], [], []
         for w, b, g, s, eps in layout.hidden:
@@ -211,15 +213,27 @@ class Net:
             weights.append(weight)
             gains.append(gain)
             shifts.append(shift)
+        widths = None if layout.uniform else width_groups(layout, flat, list(members))
+        return {"hidden": hidden, "weights": weights, "gains": gains, "shifts": shifts, "widths": widths}
+
+    @classmethod
+    def of(cls, layout: Layout, flat: torch.Tensor, members: Sequence[int] | None = None) -> Blocks:
+        return cls(**cls.views(layout, flat, members))
+
+
+@dataclass(frozen=True, kw_only=True)
+class Net(Blocks):
+    """S members' MLPs: their hidden blocks (``Blocks``), then the output layer likewise."""
+
+    output: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # W^T, b, W
+
+    @classmethod
+    def of(cls, layout: Layout, flat: torch.Tensor, members: Sequence[int] | None = None) -> Net:
+        """The net of the rows ``flat`` (S, P), row j being member ``members[j]``'s (default:
+        member j's)."""
         w_out = layout.output[0].view(flat)
-        return cls(
-            hidden,
-            weights,
-            (w_out.transpose(1, 2), layout.output[1].view(flat).unsqueeze(1), w_out),
-            gains,
-            shifts,
-            None if layout.uniform else width_groups(layout, flat, list(members)),
-        )
+        output = (w_out.transpose(1, 2), layout.output[1].view(flat).unsqueeze(1), w_out)
+        return cls(**cls.views(layout, flat, members), output=output)
 
 
 def width_groups(layout: Layout, flat: torch.Tensor, members: list[int]) -> list[WidthGroup]:
@@ -243,9 +257,9 @@ def group_input(group: WidthGroup, x: torch.Tensor) -> torch.Tensor:
     return x[group.start : group.stop, :, : group.n].contiguous()
 
 
-def first_linear(net: Net, x: torch.Tensor) -> torch.Tensor:
+def first_linear(net: Blocks, x: torch.Tensor) -> torch.Tensor:
     """The first block's linear output (S, B, H): one ``baddbmm`` where the input widths agree,
-    else one per run of rows of one width (``Net.widths``)."""
+    else one per run of rows of one width (``Blocks.widths``)."""
     w_t, b = net.hidden[0][0], net.hidden[0][1]
     if net.widths is None:
         return torch.baddbmm(b, x, w_t)
@@ -253,13 +267,13 @@ def first_linear(net: Net, x: torch.Tensor) -> torch.Tensor:
     return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
-def batched_forward(
-    net: Net, x: torch.Tensor, saved: list[tuple[torch.Tensor, ...]] | None = None
+def batched_blocks(
+    net: Blocks, x: torch.Tensor, saved: list[tuple[torch.Tensor, ...]] | None = None
 ) -> torch.Tensor:
-    """Q(x) of S members at once: ``x`` (S, B, in) -> (S, B, A). The hidden blocks of eq. 4.5
-    (Linear -> LayerNorm -> ReLU) as bmm, bit for bit what ``F.linear`` and ``F.layer_norm``
-    give each member; with ``saved``, what the backward needs (block input, linear output,
-    mean, 1/std, ReLU input)."""
+    """The hidden blocks of eq. 4.5 (Linear -> LayerNorm -> ReLU) of S members at once on ``x``
+    (S, B, in), as bmm: bit for bit what ``F.linear`` and ``F.layer_norm`` give each member;
+    with ``saved``, what the backward needs (block input, linear output, mean, 1/std, ReLU
+    input)."""
     for block, (w_t, b, gain, shift, eps) in enumerate(net.hidden):
         z = first_linear(net, x) if block == 0 else torch.baddbmm(b, x, w_t)
         if gain is None or shift is None:
@@ -271,7 +285,53 @@ def batched_forward(
         if saved is not None:
             saved.append((x, z, mean, rstd, pre))
         x = torch.relu(pre)
-    return torch.baddbmm(net.output[1], x, net.output[0])
+    return x
+
+
+def batched_forward(
+    net: Net, x: torch.Tensor, saved: list[tuple[torch.Tensor, ...]] | None = None
+) -> torch.Tensor:
+    """Q(x) of S members at once: ``x`` (S, B, in) -> (S, B, A), the hidden blocks
+    (``batched_blocks``) then the output layer."""
+    return torch.baddbmm(net.output[1], batched_blocks(net, x, saved), net.output[0])
+
+
+def backward_hidden(
+    slots: list[tuple[Slot, Slot, Slot | None, Slot | None, float]],
+    net: Blocks,
+    saved: list[tuple[torch.Tensor, ...]],
+    grad: torch.Tensor,
+    by_offset: dict[int, torch.Tensor],
+    first_grads: list[torch.Tensor],
+    lanes_of: Callable[[torch.Tensor], int | None],
+) -> None:
+    """``flat.backward_blocks`` per member, batched: back through the hidden blocks ``net``
+    (laid out at ``slots``) from ``grad`` = dL/d(their output), (S, B, H); each parameter's
+    gradient goes into ``by_offset`` at its slot's offset. Where the input widths differ the
+    first weight's are not among them but in ``first_grads``, one (G, H, n) per run of rows of
+    one width (``Blocks.widths``). ``lanes_of(z)``: the lanes of the batched LayerNorm backward
+    where it is exact on ``z``, else None (the per-member kernel calls)."""
+    for i in range(len(slots) - 1, -1, -1):
+        w_slot, b_slot, g_slot, s_slot, _ = slots[i]
+        x, z, mean, rstd, pre = saved[i]
+        grad = _relu_backward(grad, pre, 0.0)
+        gain, shift = net.gains[i], net.shifts[i]
+        if g_slot is not None and s_slot is not None and gain is not None and shift is not None:
+            lanes = lanes_of(z)
+            grad, by_offset[g_slot.offset], by_offset[s_slot.offset] = (
+                layer_norm_backward(grad, z, mean, rstd, gain, shift)
+                if lanes is None
+                else batched_layer_norm_backward(grad, z, mean, rstd, gain, lanes)
+            )
+        if i == 0 and net.widths is not None:
+            first_grads += [
+                torch.bmm(grad[g.start : g.stop].transpose(1, 2), group_input(g, x)) for g in net.widths
+            ]
+        else:
+            by_offset[w_slot.offset] = torch.bmm(grad.transpose(1, 2), x)
+        by_offset[b_slot.offset] = grad.sum(dim=1)
+        if i:
+            grad = torch.bmm(grad, net.weights[i])
 
 
 class PopulationQ:
@@ -393,26 +453,7 @@ class PopulationQ:
         first_grads: list[torch.Tensor] = []
         grads = [g.reshape(g.shape[0], -1) for g in self.backward(q_net, saved, d_out, first_grads)]
         every = len(learners) == len(self.members)
-        if q_net.widths is None:
-            if every:
-                torch.cat(grads, dim=1, out=self.grad)
-            else:
-                self.grad.index_copy_(0, rows, torch.cat(grads, dim=1))
-        else:
-            # Right-aligned rows: the tensors after the first weight at one offset for all, each
-            # run of one width's first weights where their buffers put them.
-            tail = torch.cat(grads, dim=1)
-            tail_rows = self.grad[:, self.grad.shape[1] - tail.shape[1] :]
-            parts = [(tail_rows, tail, 0, len(learners))]
-            parts += [
-                (self.grad[:, g.shift : g.shift + first[0].numel()], first, g.start, g.stop)
-                for g, first in zip(q_net.widths, first_grads, strict=True)
-            ]
-            for dest, values, start, stop in parts:
-                if every:
-                    dest[start:stop].copy_(values.reshape(stop - start, -1))
-                else:
-                    dest.index_copy_(0, rows[start:stop], values.reshape(stop - start, -1))
+        write_gradients(self.grad, grads, first_grads, q_net.widths, None if every else rows)
         self.adam_step(learners)
         return loss
 
@@ -434,35 +475,11 @@ class PopulationQ:
             layout.output[1].offset: d_out.sum(dim=1),
         }
         grad = torch.bmm(d_out, net.output[2])
-        for i in range(len(layout.hidden) - 1, -1, -1):
-            w_slot, b_slot, g_slot, s_slot, _ = layout.hidden[i]
-            x, z, mean, rstd, pre = saved[i]
-            grad = _relu_backward(grad, pre, 0.0)
-            gain, shift = net.gains[i], net.shifts[i]
-            if g_slot is not None and s_slot is not None and gain is not None and shift is not None:
-                lanes = self.layer_norm_lanes(z)
-                grad, by_offset[g_slot.offset], by_offset[s_slot.offset] = (
-                    layer_norm_backward(grad, z, mean, rstd, gain, shift)
-                    if lanes is None
-                    else batched_layer_norm_backward(grad, z, mean, rstd, gain, lanes)
-                )
-            if i == 0 and net.widths is not None:
-                first_grads += [
-                    torch.bmm(grad[g.start : g.stop].transpose(1, 2), group_input(g, x)) for g in net.widths
-                ]
-            else:
-                by_offset[w_slot.offset] = torch.bmm(grad.transpose(1, 2), x)
-            by_offset[b_slot.offset] = grad.sum(dim=1)
-            if i:
-                grad = torch.bmm(grad, net.weights[i])
+        backward_hidden(layout.hidden, net, saved, grad, by_offset, first_grads, self.layer_norm_lanes)
         return [by_offset[offset] for offset in sorted(by_offset)]
 
     def layer_norm_lanes(self, z: torch.Tensor) -> int | None:
-        """The lanes for :func:`batched_layer_norm_backward` on ``z`` (S, B, H) where it is
-        verified exact here (CPU, this kernel, this shape), else None: the per-member calls."""
-        if not self.batched_layer_norm or z.device.type != "cpu" or z.shape[0] < BATCHED_LAYER_NORM_FROM:
-            return None
-        return kernel_lanes() if batched_layer_norm_exact(*z.shape) else None
+        return layer_norm_lanes(z) if self.batched_layer_norm else None
 
     def adam_step(self, learners: list[int]) -> None:
         """FlatAdam's step (torch's fused Adam kernel) on each learner's row, one call per
@@ -641,6 +658,47 @@ def _check_exact(members: int, batch: int, width: int, trials: int) -> bool:
     return True
 
 
+def layer_norm_lanes(z: torch.Tensor) -> int | None:
+    """The lanes for :func:`batched_layer_norm_backward` on ``z`` (S, B, H) where it is verified
+    exact here (CPU, this kernel, this shape), else None: the per-member calls."""
+    if z.device.type != "cpu" or z.shape[0] < BATCHED_LAYER_NORM_FROM:
+        return None
+    return kernel_lanes() if batched_layer_norm_exact(*z.shape) else None
+
+
+def write_gradients(
+    grad: torch.Tensor,
+    grads: list[torch.Tensor],
+    first_grads: list[torch.Tensor],
+    widths: list[WidthGroup] | None,
+    rows: torch.Tensor | None,
+) -> None:
+    """Put the learners' gradients into their rows of ``grad`` (K, P): ``grads`` (S, n_i) in
+    flat-buffer order, every tensor but the first weight's where the input widths differ (those
+    are in ``first_grads``, one per run of rows of one width); ``rows``: the learners' rows,
+    None for every member."""
+    if widths is None:
+        if rows is None:
+            torch.cat(grads, dim=1, out=grad)
+        else:
+            grad.index_copy_(0, rows, torch.cat(grads, dim=1))
+        return
+    # Right-aligned rows: the tensors after the first weight at one offset for all, each run of
+    # one width's first weights where their buffers put them.
+    tail = torch.cat(grads, dim=1)
+    tail_rows = grad[:, grad.shape[1] - tail.shape[1] :]
+    parts = [(tail_rows, tail, 0, tail.shape[0])]
+    parts += [
+        (grad[:, g.shift : g.shift + first[0].numel()], first, g.start, g.stop)
+        for g, first in zip(widths, first_grads, strict=True)
+    ]
+    for dest, values, start, stop in parts:
+        if rows is None:
+            dest[start:stop].copy_(values.reshape(stop - start, -1))
+        else:
+            dest.index_copy_(0, rows[start:stop], values.reshape(stop - start, -1))
+
+
 def flat_adam(member: DQNAgent) -> FlatAdam:
     assert isinstance(member.optimizer, FlatAdam), "a population trains DQN on the flat path"
     return member.optimizer
@@ -656,14 +714,16 @@ class PopulationReplay:
     GROUPS = (("obs", "next_obs"), ("actions",), ("rewards", "dones"))
     FIELDS = ("obs", "actions", "rewards", "next_obs", "dones")
 
-    def __init__(self, members: list[MemberDQN]) -> None:
+    def __init__(self, members: Sequence[DQNAgent]) -> None:
         first = members[0].replay
         assert all(m.replay.capacity == first.capacity for m in members), "one replay size"
-        assert all(m.replay.masks is None for m in members), "DQN stores no bootstrap masks"
+        assert len({m.replay.masks is None for m in members}) == 1, "all members store masks, or none"
+        #: Bootstrapped DQN's bootstrap masks (one per head and transition) are a group of their own.
+        self.groups = self.GROUPS if first.masks is None else (*self.GROUPS, ("masks",))
         self.capacity = first.capacity
         self.arrays: dict[str, np.ndarray] = {}
         self.flat: list[torch.Tensor] = []
-        for group in self.GROUPS:
+        for group in self.groups:
             # The widest member's shape: narrower observations (the chain's N) fill the front of
             # their slots, and each member's buffer is a view of its own part.
             template = max((getattr(m.replay, group[0]) for m in members), key=lambda a: a.shape)
@@ -686,25 +746,33 @@ class PopulationReplay:
             # The same memory as (fields, K * capacity, ...): rows of member i start at i * capacity.
             self.flat.append(torch.from_numpy(array.reshape(len(group), -1, *template.shape[1:])))
 
+    @property
+    def fields(self) -> tuple[str, ...]:
+        """The members' replay fields held here (``detach`` copies them back out)."""
+        return tuple(name for group in self.groups for name in group)
+
     def gather(self, learners: list[int], indices: np.ndarray) -> Gathered:
-        """The learners' batches, (S, B, ...) per field (``FIELDS`` order), one indexing per group."""
+        """The learners' batches, (S, B, ...) per field (``FIELDS`` order, then the masks where
+        there are), one indexing per group."""
         rows = np.asarray(learners, dtype=np.int64)[:, None] * self.capacity
         flat = torch.from_numpy((rows + indices).reshape(-1))
         shape = indices.shape
         fields: dict[str, torch.Tensor] = {}
         pairs = []
-        for group, array in zip(self.GROUPS, self.flat, strict=True):
+        for group, array in zip(self.groups, self.flat, strict=True):
             picked = array.index_select(1, flat)
             pairs.append(picked)
             for f, name in enumerate(group):
                 fields[name] = picked[f].view(*shape, *array.shape[2:])
-        return Gathered(tuple(fields[name] for name in self.FIELDS), pairs[0])
+        return Gathered(tuple(fields[name] for name in self.FIELDS), pairs[0], fields.get("masks"))
 
 
 @dataclass(frozen=True)
 class Gathered:
     """The learners' batches: ``fields`` (obs, actions, rewards, next_obs, dones), (S, B, ...)
-    each, and ``obs_pairs``, obs and next_obs as one (2, S B, obs_dim) tensor."""
+    each, ``obs_pairs``, obs and next_obs as one (2, S B, obs_dim) tensor, and Bootstrapped DQN's
+    masks (S, B, heads) where the replays hold them."""
 
     fields: tuple[torch.Tensor, ...]
     obs_pairs: torch.Tensor
+    masks: torch.Tensor | None = None

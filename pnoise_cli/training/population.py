@@ -57,10 +57,15 @@ from storage.run_store import RunStore
 #: setting (gamma, learning rate, update and target schedules, ...) may differ per member. DDPG
 #: members share their whole agent config (one form of the batched update).
 SHARED_AGENT_SETTINGS = ("hidden_sizes", "layer_norm", "batch_size", "buffer_size", "loss")
-POPULATION_AGENTS = ("dqn", "ddpg")
+#: Bootstrapped DQN's network has heads besides: members share their number and the torso's depth
+#: (the bootstrap masks' probability may differ).
+SHARED_HEAD_SETTINGS = ("heads", "shared_layers")
+POPULATION_AGENTS = ("dqn", "bootstrapped-dqn", "ddpg")
 #: The families whose agent is the population's DQN or DDPG (Atari's DQN is the CNN agent, Fetch's
 #: DDPG the goal agent).
-POPULATION_FAMILIES = {"dqn": ("chain",), "ddpg": ("dense", "sparse")}
+POPULATION_FAMILIES = {"dqn": ("chain",), "bootstrapped-dqn": ("chain",), "ddpg": ("dense", "sparse")}
+#: The agents whose members may differ in their input width (``INPUT_WIDTH_KWARGS``).
+WIDTH_AGENTS = ("dqn", "bootstrapped-dqn")
 #: Env kwargs that change only the observation's width, which DQN members may differ in: the
 #: chain's n (its thermometer observation has n entries, thesis 5.1).
 INPUT_WIDTH_KWARGS = {"chain": ("n",)}
@@ -81,7 +86,12 @@ def population_key(config: RunConfig) -> tuple[Any, ...] | None:
     if config.agent_name == "ddpg":
         shared: tuple[str, ...] = (repr(config.agent),)
     else:
-        shared = tuple(repr(getattr(config.agent, name)) for name in SHARED_AGENT_SETTINGS)
+        names: tuple[str, ...] = SHARED_AGENT_SETTINGS
+        if config.agent_name == "bootstrapped-dqn":
+            if getattr(config.agent, "shared_layers", 0) < 1:
+                return None  # no torso: the heads read the observation (agents/population_bootstrapped.py)
+            names += SHARED_HEAD_SETTINGS
+        shared = tuple(repr(getattr(config.agent, name)) for name in names)
         kwargs = {k: v for k, v in kwargs.items() if k not in INPUT_WIDTH_KWARGS.get(family, ())}
     return (config.agent_name, env_key(config.env.id, kwargs), shared, config.protocol.threads)
 
@@ -109,14 +119,16 @@ def check_population(configs: Sequence[RunConfig], available: int | None = None)
     if None in keys:
         bad = next(c for c in configs if population_key(c) is None)
         raise UsageError(
-            "--population trains dqn on the chain and ddpg on the MuJoCo and sparse tasks (so far):"
-            f" not {bad.agent_name} on {bad.env.id}"
+            "--population trains dqn and bootstrapped-dqn (with agent.shared_layers >= 1) on the chain"
+            f" and ddpg on the MuJoCo and sparse tasks (so far): not {bad.agent_name} on {bad.env.id}"
+            + (" with agent.shared_layers=0" if bad.agent_name == "bootstrapped-dqn" else "")
         )
     if len(keys) > 1:
         raise UsageError(
             "a population's cells must share agent, env with its kwargs (dqn on the chain: all but n),"
             " protocol.threads and the"
-            f" agent settings {', '.join(SHARED_AGENT_SETTINGS)} (dqn) or every agent setting (ddpg)"
+            f" agent settings {', '.join(SHARED_AGENT_SETTINGS)} (dqn; bootstrapped-dqn also"
+            f" {', '.join(SHARED_HEAD_SETTINGS)}) or every agent setting (ddpg)"
         )
     check_population_memory(configs, available)
 
@@ -152,7 +164,7 @@ def widest_input(config: RunConfig, configs: Sequence[RunConfig]) -> RunConfig:
     as the widest member's observations (``population_dqn.PopulationReplay``)."""
     family = ENVS[config.env.id].family
     kwargs = dict(config.env.kwargs)
-    for name in INPUT_WIDTH_KWARGS.get(family, ()) if config.agent_name == "dqn" else ():
+    for name in INPUT_WIDTH_KWARGS.get(family, ()) if config.agent_name in WIDTH_AGENTS else ():
         kwargs[name] = max(c.env.kwargs[name] for c in configs)
     return dataclasses.replace(config, env=dataclasses.replace(config.env, kwargs=kwargs))
 

@@ -1,6 +1,7 @@
 """What a population (``training/population.py``) runs once for all its members, per agent: the
-batched acting forward and the batched update, over ``agents/population_dqn.py`` (DQN) or
-``agents/population_ddpg.py`` (DDPG). The population loop itself does not know which."""
+batched acting forward and the batched update, over ``agents/population_dqn.py`` (DQN),
+``agents/population_bootstrapped.py`` (Bootstrapped DQN) or ``agents/population_ddpg.py``
+(DDPG). The population loop itself does not know which."""
 
 from __future__ import annotations
 
@@ -13,11 +14,13 @@ import torch
 from torch import nn
 
 from pnoise_cli.agents import batched
+from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
 from pnoise_cli.agents.ddpg import DDPGAgent
 from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.agents.flat import bind_keeping_values
+from pnoise_cli.agents.population_bootstrapped import MemberBootstrapped, PopulationHeads
 from pnoise_cli.agents.population_ddpg import ActorNet, MemberDDPG, PopulationDDPG
-from pnoise_cli.agents.population_dqn import MemberDQN, Net, PopulationQ, PopulationReplay, flat_adam
+from pnoise_cli.agents.population_dqn import MemberDQN, Net, PopulationQ, flat_adam
 
 
 class Member(Protocol):
@@ -37,7 +40,7 @@ def single_run_form(member: MemberDQN | MemberDDPG) -> Iterator[None]:
     that a resume checkpoint of it is a single run's (restored into a fresh single run)."""
     cls = type(member)
     extra = {name: member.__dict__.pop(name) for name in cls.MEMBER_ATTRIBUTES}
-    member.__class__ = DQNAgent if isinstance(member, MemberDQN) else DDPGAgent  # type: ignore[assignment]
+    member.__class__ = cls.SINGLE_RUN_CLASS  # type: ignore[assignment]
     try:
         yield
     finally:
@@ -49,6 +52,8 @@ def adopt(agent: Any) -> MemberDQN | MemberDDPG:
     """The member form of a single run's built agent (the same object, its class swapped)."""
     if type(agent) is DQNAgent:
         return MemberDQN.adopt(agent)
+    if type(agent) is BootstrappedDQNAgent:
+        return MemberBootstrapped.adopt(agent)
     if type(agent) is DDPGAgent:
         return MemberDDPG.adopt(agent)
     raise TypeError(f"no population form of {type(agent).__name__}")
@@ -74,6 +79,8 @@ class Learner(Protocol):
 def learner_for(members: Sequence[Any], policies: Sequence[nn.Module]) -> Learner:
     """The batched part of a population of ``members`` acting with ``policies`` (each its agent's
     policy, or parameter noise's perturbed copy of it)."""
+    if isinstance(members[0], MemberBootstrapped):
+        return BootstrappedLearner(list(members), policies)
     if isinstance(members[0], MemberDQN):
         return DQNLearner(list(members), policies)
     return DDPGLearner(list(members), policies)
@@ -134,28 +141,60 @@ class DQNLearner:
         return self.q.greedy(self.q.q_net, torch.from_numpy(obs))
 
     def detach(self, index: int, policy: nn.Module) -> None:
-        member = self.q.members[index]
-        adam = flat_adam(member)
-        member._flat = {name: flat.clone() for name, flat in member._flat.items()}
-        member._grad = member._grad.clone()
-        adam.rebind(member._flat["q_net"], member._grad, adam.exp_avg.clone(), adam.exp_avg_sq.clone())
-        member._bind()
-        for name in PopulationReplay.FIELDS:
-            setattr(member.replay, name, getattr(member.replay, name).copy())
-        if policy is not member.policy:  # parameter noise's copy, bound to the acting rows
-            bind_keeping_values(policy, member._names, torch.empty_like(member._flat["q_net"]))
+        detach_dqn(self.q.members[index], policy, self.q.replay.fields)
 
     def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
-        losses = self.q.update(learners)
-        if losses is None:
-            return {}
-        # DQNAgent.learn reports every 100th gradient step's loss.
-        members = self.q.members
-        return {
-            i: {"loss": loss}
-            for i, loss in zip(learners, losses.tolist(), strict=True)
-            if members[i].gradient_steps % 100 == 0
-        }
+        return reported_losses(self.q.members, learners, self.q.update(learners))
+
+
+def detach_dqn(member: MemberDQN, policy: nn.Module, replay_fields: Sequence[str]) -> None:
+    """A leaving DQN member's buffers, Adam state and replay become its own (copies of its rows)."""
+    adam = flat_adam(member)
+    member._flat = {name: flat.clone() for name, flat in member._flat.items()}
+    member._grad = member._grad.clone()
+    adam.rebind(member._flat["q_net"], member._grad, adam.exp_avg.clone(), adam.exp_avg_sq.clone())
+    member._bind()
+    for name in replay_fields:
+        setattr(member.replay, name, getattr(member.replay, name).copy())
+    if policy is not member.policy:  # parameter noise's copy, bound to the acting rows
+        bind_keeping_values(policy, member._names, torch.empty_like(member._flat["q_net"]))
+
+
+def reported_losses(
+    members: Sequence[MemberDQN], learners: list[int], losses: torch.Tensor | None
+) -> dict[int, dict[str, float]]:
+    """DQNAgent.learn reports every 100th gradient step's loss: the learners' that are due."""
+    if losses is None:
+        return {}
+    return {
+        i: {"loss": loss}
+        for i, loss in zip(learners, losses.tolist(), strict=True)
+        if members[i].gradient_steps % 100 == 0
+    }
+
+
+class BootstrappedLearner:
+    """Bootstrapped DQN members: they explore through their heads (parameter noise is refused
+    for Bootstrapped DQN), so every member acts with its own network."""
+
+    #: As DQN's: chain members stop when solved, at very different episodes.
+    COMPACTS = True
+
+    def __init__(self, members: list[MemberBootstrapped], policies: Sequence[nn.Module]) -> None:
+        assert all(p is m.policy for p, m in zip(policies, members, strict=True)), "no perturbed copies"
+        self.heads = PopulationHeads(members)
+
+    def actions(self, obs: np.ndarray) -> list[Any]:
+        return self.heads.behaviour_actions(torch.from_numpy(obs))
+
+    def greedy_actions(self, obs: np.ndarray) -> list[Any]:
+        return self.heads.majority_actions(torch.from_numpy(obs))
+
+    def detach(self, index: int, policy: nn.Module) -> None:
+        detach_dqn(self.heads.members[index], policy, self.heads.replay.fields)
+
+    def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
+        return reported_losses(self.heads.members, learners, self.heads.update(learners))
 
 
 class DDPGLearner:
