@@ -362,13 +362,12 @@ def case_population(args: argparse.Namespace) -> float:
 # --- case bootstrapped-chain --------------------------------------------------------------------
 
 
-def pnoise_bootstrapped_chain(
-    n: int, db_dir: Path, patch: Callable[[Any], None] | None = None
-) -> Callable[[int, int], tuple[int, float]]:
-    """Bootstrapped DQN (20 heads, the thesis' chain settings) through ``Trainer``, evaluation off."""
+def bootstrapped_chain_config(n: int) -> Callable[[int, int], Any]:
+    """Bootstrapped DQN (20 heads, the thesis' chain settings) on the chain of length ``n``, for
+    ``steps`` env steps, evaluation off."""
     from pnoise_cli.registry import resolve_config
 
-    def run(steps: int, seed: int) -> tuple[int, float]:
+    def config_of(steps: int, seed: int) -> Any:
         overrides: dict[str, Any] = {
             "protocol.steps": steps,
             "protocol.episodes": 10**9,
@@ -376,8 +375,19 @@ def pnoise_bootstrapped_chain(
             "protocol.stop_when_solved": False,
             "protocol.threads": 1,
         }
-        config = resolve_config("bootstrapped-dqn", "none", "Chain-v0", {"n": n}, seed, overrides)
-        return time_trainer(config, db_dir, patch)
+        return resolve_config("bootstrapped-dqn", "none", "Chain-v0", {"n": n}, seed, overrides)
+
+    return config_of
+
+
+def pnoise_bootstrapped_chain(
+    n: int, db_dir: Path, patch: Callable[[Any], None] | None = None
+) -> Callable[[int, int], tuple[int, float]]:
+    """``bootstrapped_chain_config`` through ``Trainer``."""
+    config_of = bootstrapped_chain_config(n)
+
+    def run(steps: int, seed: int) -> tuple[int, float]:
+        return time_trainer(config_of(steps, seed), db_dir, patch)
 
     return run
 
@@ -425,6 +435,33 @@ def case_bootstrapped_chain(args: argparse.Namespace) -> float:
         return run_case(
             title, variants, args.steps, args.repeats, args.warmup, before_ratio=ratio_vs_autograd
         )
+
+
+# --- case population-bootstrapped ---------------------------------------------------------------
+
+
+def case_population_bootstrapped(args: argparse.Namespace) -> float:
+    """Bootstrapped DQN on the chain, n = 50: a population of 16 against one pnoise run (#13);
+    SB3's DQN stands in for scale, as in case bootstrapped-chain."""
+    torch.set_num_threads(1)
+    n = args.n
+    with tempfile.TemporaryDirectory(prefix="pnoise-bench-") as tmp:
+        single = Variant("pnoise bootstrapped-dqn, one run", pnoise_bootstrapped_chain(n, Path(tmp)), "info")
+        variants = [
+            Variant(
+                f"pnoise bootstrapped-dqn, population of {POPULATION_SIZE} (all members)",
+                population_runner(bootstrapped_chain_config(n), POPULATION_SIZE, Path(tmp)),
+                "pnoise",
+            ),
+            single,
+            Variant("sb3 dqn eps-greedy (one Q-network)", sb3_dqn_chain(n), "sb3"),
+        ]
+
+        def ratio_vs_single(variants: list[Variant]) -> None:
+            print(f"ratio_vs_single={variants[0].median / single.median:.2f}")
+
+        title = f"population bootstrapped-chain n={n}, K={POPULATION_SIZE}, {args.steps} steps per member"
+        return run_case(title, variants, args.steps, args.repeats, args.warmup, before_ratio=ratio_vs_single)
 
 
 # --- case ddpg-halfcheetah ----------------------------------------------------------------------
@@ -941,6 +978,7 @@ CASES: dict[str, Callable[[argparse.Namespace], float]] = {
     "her-fetch": case_her_fetch,
     "population-ddpg": case_population_ddpg,
     "bootstrapped-chain": case_bootstrapped_chain,
+    "population-bootstrapped": case_population_bootstrapped,
 }
 #: Per-case defaults of --steps and --warmup (HalfCheetah DDPG is ~50x slower per step than the chain).
 CASE_DEFAULTS: dict[str, dict[str, int]] = {
@@ -951,6 +989,7 @@ CASE_DEFAULTS: dict[str, dict[str, int]] = {
     "her-fetch": {"steps": 3000, "warmup": 600},
     "population-ddpg": {"steps": 4000, "warmup": 1200},
     "bootstrapped-chain": {"steps": 10_000, "warmup": 1200},
+    "population-bootstrapped": {"steps": 5000, "warmup": 1200},
 }
 
 
