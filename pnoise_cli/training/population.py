@@ -1,6 +1,7 @@
-"""Population training (issue #13): K runs of DQN or DDPG in one process, stepped together,
-their networks trained as one computation (``agents/population_dqn.py``,
-``agents/population_ddpg.py``, through ``training/population_learners.py``).
+"""Population training (issue #13): K runs of DQN, Bootstrapped DQN or DDPG in one process,
+stepped together, their networks trained as one computation (``agents/population_dqn.py``,
+``agents/population_bootstrapped.py``, ``agents/population_ddpg.py``, through
+``training/population_learners.py``).
 
 Each member is a :class:`MemberTrainer`, a ``Trainer`` built exactly as the single run of its
 config is (its env, evaluation env, agent, explorer, solve tracker and run row, from its own
@@ -77,8 +78,9 @@ HEARTBEAT_SECONDS = 5.0
 
 def population_key(config: RunConfig) -> tuple[Any, ...] | None:
     """The cells with equal keys can train in one population; None: this cell cannot (so far:
-    DQN and DDPG on flat observations). DQN cells on the chain may differ in its length n,
-    which sizes only the observation and so the first weight (``population_dqn.Layout``)."""
+    DQN, Bootstrapped DQN with a shared torso, and DDPG, on flat observations). DQN and
+    Bootstrapped DQN cells on the chain may differ in its length n, which sizes only the
+    observation and so the first weight (``population_dqn.Layout``)."""
     family = ENVS[config.env.id].family
     if family not in POPULATION_FAMILIES.get(config.agent_name, ()):
         return None
