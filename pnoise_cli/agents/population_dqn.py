@@ -29,6 +29,7 @@ on this machine finds it bit for bit the per-member calls (``layer_norm_backward
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -114,7 +115,7 @@ class Slot:
 
     def view(self, flat: torch.Tensor) -> torch.Tensor:
         """The tensor for every row of ``flat`` (S, P): (S, *shape)."""
-        size = int(np.prod(self.shape))
+        size = math.prod(self.shape)
         return flat[:, self.offset : self.offset + size].view(flat.shape[0], *self.shape)
 
 
