@@ -334,29 +334,37 @@ def population_runner(
     return run
 
 
+def run_population_case(
+    args: argparse.Namespace, title: str, population: Variant, single: Variant, sb3: Variant
+) -> float:
+    """A population against one pnoise run and SB3; prints ``ratio_vs_single`` (population /
+    one run, medians) before ``ratio_vs_sb3``."""
+
+    def ratio_vs_single(variants: list[Variant]) -> None:
+        print(f"ratio_vs_single={variants[0].median / single.median:.2f}")
+
+    variants = [population, single, sb3]
+    return run_case(title, variants, args.steps, args.repeats, args.warmup, before_ratio=ratio_vs_single)
+
+
 def case_population(args: argparse.Namespace) -> float:
     """Chain DQN eps-greedy, n = 50: a population of 16 against one pnoise run and SB3 (#13)."""
     torch.set_num_threads(1)
     n = args.n
     with tempfile.TemporaryDirectory(prefix="pnoise-bench-") as tmp:
-        single = Variant(
-            "pnoise dqn eps-greedy, one run", pnoise_dqn_chain(n, "eps-greedy", False, Path(tmp)), "info"
-        )
-        variants = [
+        return run_population_case(
+            args,
+            f"population dqn-chain n={n}, K={POPULATION_SIZE}, {args.steps} steps per member",
             Variant(
                 f"pnoise dqn eps-greedy, population of {POPULATION_SIZE} (all members)",
                 pnoise_dqn_chain_population(n, POPULATION_SIZE, Path(tmp)),
                 "pnoise",
             ),
-            single,
+            Variant(
+                "pnoise dqn eps-greedy, one run", pnoise_dqn_chain(n, "eps-greedy", False, Path(tmp)), "info"
+            ),
             Variant("sb3 dqn eps-greedy", sb3_dqn_chain(n), "sb3"),
-        ]
-
-        def ratio_vs_single(variants: list[Variant]) -> None:
-            print(f"ratio_vs_single={variants[0].median / single.median:.2f}")
-
-        title = f"population dqn-chain n={n}, K={POPULATION_SIZE}, {args.steps} steps per member"
-        return run_case(title, variants, args.steps, args.repeats, args.warmup, before_ratio=ratio_vs_single)
+        )
 
 
 # --- case bootstrapped-chain --------------------------------------------------------------------
@@ -446,22 +454,17 @@ def case_population_bootstrapped(args: argparse.Namespace) -> float:
     torch.set_num_threads(1)
     n = args.n
     with tempfile.TemporaryDirectory(prefix="pnoise-bench-") as tmp:
-        single = Variant("pnoise bootstrapped-dqn, one run", pnoise_bootstrapped_chain(n, Path(tmp)), "info")
-        variants = [
+        return run_population_case(
+            args,
+            f"population bootstrapped-chain n={n}, K={POPULATION_SIZE}, {args.steps} steps per member",
             Variant(
                 f"pnoise bootstrapped-dqn, population of {POPULATION_SIZE} (all members)",
                 population_runner(bootstrapped_chain_config(n), POPULATION_SIZE, Path(tmp)),
                 "pnoise",
             ),
-            single,
+            Variant("pnoise bootstrapped-dqn, one run", pnoise_bootstrapped_chain(n, Path(tmp)), "info"),
             Variant("sb3 dqn eps-greedy (one Q-network)", sb3_dqn_chain(n), "sb3"),
-        ]
-
-        def ratio_vs_single(variants: list[Variant]) -> None:
-            print(f"ratio_vs_single={variants[0].median / single.median:.2f}")
-
-        title = f"population bootstrapped-chain n={n}, K={POPULATION_SIZE}, {args.steps} steps per member"
-        return run_case(title, variants, args.steps, args.repeats, args.warmup, before_ratio=ratio_vs_single)
+        )
 
 
 # --- case ddpg-halfcheetah ----------------------------------------------------------------------
@@ -717,22 +720,17 @@ def case_population_ddpg(args: argparse.Namespace) -> float:
     """DDPG + Gaussian noise on HalfCheetah: a population of 8 against one pnoise run and SB3 (#13)."""
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory(prefix="pnoise-bench-") as tmp:
-        single = Variant("pnoise ddpg gaussian, one run", pnoise_ddpg(Path(tmp)), "info")
-        variants = [
+        return run_population_case(
+            args,
+            f"population ddpg-halfcheetah, K={DDPG_POPULATION_SIZE}, {args.steps} steps per member",
             Variant(
                 f"pnoise ddpg gaussian, population of {DDPG_POPULATION_SIZE} (all members)",
                 pnoise_ddpg_population(DDPG_POPULATION_SIZE, Path(tmp)),
                 "pnoise",
             ),
-            single,
+            Variant("pnoise ddpg gaussian, one run", pnoise_ddpg(Path(tmp)), "info"),
             Variant("sb3 ddpg, same nets + obs norm + L2", sb3_ddpg(matched=True), "sb3"),
-        ]
-
-        def ratio_vs_single(variants: list[Variant]) -> None:
-            print(f"ratio_vs_single={variants[0].median / single.median:.2f}")
-
-        title = f"population ddpg-halfcheetah, K={DDPG_POPULATION_SIZE}, {args.steps} steps per member"
-        return run_case(title, variants, args.steps, args.repeats, args.warmup, before_ratio=ratio_vs_single)
+        )
 
 
 # --- case dqn-atari -----------------------------------------------------------------------------

@@ -3,7 +3,7 @@ single run of its config stores itself, bit for bit."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import pytest
@@ -22,6 +22,25 @@ from pnoise_cli.training.population import Population, check_population
 from storage.db import Database
 from storage.models import Episode, Metric, Run
 from tests.conftest import chain_config
+
+AgentType = TypeVar("AgentType", bound=DQNAgent)
+
+
+def chain_agent(agent_type: type[AgentType], seed: int, n: int, config: DQNConfig) -> AgentType:
+    """An agent of ``agent_type`` for the chain of length ``n``, built from ``seed``, with 200
+    random transitions in its replay (for the update tests, which need no env steps)."""
+    import gymnasium as gym
+
+    env = gym.make("Chain-v0", n=n)
+    torch.manual_seed(seed)
+    made = agent_type(env.observation_space, env.action_space, config, np.random.default_rng(seed))
+    data = np.random.default_rng(100 + seed)
+    for _ in range(200):
+        obs, next_obs = (data.random((2, n)) < 0.5).astype(np.float32)
+        made.observe(
+            obs, int(data.integers(2)), float(data.random()), next_obs, bool(data.random() < 0.1), False
+        )
+    return made
 
 
 def episode_rows(db: Database, run_id: int) -> list[tuple[Any, ...]]:
@@ -211,24 +230,10 @@ def test_batched_update_is_the_single_update_bit_for_bit(
     """PopulationQ's step against DQNAgent.update for 16 members on random replay data, both
     losses, with the batched LayerNorm backward and with the per-member one; members on one
     chain length, and on four."""
-    import gymnasium as gym
-
     monkeypatch.setattr(PopulationQ, "batched_layer_norm", batched_layer_norm)
 
     def agent(seed: int, loss: str) -> DQNAgent:
-        n = lengths[seed % len(lengths)]
-        env = gym.make("Chain-v0", n=n)
-        torch.manual_seed(seed)
-        made = DQNAgent(
-            env.observation_space, env.action_space, DQNConfig(loss=loss), np.random.default_rng(seed)
-        )
-        data = np.random.default_rng(100 + seed)
-        for _ in range(200):
-            obs, next_obs = (data.random((2, n)) < 0.5).astype(np.float32)
-            made.observe(
-                obs, int(data.integers(2)), float(data.random()), next_obs, bool(data.random() < 0.1), False
-            )
-        return made
+        return chain_agent(DQNAgent, seed, lengths[seed % len(lengths)], DQNConfig(loss=loss))
 
     for loss in ("mse", "huber"):
         singles = [agent(seed, loss) for seed in range(16)]

@@ -3,7 +3,6 @@ networks trained as one computation, each member bit for bit the single run of i
 
 from __future__ import annotations
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -15,7 +14,7 @@ from pnoise_cli.config.agents import DQNConfig
 from pnoise_cli.training.population import Population
 from storage.db import Database
 from tests.conftest import chain_config
-from tests.test_population import episode_rows, loss_rows, single_runs
+from tests.test_population import chain_agent, episode_rows, loss_rows, single_runs
 
 
 @pytest.mark.parametrize(("members", "lengths"), [(3, (10,)), (8, (8, 12, 10, 15))])
@@ -43,17 +42,7 @@ def test_members_store_the_single_runs_episodes_and_parameters(
 
 
 def bootstrapped_agent(seed: int, n: int, config: DQNConfig) -> BootstrappedDQNAgent:
-    """An agent with 200 random transitions in its replay."""
-    env = gym.make("Chain-v0", n=n)
-    torch.manual_seed(seed)
-    made = BootstrappedDQNAgent(env.observation_space, env.action_space, config, np.random.default_rng(seed))
-    data = np.random.default_rng(100 + seed)
-    for _ in range(200):
-        obs, next_obs = (data.random((2, n)) < 0.5).astype(np.float32)
-        made.observe(
-            obs, int(data.integers(2)), float(data.random()), next_obs, bool(data.random() < 0.1), False
-        )
-    return made
+    return chain_agent(BootstrappedDQNAgent, seed, n, config)
 
 
 @pytest.mark.parametrize(

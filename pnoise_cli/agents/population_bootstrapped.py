@@ -31,20 +31,17 @@ import torch
 import torch.nn.functional as F
 
 from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
-from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.agents.flat import HeadSaved, backward_heads, forward_saving_heads
 from pnoise_cli.agents.networks import Dense, run_head_blocks
 from pnoise_cli.agents.population_dqn import (
-    AdamGroup,
     Blocks,
     Gathered,
     Layout,
     MemberDQN,
-    PopulationReplay,
+    PopulationRows,
     Slot,
     backward_hidden,
     batched_blocks,
-    flat_adam,
     layer_norm_lanes,
     write_gradients,
 )
@@ -56,15 +53,6 @@ class MemberBootstrapped(MemberDQN, BootstrappedDQNAgent):
     the population computed for it (``acting``) when there are."""
 
     SINGLE_RUN_CLASS = BootstrappedDQNAgent
-
-    @classmethod
-    def adopt(cls, agent: DQNAgent) -> MemberBootstrapped:
-        assert type(agent) is BootstrappedDQNAgent and agent.flat_update, "Bootstrapped DQN on an MLP"
-        agent.__class__ = cls
-        assert isinstance(agent, MemberBootstrapped)
-        agent.pending, agent.pending_target, agent.acting = None, False, None
-        agent.loss_due = False
-        return agent
 
     def precomputed(self) -> int | None:
         """The action the population computed for this member's next call, once."""
@@ -170,36 +158,15 @@ def expand_heads(features: torch.Tensor, heads: int) -> torch.Tensor:
     return features.unsqueeze(1).expand(s, heads, b, d).reshape(s * heads, b, d)
 
 
-class PopulationHeads:
+class PopulationHeads(PopulationRows):
     """The K members' multi-head Q-networks, targets, gradients and Adam states as (K, P) tensors."""
 
     def __init__(self, members: list[MemberBootstrapped]) -> None:
-        assert members, "a population has members"
-        self.members = members
         self.layout = layout = HeadsLayout.of(members)
-        torso = layout.torso
-        k = len(members)
-        self.params = torch.zeros(k, torso.size)
-        self.target = torch.zeros_like(self.params)
-        self.grad = torch.zeros_like(self.params)
-        self.exp_avg = torch.zeros_like(self.params)
-        self.exp_avg_sq = torch.zeros_like(self.params)
-        self.gammas = torch.tensor([m.config.gamma for m in members], dtype=torch.float32)
-        self.huber = members[0].config.loss == "huber"
-        for i, m in enumerate(members):
-            adam = flat_adam(m)
-            torso.row(self.params, i).copy_(m._flat["q_net"])
-            torso.row(self.target, i).copy_(m._flat["target_net"])
-            torso.row(self.exp_avg, i).copy_(adam.exp_avg)
-            torso.row(self.exp_avg_sq, i).copy_(adam.exp_avg_sq)
-            m._flat = {"q_net": torso.row(self.params, i), "target_net": torso.row(self.target, i)}
-            m._grad = torso.row(self.grad, i)
-            adam.rebind(m._flat["q_net"], m._grad, torso.row(self.exp_avg, i), torso.row(self.exp_avg_sq, i))
-            m._bind()
-        self.q_torso = Blocks.of(torso, self.params)
-        self.t_torso = Blocks.of(torso, self.target)
-        self.replay = PopulationReplay(members)
-        self._adam_groups: dict[tuple[int, ...], list[AdamGroup]] = {}
+        super().__init__(members, layout.torso)
+        self.members: list[MemberBootstrapped] = members
+        self.q_torso = Blocks.of(layout.torso, self.params)
+        self.t_torso = Blocks.of(layout.torso, self.target)
 
     # -- acting -----------------------------------------------------------------------------
 
@@ -236,29 +203,9 @@ class PopulationHeads:
 
     # -- learning ---------------------------------------------------------------------------
 
-    @torch.no_grad()
-    def update(self, learners: list[int]) -> torch.Tensor | None:
-        """One gradient step of every head of each member in ``learners`` on the batch it sampled,
-        then the hard target copies due; returns the learners' losses where one reports it."""
-        losses = None
-        if learners:
-            indices = []
-            loss_due = False
-            for i in learners:
-                member = self.members[i]
-                assert member.pending is not None, "a learner has sampled its batch"
-                indices.append(member.pending)
-                member.pending = None
-                loss_due = loss_due or member.loss_due
-            losses = self.gradient_step(learners, self.replay.gather(learners, np.stack(indices)), loss_due)
-        for i, m in enumerate(self.members):
-            if m.pending_target:
-                # "update the target network every 100 timesteps" (thesis 5.1.1)
-                self.target[i].copy_(self.params[i])
-                m.pending_target = False
-        return losses
-
-    def gradient_step(self, learners: list[int], batch: Gathered, with_loss: bool) -> torch.Tensor | None:
+    def gradient_step(
+        self, learners: list[int], batch: Gathered, with_loss: bool = True
+    ) -> torch.Tensor | None:
         """``BootstrappedDQNAgent.head_td_gradients`` and FlatAdam's step for each learner,
         batched; the learners' losses if ``with_loss``."""
         obs, actions, rewards, next_obs, dones = batch.fields
@@ -327,48 +274,3 @@ class PopulationHeads:
         write_gradients(self.grad, in_order, first_grads, q_torso.widths, rows)
         self.adam_step(learners)
         return loss
-
-    def adam_step(self, learners: list[int]) -> None:
-        """FlatAdam's per-parameter kernel calls for every learner at once, one call per learning
-        rate; each member keeps its own step count."""
-        groups = self._adam_groups.get(tuple(learners))
-        if groups is None:
-            groups = self._adam_groups[tuple(learners)] = self.adam_groups(learners)
-        for lr, tensors, (beta1, beta2), eps in groups:
-            torch._foreach_add_(tensors[5], 1)  # the step counts, once per member
-            params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, _, steps = tensors
-            torch._fused_adam_(
-                params,
-                grads,
-                exp_avgs,
-                exp_avg_sqs,
-                max_exp_avg_sqs,
-                steps,
-                lr=lr,
-                beta1=beta1,
-                beta2=beta2,
-                weight_decay=0.0,
-                eps=eps,
-                amsgrad=False,
-                maximize=False,
-            )
-
-    def adam_groups(self, learners: list[int]) -> list[AdamGroup]:
-        """Per learning rate: the learners' per-parameter slices (``FlatAdam.tensor_lists``),
-        their step counts once each (to count) and once per slice (for the kernel)."""
-        by_lr: dict[float, list[int]] = {}
-        for i in learners:
-            by_lr.setdefault(flat_adam(self.members[i]).lr, []).append(i)
-        groups: list[AdamGroup] = []
-        for lr, members in by_lr.items():
-            lists: list[list[torch.Tensor]] = [[], [], [], [], [], [], []]
-            adam = flat_adam(self.members[members[0]])
-            for i in members:
-                member_adam = flat_adam(self.members[i])
-                parts = member_adam.tensor_lists()
-                for field in range(4):
-                    lists[field] += parts[field]
-                lists[5].append(member_adam.step_count)
-                lists[6] += [member_adam.step_count] * len(parts[0])
-            groups.append((lr, tuple(lists), adam.betas, adam.eps))
-        return groups

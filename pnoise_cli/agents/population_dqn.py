@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 import torch
@@ -46,8 +46,8 @@ from pnoise_cli.agents.flat import FlatAdam, bind_keeping_values
 _layer_norm_backward = torch.ops.aten.native_layer_norm_backward
 _relu_backward = torch.ops.aten.threshold_backward
 
-#: One ``_fused_adam_`` call: lr, its tensor lists (params, grads, exp_avgs, exp_avg_sqs,
-#: max_exp_avg_sqs, steps), betas, eps.
+#: One ``_fused_adam_`` call: lr, its tensor lists (params, grads, exp_avgs, exp_avg_sqs, the
+#: members' step counts once each, the step count of each tensor), betas, eps.
 AdamGroup = tuple[float, tuple[list[torch.Tensor], ...], tuple[float, float], float]
 
 
@@ -69,10 +69,10 @@ class MemberDQN(DQNAgent):
     acting: tuple[nn.Module, int] | None
 
     @classmethod
-    def adopt(cls, agent: DQNAgent) -> MemberDQN:
-        assert type(agent) is DQNAgent and agent.flat_update, "a population trains DQN on an MLP"
+    def adopt(cls, agent: DQNAgent) -> Self:
+        assert type(agent) is cls.SINGLE_RUN_CLASS and agent.flat_update, "a population trains on an MLP"
         agent.__class__ = cls
-        assert isinstance(agent, MemberDQN)
+        assert isinstance(agent, cls)
         agent.pending, agent.pending_target, agent.acting = None, False, None
         agent.loss_due = False
         return agent
@@ -335,19 +335,20 @@ def backward_hidden(
             grad = torch.bmm(grad, net.weights[i])
 
 
-class PopulationQ:
-    """The K members' Q-networks, targets, gradients and Adam states as (K, P) tensors."""
+class PopulationRows:
+    """What the DQN and Bootstrapped DQN populations share: the K members' flat buffers (the
+    Q-network, its target, the gradient and Adam's two moments) as rows of (K, P) tensors laid
+    out by ``layout`` (right-aligned, ``Layout``), every member's parameters views of its row;
+    the replay; the update's schedule (the batches the learners sampled, then the target copies
+    due) and Adam over the learners' rows. ``gradient_step`` is the agent's own."""
 
-    #: False: the LayerNorm backward per member always (the reference the tests compare with).
-    batched_layer_norm = True
-
-    def __init__(self, members: list[MemberDQN]) -> None:
+    def __init__(self, members: Sequence[MemberDQN], layout: Layout) -> None:
         assert members, "a population has members"
         self.members = members
-        self.layout = layout = Layout.of(members)
+        self.rows = layout
         k = len(members)
         # Q-networks and targets in one (2K, P) tensor: with every member learning, the
-        # forward on s (Q-network) and on s' (target) is one batched pass (``gradient_step``).
+        # forward on s (Q-network) and on s' (target) can be one batched pass.
         # Each member's buffers right-aligned in their rows (``Layout``); the rest stays zero.
         self.both = torch.zeros(2 * k, layout.size)
         self.params, self.target = self.both[:k], self.both[k:]
@@ -370,31 +371,14 @@ class PopulationQ:
                 m._flat["q_net"], m._grad, layout.row(self.exp_avg, i), layout.row(self.exp_avg_sq, i)
             )
             m._bind()
-        self.q_net = Net.of(layout, self.params)
-        self.target_net = Net.of(layout, self.target)
-        self.both_net = Net.of(layout, self.both, [*range(k), *range(k)])
         self.replay = PopulationReplay(members)
         self._adam_groups: dict[tuple[int, ...], list[AdamGroup]] = {}
 
-    # -- acting -----------------------------------------------------------------------------
-
-    def bind_policy(self, index: int, module: nn.Module, rows: torch.Tensor) -> None:
-        """Make ``module`` (a copy of member ``index``'s policy, e.g. parameter noise's acting
-        copy) a view of ``rows[index]``, keeping its values, so that it is evaluated batched."""
-        bind_keeping_values(module, self.members[index]._names, self.layout.row(rows, index))
-
-    @torch.no_grad()
-    def greedy(self, net: Net, obs: torch.Tensor) -> list[int]:
-        """argmax_a Q(s, a) (eq. 2.9) of each member's network in ``net`` on its observation
-        ``obs`` (K, in)."""
-        return batched_forward(net, obs.unsqueeze(1))[:, 0].argmax(dim=1).tolist()
-
-    # -- learning ---------------------------------------------------------------------------
-
     @torch.no_grad()
     def update(self, learners: list[int]) -> torch.Tensor | None:
-        """One gradient step of eq. 2.10 for each member in ``learners`` on the batch it sampled
-        (``MemberDQN.pending``), then the hard target copies due; returns the learners' losses."""
+        """One gradient step for each member in ``learners`` on the batch it sampled
+        (``MemberDQN.pending``), then the hard target copies due; returns the learners' losses
+        where one of them reports its loss (None otherwise)."""
         losses = None
         if learners:
             indices = []
@@ -414,6 +398,90 @@ class PopulationQ:
                 self.target[i].copy_(self.params[i])
                 m.pending_target = False
         return losses
+
+    def gradient_step(
+        self, learners: list[int], batch: Gathered, with_loss: bool = True
+    ) -> torch.Tensor | None:
+        """The learners' gradients into their rows of ``grad``, then ``adam_step``; their losses
+        if ``with_loss``."""
+        raise NotImplementedError
+
+    def adam_step(self, learners: list[int]) -> None:
+        """FlatAdam's step (torch's fused Adam kernel) on each learner's row, as its single run
+        calls it (one call over the buffer, or one per parameter's slice), one call per learning
+        rate for all of them; each member keeps its own step count."""
+        groups = self._adam_groups.get(tuple(learners))
+        if groups is None:
+            groups = self._adam_groups[tuple(learners)] = self.adam_groups(learners)
+        for lr, (params, grads, exp_avgs, exp_avg_sqs, counts, steps), (beta1, beta2), eps in groups:
+            torch._foreach_add_(counts, 1)  # each member's step count, once
+            torch._fused_adam_(
+                params,
+                grads,
+                exp_avgs,
+                exp_avg_sqs,
+                [],
+                steps,
+                lr=lr,
+                beta1=beta1,
+                beta2=beta2,
+                weight_decay=0.0,
+                eps=eps,
+                amsgrad=False,
+                maximize=False,
+            )
+
+    def adam_groups(self, learners: list[int]) -> list[AdamGroup]:
+        """Per learning rate, the learners' tensors as ``_fused_adam_`` takes them (each member's
+        ``FlatAdam.tensor_lists``), their step counts once each (to count) and once per tensor
+        (for the kernel); kept per set of learners: the lists cost more to build than the
+        kernel takes."""
+        by_lr: dict[float, list[FlatAdam]] = {}
+        for i in learners:
+            adam = flat_adam(self.members[i])
+            by_lr.setdefault(adam.lr, []).append(adam)
+        groups: list[AdamGroup] = []
+        for lr, adams in by_lr.items():
+            lists: tuple[list[torch.Tensor], ...] = ([], [], [], [], [], [])
+            for adam in adams:
+                parts = adam.tensor_lists()
+                for field in range(4):
+                    lists[field].extend(parts[field])
+                lists[4].append(adam.step_count)
+                lists[5].extend([adam.step_count] * len(parts[0]))
+            groups.append((lr, lists, adams[0].betas, adams[0].eps))
+        return groups
+
+
+class PopulationQ(PopulationRows):
+    """The K members' Q-networks, targets, gradients and Adam states as (K, P) tensors."""
+
+    #: False: the LayerNorm backward per member always (the reference the tests compare with).
+    batched_layer_norm = True
+
+    def __init__(self, members: list[MemberDQN]) -> None:
+        self.layout = layout = Layout.of(members)
+        super().__init__(members, layout)
+        k = len(members)
+        self.q_net = Net.of(layout, self.params)
+        self.target_net = Net.of(layout, self.target)
+        # s on the Q-networks and s' on the targets as one pass (``gradient_step``).
+        self.both_net = Net.of(layout, self.both, [*range(k), *range(k)])
+
+    # -- acting -----------------------------------------------------------------------------
+
+    def bind_policy(self, index: int, module: nn.Module, rows: torch.Tensor) -> None:
+        """Make ``module`` (a copy of member ``index``'s policy, e.g. parameter noise's acting
+        copy) a view of ``rows[index]``, keeping its values, so that it is evaluated batched."""
+        bind_keeping_values(module, self.members[index]._names, self.layout.row(rows, index))
+
+    @torch.no_grad()
+    def greedy(self, net: Net, obs: torch.Tensor) -> list[int]:
+        """argmax_a Q(s, a) (eq. 2.9) of each member's network in ``net`` on its observation
+        ``obs`` (K, in)."""
+        return batched_forward(net, obs.unsqueeze(1))[:, 0].argmax(dim=1).tolist()
+
+    # -- learning ---------------------------------------------------------------------------
 
     def gradient_step(
         self, learners: list[int], batch: Gathered, with_loss: bool = True
@@ -481,49 +549,6 @@ class PopulationQ:
 
     def layer_norm_lanes(self, z: torch.Tensor) -> int | None:
         return layer_norm_lanes(z) if self.batched_layer_norm else None
-
-    def adam_step(self, learners: list[int]) -> None:
-        """FlatAdam's step (torch's fused Adam kernel) on each learner's row, one call per
-        learning rate; each member keeps its own step count."""
-        groups = self._adam_groups.get(tuple(learners))
-        if groups is None:
-            groups = self._adam_groups[tuple(learners)] = self.adam_groups(learners)
-        for lr, tensors, (beta1, beta2), eps in groups:
-            torch._foreach_add_(tensors[5], 1)  # the step counts
-            torch._fused_adam_(
-                *tensors,
-                lr=lr,
-                beta1=beta1,
-                beta2=beta2,
-                weight_decay=0.0,
-                eps=eps,
-                amsgrad=False,
-                maximize=False,
-            )
-
-    def adam_groups(self, learners: list[int]) -> list[AdamGroup]:
-        """The learners' Adam tensors grouped by learning rate, as ``_fused_adam_`` takes them
-        (kept per set of learners: the lists cost more to build than the kernel takes)."""
-        by_lr: dict[float, list[FlatAdam]] = {}
-        for i in learners:
-            adam = flat_adam(self.members[i])
-            by_lr.setdefault(adam.lr, []).append(adam)
-        return [
-            (
-                lr,
-                (
-                    [a.param for a in adams],
-                    [a.grad for a in adams],
-                    [a.exp_avg for a in adams],
-                    [a.exp_avg_sq for a in adams],
-                    [],
-                    [a.step_count for a in adams],
-                ),
-                adams[0].betas,
-                adams[0].eps,
-            )
-            for lr, adams in by_lr.items()
-        ]
 
 
 def layer_norm_backward(
