@@ -1,10 +1,11 @@
 """Compare the stored episodes of two databases run by run: same config hash, same episodes.
 
-    python docs/results/scripts/same_episodes.py BEFORE.db AFTER.db
+    python docs/results/scripts/same_episodes.py BEFORE.db AFTER.db [--finished]
 
-Runs are matched by config hash. For each pair it compares every training and evaluation episode
-(phase, index, global step, return, length, solved, epsilon, sigma, distance) and prints the first
-difference, or "same". Exit 1 when any run differs or is missing on one side.
+Runs are matched by config hash (with ``--finished``, only the runs finished in AFTER.db, as
+when AFTER.db's sweep is still running or was stopped). For each pair it compares every
+training and evaluation episode (phase, index, global step, return, length, solved, epsilon,
+sigma, distance) and prints the first difference, or "same". Exit 1 when any run differs or is missing on one side.
 """
 
 from __future__ import annotations
@@ -17,12 +18,13 @@ from sqlalchemy import create_engine, text
 FIELDS = ("phase", "index", "global_step", "return", "length", "solved", "epsilon", "sigma", "distance")
 
 
-def episodes(url: str) -> dict[str, tuple[str, list[tuple]]]:
+def episodes(url: str, finished: bool = False) -> dict[str, tuple[str, list[tuple]]]:
     engine = create_engine(url if "://" in url else f"sqlite:///{url}")
     runs: dict[str, tuple[str, list[tuple]]] = {}
+    where = " WHERE status = 'finished'" if finished else ""
     with engine.connect() as conn:
         for run_id, config_hash, label in conn.execute(
-            text("SELECT id, config_hash, agent || ' ' || explorer || ' ' || env_key FROM runs")
+            text("SELECT id, config_hash, agent || ' ' || explorer || ' ' || env_key FROM runs" + where)
         ):
             rows = conn.execute(
                 text(
@@ -44,9 +46,11 @@ def equal(a: object, b: object) -> bool:
 
 
 def main() -> int:
-    before, after = episodes(sys.argv[1]), episodes(sys.argv[2])
+    finished = "--finished" in sys.argv[3:]
+    before, after = episodes(sys.argv[1]), episodes(sys.argv[2], finished)
     bad = 0
-    for key in sorted(set(before) | set(after), key=lambda k: (before.get(k) or after[k])[0]):
+    keys = set(after) if finished else set(before) | set(after)
+    for key in sorted(keys, key=lambda k: (before.get(k) or after[k])[0]):
         if key not in before or key not in after:
             label = (before.get(key) or after[key])[0]
             print(f"{label}: only in {'the first' if key in before else 'the second'} database")
