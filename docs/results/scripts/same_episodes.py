@@ -5,7 +5,8 @@
 Runs are matched by config hash (with ``--finished``, only the runs finished in AFTER.db, as
 when AFTER.db's sweep is still running or was stopped). For each pair it compares every
 training and evaluation episode (phase, index, global step, return, length, solved, epsilon,
-sigma, distance) and prints the first difference, or "same". Exit 1 when any run differs or is missing on one side.
+sigma, distance) and prints the first difference, or "same". Exit 1 when any run differs or
+is missing on one side.
 """
 
 from __future__ import annotations
