@@ -281,13 +281,4 @@ def _grad_view(param: torch.Tensor) -> torch.Tensor:
 
 def gradient_views(blocks: list[Dense]) -> list[Dense]:
     """The ``.grad`` of each tensor of ``blocks``, in the same shape."""
-    return [
-        Dense(
-            _grad_view(w),
-            _grad_view(b),
-            None if g is None else _grad_view(g),
-            None if s is None else _grad_view(s),
-            eps,
-        )
-        for w, b, g, s, eps in blocks
-    ]
+    return [block.map(_grad_view) for block in blocks]

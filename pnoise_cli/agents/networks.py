@@ -7,7 +7,7 @@ hidden layer of a network that may be perturbed has it. Its gain and bias are ne
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import NamedTuple, cast
 
 import torch
@@ -33,6 +33,17 @@ class Dense(NamedTuple):
     gain: torch.Tensor | None
     shift: torch.Tensor | None
     eps: float
+
+    def map(self, f: Callable[[torch.Tensor], torch.Tensor]) -> Dense:
+        """The block with ``f`` of each of its tensors (a missing gain and shift stay None)."""
+        gain, shift = self.gain, self.shift
+        return Dense(
+            f(self.weight),
+            f(self.bias),
+            None if gain is None else f(gain),
+            None if shift is None else f(shift),
+            self.eps,
+        )
 
 
 def dense_blocks(

@@ -138,16 +138,7 @@ class Heads:
 
     def empty_like(self) -> Heads:
         """Tensors of the same shapes, for the heads' gradients."""
-        blocks = [
-            Dense(
-                torch.empty_like(w),
-                torch.empty_like(b),
-                None if g is None else torch.empty_like(g),
-                None if s is None else torch.empty_like(s),
-                eps,
-            )
-            for w, b, g, s, eps in self.blocks
-        ]
+        blocks = [block.map(torch.empty_like) for block in self.blocks]
         return Heads(blocks, (torch.empty_like(self.output[0]), torch.empty_like(self.output[1])))
 
 
