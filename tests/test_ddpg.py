@@ -473,7 +473,26 @@ def test_her_reference_has_the_reference_networks_and_exploration() -> None:
     her = resolve_config("her", "eps-gaussian", "FetchPush-v4", {}, 0)
     assert (her.explorer.eps, her.explorer.sigma) == (0.2, 0.1)  # Table 5.4
     param = resolve_config("her-reference", "param", "FetchPush-v4", {}, 0)
-    assert param.explorer.eps == 0.0
+    assert (param.explorer.eps, param.explorer.delta, param.explorer.sigma_init) == (0.3, 0.2, 0.03)
+    pure = resolve_config("her", "param", "FetchPush-v4", {}, 0)
+    assert (pure.explorer.eps, pure.explorer.delta) == (0.0, None)  # delta := action sigma 0.1
+
+
+def test_her_reference_param_defaults_are_the_push_runs_that_learned() -> None:
+    """The plain ``--agent her-reference --explore param`` command is the configuration of the
+    two Push runs that reached >= 0.8 (docs/results/fetch.md), run with ``--set`` before these
+    became the defaults: the same resolved config, so the same config hash (a sweep skips them)."""
+    from pnoise_cli.registry import resolve_config
+
+    protocol = {"protocol.eval_every_steps": 10_000, "protocol.eval_episodes": 10}
+    documented = {"explorer.eps": 0.3, "explorer.delta": 0.2, "explorer.sigma_init": 0.03}
+    plain = resolve_config("her-reference", "param", "FetchPush-v4", {}, 1, protocol, steps=1_000_000)
+    by_hand = resolve_config(
+        "her-reference", "param", "FetchPush-v4", {}, 1, {**protocol, **documented}, steps=1_000_000
+    )
+    assert plain.config_hash() == by_hand.config_hash()
+    other_family = resolve_config("ddpg", "param", "HalfCheetah-v5", {}, 0)
+    assert other_family.explorer.sigma_init == 0.1  # the DDPG reference's start off Fetch
 
 
 def test_her_targets_stay_inside_the_return_range() -> None:

@@ -295,7 +295,7 @@ def test_table_5_4_defaults_for_the_fetch_family() -> None:
     )
     assert (a.normalize_observations, a.observation_clip) == (True, 5.0)
     e = config.explorer
-    assert (e.sigma_init, e.action_sigma, e.adapt_interval, e.delta) == (0.1, 0.1, 50, None)
+    assert (e.sigma_init, e.action_sigma, e.adapt_interval, e.delta) == (0.03, 0.1, 50, None)
     p = config.protocol
     assert (p.steps, p.eval_every_steps, p.episodes, p.stop_when_solved) == (500_000, 2500, None, False)
     noise = resolve_config("her", "eps-gaussian", "FetchPush-v4", {}, 0).explorer

@@ -22,8 +22,9 @@ goes on from the sigma found. The median, because that is where eq. 4.7 itself s
 stops drifting where d <= delta half of the time), and one perturbation's distance is noisy
 (on the chain it spreads over a factor of ten at one sigma). Why it exists: started at 0.1, the
 distance of FetchPush's 3x256 actor is 0.6 (3x delta = 0.2) and takes ~10 000 env steps to come
-down by eq. 4.7; starting at delta helped one HER seed of two there, so it stays off by default
-(docs/results/fetch.md, "sigma's start").
+down by eq. 4.7. Fetch therefore starts at ``FETCH_SIGMA_INIT`` = 0.03, near delta on its actors,
+and ``calibrate`` stays off by default: that start is what was measured on Push, and the search
+runs the first episodes at sigma0 anyway (docs/results/fetch.md, "sigma's start").
 
 Two explorers share this module: ``param`` (pure parameter noise) and ``param-eps`` (with the
 eps = 0.01 of thesis 5.2.2 on top, "to avoid getting stuck").
@@ -56,7 +57,7 @@ if TYPE_CHECKING:
 class ParamNoiseConfig:
     """Adaptive parameter space noise (thesis ch. 4, Algorithm 5)."""
 
-    sigma_init: float = 0.01  # initial perturbation scale (DQN reference); DDPG uses 0.1
+    sigma_init: float = 0.01  # initial perturbation scale (DQN reference); DDPG 0.1, Fetch 0.03
     adapt_interval: int = 50  # T_adapt: env steps between distance measurements
     alpha: float = 1.01  # eq. 4.7 adaptation factor
     # delta: the distance threshold. None derives it: KL distances from eq. 4.11 with
@@ -292,9 +293,20 @@ class VectorParamNoise(AdaptiveParamNoise):
         return np.asarray(actions)  # (K,) or (K, act_dim); cheaper than np.stack for small K
 
 
+#: sigma0 on Fetch. The thesis leaves sigma0 open. At the DDPG reference's 0.1 the first distance
+#: of the goal agents' actors is 3.7-6.6x delta (Reach 3 x 64: 0.37-0.44 against 0.1; Push
+#: 3 x 256: 0.66 against 0.2), and eq. 4.7 takes ~10 000 env steps to bring it down, a third of a
+#: Reach run. At 0.03 it is 1.3-3.2x delta over the first 1000 steps and sigma settles within
+#: ~5000 (Push 3 x 256: at delta from 1000 steps on). With it HER + parameter noise learned Push on
+#: 2 of 2 seeds, with 0.1 on 1 of 2 by 800 000 steps (docs/results/fetch.md, "sigma's start").
+FETCH_SIGMA_INIT = 0.03
+
+
 def param_family_defaults(config: ParamNoiseConfig, family: str, action_sigma: float | None) -> None:
     if action_sigma is not None:  # continuous control (dense, sparse, Fetch): DDPG's setup
-        config.sigma_init = 0.1  # the DDPG reference's initial scale
+        # Elsewhere the DDPG reference's initial scale: its first distance is 0.3-1.3x delta there
+        # (HalfCheetah 0.17 against 0.2, SparseMountainCar 0.17-0.78 against 0.6; fetch.md).
+        config.sigma_init = FETCH_SIGMA_INIT if family == "fetch" else 0.1
         config.action_sigma = action_sigma  # delta := sigma (thesis 4.3.2)
         config.distance_batch_size = DDPGConfig().batch_size
     if family == "atari":

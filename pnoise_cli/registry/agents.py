@@ -72,12 +72,20 @@ AGENTS: dict[str, AgentSpec] = {
     ),
     "her-reference": AgentSpec(
         "her-reference",
-        "her-baselines with the reference's 3x256 nets; eps-gaussian explores as the reference (30 %, 0.2)",
+        "her-baselines with the reference's 3x256 nets; eps-gaussian explores as the reference (30 %, 0.2), "
+        "param with its 30 % random actions and delta 0.2",
         "continuous",
         HERReferenceConfig,
         GoalDDPGAgent,
         families=("fetch",),
-        # openai/baselines her (experiment/config.py): random_eps 0.3, noise_eps 0.2.
-        explorer_defaults={"eps-gaussian": {"eps": 0.3, "sigma": 0.2}},
+        explorer_defaults={
+            # openai/baselines her (experiment/config.py): random_eps 0.3, noise_eps 0.2.
+            "eps-gaussian": {"eps": 0.3, "sigma": 0.2},
+            # Parameter noise in the reference's place: its random actions, and delta := its
+            # noise_eps (thesis 4.3.2: delta = the matched action noise's sigma). With these (and
+            # Fetch's sigma0) Push learned on 2 of 2 seeds; pure parameter noise at delta 0.1 stayed
+            # at the base rate to 400 000 steps (docs/results/fetch.md).
+            "param": {"eps": 0.3, "delta": 0.2},
+        },
     ),
 }
