@@ -294,11 +294,11 @@ class VectorParamNoise(AdaptiveParamNoise):
 
 
 #: sigma0 on Fetch. The thesis leaves sigma0 open. At the DDPG reference's 0.1 the first distance
-#: of the goal agents' actors is 3.7-6.6x delta (Reach 3 x 64: 0.37-0.44 against 0.1; Push
-#: 3 x 256: 0.66 against 0.2), and eq. 4.7 takes ~10 000 env steps to bring it down, a third of a
-#: Reach run. At 0.03 it is 1.3-3.2x delta over the first 1000 steps and sigma settles within
-#: ~5000 (Push 3 x 256: at delta from 1000 steps on). With it HER + parameter noise learned Push on
-#: 2 of 2 seeds, with 0.1 on 1 of 2 by 800 000 steps (docs/results/fetch.md, "sigma's start").
+#: of the goal agents' actors is 3.3-6.3x delta (Reach 3 x 64: 0.37-0.44 against 0.1; Push: 0.63
+#: against 0.1 at 3 x 64, 0.66 against 0.2 at 3 x 256), and eq. 4.7 takes ~10 000 env steps to
+#: bring it down, a third of a Reach run. At 0.03 it is 1.3-2.5x delta at first and within 1.5x by
+#: 5000-6000 steps. With it HER + parameter noise learned Push on 2 of 2 seeds, with 0.1 on 1 of 2
+#: by 800 000 steps (docs/results/fetch.md, "sigma0 = 0.03 is Fetch's default").
 FETCH_SIGMA_INIT = 0.03
 
 
