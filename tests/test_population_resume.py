@@ -21,7 +21,7 @@ from pnoise_cli.training.resume import start_resumed
 from storage.db import open_database
 from tests.helpers import read_only_query as query
 from tests.helpers import wait_for
-from tests.test_resume_kill import EPISODE_COLUMNS, OUTCOME_COLUMNS, age_heartbeat, pnoise
+from tests.test_resume_kill import EPISODE_COLUMNS, OUTCOME_COLUMNS, Beside, age_heartbeat, pnoise
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -77,8 +77,22 @@ def outcomes_by_hash(db: Path) -> dict[str, tuple[Any, ...]]:
 
 def test_a_sigkilled_population_sweep_resumes_each_member_to_its_single_run(tmp_path: Path) -> None:
     alone, killed = tmp_path / "alone.db", tmp_path / "killed.db"
-    result = pnoise("sweep", *DDPG_SWEEP, "--db", str(alone), timeout=400)
+    with Beside("sweep", *DDPG_SWEEP, "--db", str(alone)) as reference:
+        steps = kill_and_resume_a_population_sweep(killed)
+        result = reference.finish(timeout=400)
     assert result.returncode == 0, result.stderr
+    mine, theirs = episodes_by_hash(killed), episodes_by_hash(alone)
+    assert len(mine) == 2 and all(mine.values())
+    assert mine == theirs, f"killed after the members' resume checkpoints at steps {steps}"
+    losses = losses_by_hash(killed)
+    assert all(len(rows) >= 30 for rows in losses.values()) and losses == losses_by_hash(alone)
+    assert outcomes_by_hash(killed) == outcomes_by_hash(alone)
+
+
+def kill_and_resume_a_population_sweep(killed: Path) -> dict[int, int]:
+    """The DDPG sweep as one population of 2 in a child process group, SIGKILLed once both
+    members are past their second resume checkpoint, then each member resumed as a single run.
+    Returns each run's newest resume step at the kill."""
     child = subprocess.Popen(
         [sys.executable, "-m", "pnoise_cli", "sweep", *DDPG_SWEEP, "--population", "2", "--db", str(killed)],
         stdout=subprocess.DEVNULL,
@@ -109,12 +123,7 @@ def test_a_sigkilled_population_sweep_resumes_each_member_to_its_single_run(tmp_
         age_heartbeat(killed, run_id)
         resumed = pnoise("resume", str(run_id), "--db", str(killed), "-q", *forced, timeout=400)
         assert resumed.returncode == 0, resumed.stderr
-    mine, theirs = episodes_by_hash(killed), episodes_by_hash(alone)
-    assert len(mine) == 2 and all(mine.values())
-    assert mine == theirs, f"killed after the members' resume checkpoints at steps {steps}"
-    losses = losses_by_hash(killed)
-    assert all(len(rows) >= 30 for rows in losses.values()) and losses == losses_by_hash(alone)
-    assert outcomes_by_hash(killed) == outcomes_by_hash(alone)
+    return steps
 
 
 def stop_after(count: int, step: Any) -> Any:

@@ -9,6 +9,7 @@ HER on FetchReach with its 16 envs, DQN on Atari with a tiny replay.
 
 from __future__ import annotations
 
+import os
 import random
 import signal
 import subprocess
@@ -62,6 +63,42 @@ def pnoise(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]
     )
 
 
+class Beside:
+    """A pnoise command in a child process while the test goes on: the uninterrupted reference
+    run trains beside the one that is killed and resumed (each in its own database), so on two
+    cores a fault test takes the time of one run instead of two. ``finish`` waits for it."""
+
+    def __init__(self, *args: str) -> None:
+        self.args = args
+        self.child = subprocess.Popen(
+            [sys.executable, "-m", "pnoise_cli", *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=ROOT,
+            start_new_session=True,  # a sweep's workers too: one group, killed as one on failure
+        )
+
+    def finish(self, timeout: float = 240) -> subprocess.CompletedProcess[str]:
+        try:
+            out, err = self.child.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            out, err = self.child.communicate()
+        return subprocess.CompletedProcess(self.child.args, self.child.returncode, out, err)
+
+    def __enter__(self) -> Beside:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.child.poll() is None:  # the test failed before finish: leave no process behind
+            self.kill()
+            self.child.communicate()
+
+    def kill(self) -> None:
+        os.killpg(self.child.pid, signal.SIGKILL)
+
+
 def episodes(db: Path) -> list[tuple]:
     return query(
         db, f'SELECT {EPISODE_COLUMNS} FROM episodes WHERE evaluation_id IS NULL ORDER BY phase, "index"'
@@ -105,16 +142,17 @@ def kill_after_first_resume_point(db: Path, args: list[str], delay: float) -> in
 def test_a_sigkilled_run_resumes_to_the_episodes_of_an_uninterrupted_one(tmp_path: Path, case: str) -> None:
     args = CASES[case]
     alone, killed = tmp_path / "alone.db", tmp_path / "killed.db"
-    result = pnoise("train", *args, "--db", str(alone), "-q")
+    with Beside("train", *args, "--db", str(alone), "-q") as reference:
+        delay = random.uniform(0.0, 1.5)
+        step = kill_after_first_resume_point(killed, args, delay)
+        assert query(killed, "SELECT status FROM runs") == [("running",)]
+        age_heartbeat(killed, 1)
+        ((made_by,),) = query(killed, "SELECT code_version FROM runs")
+        # Others may commit to this checkout meanwhile: then the resume needs --force (and says so).
+        forced = made_by != code_version()
+        resumed = pnoise("resume", "1", "--db", str(killed), "-q", *(["--force"] if forced else []))
+        result = reference.finish()
     assert result.returncode == 0, result.stderr
-    delay = random.uniform(0.0, 1.5)
-    step = kill_after_first_resume_point(killed, args, delay)
-    assert query(killed, "SELECT status FROM runs") == [("running",)]
-    age_heartbeat(killed, 1)
-    ((made_by,),) = query(killed, "SELECT code_version FROM runs")
-    # Others may commit to this checkout meanwhile: then the resume needs --force (and says so).
-    forced = made_by != code_version()
-    resumed = pnoise("resume", "1", "--db", str(killed), "-q", *(["--force"] if forced else []))
     assert resumed.returncode == 0, resumed.stderr
     assert resumed.stdout.strip() == "1"
     note = f"{case}: killed {delay:.2f} s after the first resume checkpoint, resumed from step {step}"
@@ -136,19 +174,11 @@ def test_a_sigkilled_run_resumes_to_the_episodes_of_an_uninterrupted_one(tmp_pat
     assert not list(data.glob("resume-*")) and not list(data.glob(".*tmp-*"))
 
 
-def test_a_kill_during_a_checkpoint_write_resumes_from_the_previous_one(tmp_path: Path) -> None:
-    """A real SIGKILL while a resume checkpoint is being written (its temporary file exists: the
-    Atari case's checkpoints hold the Nature CNN's networks and Adam state, tens of MB, so a
-    write lasts long enough to be caught): the previous checkpoint is intact and the newest
-    registered one, the run resumes from it to the uninterrupted run's episodes, and the
-    half-written file is gone."""
-    args = [*CASES["dqn-atari"][:-1], "protocol.checkpoint_every_steps=100"]
-    alone, killed = tmp_path / "alone.db", tmp_path / "killed.db"
-    result = pnoise("train", *args, "--db", str(alone), "-q")
-    assert result.returncode == 0, result.stderr
-    folder = killed.with_name("killed-data") / "runs" / "1"
+def kill_during_a_checkpoint_write(db: Path, args: list[str], folder: Path) -> Path:
+    """Train in a child process; SIGKILL it while a resume checkpoint's temporary file exists
+    in ``folder`` (after the first checkpoint is registered). Returns that file's path."""
     child = subprocess.Popen(
-        [sys.executable, "-m", "pnoise_cli", "train", *args, "--db", str(killed), "-q"],
+        [sys.executable, "-m", "pnoise_cli", "train", *args, "--db", str(db), "-q"],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         cwd=ROOT,
@@ -156,7 +186,7 @@ def test_a_kill_during_a_checkpoint_write_resumes_from_the_previous_one(tmp_path
     caught: list[Path] = []
     try:
         resume_rows = "SELECT count(*) FROM checkpoints WHERE kind = 'resume'"
-        wait_for(lambda: query(killed, resume_rows)[0][0] >= 1, 180, "no resume checkpoint", poll=0.02)
+        wait_for(lambda: query(db, resume_rows)[0][0] >= 1, 180, "no resume checkpoint", poll=0.02)
         deadline = time.monotonic() + 120
         while not caught and child.poll() is None and time.monotonic() < deadline:
             caught = [p for p in folder.glob(".resume-*") if "tmp" in p.name]
@@ -171,13 +201,29 @@ def test_a_kill_during_a_checkpoint_write_resumes_from_the_previous_one(tmp_path
             child.communicate()
     assert caught, "no checkpoint write was caught in progress"
     assert child.returncode == -signal.SIGKILL
-    ((newest,),) = query(killed, "SELECT max(step) FROM checkpoints WHERE kind = 'resume'")
-    in_progress = caught[0].name
-    assert f"{newest:09d}" not in in_progress  # the write that was cut is not the registered one
-    age_heartbeat(killed, 1)
-    ((made_by,),) = query(killed, "SELECT code_version FROM runs")
-    forced = made_by != code_version()
-    resumed = pnoise("resume", "1", "--db", str(killed), "-q", *(["--force"] if forced else []))
+    return caught[0]
+
+
+def test_a_kill_during_a_checkpoint_write_resumes_from_the_previous_one(tmp_path: Path) -> None:
+    """A real SIGKILL while a resume checkpoint is being written (its temporary file exists: the
+    Atari case's checkpoints hold the Nature CNN's networks and Adam state, tens of MB, so a
+    write lasts long enough to be caught): the previous checkpoint is intact and the newest
+    registered one, the run resumes from it to the uninterrupted run's episodes, and the
+    half-written file is gone."""
+    args = [*CASES["dqn-atari"][:-1], "protocol.checkpoint_every_steps=100"]
+    alone, killed = tmp_path / "alone.db", tmp_path / "killed.db"
+    folder = killed.with_name("killed-data") / "runs" / "1"
+    with Beside("train", *args, "--db", str(alone), "-q") as reference:
+        caught = kill_during_a_checkpoint_write(killed, args, folder)
+        ((newest,),) = query(killed, "SELECT max(step) FROM checkpoints WHERE kind = 'resume'")
+        in_progress = caught.name
+        assert f"{newest:09d}" not in in_progress  # the write that was cut is not the registered one
+        age_heartbeat(killed, 1)
+        ((made_by,),) = query(killed, "SELECT code_version FROM runs")
+        forced = made_by != code_version()
+        resumed = pnoise("resume", "1", "--db", str(killed), "-q", *(["--force"] if forced else []))
+        result = reference.finish()
+    assert result.returncode == 0, result.stderr
     assert resumed.returncode == 0, resumed.stderr
     assert f'"step": {newest}' in query(killed, "SELECT resumes FROM runs")[0][0]
     assert episodes(killed) == episodes(alone), f"killed writing {in_progress}, resumed from step {newest}"
