@@ -138,6 +138,17 @@ def kill_after_first_resume_point(db: Path, args: list[str], delay: float) -> in
     return int(step)
 
 
+def resume_killed_run(db: Path) -> tuple[subprocess.CompletedProcess[str], str, bool]:
+    """Run 1's heartbeat aged as if its process had died, then ``pnoise resume 1``. Returns the
+    resume's result, the code version that made the run and whether ``--force`` was needed."""
+    age_heartbeat(db, 1)
+    ((made_by,),) = query(db, "SELECT code_version FROM runs")
+    # Others may commit to this checkout meanwhile: then the resume needs --force (and says so).
+    forced = made_by != code_version()
+    resumed = pnoise("resume", "1", "--db", str(db), "-q", *(["--force"] if forced else []))
+    return resumed, made_by, forced
+
+
 @pytest.mark.parametrize("case", list(CASES))
 def test_a_sigkilled_run_resumes_to_the_episodes_of_an_uninterrupted_one(tmp_path: Path, case: str) -> None:
     args = CASES[case]
@@ -146,11 +157,7 @@ def test_a_sigkilled_run_resumes_to_the_episodes_of_an_uninterrupted_one(tmp_pat
         delay = random.uniform(0.0, 1.5)
         step = kill_after_first_resume_point(killed, args, delay)
         assert query(killed, "SELECT status FROM runs") == [("running",)]
-        age_heartbeat(killed, 1)
-        ((made_by,),) = query(killed, "SELECT code_version FROM runs")
-        # Others may commit to this checkout meanwhile: then the resume needs --force (and says so).
-        forced = made_by != code_version()
-        resumed = pnoise("resume", "1", "--db", str(killed), "-q", *(["--force"] if forced else []))
+        resumed, made_by, forced = resume_killed_run(killed)
         result = reference.finish()
     assert result.returncode == 0, result.stderr
     assert resumed.returncode == 0, resumed.stderr
@@ -218,10 +225,7 @@ def test_a_kill_during_a_checkpoint_write_resumes_from_the_previous_one(tmp_path
         ((newest,),) = query(killed, "SELECT max(step) FROM checkpoints WHERE kind = 'resume'")
         in_progress = caught.name
         assert f"{newest:09d}" not in in_progress  # the write that was cut is not the registered one
-        age_heartbeat(killed, 1)
-        ((made_by,),) = query(killed, "SELECT code_version FROM runs")
-        forced = made_by != code_version()
-        resumed = pnoise("resume", "1", "--db", str(killed), "-q", *(["--force"] if forced else []))
+        resumed, _, _ = resume_killed_run(killed)
         result = reference.finish()
     assert result.returncode == 0, result.stderr
     assert resumed.returncode == 0, resumed.stderr

@@ -10,11 +10,15 @@ at a pre-tanh of 9), and parameter noise then measures a distance near 0 at any 
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 from sqlalchemy import select
 
+from pnoise_cli.agents.base import Agent
+from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.evaluation.evaluate_run import load_checkpoint
 from pnoise_cli.registry import Seeds, build_agent, config_from_dict, make_env
 from pnoise_cli.training.checkpoint import checked_checkpoint_file
@@ -30,6 +34,21 @@ def grid_of(space: object, points: int) -> torch.Tensor:
     return torch.from_numpy(mesh.astype(np.float32))
 
 
+def stored_run(session: Any, run_id: int) -> tuple[Run, RunConfig, gym.Env, Agent, list[Checkpoint]]:
+    """A stored run, its config, its env, its agent as built at step 0 (from the seed) and its
+    policy checkpoints in step order (also for perturbed_vs_greedy.py)."""
+    run = session.get(Run, run_id)
+    assert run is not None, f"no run {run_id}"
+    config = config_from_dict(run.config)
+    checkpoints = session.scalars(
+        select(Checkpoint)
+        .where(Checkpoint.run_id == run.id, Checkpoint.kind == "policy")
+        .order_by(Checkpoint.step)
+    ).all()
+    env = make_env(config)
+    return run, config, env, build_agent(config, env, Seeds.from_seed(config.seed)), list(checkpoints)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("db")
@@ -37,16 +56,7 @@ def main() -> None:
     parser.add_argument("--grid", type=int, default=60)
     args = parser.parse_args()
     with open_database(args.db, create=False, read_only=True) as db, db.session() as session:
-        run = session.get(Run, args.run_id)
-        assert run is not None, f"no run {args.run_id}"
-        config = config_from_dict(run.config)
-        checkpoints = session.scalars(
-            select(Checkpoint)
-            .where(Checkpoint.run_id == run.id, Checkpoint.kind == "policy")
-            .order_by(Checkpoint.step)
-        ).all()
-        env = make_env(config)
-        agent = build_agent(config, env, Seeds.from_seed(config.seed))
+        run, _, env, agent, checkpoints = stored_run(session, args.run_id)
         states = grid_of(env.observation_space, args.grid)
         print("step\tsaturated\tmedian|pre-tanh|")
         for checkpoint in checkpoints:

@@ -15,15 +15,15 @@ import copy
 
 import numpy as np
 import torch
+from actor_saturation import stored_run  # this folder's script
 from sqlalchemy import select
 
 from pnoise_cli.agents.base import Agent
 from pnoise_cli.evaluation.evaluate_run import load_checkpoint
 from pnoise_cli.explorers.param_noise import AdaptiveParamNoise, ParamNoiseConfig
-from pnoise_cli.registry import Seeds, build_agent, config_from_dict, make_env
 from pnoise_cli.training.checkpoint import checked_checkpoint_file
 from storage.db import open_database
-from storage.models import Checkpoint, Episode, Run
+from storage.models import Episode
 
 #: Env seeds of the rollouts, away from any run's own.
 FIRST_ENV_SEED = 10_000
@@ -67,18 +67,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     args = parser.parse_args()
     with open_database(args.db, create=False, read_only=True) as db, db.session() as session:
-        run = session.get(Run, args.run_id)
-        assert run is not None, f"no run {args.run_id}"
-        config = config_from_dict(run.config)
+        run, config, env, agent, checkpoints = stored_run(session, args.run_id)
         assert isinstance(config.explorer, ParamNoiseConfig), "a parameter-noise run"
-        env = make_env(config)
-        agent = build_agent(config, env, Seeds.from_seed(config.seed))
         initial = copy.deepcopy(agent)  # the step-0 actor and normalizer
-        checkpoints = session.scalars(
-            select(Checkpoint)
-            .where(Checkpoint.run_id == run.id, Checkpoint.kind == "policy")
-            .order_by(Checkpoint.step)
-        ).all()
         print("step\tsigma\tgreedy\tperturbed\tperturbed initial actor")
         for checkpoint in checkpoints:
             state = load_checkpoint(run.id, checked_checkpoint_file(db, run.id, checkpoint))
