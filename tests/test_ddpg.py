@@ -53,6 +53,48 @@ def test_sparse_family_uses_sigma_0_6() -> None:
     assert resolve_config("ddpg", "param", "SparseMountainCar-v0", {}, 0).explorer.action_sigma == 0.6
 
 
+def hidden_weight_sizes_after_rewardless_updates(
+    critic_l2: float, updates: int = 800
+) -> list[tuple[float, float]]:
+    """(start, end) of max |w| of the critic's two hidden layers: DDPG on SparseMountainCar over
+    ``updates`` updates of a replay of 1000 random-action transitions, none rewarded."""
+    config = resolve_config("ddpg", "param", "SparseMountainCar-v0", {}, 0, {"agent.critic_l2": critic_l2})
+    env = make_env(config)
+    agent = build_agent(config, env, Seeds.from_seed(0))
+    assert isinstance(agent, DDPGAgent)
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    for _ in range(1000):
+        action = rng.uniform(-1, 1, size=1).astype(np.float32)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        assert reward == 0
+        agent.observe(obs, action, float(reward), next_obs, terminated, truncated)
+        obs = next_obs if not (terminated or truncated) else env.reset()[0]
+    layers = (agent.critic.state_layers[0], agent.critic.joint_layers[0])
+    start = [float(layer.weight.detach().abs().max()) for layer in layers]
+    for _ in range(updates):
+        agent.update(agent.replay.sample(128))
+    return [(s, float(layer.weight.detach().abs().max())) for s, layer in zip(start, layers, strict=True)]
+
+
+def test_critic_l2_under_adam_empties_the_critic_before_any_reward() -> None:
+    """Why ``ddpg`` trains the sparse tasks without Table 5.3's critic L2 (issue #11 item 7,
+    SparseDDPGConfig). With no reward the TD gradient is ~0 and the L2's lambda * w is all Adam
+    sees; Adam divides it by its own size, so every hidden weight moves towards 0 by about the
+    learning rate per update whatever lambda is: 1e-2 and 1e-4 alike shrink the first layer's
+    largest weight (0.71) to a fifth in 800 updates, while without the L2 the weights stay."""
+    for critic_l2 in (1e-2, 1e-4):
+        (state_start, state_end), (joint_start, joint_end) = hidden_weight_sizes_after_rewardless_updates(
+            critic_l2
+        )
+        assert state_end < 0.25 * state_start and joint_end < 0.3 * joint_start, critic_l2
+    for start, end in hidden_weight_sizes_after_rewardless_updates(0.0):
+        assert end > 0.9 * start
+    assert resolve_config("ddpg", "param", "SparseMountainCar-v0", {}, 0).agent.critic_l2 == 0.0
+    assert resolve_config("ddpg", "param", "SparseCartpoleSwingup-v0", {}, 0).agent.critic_l2 == 0.0
+    assert resolve_config("ddpg", "param", "HalfCheetah-v5", {}, 0).agent.critic_l2 == 1e-2  # Table 5.3
+
+
 def test_actor_is_tanh_bounded_and_rescaled_to_env_bounds() -> None:
     _, env, agent, _ = build(env="InvertedPendulum-v5")  # actions in [-3, 3]
     assert np.allclose(agent.env_action(np.array([-1.0])), [-3.0])
@@ -688,18 +730,23 @@ def saturated_fraction(agent: DDPGAgent, env: gym.Env, points: int = 60) -> floa
         return float((agent.actor(agent.normalizer(states)).abs() > 0.99).float().mean())
 
 
-@pytest.mark.parametrize(("output_init", "pinned"), [(3e-3, False), (None, True)])
-def test_a_trained_actor_is_not_pinned_at_its_bounds(db, output_init: float | None, pinned: bool) -> None:
+@pytest.mark.parametrize(
+    ("output_init", "critic_l2", "pinned_above"),
+    [(3e-3, 1e-2, None), (None, 1e-2, 0.9), (3e-3, 0.0, None), (None, 0.0, 0.5)],
+)
+def test_a_trained_actor_is_not_pinned_at_its_bounds(
+    db, output_init: float | None, critic_l2: float, pinned_above: float | None
+) -> None:
     """#11 item 7: on SparseMountainCar (no reward yet) DDPG + parameter noise with torch's default
     output init had its actor saturated everywhere after 1000 steps (a constant full-throttle
     policy); with Lillicrap's U(-3e-3, 3e-3) output layers it is not. Both directions are checked,
-    so the test shows the init is what makes the difference."""
+    so the test shows the init is what makes the difference: with Table 5.3's critic L2, as when it
+    was found (100 % pinned), and without it, today's sparse default (68 % pinned)."""
     from pnoise_cli.training.loop import Trainer
 
-    config = resolve_config(
-        "ddpg", "param", "SparseMountainCar-v0", {}, 3, {"agent.output_init": output_init}, steps=1000
-    )
+    overrides = {"agent.output_init": output_init, "agent.critic_l2": critic_l2}
+    config = resolve_config("ddpg", "param", "SparseMountainCar-v0", {}, 3, overrides, steps=1000)
     trainer = Trainer(config, db, show_progress=False)
     trainer.run()
     fraction = saturated_fraction(trainer.agent, trainer.eval_env)  # type: ignore[arg-type]
-    assert (fraction > 0.9) if pinned else (fraction < 0.1), fraction
+    assert (fraction > pinned_above) if pinned_above is not None else (fraction < 0.1), fraction

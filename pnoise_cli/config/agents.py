@@ -284,6 +284,23 @@ class GoalDDPGConfig(DDPGConfig):
 
 
 @dataclass
+class SparseDDPGConfig(DDPGConfig):
+    """``ddpg`` on the sparse tasks: Table 5.3 without the critic's L2 (``critic_l2 = 0``).
+
+    Table 5.3's L2 is added to the critic's loss (as in Lillicrap et al. and baselines' DDPG), so
+    Adam sees its gradient lambda * w. Where no reward has been seen every TD target is ~0 and
+    that gradient is all there is; Adam divides it by its own size and moves every hidden weight
+    towards 0 by about the learning rate per update, whatever lambda is. Measured on
+    SparseMountainCar (docs/results/continuous.md, "The emptied critic"): the hidden weights fall
+    from 0.1-0.7 to ~1e-4 within 2 500 env steps, Q(s, a) no longer depends on s or a, the actor's
+    gradient dQ/da is ~1e-8 and then exactly 0, and the actor stops moving, bit for bit, from
+    28 000 steps on; its perturbed copies still reach the goal (25 % of episodes) while it never
+    does. Without the L2 the same runs' noise-free policy reaches the goal."""
+
+    critic_l2: float = 0.0
+
+
+@dataclass
 class FetchDDPGConfig(GoalDDPGConfig):
     """``ddpg`` on Fetch (thesis 5.4's DDPG: the goal agent without relabelling). As the thesis'
     DDPG (5.3.2) it has no action penalty (``action_l2 = 0``); the return clip stays, since the

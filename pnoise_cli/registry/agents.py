@@ -16,6 +16,7 @@ from pnoise_cli.config.agents import (
     HERBaselinesConfig,
     HERConfig,
     HERReferenceConfig,
+    SparseDDPGConfig,
 )
 from pnoise_cli.registry.specs import AgentSpec
 
@@ -43,8 +44,12 @@ AGENTS: dict[str, AgentSpec] = {
         DDPGConfig,
         DDPGAgent,
         # On Fetch, the same goal-conditioned agent as `her` without relabelling (thesis 5.4's
-        # "DDPG"): Table 5.4's setup, replay_strategy "none", no action penalty.
-        family_variants={"fetch": (FetchDDPGConfig, GoalDDPGAgent)},
+        # "DDPG"): Table 5.4's setup, replay_strategy "none", no action penalty. On the sparse
+        # tasks, Table 5.3 without the critic's L2, which empties the critic before any reward.
+        family_variants={
+            "fetch": (FetchDDPGConfig, GoalDDPGAgent),
+            "sparse": (SparseDDPGConfig, DDPGAgent),
+        },
     ),
     "dqn-policy-head": AgentSpec(
         "dqn-policy-head",
