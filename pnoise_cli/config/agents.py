@@ -295,7 +295,8 @@ class SparseDDPGConfig(DDPGConfig):
     from 0.1-0.7 to ~1e-4 within 2 500 env steps, Q(s, a) no longer depends on s or a, the actor's
     gradient dQ/da is ~1e-8 and then exactly 0, and the actor stops moving, bit for bit, from
     28 000 steps on; its perturbed copies still reach the goal (25 % of episodes) while it never
-    does. Without the L2 the same runs' noise-free policy reaches the goal."""
+    does. Without the L2 the same runs' noise-free policy reaches the goal on 2 of 3 seeds by
+    100 000 steps (115 of 300 evaluation episodes, against 2), and every explorer learns more."""
 
     critic_l2: float = 0.0
 
