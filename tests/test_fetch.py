@@ -72,6 +72,36 @@ def test_grasp_start_puts_the_block_in_the_gripper() -> None:
         fetch_config(env="FetchReach-v4", env_kwargs={"grasp_start": 0.5})
 
 
+def test_grasp_start_is_a_training_aid_only_evaluation_runs_the_task(db: Database) -> None:
+    """With grasp_start = 1 every training episode starts with the block held, and still no
+    evaluation episode does: the noise-free evaluation measures Pick & Place itself."""
+    config = fetch_config(
+        agent="her-reference",
+        env="FetchPickAndPlace-v4",
+        env_kwargs={"grasp_start": 1.0},
+        num_envs=2,
+    )
+    trainer = Trainer(config, db, show_progress=False)
+    try:
+        for env in trainer.envs.envs:
+            _, info = env.reset(seed=1)
+            assert info.get("grasp_start") is True
+        for seed in range(5):
+            obs, info = trainer.eval_env.reset(seed=seed)
+            assert "grasp_start" not in info
+            assert np.linalg.norm(obs["observation"][6:9]) > 0.03  # the block lies on the table
+    finally:
+        trainer.envs.close()
+        trainer.eval_env.close()
+    assert config.env.kwargs["grasp_start"] == 1.0  # the run keeps its setting (env key, hash)
+    held = make_env(config)
+    evaluation = make_env(config, evaluation=True)
+    assert held.reset(seed=0)[1].get("grasp_start") is True
+    assert "grasp_start" not in evaluation.reset(seed=0)[1]
+    held.close()
+    evaluation.close()
+
+
 # -- parameter noise over K envs -------------------------------------------------------------------
 
 

@@ -88,7 +88,7 @@ def evaluate_run(
     state = load_checkpoint(run_id, path)
     eval_seed = config.seed + EVAL_SEED_OFFSET if seed is None else seed
     seeds = Seeds.from_seed(eval_seed)
-    env = make_env(config, render=record_frames)
+    env = make_env(config, render=record_frames, evaluation=True)  # without training-only aids
     agent = build_agent(config, env, seeds)
     agent.load_state_dict(state["agent"])
     explorer = None

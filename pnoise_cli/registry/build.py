@@ -29,15 +29,25 @@ def records_frames(env_id: str, asked: bool) -> bool:
     return asked or FAMILIES[ENVS[env_id].family].always_records_frames
 
 
-def make_env(config: RunConfig, render: bool = False) -> gym.Env:
-    """The run's env; ``render`` makes it render RGB frames (MuJoCo: MUJOCO_GL=egl or osmesa)."""
+def make_env(config: RunConfig, render: bool = False, evaluation: bool = False) -> gym.Env:
+    """The run's env; ``render`` makes it render RGB frames (MuJoCo: MUJOCO_GL=egl or osmesa).
+    ``evaluation``: an env for the noise-free evaluation episodes, built without the run's
+    training-only kwargs (learning aids such as Pick & Place's grasp start)."""
     entry = ENVS[config.env.id]
     gym_id = entry.gym_id or config.env.id
+    kwargs = evaluation_kwargs(config) if evaluation else dict(config.env.kwargs)
     if render:
         if not entry.renders:
             raise UsageError(f"{config.env.id} renders no frames; --record-frames needs a MuJoCo env")
-        return gym.make(gym_id, render_mode="rgb_array", **config.env.kwargs)
-    return gym.make(gym_id, **config.env.kwargs)
+        return gym.make(gym_id, render_mode="rgb_array", **kwargs)
+    return gym.make(gym_id, **kwargs)
+
+
+def evaluation_kwargs(config: RunConfig) -> dict[str, Any]:
+    """The run's env kwargs with every training-only one (``KwargSpec.training_only``) left out,
+    i.e. at its default, which is off."""
+    specs = ENVS[config.env.id].kwargs
+    return {k: v for k, v in config.env.kwargs.items() if not (k in specs and specs[k].training_only)}
 
 
 def build_agent(config: RunConfig, env: gym.Env, seeds: Seeds) -> Agent:

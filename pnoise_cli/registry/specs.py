@@ -40,6 +40,10 @@ class KwargSpec:
     maximum: float | None = None
     #: False: left out of a run's env kwargs (its env key, its config hash) while at the default
     stored_at_default: bool = True
+    #: True: a learning aid of the training episodes (Pick & Place's grasp start): the envs that
+    #: evaluate the noise-free policy are built with the default instead, so that evaluation
+    #: measures the task itself, not the task made easier.
+    training_only: bool = False
 
 
 def _no_kwargs() -> Mapping[str, KwargSpec]:

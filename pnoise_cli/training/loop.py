@@ -123,7 +123,9 @@ def num_envs_of(config: RunConfig) -> int:
 
 
 def default_env_factory(config: RunConfig, index: int, render: bool) -> gym.Env:
-    return make_env(config, render=render)
+    """Env ``index``: the training envs are 0 .. K - 1, the evaluation env is K (``Trainer``),
+    built without the training-only kwargs."""
+    return make_env(config, render=render, evaluation=index >= num_envs_of(config))
 
 
 class Trainer:

@@ -25,8 +25,9 @@ GRASP_START = KwargSpec(
     0.0,
     0.0,
     "probability that an episode starts with the block grasped (thesis 5.4.1's single "
-    "demonstration frame; envs/fetch.py); 0 = off",
+    "demonstration frame; envs/fetch.py); 0 = off; training episodes only",
     1.0,
+    training_only=True,
 )
 PENETRATION_PENALTY = KwargSpec(
     float,
