@@ -1,7 +1,7 @@
 """One row per chain length: solved seeds and median episodes to solve per method.
 
     python docs/results/scripts/chain_range.py SOURCE [SOURCE ...] [--tag TAG] [--seeds K]
-        [--csv OUT.csv] [--figure OUT.png]
+        [--csv OUT.csv] [--figure OUT.png] [--same-as REFERENCE.csv]
 
 A SOURCE is an SQLite database (its finished chain runs: ``runs.solved``,
 ``runs.episodes_to_solve``, ``runs.train_episodes``) or a CSV this script wrote with ``--csv``
@@ -13,7 +13,10 @@ Prints a markdown table: for each N, each method's solved count and the median e
 solve, an unsolved run counting at the episodes it ran (its cap). With ``--seeds K`` only the
 lengths where every method has K runs are listed (the table; the CSV and the figure take every
 run). ``--figure`` draws the median episodes to solve per N, one line per method, the solved
-runs' share as the markers' fill.
+runs' share as the markers' fill. ``--same-as`` checks instead that every run of the sources
+has the same outcome (solved, episodes, env steps) as the run of its method, N and seed in
+REFERENCE.csv (a rerun, e.g. as populations, of cells whose databases are gone), prints each
+difference and a count, and exits 1 on any difference or a run the reference lacks.
 """
 
 from __future__ import annotations
@@ -133,6 +136,21 @@ def print_table(runs: list[ChainRun], seeds: int | None) -> None:
         print(f"| {n} | " + " | ".join(parts) + " |")
 
 
+def same_outcomes(runs: list[ChainRun], reference: list[ChainRun]) -> int:
+    """Print each run whose outcome differs from the reference's run of its cell; the count."""
+    known = {(r.method, r.n, r.seed): r for r in reference}
+    bad = 0
+    for run in runs:
+        ref = known.get((run.method, run.n, run.seed))
+        outcome = (run.solved, run.episodes, run.env_steps)
+        if ref is None or outcome != (ref.solved, ref.episodes, ref.env_steps):
+            bad += 1
+            was = "missing" if ref is None else f"{(ref.solved, ref.episodes, ref.env_steps)}"
+            print(f"{run.method} N={run.n} seed {run.seed}: {outcome} against {was}")
+    print(f"same outcome (solved, episodes, env steps) for {len(runs) - bad} of {len(runs)} runs")
+    return bad
+
+
 def draw(runs: list[ChainRun], path: str) -> None:
     import matplotlib
 
@@ -167,8 +185,11 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=None, help="list only lengths with K runs per method")
     parser.add_argument("--csv", default=None, help="write the merged runs, one row each")
     parser.add_argument("--figure", default=None, help="draw the median episodes to solve per N")
+    parser.add_argument("--same-as", default=None, help="check every run's outcome against this CSV")
     args = parser.parse_args()
     runs = read(args.sources, args.tag)
+    if args.same_as:
+        raise SystemExit(1 if same_outcomes(runs, from_csv(args.same_as)) else 0)
     if args.csv:
         write_csv(runs, args.csv)
     if args.figure:
