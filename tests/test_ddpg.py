@@ -95,6 +95,72 @@ def test_critic_l2_under_adam_empties_the_critic_before_any_reward() -> None:
     assert resolve_config("ddpg", "param", "HalfCheetah-v5", {}, 0).agent.critic_l2 == 1e-2  # Table 5.3
 
 
+def rewardless_agent(**overrides: object) -> tuple[DDPGAgent, gym.Env, np.ndarray]:
+    """DDPG on SparseMountainCar with 300 random-action transitions observed, none rewarded;
+    the agent, its env and the last observation."""
+    config = resolve_config("ddpg", "param", "SparseMountainCar-v0", {}, 0, dict(overrides))
+    env = make_env(config)
+    agent = build_agent(config, env, Seeds.from_seed(0))
+    assert isinstance(agent, DDPGAgent)
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    for _ in range(300):
+        action = rng.uniform(-1, 1, size=1).astype(np.float32)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        assert reward == 0
+        agent.observe(obs, action, float(reward), next_obs, terminated, truncated)
+        obs = next_obs if not (terminated or truncated) else env.reset()[0]
+    return agent, env, obs
+
+
+def test_actor_waits_for_reward_keeps_the_actor_until_the_first_reward() -> None:
+    """agent.actor_waits_for_reward (#11 item 7): no actor step, not even Adam's moments, while
+    every reward in the replay is 0; the critic trains meanwhile; the first rewarded transition
+    lets the actor learn. Without it the same rewardless updates move the actor."""
+    moving, _, _ = rewardless_agent()
+    actor_start = moving._flat["actor"].clone()
+    for _ in range(50):
+        moving.update(moving.replay.sample(128))
+    assert not torch.equal(moving._flat["actor"], actor_start)  # the thesis' DDPG: it drifts
+
+    agent, _, obs = rewardless_agent(**{"agent.actor_waits_for_reward": True})
+    actor_start, critic_start = agent._flat["actor"].clone(), agent._flat["critic"].clone()
+    adam_start = copy.deepcopy(agent.actor_optimizer.state_dict())
+    for _ in range(50):
+        _, actor_loss = agent.update(agent.replay.sample(128))
+        assert torch.isnan(actor_loss)
+    assert torch.equal(agent._flat["actor"], actor_start)
+    assert not torch.equal(agent._flat["critic"], critic_start)
+    assert str(agent.actor_optimizer.state_dict()) == str(adam_start)  # no step counted
+    agent.observe(obs, np.zeros(1, dtype=np.float32), 1.0, obs, True, False)  # the goal
+    _, actor_loss = agent.update(agent.replay.sample(128))
+    assert not torch.isnan(actor_loss) and not torch.equal(agent._flat["actor"], actor_start)
+
+    # A replay restored with a reward in it (a resume) counts, though nothing was observed.
+    restored, _, _ = rewardless_agent(**{"agent.actor_waits_for_reward": True})
+    assert not restored.actor_learns()
+    restored.replay.rewards[7] = 1.0
+    assert restored.actor_learns()
+
+
+def test_actor_waits_for_reward_is_off_by_default_and_hashes_as_before() -> None:
+    config = resolve_config("ddpg", "param", "SparseMountainCar-v0", {}, 0)
+    assert config.agent.actor_waits_for_reward is False
+    # The hash this config had before the setting existed (commit ebeb2c6): stored runs keep it.
+    assert config.config_hash() == "df2a1a9efb83434876363e9c5ce8e3ddfe735ed28dfcfdd59059c4a746829708"
+    waits = resolve_config(
+        "ddpg", "param", "SparseMountainCar-v0", {}, 0, {"agent.actor_waits_for_reward": True}
+    )
+    assert waits.config_hash() != config.config_hash()
+    with pytest.raises(UsageError, match="actor_waits_for_reward"):
+        resolve_config("her", "param", "FetchReach-v4", {}, 0, {"agent.actor_waits_for_reward": True})
+    # The population's batched update steps every learning member's actor: refused in one line.
+    from pnoise_cli.training.population import check_population
+
+    with pytest.raises(UsageError, match=r"with agent\.actor_waits_for_reward"):
+        check_population([waits, waits])
+
+
 def test_actor_is_tanh_bounded_and_rescaled_to_env_bounds() -> None:
     _, env, agent, _ = build(env="InvertedPendulum-v5")  # actions in [-3, 3]
     assert np.allclose(agent.env_action(np.array([-1.0])), [-3.0])

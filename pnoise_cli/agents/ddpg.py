@@ -188,6 +188,7 @@ class DDPGAgent(FlatBound, Agent):
         self.rng = rng
         self.gradient_steps = 0
         self.target_range = c.target_range()
+        self._rewarded = False  # whether the replay has held a non-zero reward (actor_waits_for_reward)
 
     def _bind(self) -> None:
         """Point the four networks' parameters (and the online ones' gradients) at the flat buffers."""
@@ -248,6 +249,19 @@ class DDPGAgent(FlatBound, Agent):
         done = self.ends_bootstrap(terminated, truncated)
         self.replay.add(obs, np.clip(action, -1.0, 1.0), reward, next_obs, done)
         self.normalizer.update(obs)
+        if reward != 0:
+            self._rewarded = True
+
+    def actor_learns(self) -> bool:
+        """Whether this update steps the actor: always, unless ``actor_waits_for_reward`` and no
+        non-zero reward has reached the replay yet. Read from the replay itself where the flag
+        is not yet set, so a run resumed from a checkpoint (whose replay is restored, not
+        observed) decides as the uninterrupted run does."""
+        if self._rewarded or not self.config.actor_waits_for_reward:
+            return True
+        size = len(self.replay)
+        self._rewarded = bool(np.any(self.replay.rewards[:size] != 0))
+        return self._rewarded
 
     def train_due(self, global_step: int) -> bool:
         """Whether this env step trains: learning has started (and the replay holds a batch),
@@ -268,7 +282,9 @@ class DDPGAgent(FlatBound, Agent):
             critic_loss, actor_loss = self.update(self.replay.sample(c.batch_size), move_targets=per_update)
             self.gradient_steps += 1
             if self.gradient_steps % 100 == 0:
-                logged = {"critic_loss": float(critic_loss), "actor_loss": float(actor_loss)}
+                logged = {"critic_loss": float(critic_loss)}
+                if not torch.isnan(actor_loss):  # NaN: the actor waits for a reward (actor_learns)
+                    logged["actor_loss"] = float(actor_loss)
         if not per_update:
             self.move_targets()  # once per cycle: the reference's polyak step
         return logged
@@ -293,8 +309,11 @@ class DDPGAgent(FlatBound, Agent):
             target.clamp_(*self.target_range)
         critic_loss = self._critic_gradients(obs, batch.actions, target)
         self.critic_optimizer.step()
-        actor_loss = self._actor_gradients(obs)
-        self.actor_optimizer.step()
+        if self.actor_learns():
+            actor_loss = self._actor_gradients(obs)
+            self.actor_optimizer.step()
+        else:
+            actor_loss = torch.full((), float("nan"))  # no actor step: nothing to report
         if move_targets:
             self.move_targets()
         return critic_loss, actor_loss

@@ -99,6 +99,13 @@ class DDPGConfig:
     # et al. and baselines' DDPG (the thesis' reference code); None: torch's default. With the
     # default, the actor's first pre-tanh outputs are ~10x larger and it saturates far sooner.
     output_init: float | None = 3e-3
+    # True: the actor (and its Adam moments) takes no step until the replay holds a non-zero
+    # reward; the critic trains from the start. On a sparse task every TD target is 0 until the
+    # first reward, so the critic's dQ/da is a small slope of its random start, and Adam, which
+    # divides a gradient by its own size, turns that slope into actor steps of about the learning
+    # rate in one direction: the actor pins itself at a tanh bound before there is anything to
+    # learn (issue #11 item 7). False: the thesis' DDPG, which updates the actor from the start.
+    actor_waits_for_reward: bool = False
 
     def target_range(self) -> tuple[float, float] | None:
         """The interval TD targets are clipped to, or None (no clip: the thesis' DDPG)."""
@@ -130,6 +137,10 @@ class DDPGConfig:
                     f"must name one of the critic's {layers} hidden layers (1..{layers})",
                 ),
                 "observation_clip": (self.observation_clip > 0, "must be > 0"),
+                "actor_waits_for_reward": (
+                    not (self.actor_waits_for_reward and isinstance(self, GoalDDPGConfig)),
+                    "is for the sparse tasks' 0/1 rewards, not the goal tasks' -1/0",
+                ),
             },
         )
 

@@ -119,7 +119,10 @@ RESULT_NEUTRAL = (("protocol", "checkpoint_every_steps"),)
 #: what those runs did: left out of the hash at that value, so the earlier runs keep their
 #: hashes (a sweep skips them, `pnoise resume` accepts them) and only a run that sets another
 #: value hashes differently.
-ADDED_LATER: dict[tuple[str, str], object] = {("explorer", "calibrate"): False}
+ADDED_LATER: dict[tuple[str, str], object] = {
+    ("explorer", "calibrate"): False,
+    ("agent", "actor_waits_for_reward"): False,
+}
 
 #: Other names ``--set`` accepts for a setting: the parallel-env settings of the goal-based agents
 #: live in their agent section (they size the agent's rollout), but read naturally as ``envs.*``.
