@@ -154,11 +154,10 @@ def test_actor_waits_for_reward_is_off_by_default_and_hashes_as_before() -> None
     assert waits.config_hash() != config.config_hash()
     with pytest.raises(UsageError, match="actor_waits_for_reward"):
         resolve_config("her", "param", "FetchReach-v4", {}, 0, {"agent.actor_waits_for_reward": True})
-    # The population's batched update steps every learning member's actor: refused in one line.
+    # Populations hold the waiting actors back too (tests/test_population_ddpg.py).
     from pnoise_cli.training.population import check_population
 
-    with pytest.raises(UsageError, match=r"with agent\.actor_waits_for_reward"):
-        check_population([waits, waits])
+    check_population([waits, waits])
 
 
 def test_actor_is_tanh_bounded_and_rescaled_to_env_bounds() -> None:

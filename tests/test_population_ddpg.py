@@ -19,9 +19,9 @@ from storage.models import Episode, Metric, Run
 from tests.test_population import single_runs
 
 
-def ddpg_config(explorer: str, env: str, seed: int, steps: int) -> Any:
+def ddpg_config(explorer: str, env: str, seed: int, steps: int, extra: dict[str, Any] | None = None) -> Any:
     # Learning from step 200: a thousand-odd updates per member within the budget.
-    overrides = {
+    overrides = (extra or {}) | {
         "protocol.steps": steps,
         "protocol.eval_every_steps": steps // 2,
         "protocol.eval_episodes": 1,
@@ -99,6 +99,30 @@ def test_members_that_finish_early_leave_the_others_learning_as_their_single_run
             assert torch.equal(single.agent._flat[name], member.agent._flat[name]), name
         assert stored(db, member.run_id) == stored(db, single.run_id)
     assert [m.agent.gradient_steps for m in population.members] == [601, 1301, 1001]
+
+
+def test_members_whose_actor_waits_for_a_reward_step_as_their_single_runs(db: Database) -> None:
+    """agent.actor_waits_for_reward (#11 item 7) in a population: seed 1 finds the goal early
+    and its actor learns from then on, seed 0's waits the whole run (no step, no Adam moment);
+    both are their single runs bit for bit, losses included (no actor loss while waiting)."""
+    waits = {"agent.actor_waits_for_reward": True}
+    configs = [ddpg_config("param", "SparseMountainCar-v0", seed, 1500, waits) for seed in (0, 1)]
+    singles = single_runs(db, configs)
+    population = Population(configs, db)
+    population.run()
+    waiting = population.members[0]
+    steps = [(float(m.agent.actor_optimizer.step_count), m.agent.gradient_steps) for m in population.members]
+    assert steps[0][0] == 0 < steps[1][0] < steps[1][1], steps
+    for single, member in zip(singles, population.members, strict=True):
+        for name in ("actor", "critic", "target_actor", "target_critic"):
+            assert torch.equal(single.agent._flat[name], member.agent._flat[name]), name
+        for name in ("actor_optimizer", "critic_optimizer"):
+            mine, theirs = getattr(member.agent, name), getattr(single.agent, name)
+            assert torch.equal(mine.exp_avg_sq, theirs.exp_avg_sq) and mine.step_count == theirs.step_count
+        assert stored(db, member.run_id) == stored(db, single.run_id)
+    _, metrics = stored(db, waiting.run_id)
+    assert not any(key == "actor_loss" for key, _, _ in metrics)
+    assert any(key == "critic_loss" for key, _, _ in metrics)
 
 
 def test_the_batched_call_is_used_only_where_it_equals_the_per_member_calls() -> None:

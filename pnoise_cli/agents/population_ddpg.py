@@ -371,6 +371,10 @@ class PopulationDDPG:
         rows = None if len(learners) == len(self.members) else torch.tensor(learners)
         reported: dict[int, dict[str, float]] = {}
         per_update = c.target_update == "update"
+        # The learners whose actor steps (``DDPGAgent.actor_learns``: all of them, unless
+        # actor_waits_for_reward holds some back); their positions among the learners. The
+        # replays do not change within a cycle, so one answer serves all its updates.
+        actor_positions = [j for j, i in enumerate(learners) if self.members[i].actor_learns()]
         for g in range(steps):
             indices = np.stack([self.members[i].pending[g] for i in learners])
             fields = self.replay.gather(learners, indices).fields
@@ -380,7 +384,9 @@ class PopulationDDPG:
                 member.gradient_steps += 1
                 if member.gradient_steps % 100 == 0:
                     due.append((j, i))
-            losses = self.gradient_step(learners, rows, fields, per_update, [j for j, _ in due])
+            losses = self.gradient_step(
+                learners, rows, fields, per_update, [j for j, _ in due], actor_positions
+            )
             for (_, i), loss in zip(due, losses, strict=True):
                 reported[i] = loss
         for i in learners:
@@ -410,10 +416,12 @@ class PopulationDDPG:
         fields: tuple[torch.Tensor, ...],
         move_targets: bool,
         due: list[int],
+        actor_positions: list[int],
     ) -> list[dict[str, float]]:
         """``DDPGAgent.update`` of every learner on its batch ``fields`` (obs, actions, rewards,
-        next_obs, dones; (S, B, ...) each); returns the losses of the learners at positions
-        ``due``, each computed as its single run computes it."""
+        next_obs, dones; (S, B, ...) each), the actor's step for those at ``actor_positions``
+        only; returns the losses of the learners at positions ``due``, each computed as its
+        single run computes it (no actor loss where the actor did not step)."""
         c = self.config
         raw_obs, actions, rewards, raw_next, dones = fields
         obs, next_obs = self.normalize(raw_obs, rows), self.normalize(raw_next, rows)
@@ -428,23 +436,41 @@ class PopulationDDPG:
         )
         error = self.critic_gradients(self.critic_of("critic", rows), critic_grad, obs, actions, target)
         self.adam_step("critic", learners, rows, critic_grad.flat)
-        actor_grad = (
-            self.actors["grad"] if rows is None else self.actor_net(self.gradient_rows("actor", rows))
-        )
-        # The actor's step goes through the critic as just updated (as DDPGAgent.update).
-        q, pi = self.actor_gradients(
-            self.actor_of("actor", rows), self.critic_of("critic", rows), actor_grad, obs
-        )
-        self.adam_step("actor", learners, rows, actor_grad.flat)
+        q, pi = self.actor_step(learners, rows, obs, actor_positions)
         if move_targets:
             self.move_targets(rows)
         losses = []
         for j in due:
-            actor_loss = -q[j].mean()
-            if c.action_l2:
-                actor_loss = actor_loss + c.action_l2 * pi[j].square().mean()
-            losses.append({"critic_loss": float(error[j].square().mean()), "actor_loss": float(actor_loss)})
+            loss = {"critic_loss": float(error[j].square().mean())}
+            if j in actor_positions:
+                k = actor_positions.index(j)  # its place among the actors that stepped
+                actor_loss = -q[k].mean()
+                if c.action_l2:
+                    actor_loss = actor_loss + c.action_l2 * pi[k].square().mean()
+                loss["actor_loss"] = float(actor_loss)
+            losses.append(loss)
         return losses
+
+    def actor_step(
+        self, learners: list[int], rows: torch.Tensor | None, obs: torch.Tensor, positions: list[int]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The actor's step (eq. 2.12) of the learners at ``positions`` (of ``learners``, whose
+        normalized states are ``obs``), through the critic as just updated (as
+        ``DDPGAgent.update``); returns their Q(s, pi(s)) and pi(s), in ``positions`` order."""
+        if not positions:
+            return torch.empty(0), torch.empty(0)
+        if len(positions) < len(learners):
+            learners = [learners[j] for j in positions]
+            rows = torch.tensor(learners)
+            obs = obs.index_select(0, torch.tensor(positions))
+        actor_grad = (
+            self.actors["grad"] if rows is None else self.actor_net(self.gradient_rows("actor", rows))
+        )
+        q, pi = self.actor_gradients(
+            self.actor_of("actor", rows), self.critic_of("critic", rows), actor_grad, obs
+        )
+        self.adam_step("actor", learners, rows, actor_grad.flat)
+        return q, pi
 
     def actor_of(self, name: str, rows: torch.Tensor | None) -> ActorNet:
         """An actor network of the learners (``rows``; None: every member's, in place)."""

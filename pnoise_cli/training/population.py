@@ -86,8 +86,6 @@ def population_key(config: RunConfig) -> tuple[Any, ...] | None:
         return None
     kwargs = config.env.kwargs
     if config.agent_name == "ddpg":
-        if getattr(config.agent, "actor_waits_for_reward", False):
-            return None  # the batched update steps every learning member's actor (population_ddpg)
         shared: tuple[str, ...] = (repr(config.agent),)
     else:
         names: tuple[str, ...] = SHARED_AGENT_SETTINGS
@@ -122,12 +120,10 @@ def check_population(configs: Sequence[RunConfig], available: int | None = None)
     keys = {population_key(c) for c in configs}
     if None in keys:
         bad = next(c for c in configs if population_key(c) is None)
-        waits = getattr(bad.agent, "actor_waits_for_reward", False)
         raise UsageError(
             "--population trains dqn and bootstrapped-dqn (with agent.shared_layers >= 1) on the chain"
             f" and ddpg on the MuJoCo and sparse tasks (so far): not {bad.agent_name} on {bad.env.id}"
             + (" with agent.shared_layers=0" if bad.agent_name == "bootstrapped-dqn" else "")
-            + (" with agent.actor_waits_for_reward" if waits else "")
         )
     if len(keys) > 1:
         raise UsageError(
