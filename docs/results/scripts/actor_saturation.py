@@ -1,6 +1,7 @@
 """How saturated a DDPG actor is, at each stored checkpoint of a run: over a grid of the env's
 observation box (SparseMountainCar: position x velocity, 60 x 60) passed through the run's stored
-normalizer, the fraction of action components with |pi| > 0.99 and the median |pre-tanh|.
+normalizer, the fraction of action components with |pi| > 0.99 (and of them at +1 and at -1:
+a bang-bang policy has both, an actor pinned at one bound one) and the median |pre-tanh|.
 
     python docs/results/scripts/actor_saturation.py DB RUN_ID [--grid 60]
 
@@ -58,14 +59,18 @@ def main() -> None:
     with open_database(args.db, create=False, read_only=True) as db, db.session() as session:
         run, _, env, agent, checkpoints = stored_run(session, args.run_id)
         states = grid_of(env.observation_space, args.grid)
-        print("step\tsaturated\tmedian|pre-tanh|")
+        print("step\tsaturated\tat +1\tat -1\tmedian|pre-tanh|")
         for checkpoint in checkpoints:
             state = load_checkpoint(run.id, checked_checkpoint_file(db, run.id, checkpoint))
             agent.load_state_dict(state["agent"])
             with torch.no_grad():
                 pre = agent.actor.body(agent.normalizer(states))  # type: ignore[attr-defined]
-            saturated = float((torch.tanh(pre).abs() > 0.99).float().mean())
-            print(f"{checkpoint.step}\t{saturated:.3f}\t{float(pre.abs().median()):.2f}")
+            pi = torch.tanh(pre)
+            saturated = float((pi.abs() > 0.99).float().mean())
+            high, low = float((pi > 0.99).float().mean()), float((pi < -0.99).float().mean())
+            print(
+                f"{checkpoint.step}\t{saturated:.3f}\t{high:.3f}\t{low:.3f}\t{float(pre.abs().median()):.2f}"
+            )
 
 
 if __name__ == "__main__":
