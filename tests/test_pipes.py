@@ -140,6 +140,28 @@ def test_a_real_pipe_at_40_columns(database: Database) -> None:
     )
 
 
+def test_train_progress_to_a_pipe_is_whole_lines(tmp_path: Path) -> None:
+    """`COLUMNS=40 pnoise train ... 2> log` (nohup, a sweep's log): no bar cropped to the width
+    ("Fetc…", "epsilon …"), but whole lines, the run's label and its numbers uncut."""
+    db = tmp_path / "train.db"
+    args = ["train", "--env", "Chain-v0", "--env-kwarg", "n=12", "--episodes", "30", "--db", str(db)]
+    proc = subprocess.run(
+        [sys.executable, "-m", "pnoise_cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "COLUMNS": "40"},
+    )
+    assert proc.returncode == 0, proc.stderr
+    progress = [line for line in proc.stderr.splitlines() if line.startswith("run 1 ")]
+    assert progress, proc.stderr
+    line = progress[-1]
+    assert "…" not in proc.stderr and len(line) > 40
+    whole = r"run 1 dqn\+param Chain-v0\S* {2}30/30 episodes {2}return \S+ .* \d+ steps/s"
+    assert re.fullmatch(whole, line), line
+    assert re.search(r"  sigma [0-9.e-]+  distance [0-9.e-]+  ", line), line
+
+
 # -- on a terminal ---------------------------------------------------------------------------------
 
 
