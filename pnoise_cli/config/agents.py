@@ -105,6 +105,10 @@ class DDPGConfig:
     # divides a gradient by its own size, turns that slope into actor steps of about the learning
     # rate in one direction: the actor pins itself at a tanh bound before there is anything to
     # learn (issue #11 item 7). False: the thesis' DDPG, which updates the actor from the start.
+    # Off by default, measured (docs/results/continuous.md, "The emptied critic"): on
+    # SparseMountainCar it helps parameter noise (404 of 1000 evaluation episodes at the goal
+    # over 10 seeds, against 225) but leaves Gaussian noise and no noise without a single reward
+    # (their actors' drift is what found the goal), so it changes what DDPG + action noise is.
     actor_waits_for_reward: bool = False
 
     def target_range(self) -> tuple[float, float] | None:
