@@ -162,6 +162,24 @@ def test_train_progress_to_a_pipe_is_whole_lines(tmp_path: Path) -> None:
     assert re.search(r"  sigma [0-9.e-]+  distance [0-9.e-]+  ", line), line
 
 
+def test_sweep_progress_to_a_pipe_is_whole_lines(tmp_path: Path) -> None:
+    """`COLUMNS=40 pnoise sweep ... 2>&1 | cat`: each cell's line and a closing count, whole; no
+    bar cropped to the width."""
+    args = ["sweep", "--agent", "dqn", "--explore", "eps-greedy", "--env", "Chain-v0", "--env-kwarg"]
+    args += ["n=5", "--seeds", "2", "--set", "protocol.episodes=10", "--db", str(tmp_path / "s.db")]
+    proc = subprocess.run(
+        [sys.executable, "-m", "pnoise_cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={**os.environ, "COLUMNS": "40"},
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "…" not in proc.stdout + proc.stderr and "━" not in proc.stderr
+    assert "run 2 finished: dqn+eps-greedy Chain-v0(n=5) seed 1 unsolved" in proc.stdout + proc.stderr
+    assert re.search(r"^sweep: 2 of 2 cells ended in \d+:\d\d:\d\d$", proc.stderr, re.MULTILINE), proc.stderr
+
+
 # -- on a terminal ---------------------------------------------------------------------------------
 
 

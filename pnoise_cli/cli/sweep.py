@@ -9,6 +9,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
+from datetime import timedelta
 from enum import StrEnum
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -347,16 +348,27 @@ def run_in_workers(
 
 def sweep_progress() -> Progress:
     """The live count of a sweep's cells on stderr, with the last cell's line beside it (local
-    processes and Ray alike)."""
+    processes and Ray alike). Off a terminal (a pipe, a log file) no bar, which rich would crop
+    to 80 columns, but one whole line at the end: the cells done and the time taken."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    return Progress(
+    class SweepProgress(Progress):
+        def stop(self) -> None:
+            super().stop()
+            if self.disable:
+                for task in self.tasks:
+                    elapsed = timedelta(seconds=round(task.finished_time or task.elapsed or 0.0))
+                    line = f"sweep: {task.completed:g} of {task.total:g} cells ended in {elapsed}"
+                    self.console.print(line, markup=False, highlight=False, soft_wrap=True)
+
+    return SweepProgress(
         TextColumn("sweep"),
         BarColumn(),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
         TextColumn("{task.fields[last]}", markup=False),
         console=stderr,
+        disable=not stderr.is_terminal,
     )
 
 
