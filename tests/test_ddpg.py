@@ -53,23 +53,30 @@ def test_sparse_family_uses_sigma_0_6() -> None:
     assert resolve_config("ddpg", "param", "SparseMountainCar-v0", {}, 0).explorer.action_sigma == 0.6
 
 
-def hidden_weight_sizes_after_rewardless_updates(
-    critic_l2: float, updates: int = 800
-) -> list[tuple[float, float]]:
-    """(start, end) of max |w| of the critic's two hidden layers: DDPG on SparseMountainCar over
-    ``updates`` updates of a replay of 1000 random-action transitions, none rewarded."""
-    config = resolve_config("ddpg", "param", "SparseMountainCar-v0", {}, 0, {"agent.critic_l2": critic_l2})
+def rewardless_agent(transitions: int = 300, **overrides: object) -> tuple[DDPGAgent, gym.Env, np.ndarray]:
+    """DDPG on SparseMountainCar with ``transitions`` random-action transitions observed, none
+    rewarded; the agent, its env and the last observation."""
+    config = resolve_config("ddpg", "param", "SparseMountainCar-v0", {}, 0, dict(overrides))
     env = make_env(config)
     agent = build_agent(config, env, Seeds.from_seed(0))
     assert isinstance(agent, DDPGAgent)
     rng = np.random.default_rng(0)
     obs, _ = env.reset(seed=0)
-    for _ in range(1000):
+    for _ in range(transitions):
         action = rng.uniform(-1, 1, size=1).astype(np.float32)
         next_obs, reward, terminated, truncated, _ = env.step(action)
         assert reward == 0
         agent.observe(obs, action, float(reward), next_obs, terminated, truncated)
         obs = next_obs if not (terminated or truncated) else env.reset()[0]
+    return agent, env, obs
+
+
+def hidden_weight_sizes_after_rewardless_updates(
+    critic_l2: float, updates: int = 800
+) -> list[tuple[float, float]]:
+    """(start, end) of max |w| of the critic's two hidden layers: DDPG on SparseMountainCar over
+    ``updates`` updates of a replay of 1000 random-action transitions, none rewarded."""
+    agent, _, _ = rewardless_agent(1000, **{"agent.critic_l2": critic_l2})
     layers = (agent.critic.state_layers[0], agent.critic.joint_layers[0])
     start = [float(layer.weight.detach().abs().max()) for layer in layers]
     for _ in range(updates):
@@ -93,24 +100,6 @@ def test_critic_l2_under_adam_empties_the_critic_before_any_reward() -> None:
     assert resolve_config("ddpg", "param", "SparseMountainCar-v0", {}, 0).agent.critic_l2 == 0.0
     assert resolve_config("ddpg", "param", "SparseCartpoleSwingup-v0", {}, 0).agent.critic_l2 == 0.0
     assert resolve_config("ddpg", "param", "HalfCheetah-v5", {}, 0).agent.critic_l2 == 1e-2  # Table 5.3
-
-
-def rewardless_agent(**overrides: object) -> tuple[DDPGAgent, gym.Env, np.ndarray]:
-    """DDPG on SparseMountainCar with 300 random-action transitions observed, none rewarded;
-    the agent, its env and the last observation."""
-    config = resolve_config("ddpg", "param", "SparseMountainCar-v0", {}, 0, dict(overrides))
-    env = make_env(config)
-    agent = build_agent(config, env, Seeds.from_seed(0))
-    assert isinstance(agent, DDPGAgent)
-    rng = np.random.default_rng(0)
-    obs, _ = env.reset(seed=0)
-    for _ in range(300):
-        action = rng.uniform(-1, 1, size=1).astype(np.float32)
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        assert reward == 0
-        agent.observe(obs, action, float(reward), next_obs, terminated, truncated)
-        obs = next_obs if not (terminated or truncated) else env.reset()[0]
-    return agent, env, obs
 
 
 def test_actor_waits_for_reward_keeps_the_actor_until_the_first_reward() -> None:

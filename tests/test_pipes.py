@@ -140,11 +140,8 @@ def test_a_real_pipe_at_40_columns(database: Database) -> None:
     )
 
 
-def test_train_progress_to_a_pipe_is_whole_lines(tmp_path: Path) -> None:
-    """`COLUMNS=40 pnoise train ... 2> log` (nohup, a sweep's log): no bar cropped to the width
-    ("Fetc…", "epsilon …"), but whole lines, the run's label and its numbers uncut."""
-    db = tmp_path / "train.db"
-    args = ["train", "--env", "Chain-v0", "--env-kwarg", "n=12", "--episodes", "30", "--db", str(db)]
+def on_a_pipe(*args: str) -> subprocess.CompletedProcess[str]:
+    """``COLUMNS=40 pnoise ARGS``, stdout and stderr each a real pipe; it must exit 0."""
     proc = subprocess.run(
         [sys.executable, "-m", "pnoise_cli", *args],
         capture_output=True,
@@ -153,6 +150,14 @@ def test_train_progress_to_a_pipe_is_whole_lines(tmp_path: Path) -> None:
         env={**os.environ, "COLUMNS": "40"},
     )
     assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def test_train_progress_to_a_pipe_is_whole_lines(tmp_path: Path) -> None:
+    """`COLUMNS=40 pnoise train ... 2> log` (nohup, a sweep's log): no bar cropped to the width
+    ("Fetc…", "epsilon …"), but whole lines, the run's label and its numbers uncut."""
+    db = tmp_path / "train.db"
+    proc = on_a_pipe("train", "--env", "Chain-v0", "--env-kwarg", "n=12", "--episodes", "30", "--db", str(db))
     progress = [line for line in proc.stderr.splitlines() if line.startswith("run 1 ")]
     assert progress, proc.stderr
     line = progress[-1]
@@ -167,14 +172,7 @@ def test_sweep_progress_to_a_pipe_is_whole_lines(tmp_path: Path) -> None:
     bar cropped to the width."""
     args = ["sweep", "--agent", "dqn", "--explore", "eps-greedy", "--env", "Chain-v0", "--env-kwarg"]
     args += ["n=5", "--seeds", "2", "--set", "protocol.episodes=10", "--db", str(tmp_path / "s.db")]
-    proc = subprocess.run(
-        [sys.executable, "-m", "pnoise_cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env={**os.environ, "COLUMNS": "40"},
-    )
-    assert proc.returncode == 0, proc.stderr
+    proc = on_a_pipe(*args)
     assert "…" not in proc.stdout + proc.stderr and "━" not in proc.stderr
     assert "run 2 finished: dqn+eps-greedy Chain-v0(n=5) seed 1 unsolved" in proc.stdout + proc.stderr
     assert re.search(r"^sweep: 2 of 2 cells ended in \d+:\d\d:\d\d$", proc.stderr, re.MULTILINE), proc.stderr
