@@ -11,6 +11,7 @@ at a pre-tanh of 9), and parameter noise then measures a distance near 0 at any 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
@@ -50,6 +51,17 @@ def stored_run(session: Any, run_id: int) -> tuple[Run, RunConfig, gym.Env, Agen
     return run, config, env, build_agent(config, env, Seeds.from_seed(config.seed)), list(checkpoints)
 
 
+def loaded_checkpoints(
+    db: Any, run: Run, agent: Agent, checkpoints: list[Checkpoint]
+) -> Iterator[tuple[Checkpoint, dict[str, Any]]]:
+    """Each of ``checkpoints`` with ``agent`` loaded from it, and its stored state (also for
+    critic_health.py and perturbed_vs_greedy.py)."""
+    for checkpoint in checkpoints:
+        state = load_checkpoint(run.id, checked_checkpoint_file(db, run.id, checkpoint))
+        agent.load_state_dict(state["agent"])
+        yield checkpoint, state
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("db")
@@ -60,9 +72,7 @@ def main() -> None:
         run, _, env, agent, checkpoints = stored_run(session, args.run_id)
         states = grid_of(env.observation_space, args.grid)
         print("step\tsaturated\tat +1\tat -1\tmedian|pre-tanh|")
-        for checkpoint in checkpoints:
-            state = load_checkpoint(run.id, checked_checkpoint_file(db, run.id, checkpoint))
-            agent.load_state_dict(state["agent"])
+        for checkpoint, _ in loaded_checkpoints(db, run, agent, checkpoints):
             with torch.no_grad():
                 pre = agent.actor.body(agent.normalizer(states))  # type: ignore[attr-defined]
             pi = torch.tanh(pre)

@@ -13,10 +13,8 @@ from __future__ import annotations
 import argparse
 
 import torch
-from actor_saturation import grid_of, stored_run  # this folder's script
+from actor_saturation import grid_of, loaded_checkpoints, stored_run  # this folder's script
 
-from pnoise_cli.evaluation.evaluate_run import load_checkpoint
-from pnoise_cli.training.checkpoint import checked_checkpoint_file
 from storage.db import open_database
 
 
@@ -31,9 +29,7 @@ def main() -> None:
         critic = agent.critic  # type: ignore[attr-defined]
         previous: dict[str, torch.Tensor] | None = None
         print("step\tmax|W| state layer\tmax|W| joint layer\tjoint ReLUs active\tmax|dQ/da|\tactor moved by")
-        for checkpoint in checkpoints:
-            state = load_checkpoint(run.id, checked_checkpoint_file(db, run.id, checkpoint))
-            agent.load_state_dict(state["agent"])
+        for checkpoint, state in loaded_checkpoints(db, run, agent, checkpoints):
             states = agent.normalizer(grid_of(env.observation_space, args.grid))  # type: ignore[attr-defined]
             actions = agent.actor(states).detach().requires_grad_(True)  # type: ignore[attr-defined]
             critic(states, actions).sum().backward()

@@ -15,13 +15,11 @@ import copy
 
 import numpy as np
 import torch
-from actor_saturation import stored_run  # this folder's script
+from actor_saturation import loaded_checkpoints, stored_run  # this folder's script
 from sqlalchemy import select
 
 from pnoise_cli.agents.base import Agent
-from pnoise_cli.evaluation.evaluate_run import load_checkpoint
 from pnoise_cli.explorers.param_noise import AdaptiveParamNoise, ParamNoiseConfig
-from pnoise_cli.training.checkpoint import checked_checkpoint_file
 from storage.db import open_database
 from storage.models import Episode
 
@@ -71,9 +69,7 @@ def main() -> None:
         assert isinstance(config.explorer, ParamNoiseConfig), "a parameter-noise run"
         initial = copy.deepcopy(agent)  # the step-0 actor and normalizer
         print("step\tsigma\tgreedy\tperturbed\tperturbed initial actor")
-        for checkpoint in checkpoints:
-            state = load_checkpoint(run.id, checked_checkpoint_file(db, run.id, checkpoint))
-            agent.load_state_dict(state["agent"])
+        for checkpoint, _ in loaded_checkpoints(db, run, agent, checkpoints):
             sigma = sigma_at(session, run.id, checkpoint.step)
             shares = [goal_share(env, agent, None, None, args.episodes)]
             for actor in (agent, initial):
