@@ -7,7 +7,6 @@ from __future__ import annotations
 import sys
 import time
 from types import TracebackType
-from typing import TextIO
 
 from rich.console import Console
 from rich.markup import escape
@@ -22,16 +21,14 @@ LOG_SECONDS = 60.0
 
 
 class TrainingProgress:
-    """A progress bar over training episodes; a no-op when disabled (``--quiet``)."""
+    """Progress over training episodes (a bar, or plain lines off a terminal); a no-op when
+    disabled (``--quiet``)."""
 
-    def __init__(
-        self, config: RunConfig, *, enabled: bool, run_id: int, stream: TextIO | None = None
-    ) -> None:
+    def __init__(self, config: RunConfig, *, enabled: bool, run_id: int) -> None:
         self.enabled = enabled
-        console = Console(stderr=True) if stream is None else Console(file=stream)
+        console = Console(stderr=True)
         #: Plain lines instead of the bar: stderr is not a terminal.
         self.plain = not console.is_terminal
-        self.stream = stream
         # Over episodes where the budget is in episodes (the chain), else over env steps.
         self.by_steps = config.protocol.episodes is None
         self.total = config.protocol.steps if self.by_steps else config.protocol.episodes
@@ -72,8 +69,7 @@ class TrainingProgress:
         self.progress.stop()
 
     def write_line(self) -> None:
-        stream = sys.stderr if self.stream is None else self.stream
-        print(self.line, file=stream, flush=True)
+        print(self.line, file=sys.stderr, flush=True)
         self.last_line = time.perf_counter()
 
     def update(
