@@ -47,6 +47,18 @@ def stored(db: Database, run_id: int) -> tuple[list[tuple[Any, ...]], list[tuple
         return rows, sorted((m.key, m.step, m.value) for m in metrics)
 
 
+def assert_members_are_their_single_runs(db: Database, singles: list[Any], population: Population) -> None:
+    """Each member's four networks, both Adam states and every stored row are its single run's."""
+    for single, member in zip(singles, population.members, strict=True):
+        assert single.agent.gradient_steps == member.agent.gradient_steps
+        for name in ("actor", "critic", "target_actor", "target_critic"):
+            assert torch.equal(single.agent._flat[name], member.agent._flat[name]), name
+        for name in ("actor_optimizer", "critic_optimizer"):
+            mine, theirs = getattr(member.agent, name), getattr(single.agent, name)
+            assert torch.equal(mine.exp_avg_sq, theirs.exp_avg_sq) and mine.step_count == theirs.step_count
+        assert stored(db, member.run_id) == stored(db, single.run_id)
+
+
 @pytest.mark.parametrize(
     ("env", "explorers", "steps"),
     [
@@ -64,15 +76,10 @@ def test_ddpg_members_store_the_single_runs_bit_for_bit(
     population = Population(configs, db)
     results = population.run()
     assert [r.status for r in results] == ["finished"] * len(configs)
-    for single, member in zip(singles, population.members, strict=True):
-        assert single.agent.gradient_steps == member.agent.gradient_steps >= 500
-        for name in ("actor", "critic", "target_actor", "target_critic"):
-            assert torch.equal(single.agent._flat[name], member.agent._flat[name]), name
-        for name in ("actor_optimizer", "critic_optimizer"):
-            mine, theirs = getattr(member.agent, name), getattr(single.agent, name)
-            assert torch.equal(mine.exp_avg_sq, theirs.exp_avg_sq) and mine.step_count == theirs.step_count
+    assert_members_are_their_single_runs(db, singles, population)
+    for member in population.members:
+        assert member.agent.gradient_steps >= 500
         episodes, metrics = stored(db, member.run_id)
-        assert (episodes, metrics) == stored(db, single.run_id)
         assert len(episodes) >= 2 and any(key == "critic_loss" for key, _, _ in metrics)
         if member.config.explorer_name == "param":
             assert any(row[7] is not None for row in episodes)  # its own distance, stored
@@ -93,11 +100,7 @@ def test_members_that_finish_early_leave_the_others_learning_as_their_single_run
     singles = single_runs(db, configs)
     population = Population(configs, db)
     population.run()
-    for single, member in zip(singles, population.members, strict=True):
-        assert single.agent.gradient_steps == member.agent.gradient_steps
-        for name in ("actor", "critic", "target_actor", "target_critic"):
-            assert torch.equal(single.agent._flat[name], member.agent._flat[name]), name
-        assert stored(db, member.run_id) == stored(db, single.run_id)
+    assert_members_are_their_single_runs(db, singles, population)
     assert [m.agent.gradient_steps for m in population.members] == [601, 1301, 1001]
 
 
@@ -113,13 +116,7 @@ def test_members_whose_actor_waits_for_a_reward_step_as_their_single_runs(db: Da
     waiting = population.members[0]
     steps = [(float(m.agent.actor_optimizer.step_count), m.agent.gradient_steps) for m in population.members]
     assert steps[0][0] == 0 < steps[1][0] < steps[1][1], steps
-    for single, member in zip(singles, population.members, strict=True):
-        for name in ("actor", "critic", "target_actor", "target_critic"):
-            assert torch.equal(single.agent._flat[name], member.agent._flat[name]), name
-        for name in ("actor_optimizer", "critic_optimizer"):
-            mine, theirs = getattr(member.agent, name), getattr(single.agent, name)
-            assert torch.equal(mine.exp_avg_sq, theirs.exp_avg_sq) and mine.step_count == theirs.step_count
-        assert stored(db, member.run_id) == stored(db, single.run_id)
+    assert_members_are_their_single_runs(db, singles, population)
     _, metrics = stored(db, waiting.run_id)
     assert not any(key == "actor_loss" for key, _, _ in metrics)
     assert any(key == "critic_loss" for key, _, _ in metrics)
