@@ -14,7 +14,7 @@ from torch import nn
 from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
 from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.agents.flat import FlatAdam
-from pnoise_cli.agents.networks import MultiHeadLayerNorm, MultiHeadMLP
+from pnoise_cli.agents.networks import MultiHeadLayerNorm, MultiHeadMLP, normalized
 from pnoise_cli.config.agents import DQNConfig
 from pnoise_cli.explorers.boltzmann import Boltzmann
 from pnoise_cli.explorers.eps_greedy import EpsGreedy, linear_schedule
@@ -126,6 +126,19 @@ def test_bootstraps_through_truncation_by_default_and_can_cut_there() -> None:
     _, _, cutting, _ = build(**{"agent.truncation_is_terminal": True})
     cutting.observe(obs, 0, 0.0, obs, False, True)
     assert cutting.replay.dones[0] == 1.0
+
+
+@pytest.mark.parametrize("width", [1, 5, 16, 17, 64, 100])
+def test_normalized_is_layer_norm_without_gain_and_shift_bit_for_bit(width: int) -> None:
+    """``normalized`` goes through torch's kernel with a gain of ones and a shift of zeros (its
+    vectorized path): every output, zero signs included, is what the kernel gives without them."""
+    z = torch.randn(3, 32, width, generator=torch.Generator().manual_seed(width)) * 4
+    z[0, 0] = 0.0  # a row of zeros: its normalized values are signed zeros
+    for got, want in zip(
+        normalized(z, 1e-5), torch.native_layer_norm(z, (width,), None, None, 1e-5), strict=True
+    ):
+        assert torch.equal(got.view(torch.int32), want.view(torch.int32))
+    assert torch.equal(normalized(z, 1e-5)[0], F.layer_norm(z, (width,)))
 
 
 def test_multi_head_network_shapes_and_independent_heads() -> None:

@@ -4,6 +4,7 @@ equal (``agents/batched.py``)."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -151,6 +152,20 @@ def test_the_batched_call_is_used_only_where_it_equals_the_per_member_calls() ->
     for _ in range(batched.CHECKS + 5):
         batched.exact_or_reference(exact_kind, exact, slow_reference)
     assert used["n"] == batched.CHECKS + 5
+    # One check of the faster form preempted (here: asleep for 50 ms, far above the per-member
+    # calls' ~4 in all) does not hand the kind to the slower form: each way counts its fastest.
+    preempted_kind = ("test-preempted", id(calls))
+    checks = {"n": 0}
+
+    def fast_but_once_preempted() -> torch.Tensor:
+        checks["n"] += 1
+        if checks["n"] == 2:
+            time.sleep(0.05)
+        return reference.clone()
+
+    for _ in range(batched.CHECKS + 5):
+        batched.exact_or_reference(preempted_kind, fast_but_once_preempted, slow_reference)
+    assert checks["n"] == batched.CHECKS + 5
 
 
 def test_the_batched_forms_are_the_per_member_calls_where_chosen(tmp_path: Path) -> None:

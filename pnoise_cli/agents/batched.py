@@ -25,6 +25,7 @@ computes into fresh tensors) from 64-byte aligned copies (:func:`realigned`).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -32,6 +33,8 @@ from typing import TypeVar
 
 import torch
 import torch.nn.functional as F
+
+from pnoise_cli.agents.networks import normalized
 
 #: Calls of one kind compared (and timed) before the choice between the two is made; the first
 #: call's times are left out (first-call costs).
@@ -42,12 +45,16 @@ _layer_norm_backward = torch.ops.aten.native_layer_norm_backward
 
 @dataclass
 class Verdict:
-    """Per kind of call: the checks so far, whether all were equal, and both ways' seconds."""
+    """Per kind of call: the checks so far, whether all were equal, and both ways' fastest
+    seconds. The fastest, not the total: on a busy machine one call preempted in mid-check
+    (measured: 1.1 ms against ~0.1 ms, two other runs on this 2-core machine, 2026-12-24) made
+    the sum of four pick the slower way for the rest of the run; the minimum is what each way
+    costs when it runs."""
 
     checks: int = 0
     exact: bool = True
-    batched_seconds: float = 0.0
-    reference_seconds: float = 0.0
+    batched_seconds: float = math.inf
+    reference_seconds: float = math.inf
     use_batched: bool | None = None  # decided after CHECKS calls
 
 
@@ -113,9 +120,9 @@ def exact_or_reference(
 ) -> Result:
     """``reference()`` (the per-member calls, stacked), or ``batched()`` where the first
     ``CHECKS`` calls of this ``kind`` found it equal to ``reference()`` every time and faster:
-    the two are exact alternatives, so the choice is only about speed (at K = 8, batch 128 and 64
-    units, torch's LayerNorm kernel costs the same per row either way, and the per-member calls
-    save the batched form's extra gain pass)."""
+    the two are exact alternatives, so the choice is only about speed (the batched form is not
+    always the faster: at K = 8, batch 128 and 64 units, its LayerNorm took as long as eight
+    calls until it normalized through the kernel's vectorized path, ``networks.normalized``)."""
     verdict = _VERDICTS.get(kind)
     if verdict is None:
         verdict = _VERDICTS[kind] = Verdict()
@@ -128,8 +135,8 @@ def exact_or_reference(
     end = time.perf_counter()
     verdict.exact = verdict.exact and _equal(candidate, result)
     if verdict.checks:
-        verdict.reference_seconds += middle - start
-        verdict.batched_seconds += end - middle
+        verdict.reference_seconds = min(verdict.reference_seconds, middle - start)
+        verdict.batched_seconds = min(verdict.batched_seconds, end - middle)
     verdict.checks += 1
     if not verdict.exact or verdict.checks >= CHECKS:
         verdict.use_batched = verdict.exact and verdict.batched_seconds <= verdict.reference_seconds
@@ -190,7 +197,7 @@ def layer_norm(
     width = (z.shape[-1],)
 
     def batched() -> tuple[torch.Tensor, ...]:
-        normed, mean, rstd = torch.native_layer_norm(z, width, None, None, eps)
+        normed, mean, rstd = normalized(z, eps)
         return torch.addcmul(shift.unsqueeze(1), normed, gain.unsqueeze(1)), mean, rstd
 
     def reference() -> tuple[torch.Tensor, ...]:

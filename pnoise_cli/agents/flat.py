@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pnoise_cli.agents.networks import Dense
+from pnoise_cli.agents.networks import Dense, normalized
 
 
 class FlatBound:
@@ -224,7 +224,7 @@ def forward_saving_heads(x: torch.Tensor, blocks: list[Dense], saved: list[HeadS
         if gain is None or shift is None:
             normed, pre, mean, rstd = None, z, None, None
         else:
-            normed, mean, rstd = torch.native_layer_norm(z, (w.shape[2],), None, None, eps)
+            normed, mean, rstd = normalized(z, eps)
             pre = normed * gain + shift
         saved.append((x, z, normed, pre, mean, rstd))
         x = torch.relu(pre)

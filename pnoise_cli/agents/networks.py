@@ -65,6 +65,29 @@ def dense_blocks(
     return out
 
 
+#: A gain of ones and a shift of zeros per (width, dtype, device), read only (``normalized``).
+_UNIT_AFFINE: dict[tuple[int, torch.dtype, torch.device], tuple[torch.Tensor, torch.Tensor]] = {}
+
+
+def normalized(z: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Layer normalization of ``z`` over its last dimension without gain and shift (eq. 4.5's
+    normalization alone): the normalized ``z``, its rows' means and 1/std.
+
+    Through torch's kernel with a gain of ones and a shift of zeros: the same values, bit for bit
+    (x 1 + 0; checked over widths 1-512, zero signs included, 2026-12-24), but torch's CPU kernel
+    vectorizes only the path with both, and runs a scalar loop without them: 33 against 63 us on
+    (8, 128, 64), 16 against 19 on (16, 32, 16), one thread, 2026-12-24."""
+    width = z.shape[-1]
+    key = (width, z.dtype, z.device)
+    if key not in _UNIT_AFFINE:
+        _UNIT_AFFINE[key] = (
+            torch.ones(width, dtype=z.dtype, device=z.device),
+            torch.zeros(width, dtype=z.dtype, device=z.device),
+        )
+    gain, shift = _UNIT_AFFINE[key]
+    return torch.native_layer_norm(z, (width,), gain, shift, eps)
+
+
 def run_blocks(x: torch.Tensor, blocks: list[Dense]) -> torch.Tensor:
     """The forward pass of ``blocks`` as straight functional calls (no nn.Module.__call__)."""
     for w, b, gain, shift, eps in blocks:
@@ -145,7 +168,7 @@ def run_head_blocks(x: torch.Tensor, blocks: list[Dense]) -> torch.Tensor:
     for w, b, gain, shift, eps in blocks:
         x = torch.baddbmm(b, x, w)
         if gain is not None and shift is not None:
-            x = F.layer_norm(x, (w.shape[2],), eps=eps) * gain + shift
+            x = normalized(x, eps)[0] * gain + shift
         x = torch.relu(x)
     return x
 

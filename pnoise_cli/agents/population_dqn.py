@@ -42,6 +42,7 @@ from torch import nn
 from pnoise_cli.agents import batched
 from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.agents.flat import FlatAdam, bind_keeping_values, count_steps
+from pnoise_cli.agents.networks import normalized
 
 _layer_norm_backward = torch.ops.aten.native_layer_norm_backward
 _relu_backward = torch.ops.aten.threshold_backward
@@ -282,7 +283,7 @@ def batched_blocks(
             mean, rstd, pre = z, z, z
         else:
             # Per-member gain and shift: normalize without them, then scale and shift.
-            normed, mean, rstd = torch.native_layer_norm(z, (z.shape[-1],), None, None, eps)
+            normed, mean, rstd = normalized(z, eps)
             pre = torch.addcmul(shift, normed, gain)
         if saved is not None:
             saved.append((x, z, mean, rstd, pre))
@@ -700,7 +701,7 @@ def _check_exact(members: int, batch: int, width: int, trials: int) -> bool:
         gain = 1 + 0.3 * torch.randn(members, width, generator=rng)
         shift = 0.1 * torch.randn(members, width, generator=rng)
         grad = torch.randn(members, batch, width, generator=rng) * 0.01
-        _, mean, rstd = torch.native_layer_norm(z, (width,), None, None, 1e-5)
+        _, mean, rstd = normalized(z, 1e-5)
         reference = layer_norm_backward(grad, z, mean, rstd, gain, shift)
         batched = batched_layer_norm_backward(grad, z, mean, rstd, gain, lanes)
         if not all(torch.equal(x, y) for x, y in zip(reference, batched, strict=True)):
