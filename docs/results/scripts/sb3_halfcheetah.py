@@ -4,6 +4,7 @@ HalfCheetah finding that DDPG without noise beats Gaussian noise's plateau near 
 
     python docs/results/scripts/sb3_halfcheetah.py --explore none|gaussian --seed S \
         --steps 300000 --out FILE.csv
+    python docs/results/scripts/sb3_halfcheetah.py --summary FILE.csv [FILE.csv ...]
 
 If SB3's DDPG without noise also leaves 2000 behind on this env while its Gaussian noise stalls
 there, the cause is the env (gymnasium's HalfCheetah-v5 on MuJoCo 3) or a setting both share,
@@ -54,13 +55,40 @@ def uniform_output_layers(model: Any) -> None:
     model.critic_target.load_state_dict(model.critic.state_dict())
 
 
+def summary(files: list[Path]) -> None:
+    """Per explorer and seed: training episodes, the median return of the last 100 (the thesis'
+    metric) and of the final evaluation block; then the explorers' medians over seeds."""
+    runs: dict[tuple[str, int], dict[str, list[float]]] = {}
+    for path in files:
+        with path.open() as f:
+            for row in csv.DictReader(f):
+                run = runs.setdefault((row["explorer"], int(row["seed"])), {"train": [], "eval": []})
+                run["train" if int(row["episode"]) > 0 else "eval"].append(float(row["return"]))
+    by_explorer: dict[str, list[tuple[float, float]]] = {}
+    for (explorer, seed), run in sorted(runs.items()):
+        last = float(np.median(run["train"][-100:]))
+        final = float(np.median(run["eval"])) if run["eval"] else float("nan")
+        by_explorer.setdefault(explorer, []).append((last, final))
+        episodes = len(run["train"])
+        print(f"{explorer} seed {seed}: {episodes} train episodes, last 100 {last:.0f}, eval {final:.0f}")
+    for explorer, values in by_explorer.items():
+        train, final = np.median([v[0] for v in values]), np.median([v[1] for v in values])
+        print(f"{explorer}: {len(values)} seeds, train median {train:.0f}, eval median {final:.0f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--explore", choices=["none", "gaussian"], required=True)
-    parser.add_argument("--seed", type=int, required=True)
+    parser.add_argument("--explore", choices=["none", "gaussian"])
+    parser.add_argument("--seed", type=int)
     parser.add_argument("--steps", type=int, default=300_000)
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--out", type=Path)
+    parser.add_argument("--summary", type=Path, nargs="+", help="summarize these CSVs instead of training")
     args = parser.parse_args()
+    if args.summary:
+        summary(args.summary)
+        return
+    if args.explore is None or args.seed is None or args.out is None:
+        parser.error("--explore, --seed and --out are needed to train")
 
     import gymnasium as gym
     from stable_baselines3 import DDPG
