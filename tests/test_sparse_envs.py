@@ -21,6 +21,7 @@ OBS_DIM = {
     "SparseCartpoleSwingup-v0": 4,
     "SparseDoublePendulum-v0": 6,
     "SparseHalfCheetah-v0": 17,
+    "SparseHalfCheetah-v1": 17,
     "SparseSwimmerGather-v0": 33,
 }
 IDS = list(OBS_DIM)
@@ -234,6 +235,27 @@ def test_half_cheetah_frame_skip_is_gymnasiums_by_default_and_rllabs_on_request(
         _, _, terminated, truncated, _ = env.step(np.zeros(6))
         assert not terminated
     assert truncated
+
+
+def test_half_cheetah_v1_is_the_thesis_task_with_rllabs_step_stored() -> None:
+    """SparseHalfCheetah-v1: rllab's 0.01 s step by default, in gymnasium's registry and in a
+    run's config (its kwargs name it, so its env key says which task it is); the rule is v0's."""
+    from pnoise_cli.registry import resolve_config
+    from pnoise_cli.registry.build import make_env
+
+    assert make("SparseHalfCheetah-v1").unwrapped.dt == pytest.approx(0.01)
+    config = resolve_config("ddpg", "param", "SparseHalfCheetah-v1", {}, 0)
+    assert config.env.kwargs == {"frame_skip": 1}
+    assert make_env(config).unwrapped.dt == pytest.approx(0.01)
+    gymnasiums = resolve_config("ddpg", "param", "SparseHalfCheetah-v1", {"frame_skip": 5}, 0)
+    assert make_env(gymnasiums).unwrapped.dt == pytest.approx(0.05)
+    env = make("SparseHalfCheetah-v1")
+    cheetah = env.unwrapped
+    qpos = cheetah.init_qpos.copy()
+    qpos[0] = 6.0
+    cheetah.set_state(qpos, np.zeros(cheetah.model.nv))
+    reward, _, info = step(env)
+    assert reward == 1.0 and info["is_success"]
 
 
 # -- SparseSwimmerGather ------------------------------------------------------------------------------

@@ -29,7 +29,10 @@ SPARSE_ENVS = {
     "SparseMountainCar-v0": "mountain car, reward 1 only at the goal (rllab/VIME), T = 500",
     "SparseCartpoleSwingup-v0": "cart-pole swing-up, reward 1 while cos(angle) > 0.8, T = 500",
     "SparseDoublePendulum-v0": "double pendulum, base joint actuated, reward 1 near upright, T = 500",
-    "SparseHalfCheetah-v0": "half-cheetah, reward 1 once the torso is beyond x = 5 m, T = 500",
+    "SparseHalfCheetah-v0": "half-cheetah, reward 1 once the torso is beyond x = 5 m, T = 500 steps of"
+    " gymnasium's 0.05 s (25 s; v1 is the thesis' task)",
+    "SparseHalfCheetah-v1": "half-cheetah, reward 1 once the torso is beyond x = 5 m, T = 500 steps of"
+    " rllab's 0.01 s (5 s, the thesis' task)",
     "SparseSwimmerGather-v0": "swimmer gathering apples (+1) and avoiding bombs (-1), T = 500",
 }
 
@@ -89,8 +92,16 @@ HALF_CHEETAH_FRAME_SKIP = KwargSpec(
     # Added after SparseHalfCheetah runs were stored: runs without it keep their env key and hash.
     stored_at_default=False,
 )
+#: v1's, the thesis' task by default (stored with every run: v1 has none from before the kwarg).
+RLLAB_HALF_CHEETAH_FRAME_SKIP = KwargSpec(
+    int,
+    1,
+    1,
+    "MuJoCo steps of 0.01 s per env step: 1 = rllab's, the thesis' (T = 500 is 5 s), 5 = gymnasium's (25 s)",
+)
 SPARSE_KWARGS: dict[str, Mapping[str, KwargSpec]] = {
-    "SparseHalfCheetah-v0": {"frame_skip": HALF_CHEETAH_FRAME_SKIP}
+    "SparseHalfCheetah-v0": {"frame_skip": HALF_CHEETAH_FRAME_SKIP},
+    "SparseHalfCheetah-v1": {"frame_skip": RLLAB_HALF_CHEETAH_FRAME_SKIP},
 }
 
 SPARSE_ENTRIES = [
