@@ -94,12 +94,14 @@ EPISODES_SQL = (
 )
 
 
-def kill_a_resumable_cell(url: str, sweep_proc: subprocess.Popen[str]) -> tuple[int, int]:
-    """Wait for a cell training past its first resume checkpoint, SIGKILL its Ray worker (the pid
-    its claim holds); (run id, pid)."""
+def kill_a_resumable_cell(url: str, sweep_proc: subprocess.Popen[str], members: int = 1) -> tuple[int, int]:
+    """Wait for a worker whose ``members`` cells (a population's; one: a cell's) have all trained
+    past their first resume checkpoint, SIGKILL it (the pid its claims hold); (its first run id,
+    pid)."""
     sql = (
-        "SELECT c.pid, c.run_id FROM claims c WHERE c.state = 'active' AND EXISTS (SELECT 1 FROM"
-        " checkpoints k WHERE k.run_id = c.run_id AND k.kind = 'resume') ORDER BY c.id LIMIT 1"
+        "SELECT c.pid, min(c.run_id) FROM claims c WHERE c.state = 'active' AND EXISTS (SELECT 1 FROM"
+        " checkpoints k WHERE k.run_id = c.run_id AND k.kind = 'resume')"
+        f" GROUP BY c.pid HAVING count(*) = {members} ORDER BY min(c.id) LIMIT 1"
     )
     deadline = time.monotonic() + START_TIMEOUT_S
     while time.monotonic() < deadline:
@@ -172,6 +174,93 @@ def test_a_killed_ray_worker_is_retried_and_resumes_and_the_sweep_matches_a_loca
     print(
         f"8-cell sweep: on Ray {ray_seconds:.1f} s (one worker killed), local --jobs 2 {local_seconds:.1f} s"
     )
+
+
+#: 4 cells (2 explorers x 2 seeds) of GRID's settings as one population.
+POPULATION_GRID = [*GRID[:4], "--seeds", "2", *GRID[6:], "--population", "4"]
+
+
+@pytest.mark.timeout(900)
+def test_a_killed_population_on_ray_is_retried_and_stores_what_a_local_population_does(
+    ray_address: str, postgres_url: str, tmp_path: Path
+) -> None:
+    """`--population 4 --on ray`: one task trains the 4 cells as one population (each member's
+    row records it). Its worker SIGKILLed past the members' first resume checkpoints, Ray runs
+    the task again: the retry takes over the 4 claims and resumes each member singly, under its
+    run id, from its checkpoint; every stored episode then equals those of the same population
+    sweep run locally, uninterrupted."""
+    started = time.monotonic()
+    proc = sweep(postgres_url, tmp_path, "--on", "ray", "--address", ray_address, *POPULATION_GRID)
+    try:
+        killed_run, killed_pid = kill_a_resumable_cell(postgres_url, proc, members=4)
+        out, err = proc.communicate(timeout=SWEEP_TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    ray_seconds = time.monotonic() - started
+    assert proc.returncode == 0, err
+    assert "sweep: 4 cells, 0 already finished, 4 to run" in out
+    retried = [line for line in err.splitlines() if line.startswith("retried: ")]
+    assert len(retried) == 1, err
+    assert retried[0].startswith("retried: population 1 of 1 (4 cells): its worker (")
+    assert f"pid {killed_pid}) died; Ray runs the population again (" in retried[0]
+    words = " ".join(err.split())
+    assert f"run {killed_run} finished: " in words and f"(resumed run {killed_run} from step " in words, err
+
+    runs = pg_rows(postgres_url, "SELECT id, status, package_versions, resumes FROM runs ORDER BY id")
+    assert len(runs) == 4 and {status for _, status, _, _ in runs} == {"finished"}
+    # One population, in one worker: every member's row says so, and all were killed with it.
+    records = [versions["population"] for _, _, versions, _ in runs]
+    assert [r["size"] for r in records] == [4, 4, 4, 4] and [r["index"] for r in records] == [0, 1, 2, 3]
+    assert all(len(resumes) == 1 and resumes[0]["from_status"] == "failed" for *_, resumes in runs), runs
+    claims = pg_rows(postgres_url, "SELECT state, owner FROM claims ORDER BY run_id")
+    assert [state for state, _ in claims] == ["done"] * 4
+    assert len({owner for _, owner in claims}) == 1 and claims[0][1].startswith("ray sweep ")
+    assert claims[0][1].endswith(" population 0")
+    counts = pg_rows(
+        postgres_url,
+        'SELECT run_id, count(*), count(DISTINCT "index") FROM episodes'
+        " WHERE phase = 'train' GROUP BY run_id",
+    )
+    assert sorted(counts) == [(run_id, EPISODES, EPISODES) for run_id, *_ in runs]
+
+    local_db = str(tmp_path / "local.db")
+    started = time.monotonic()
+    local = sweep(local_db, tmp_path, *POPULATION_GRID)
+    _, local_err = local.communicate(timeout=SWEEP_TIMEOUT_S)
+    local_seconds = time.monotonic() - started
+    print(f"4-cell population: on Ray {ray_seconds:.1f} s (killed once), local {local_seconds:.1f} s")
+    assert local.returncode == 0, local_err
+    assert pg_rows(postgres_url, EPISODES_SQL) == query(local_db, EPISODES_SQL)
+    assert compare_json(postgres_url) == compare_json(local_db)
+
+
+def test_a_population_no_node_can_hold_is_refused_before_anything_runs(
+    ray_address: str, tmp_path: Path
+) -> None:
+    """The memory check of a population on Ray is the largest node's, not the sweep machine's:
+    64 members of ~2 GB of replay each (each cell alone fits this machine) are one line, exit 2,
+    and no run is stored."""
+    db = tmp_path / "big.db"
+    grid = ["--seeds", "64", "--episodes", "3", "--env-kwarg", "n=100", "--population", "64"]
+    proc = sweep(
+        str(db),
+        tmp_path,
+        "--on",
+        "ray",
+        "--address",
+        ray_address,
+        *grid,
+        "--set",
+        "agent.buffer_size=2500000",
+    )
+    _, err = proc.communicate(timeout=SWEEP_TIMEOUT_S)
+    assert proc.returncode == 2, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("error: --population 64 needs about ")
+    assert " is available on the largest Ray node: lower --population or agent.buffer_size" in last
+    assert query(str(db), "SELECT count(*) FROM runs") == [(0,)]
 
 
 def test_a_single_node_ray_head_may_write_an_sqlite_file(ray_address: str, tmp_path: Path) -> None:

@@ -102,8 +102,6 @@ def sweep(
     if population < 1:  # before the grid is read: nothing printed, nothing opened
         raise UsageError(f"--population must be >= 1, got {population}")
     check_backend(on, address, jobs)
-    if population != 1 and on is Backend.ray:
-        raise UsageError("--population runs on --on local only (so far)")
     configs = sweep_configs(
         agent,
         explore,
@@ -133,7 +131,9 @@ def sweep(
     if population != 1:
         from pnoise_cli.cli.sweep_population import populations
 
-        chunks = populations(todo, population)  # refuses what cannot train (or fit), before any runs
+        # Refuses what cannot train, or fit (on Ray: in the largest node), before any runs.
+        memory = None if cluster is None else cluster.node_memory
+        chunks = populations(todo, population, memory)
     if dry_run or not todo:
         for c in todo:
             stdout.print(
@@ -144,7 +144,9 @@ def sweep(
     if cluster is not None:
         from pnoise_cli.cli import sweep_ray
 
-        failures = sweep_ray.run_cells(cluster, todo, tag, restart, sweep_progress(), report_cell, cell_label)
+        failures = sweep_ray.run_cells(
+            cluster, todo, tag, restart, sweep_progress(), report_cell, cell_label, populations=chunks
+        )
     elif chunks is not None:
         from pnoise_cli.cli.sweep_population import run_populations
 

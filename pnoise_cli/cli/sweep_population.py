@@ -27,10 +27,11 @@ if TYPE_CHECKING:
     from storage.db import Database
 
 
-def populations(todo: Sequence[RunConfig], size: int) -> list[list[RunConfig]]:
+def populations(todo: Sequence[RunConfig], size: int, memory: float | None = None) -> list[list[RunConfig]]:
     """The cells grouped by ``population_key``, cut into populations of at most ``size``;
     refuses, in one line, cells that cannot train in a population, and a population that would
-    not fit in memory.
+    not fit in memory (``memory`` bytes, where given: a Ray cluster's largest node; else what
+    this machine has available).
 
     Within a group the cells keep sweep order, explorer by explorer: cells of one explorer tend
     to run about as long (on the chain, parameter noise solves within a few hundred episodes
@@ -51,7 +52,10 @@ def populations(todo: Sequence[RunConfig], size: int) -> list[list[RunConfig]]:
     # run of one width (``population_dqn.Net.widths``).
     chunks = [sorted(chunk, key=input_width) for chunk in chunks]
     for chunk in chunks:
-        check_population(chunk)
+        if memory is None:
+            check_population(chunk)
+        else:
+            check_population(chunk, int(memory), "on the largest Ray node")
     return chunks
 
 

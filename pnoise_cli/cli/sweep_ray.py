@@ -10,6 +10,12 @@ claim. What Ray adds is placement (each task declares the CPUs its run uses, and
 whose heartbeat may look alive for a while yet, and resumes that attempt's run from its last
 resume checkpoint; every other sweep still skips the cell.
 
+With ``--population K`` a task is one population (``sweep_population.run_population_cells``, as a
+local worker runs it): it claims its cells under one owner token, resumes singly those with a
+resumable run, trains the rest as one population and heartbeats every claim. It declares the
+memory its members need (``population.population_memory``), so Ray places it on a node
+that has it, and the sweep refuses a population that no node of the cluster could hold.
+
 Ray is an optional extra and is imported only here, when a sweep runs on it. Everything that
 can refuse the sweep (no Ray, no cluster at the address, an SQLite file with a multi-node
 cluster) is checked before the database is opened: one line, exit 2, nothing stored.
@@ -58,6 +64,9 @@ class RayCluster:
     nodes: int
     cpus: float
     gpus: float
+    #: The most memory one alive node offers tasks (Ray's "memory" resource, bytes), or None
+    #: where Ray reports none: what a population, one task, must fit in.
+    node_memory: float | None
     db_url: str  # the sweep's database, resolved as every worker must open it
     data_dir: str | None  # PNOISE_DATA_DIR for a server database, absolute; None for SQLite
     pin_node: str | None  # the node every task must run on (SQLite: the one beside the file)
@@ -125,6 +134,7 @@ def connect(address: str | None, db: str | None) -> RayCluster:
         nodes = [node for node in ray.nodes() if node.get("Alive")]
         check_database_for_cluster(db_url, len(nodes), os.environ.get(DATA_DIR_ENV) if not sqlite else None)
         resources = ray.cluster_resources()
+        node_memory = max((float(n.get("Resources", {}).get("memory", 0)) for n in nodes), default=0.0)
         # SQLite: every cell on this node, beside the file, even if an autoscaler adds nodes later.
         pin = ray.get_runtime_context().get_node_id() if sqlite else None
     except BaseException:
@@ -135,6 +145,7 @@ def connect(address: str | None, db: str | None) -> RayCluster:
         nodes=len(nodes),
         cpus=float(resources.get("CPU", 0)),
         gpus=float(resources.get("GPU", 0)),
+        node_memory=node_memory or None,
         db_url=db_url,
         data_dir=data_dir,
         pin_node=pin,
@@ -180,28 +191,59 @@ def cell_resources(config: RunConfig) -> dict[str, Any]:
     return {"num_cpus": max(1, config.protocol.threads), "num_gpus": 1 if device.startswith("cuda") else 0}
 
 
+def population_resources(cells: list[RunConfig]) -> dict[str, Any]:
+    """What a population's task declares: its members' torch threads as CPUs (they share
+    ``protocol.threads``) and the memory its K members need, so that Ray packs no node past it."""
+    from pnoise_cli.training.population import population_memory
+
+    threads = max(c.protocol.threads for c in cells)
+    needs = sum(e.total for e in population_memory(cells))
+    return {"num_cpus": max(1, threads), "num_gpus": 0, "memory": needs}
+
+
 # --- in the Ray worker -----------------------------------------------------------------------------
 
 _worker_ready = False
 
 
-def train_cell_task(
-    config: RunConfig, db_url: str, tag: str | None, restart: bool, owner: str
-) -> CellOutcome | None:
-    """The Ray task: the local pool's cell function, claiming under ``owner`` (one token per
-    sweep cell, the same for each retry of its task)."""
-    from pnoise_cli.cli.sweep_worker import init_sweep_worker, run_one_cell
-    from storage.claims import claims_owned_by
+def ready_worker() -> None:
+    """Once per worker process (Ray reuses them): the thread that heartbeats the claims and ends
+    the task if the raylet, this process's parent, is gone. No stop flag: a stopped sweep cancels
+    its tasks instead."""
+    from pnoise_cli.cli.sweep_worker import init_sweep_worker
 
     global _worker_ready
     if not _worker_ready:
-        # Once per worker process (Ray reuses them): the thread that heartbeats the claim and
-        # ends the cell if the raylet, this process's parent, is gone. No stop flag: a stopped
-        # sweep cancels its tasks instead.
         init_sweep_worker(None)
         _worker_ready = True
+
+
+def train_cell_task(
+    config: RunConfig, db_url: str, tag: str | None, restart: bool, owner: str
+) -> CellOutcome | None:
+    """The Ray task of one cell: the local pool's cell function, claiming under ``owner`` (one
+    token per sweep cell, the same for each retry of its task)."""
+    from pnoise_cli.cli.sweep_worker import run_one_cell
+    from storage.claims import claims_owned_by
+
+    ready_worker()
     with claims_owned_by(owner):
         return run_one_cell(config, db_url, tag, restart)
+
+
+def train_population_task(
+    configs: list[RunConfig], db_url: str, tag: str | None, restart: bool, owner: str
+) -> list[CellOutcome] | None:
+    """The Ray task of one population: the local pool's population function, claiming every cell
+    under ``owner`` (one token per population, the same for each retry: a retry takes over the
+    claims its dead attempt left and resumes each member's run singly from its last resume
+    checkpoint, as a local sweep resumes a stopped member)."""
+    from pnoise_cli.cli.sweep_population import run_population_cells
+    from storage.claims import claims_owned_by
+
+    ready_worker()
+    with claims_owned_by(owner):
+        return run_population_cells(configs, db_url, tag, restart)
 
 
 # --- in the sweep ----------------------------------------------------------------------------------
@@ -219,25 +261,42 @@ def run_cells(
     progress: Progress,
     report: Callable[[Progress, Future[Any], str], bool],
     label: Callable[[RunConfig], str],
+    populations: list[list[RunConfig]] | None = None,
 ) -> int:
-    """Submit every cell, then print one line per cell as it ends (``report``, as a local sweep
-    does) and per retried cell, under the live count ``progress``; returns how many failed."""
+    """Submit every cell (or, with ``populations``, every population: ``sweep_population.populations``
+    of ``todo``), then print one line per cell as it ends (``report``, as a local sweep does) and
+    per retried task, under the live count ``progress``; returns how many cells failed."""
     import ray
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
+    from pnoise_cli.cli.sweep_population import cell_futures
+
     stderr.print(cluster.describe(), markup=False, highlight=False, soft_wrap=True)
     sweep_id = uuid.uuid4().hex[:16]
-    task = ray.remote(train_cell_task)
-    placement: dict[str, Any] = {}
+    placement: dict[str, Any] = {"max_retries": MAX_RETRIES}
     if cluster.pin_node is not None:
         placement["scheduling_strategy"] = NodeAffinitySchedulingStrategy(cluster.pin_node, soft=False)
-    refs: dict[Any, tuple[str, RunConfig]] = {}
-    for index, config in enumerate(todo):
-        owner = f"ray sweep {sweep_id} cell {index}"
-        options = {**cell_resources(config), **placement, "max_retries": MAX_RETRIES}
-        ref = task.options(**options).remote(config, cluster.db_url, tag, restart, owner)
-        refs[ref] = (owner, config)
-    retries = RetryWatch(cluster.db_url, sweep_id, {owner: label(c) for owner, c in refs.values()})
+    refs: dict[Any, tuple[str, list[RunConfig]]] = {}
+    labels: dict[str, str] = {}
+    if populations is None:
+        cell_task = ray.remote(train_cell_task)
+        for index, config in enumerate(todo):
+            owner = f"ray sweep {sweep_id} cell {index}"
+            options = {**cell_resources(config), **placement}
+            refs[cell_task.options(**options).remote(config, cluster.db_url, tag, restart, owner)] = (
+                owner,
+                [config],
+            )
+            labels[owner] = label(config)
+    else:
+        population_task = ray.remote(train_population_task)
+        for index, cells in enumerate(populations):
+            owner = f"ray sweep {sweep_id} population {index}"
+            options = {**population_resources(cells), **placement}
+            ref = population_task.options(**options).remote(cells, cluster.db_url, tag, restart, owner)
+            refs[ref] = (owner, cells)
+            labels[owner] = f"population {index + 1} of {len(populations)} ({len(cells)} cells)"
+    retries = RetryWatch(cluster.db_url, sweep_id, labels)
     failures = 0
     pending = list(refs)
     with progress:
@@ -248,10 +307,14 @@ def run_cells(
                 for line in retries.poll():
                     progress.console.print(line, markup=False, highlight=False, soft_wrap=True)
                 for ref in done:
-                    cell = label(refs[ref][1])
-                    if not report(progress, settle(ref), cell):
-                        failures += 1
-                    progress.update(bar, advance=1, last=cell)
+                    cells = refs[ref][1]
+                    outcome = settle(ref)
+                    futures = [outcome] if populations is None else cell_futures(outcome, len(cells))
+                    for config, future in zip(cells, futures, strict=True):
+                        cell = label(config)
+                        if not report(progress, future, cell):
+                            failures += 1
+                        progress.update(bar, advance=1, last=cell)
         except KeyboardInterrupt:
             stop_tasks(pending)
             raise
@@ -292,16 +355,21 @@ def stop_tasks(pending: list[Any]) -> None:
 
 
 class RetryWatch:
-    """Notices the sweep's cells that Ray retried: the claim of a cell's owner token changed hands
-    (the retry took over what its dead attempt left, or claimed again after it)."""
+    """Notices the sweep's tasks that Ray retried: the claim of a task's owner token (a cell's, or
+    a population's) changed hands (the retry took over what its dead attempt left, or claimed
+    again after it)."""
 
     def __init__(self, db_url: str, sweep_id: str, labels: dict[str, str]) -> None:
         from storage.db import open_database
 
         self.db = open_database(db_url, read_only=True)
-        self.prefix = f"ray sweep {sweep_id} cell "
+        self.prefix = f"ray sweep {sweep_id} "
         self.labels = labels
+        #: Per owner: the worker that holds its claims now, and every worker that ever held one.
+        #: A population's retry takes its claims over one by one, so for a moment some rows name
+        #: the new worker and some the dead one: only a worker not seen before is a retry.
         self.holders: dict[str, tuple[str, int]] = {}
+        self.seen: dict[str, set[tuple[str, int]]] = {}
 
     def poll(self) -> list[str]:
         from sqlalchemy import select
@@ -322,12 +390,16 @@ class RetryWatch:
         for owner, host, pid in rows:  # (the newest claim of an owner comes last)
             if owner is None:
                 continue
-            before = self.holders.get(owner)
-            if before is not None and before != (host, pid):
+            before, seen = self.holders.get(owner), self.seen.setdefault(owner, set())
+            if (host, pid) in seen:
+                continue
+            if before is not None:
+                noun = "population" if " population " in owner else "cell"
                 lines.append(
                     f"retried: {self.labels.get(owner, owner)}: its worker ({before[0]} pid {before[1]})"
-                    f" died; Ray runs the cell again ({host} pid {pid})"
+                    f" died; Ray runs the {noun} again ({host} pid {pid})"
                 )
+            seen.add((host, pid))
             self.holders[owner] = (host, pid)
         return lines
 

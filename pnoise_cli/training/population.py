@@ -115,8 +115,9 @@ def observation_rows(observations: Sequence[np.ndarray]) -> np.ndarray:
     return rows
 
 
-def check_population(configs: Sequence[RunConfig], available: int | None = None) -> None:
-    """One line (UsageError) unless ``configs`` can train as one population that fits in memory."""
+def check_population(configs: Sequence[RunConfig], available: int | None = None, where: str = "here") -> None:
+    """One line (UsageError) unless ``configs`` can train as one population that fits in memory
+    (``available`` bytes, ``where``: default this machine's available memory)."""
     keys = {population_key(c) for c in configs}
     if None in keys:
         bad = next(c for c in configs if population_key(c) is None)
@@ -132,21 +133,15 @@ def check_population(configs: Sequence[RunConfig], available: int | None = None)
             f" agent settings {', '.join(SHARED_AGENT_SETTINGS)} (dqn; bootstrapped-dqn also"
             f" {', '.join(SHARED_HEAD_SETTINGS)}) or every agent setting (ddpg)"
         )
-    check_population_memory(configs, available)
+    check_population_memory(configs, available, where)
 
 
-def check_population_memory(configs: Sequence[RunConfig], available: int | None = None) -> int:
-    """K members cost K single runs (``config.memory.estimate``: their replay memories, now rows
-    of one (K, capacity, ...) array, dominate; the (K, P) parameter tensors replace the
-    members' own); refuse, in one line, a population that would not fit. Returns the bytes."""
-    estimates = [
-        memory.estimate(
-            widest_input(c, configs),
-            ENVS[c.env.id].family,
-            perturbs_policy=EXPLORERS[c.explorer_name].perturbs_policy,
-        )
-        for c in configs
-    ]
+def check_population_memory(
+    configs: Sequence[RunConfig], available: int | None = None, where: str = "here"
+) -> int:
+    """Refuse, in one line, a population that would not fit (``population_memory``) in
+    ``available`` bytes (default: what this machine has available now). Returns the bytes."""
+    estimates = population_memory(configs)
     total = sum(e.total for e in estimates)
     if available is None:
         available = memory.available_memory()
@@ -155,10 +150,24 @@ def check_population_memory(configs: Sequence[RunConfig], available: int | None 
         raise UsageError(
             f"--population {len(configs)} needs about {memory.format_bytes(total)} of memory"
             f" ({len(configs)} members, {memory.format_bytes(replay)} of it replay, sized by"
-            f" agent.buffer_size) but {memory.format_bytes(available)} is available here:"
+            f" agent.buffer_size) but {memory.format_bytes(available)} is available {where}:"
             " lower --population or agent.buffer_size"
         )
     return total
+
+
+def population_memory(configs: Sequence[RunConfig]) -> list[memory.MemoryEstimate]:
+    """What each member costs: K members cost K single runs (``config.memory.estimate``: their
+    replay memories, now rows of one (K, capacity, ...) array, dominate; the (K, P) parameter
+    tensors replace the members' own)."""
+    return [
+        memory.estimate(
+            widest_input(c, configs),
+            ENVS[c.env.id].family,
+            perturbs_policy=EXPLORERS[c.explorer_name].perturbs_policy,
+        )
+        for c in configs
+    ]
 
 
 def widest_input(config: RunConfig, configs: Sequence[RunConfig]) -> RunConfig:
