@@ -118,21 +118,31 @@ def kill_a_resumable_cell(url: str, sweep_proc: subprocess.Popen[str], members: 
     raise AssertionError(f"no cell reached a resume checkpoint within {START_TIMEOUT_S:.0f} s")
 
 
-@pytest.mark.timeout(900)
-def test_a_killed_ray_worker_is_retried_and_resumes_and_the_sweep_matches_a_local_one(
-    ray_address: str, postgres_url: str, tmp_path: Path
-) -> None:
+def ray_sweep_killed_once(
+    url: str, cwd: Path, ray_address: str, grid: list[str], members: int = 1
+) -> tuple[int, int, str, str, float]:
+    """The sweep of ``grid`` on Ray into ``url``, its worker SIGKILLed once (``kill_a_resumable_cell``);
+    it must then end well: (the killed run, the killed pid, stdout, stderr, seconds)."""
     started = time.monotonic()
-    proc = sweep(postgres_url, tmp_path, "--on", "ray", "--address", ray_address, *GRID)
+    proc = sweep(url, cwd, "--on", "ray", "--address", ray_address, *grid)
     try:
-        killed_run, killed_pid = kill_a_resumable_cell(postgres_url, proc)
+        killed_run, killed_pid = kill_a_resumable_cell(url, proc, members)
         out, err = proc.communicate(timeout=SWEEP_TIMEOUT_S)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-    ray_seconds = time.monotonic() - started
     assert proc.returncode == 0, err
+    return killed_run, killed_pid, out, err, time.monotonic() - started
+
+
+@pytest.mark.timeout(900)
+def test_a_killed_ray_worker_is_retried_and_resumes_and_the_sweep_matches_a_local_one(
+    ray_address: str, postgres_url: str, tmp_path: Path
+) -> None:
+    killed_run, killed_pid, out, err, ray_seconds = ray_sweep_killed_once(
+        postgres_url, tmp_path, ray_address, GRID
+    )
     assert "sweep: 8 cells, 0 already finished, 8 to run" in out
     assert f"on Ray ({ray_address}): 1 node, " in err
     retried = [line for line in err.splitlines() if line.startswith("retried: ")]
@@ -189,17 +199,9 @@ def test_a_killed_population_on_ray_is_retried_and_stores_what_a_local_populatio
     the task again: the retry takes over the 4 claims and resumes each member singly, under its
     run id, from its checkpoint; every stored episode then equals those of the same population
     sweep run locally, uninterrupted."""
-    started = time.monotonic()
-    proc = sweep(postgres_url, tmp_path, "--on", "ray", "--address", ray_address, *POPULATION_GRID)
-    try:
-        killed_run, killed_pid = kill_a_resumable_cell(postgres_url, proc, members=4)
-        out, err = proc.communicate(timeout=SWEEP_TIMEOUT_S)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    ray_seconds = time.monotonic() - started
-    assert proc.returncode == 0, err
+    killed_run, killed_pid, out, err, ray_seconds = ray_sweep_killed_once(
+        postgres_url, tmp_path, ray_address, POPULATION_GRID, members=4
+    )
     assert "sweep: 4 cells, 0 already finished, 4 to run" in out
     retried = [line for line in err.splitlines() if line.startswith("retried: ")]
     assert len(retried) == 1, err
