@@ -276,26 +276,30 @@ def run_cells(
     placement: dict[str, Any] = {"max_retries": MAX_RETRIES}
     if cluster.pin_node is not None:
         placement["scheduling_strategy"] = NodeAffinitySchedulingStrategy(cluster.pin_node, soft=False)
-    refs: dict[Any, tuple[str, list[RunConfig]]] = {}
-    labels: dict[str, str] = {}
+    # One task per cell, or per population: (its argument, its cells, what it asks for, its label).
+    task: Any  # a Ray remote function of train_cell_task or of train_population_task
+    units: list[tuple[Any, list[RunConfig], dict[str, Any], str]]
     if populations is None:
-        cell_task = ray.remote(train_cell_task)
-        for index, config in enumerate(todo):
-            owner = f"ray sweep {sweep_id} cell {index}"
-            options = {**cell_resources(config), **placement}
-            refs[cell_task.options(**options).remote(config, cluster.db_url, tag, restart, owner)] = (
-                owner,
-                [config],
-            )
-            labels[owner] = label(config)
+        kind, task = "cell", ray.remote(train_cell_task)
+        units = [(config, [config], cell_resources(config), label(config)) for config in todo]
     else:
-        population_task = ray.remote(train_population_task)
-        for index, cells in enumerate(populations):
-            owner = f"ray sweep {sweep_id} population {index}"
-            options = {**population_resources(cells), **placement}
-            ref = population_task.options(**options).remote(cells, cluster.db_url, tag, restart, owner)
-            refs[ref] = (owner, cells)
-            labels[owner] = f"population {index + 1} of {len(populations)} ({len(cells)} cells)"
+        kind, task = "population", ray.remote(train_population_task)
+        units = [
+            (
+                cells,
+                cells,
+                population_resources(cells),
+                f"population {i + 1} of {len(populations)} ({len(cells)} cells)",
+            )
+            for i, cells in enumerate(populations)
+        ]
+    refs: dict[Any, list[RunConfig]] = {}
+    labels: dict[str, str] = {}
+    for index, (argument, cells, resources, text) in enumerate(units):
+        owner = f"ray sweep {sweep_id} {kind} {index}"
+        ref = task.options(**resources, **placement).remote(argument, cluster.db_url, tag, restart, owner)
+        refs[ref] = cells
+        labels[owner] = text
     retries = RetryWatch(cluster.db_url, sweep_id, labels)
     failures = 0
     pending = list(refs)
@@ -307,7 +311,7 @@ def run_cells(
                 for line in retries.poll():
                     progress.console.print(line, markup=False, highlight=False, soft_wrap=True)
                 for ref in done:
-                    cells = refs[ref][1]
+                    cells = refs[ref]
                     outcome = settle(ref)
                     futures = [outcome] if populations is None else cell_futures(outcome, len(cells))
                     for config, future in zip(cells, futures, strict=True):
@@ -394,7 +398,7 @@ class RetryWatch:
             if (host, pid) in seen:
                 continue
             if before is not None:
-                noun = "population" if " population " in owner else "cell"
+                noun = owner.removeprefix(self.prefix).split(" ")[0]  # "cell" or "population"
                 lines.append(
                     f"retried: {self.labels.get(owner, owner)}: its worker ({before[0]} pid {before[1]})"
                     f" died; Ray runs the {noun} again ({host} pid {pid})"
