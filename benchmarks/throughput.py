@@ -659,6 +659,20 @@ def sb3_ddpg_policy() -> type:
     return ThesisDDPGPolicy
 
 
+def sb3_two_rate_ddpg() -> type:
+    """SB3's DDPG with the actor at its own learning rate, DDPG_ACTOR_LR (SB3 has one for both;
+    ``learning_rate`` is then the critic's)."""
+    from stable_baselines3 import DDPG
+    from stable_baselines3.common.utils import update_learning_rate
+
+    class TwoRateDDPG(DDPG):
+        def _update_learning_rate(self, optimizers: Any) -> None:
+            super()._update_learning_rate(optimizers)  # both to learning_rate (the critic's)
+            update_learning_rate(self.actor.optimizer, DDPG_ACTOR_LR)
+
+    return TwoRateDDPG
+
+
 def sb3_ddpg(matched: bool) -> Callable[[int, int], tuple[int, float]]:
     """SB3 DDPG. ``matched``: pnoise's networks (``sb3_ddpg_policy``), critic L2, and observation
     normalization by ``VecNormalize(norm_obs=True, norm_reward=False, clip_obs=5)`` (running
@@ -667,18 +681,11 @@ def sb3_ddpg(matched: bool) -> Callable[[int, int], tuple[int, float]]:
     no normalization, no L2."""
     import gymnasium as gym
     import numpy as np
-    from stable_baselines3 import DDPG
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.noise import NormalActionNoise
-    from stable_baselines3.common.utils import update_learning_rate
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-    class TwoRateDDPG(DDPG):
-        """SB3 DDPG has one learning rate for actor and critic; this gives the actor its own."""
-
-        def _update_learning_rate(self, optimizers: Any) -> None:
-            super()._update_learning_rate(optimizers)  # both to learning_rate (the critic's)
-            update_learning_rate(self.actor.optimizer, DDPG_ACTOR_LR)
+    two_rate_ddpg = sb3_two_rate_ddpg()
 
     def run(steps: int, seed: int) -> tuple[int, float]:
         torch.set_num_threads(1)
@@ -688,7 +695,7 @@ def sb3_ddpg(matched: bool) -> Callable[[int, int], tuple[int, float]]:
                 env, norm_obs=True, norm_reward=False, clip_obs=DDPG_OBS_CLIP, gamma=DDPG_GAMMA
             )
         act_dim = int(env.action_space.shape[0])
-        model = TwoRateDDPG(
+        model = two_rate_ddpg(
             sb3_ddpg_policy() if matched else "MlpPolicy",
             env,
             learning_rate=DDPG_CRITIC_LR,

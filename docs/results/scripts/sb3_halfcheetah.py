@@ -91,11 +91,9 @@ def main() -> None:
         parser.error("--explore, --seed and --out are needed to train")
 
     import gymnasium as gym
-    from stable_baselines3 import DDPG
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.noise import NormalActionNoise
-    from stable_baselines3.common.utils import update_learning_rate
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     torch.set_num_threads(1)
@@ -104,11 +102,6 @@ def main() -> None:
     rows = csv.writer(out)
     if new_file:
         rows.writerow(["library", "explorer", "seed", "episode", "step", "return"])
-
-    class TwoRateDDPG(DDPG):
-        def _update_learning_rate(self, optimizers: Any) -> None:
-            super()._update_learning_rate(optimizers)
-            update_learning_rate(self.actor.optimizer, bench.DDPG_ACTOR_LR)
 
     class EpisodeRows(BaseCallback):
         episodes = 0
@@ -132,7 +125,7 @@ def main() -> None:
     )
     act_dim = int(env.action_space.shape[0])
     sigma = bench.DDPG_SIGMA if args.explore == "gaussian" else 0.0
-    model = TwoRateDDPG(
+    model = bench.sb3_two_rate_ddpg()(
         bench.sb3_ddpg_policy(),
         env,
         learning_rate=bench.DDPG_CRITIC_LR,
