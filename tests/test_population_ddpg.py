@@ -15,6 +15,7 @@ from sqlalchemy import select
 from pnoise_cli.agents import batched
 from pnoise_cli.registry import resolve_config
 from pnoise_cli.training.population import Population
+from pnoise_cli.training.population_learners import DDPGLearner
 from storage.db import Database
 from storage.models import Episode, Metric, Run
 from tests.test_population import single_runs
@@ -252,3 +253,94 @@ def test_sweep_population_of_ddpg_cells_stores_what_the_per_process_sweep_stores
     assert result.output.count(" finished: ddpg+") == 4, result.output
     cells = stored_cells(str(together))
     assert len(cells) == 4 and cells == stored_cells(str(single))
+
+
+# --- a population on a device (--device cuda): the same bookkeeping, checked on the CPU ---------
+
+
+def test_a_population_mirrored_on_a_device_keeps_each_member_its_single_run(db: Database) -> None:
+    """On a device the batched tensors are copies and the members' own rows are brought up to
+    date where their code reads them (parameter noise's actor after each update, its perturbed
+    copies after episodes start, everything before checkpoints). With the CPU as that device
+    every call is still its single run's, so one missed copy shows as a member that is not its
+    single run: the bookkeeping is checked bit for bit. Budgets of 800, 1500 and 1200 steps:
+    once one member is done, the others' updates run on a subset of the rows."""
+    configs = [
+        ddpg_config(explorer, "SparseMountainCar-v0", seed, steps)
+        for seed, (explorer, steps) in enumerate([("param", 800), ("gaussian", 1500), ("ou", 1200)])
+    ]
+    singles = single_runs(db, configs)
+    population = Population(configs, db, device=torch.device("cpu"))
+    learner = population.learner
+    assert isinstance(learner, DDPGLearner) and learner.ddpg.mirrored
+    # The members' rows are not the tensors the update runs on.
+    assert learner.ddpg.flat["actor"].data_ptr() != population.members[0].agent._flat["actor"].data_ptr()
+    population.run()
+    assert_members_are_their_single_runs(db, singles, population)
+    assert [m.agent.gradient_steps for m in population.members] == [601, 1301, 1001]
+    with db.session() as session:
+        row = session.get(Run, population.members[1].run_id)
+        assert row is not None and row.package_versions["population"]["device"] == "cpu"
+
+
+def test_off_the_cpu_every_call_is_batched_unchecked() -> None:
+    """On a GPU no call is a member's single run's (that is a CPU run), so nothing is checked:
+    the batched form runs from the first call, the per-member calls never."""
+    ran = {"batched": 0, "reference": 0}
+
+    def count(name: str) -> torch.Tensor:
+        ran[name] += 1
+        return torch.zeros(1)
+
+    kind = ("test-off-cpu", id(ran))
+    for _ in range(batched.CHECKS + 2):
+        batched.exact_or_reference(kind, lambda: count("batched"), lambda: count("reference"), on_cpu=False)
+    assert ran == {"batched": batched.CHECKS + 2, "reference": 0}
+
+
+@pytest.mark.parametrize(("members", "rows", "width"), [(4, 32, 64), (8, 128, 64), (3, 5, 17)])
+def test_the_folded_layer_norm_backward_is_the_per_member_kernels_up_to_rounding(
+    members: int, rows: int, width: int
+) -> None:
+    """What a population on a GPU runs for the LayerNorm backward (one kernel call, the gains
+    folded into the gradient) against the per-member kernel calls: equal to float32 rounding."""
+    from pnoise_cli.agents.networks import normalized
+
+    rng = torch.Generator().manual_seed(members * rows + width)
+    z = torch.randn(members, rows, width, generator=rng) * 3
+    gain = 1 + 0.3 * torch.randn(members, width, generator=rng)
+    shift = 0.1 * torch.randn(members, width, generator=rng)
+    grad = torch.randn(members, rows, width, generator=rng)
+    _, mean, rstd = normalized(z, 1e-5)
+    reference = batched.layer_norm_backward(grad, z, mean, rstd, gain, shift, True)
+    folded = batched.folded_layer_norm_backward(grad, z, mean, rstd, gain, True)
+    for mine, theirs in zip(folded, reference, strict=True):
+        assert mine is not None and theirs is not None
+        torch.testing.assert_close(mine, theirs, rtol=1e-5, atol=1e-5)
+    d_z, none, also_none = batched.folded_layer_norm_backward(grad, z, mean, rstd, gain, False)
+    assert torch.equal(d_z, folded[0]) and none is None and also_none is None
+
+
+def test_device_refusals_are_one_line(tmp_path: Path) -> None:
+    """--device cuda where torch sees no GPU, and a DQN population on a device (not built):
+    one line each, exit 2, nothing stored."""
+    from typer.testing import CliRunner
+
+    from pnoise_cli.cli.app import app
+    from pnoise_cli.errors import UsageError
+    from pnoise_cli.training.population import check_population_device
+    from tests.test_population import stored_cells
+
+    db = tmp_path / "runs.db"
+    args = ["sweep", "--agent", "ddpg", "--explore", "gaussian", "--env", "SparseMountainCar-v0"]
+    args += ["--seeds", "2", "--steps", "300", "--population", "2", "--db", str(db)]
+    if not torch.cuda.is_available():
+        refused = CliRunner().invoke(app, [*args, "--device", "cuda"])
+        assert refused.exit_code == 2, refused.output
+        assert "--device cuda: torch.cuda.is_available() is False here" in refused.output
+        assert len(refused.output.strip().splitlines()) == 1
+        assert not db.exists() or stored_cells(str(db)) == []
+    chain = [resolve_config("dqn", "eps-greedy", "Chain-v0", {"n": 10}, seed, {}) for seed in (0, 1)]
+    with pytest.raises(UsageError, match="trains ddpg populations"):
+        check_population_device(chain, torch.device("cuda"))
+    check_population_device(chain, None)  # on the CPU: as ever

@@ -70,9 +70,14 @@ def _padded(width: int, dtype: torch.dtype) -> int:
     return -(-width // per_row) * per_row
 
 
-def aligned_empty(rows: int, width: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+def aligned_empty(
+    rows: int, width: int, dtype: torch.dtype = torch.float32, device: torch.device | None = None
+) -> torch.Tensor:
     """A (rows, width) tensor whose every row starts ``ALIGNMENT``-byte aligned (a view of a
-    wider one): a member's row holds its tensors at the alignment of its single run's."""
+    wider one): a member's row holds its tensors at the alignment of its single run's. On
+    another device than the CPU a plain tensor: no call there is a single run's (``on_cpu``)."""
+    if device is not None and device.type != "cpu":
+        return torch.empty(rows, width, dtype=dtype, device=device)
     return torch.empty(rows, _padded(width, dtype), dtype=dtype)[:, :width]
 
 
@@ -86,7 +91,7 @@ def aligned_stack(tensors: list[torch.Tensor]) -> torch.Tensor:
 
 def aligned_rows(tensor: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
     """``tensor.index_select(0, rows)`` into rows of :func:`aligned_empty`."""
-    selected = aligned_empty(len(rows), tensor.shape[1], tensor.dtype)
+    selected = aligned_empty(len(rows), tensor.shape[1], tensor.dtype, tensor.device)
     selected.copy_(tensor.index_select(0, rows))
     return selected
 
@@ -116,13 +121,22 @@ def kind_of(name: str, *tensors: torch.Tensor) -> tuple[object, ...]:
 
 
 def exact_or_reference(
-    kind: tuple[object, ...], batched: Callable[[], Result], reference: Callable[[], Result]
+    kind: tuple[object, ...],
+    batched: Callable[[], Result],
+    reference: Callable[[], Result],
+    on_cpu: bool = True,
 ) -> Result:
     """``reference()`` (the per-member calls, stacked), or ``batched()`` where the first
     ``CHECKS`` calls of this ``kind`` found it equal to ``reference()`` every time and faster:
     the two are exact alternatives, so the choice is only about speed (the batched form is not
     always the faster: at K = 8, batch 128 and 64 units, its LayerNorm took as long as eight
-    calls until it normalized through the kernel's vectorized path, ``networks.normalized``)."""
+    calls until it normalized through the kernel's vectorized path, ``networks.normalized``).
+
+    Not ``on_cpu`` (a population on a GPU) the batched call, unchecked: a member's single run is
+    a CPU run, whose bits no GPU call reproduces, so there members agree with their single runs
+    to floating-point tolerance only."""
+    if not on_cpu:
+        return batched()
     verdict = _VERDICTS.get(kind)
     if verdict is None:
         verdict = _VERDICTS[kind] = Verdict()
@@ -162,6 +176,7 @@ def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.T
                 for a, w, b in zip(member_slices(x), weight.unbind(0), bias.unbind(0), strict=True)
             ]
         ),
+        x.is_cpu,
     )
 
 
@@ -177,6 +192,7 @@ def mm(a: torch.Tensor, b: torch.Tensor, *, b_is_parameter: bool) -> torch.Tenso
         kind_of("mm", a, b),
         lambda: torch.bmm(a, b),
         lambda: torch.stack([torch.mm(x, y) for x, y in zip(member_slices(a), second(b), strict=True)]),
+        a.is_cpu,
     )
 
 
@@ -186,6 +202,7 @@ def column_sums(a: torch.Tensor) -> torch.Tensor:
         kind_of("sum", a),
         lambda: a.sum(dim=1),
         lambda: torch.stack([torch.sum(x, 0) for x in member_slices(a)]),
+        a.is_cpu,
     )
 
 
@@ -207,7 +224,7 @@ def layer_norm(
         ]
         return tuple(torch.stack([p[i] for p in parts]) for i in range(3))
 
-    return exact_or_reference(kind_of("layer_norm", z, gain, shift), batched, reference)
+    return exact_or_reference(kind_of("layer_norm", z, gain, shift), batched, reference, z.is_cpu)
 
 
 def layer_norm_backward(
@@ -222,7 +239,10 @@ def layer_norm_backward(
     """Per member torch's LayerNorm backward kernel, as the single run calls it (with
     ``parameter_grads`` the gain's and shift's gradients too): one call per member, the kernel's
     own order of sums (a batched rewrite is exact only for rows of one vector:
-    ``population_dqn.batched_layer_norm_backward``)."""
+    ``population_dqn.batched_layer_norm_backward``). On another device than the CPU:
+    :func:`folded_layer_norm_backward`, one call for all members."""
+    if z.device.type != "cpu":
+        return folded_layer_norm_backward(grad, z, mean, rstd, gain, parameter_grads)
     width = (z.shape[-1],)
     mask = [True, parameter_grads, parameter_grads]
     parts = [
@@ -235,3 +255,36 @@ def layer_norm_backward(
     if not parameter_grads:
         return d_z, None, None
     return d_z, torch.stack([p[1] for p in parts]), torch.stack([p[2] for p in parts])
+
+
+def folded_layer_norm_backward(
+    grad: torch.Tensor,
+    z: torch.Tensor,
+    mean: torch.Tensor,
+    rstd: torch.Tensor,
+    gain: torch.Tensor,
+    parameter_grads: bool,
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    """Every member's LayerNorm backward (eq. 4.5) as one kernel call over all S B rows: the
+    members' gains folded into the incoming gradient (dL/dnormed = dL/dy gain), the kernel
+    without gain or shift gives dL/dz; dL/dgain = sum_b dL/dy normed and dL/dshift = sum_b
+    dL/dy. The same values as the per-member calls up to rounding (their order of products and
+    sums differs), so it runs where no call is exact anyway: on a GPU, where K per-member
+    launches would cost more than the arithmetic. ``grad``, ``z``: (S, B, H); ``mean``,
+    ``rstd``: (S, B, 1); ``gain``: (S, H)."""
+    s, n, h = z.shape
+    folded = grad * gain.unsqueeze(1)
+    d_z = _layer_norm_backward(
+        folded.reshape(s * n, h),
+        z.reshape(s * n, h),
+        (h,),
+        mean.reshape(s * n, 1),
+        rstd.reshape(s * n, 1),
+        None,
+        None,
+        [True, False, False],
+    )[0].view(s, n, h)
+    if not parameter_grads:
+        return d_z, None, None
+    normed = (z - mean) * rstd
+    return d_z, (grad * normed).sum(dim=1), grad.sum(dim=1)

@@ -47,7 +47,7 @@ def count_steps(counts: torch.Tensor, rows: torch.Tensor | None) -> None:
     if rows is None:
         counts.add_(1.0)
     else:
-        counts.index_add_(0, rows, torch.ones(len(rows)))
+        counts.index_add_(0, rows, torch.ones(len(rows), device=counts.device))
 
 
 class FlatAdam:

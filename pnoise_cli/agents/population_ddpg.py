@@ -242,14 +242,25 @@ class CriticNet:
 
 
 class PopulationDDPG:
-    """The K members' four networks, gradients and Adam states as (K, P) tensors."""
+    """The K members' four networks, gradients and Adam states as (K, P) tensors.
 
-    def __init__(self, members: list[MemberDDPG]) -> None:
+    ``device`` None: the tensors are the members' own (every member's parameters a view of its
+    row, on the CPU), and each member's arithmetic is its single run's. A device (a GPU): the
+    batched computation runs on copies there, every call batched (``batched.on_cpu``), and the
+    members' rows (``host``) are brought up to date where a member's own code reads them:
+    ``to_host`` before its checkpoints, ``pull_actor`` after each update where parameter noise
+    reads the actor (its perturbation and distance, eq. 4.4 and 4.8), ``push_acting`` after its
+    perturbed copies changed. The CPU as ``device`` runs that same path on the CPU, where each
+    member is still its single run bit for bit: what the tests check the bookkeeping with."""
+
+    def __init__(self, members: list[MemberDDPG], device: torch.device | None = None) -> None:
         assert members, "a population has members"
         self.members = members
         first = members[0]
         self.config = c = first.config
         self.act_dim = first.act_dim
+        self.device = torch.device("cpu") if device is None else device
+        self.mirrored = device is not None
         actor_base, critic_base = first._flat["actor"], first._flat["critic"]
         w_pi, b_pi = first.actor.body.output_tensors
         self.actor_layout = ActorLayout(
@@ -263,17 +274,19 @@ class PopulationDDPG:
             (slot_of(w_q, critic_base), slot_of(b_q, critic_base)),
         )
         self.n_l2 = first._n_l2
-        # Rows 64-byte aligned, as the single run's flat buffers are (batched.ALIGNMENT).
-        self.flat = {name: batched.aligned_stack([m._flat[name] for m in members]) for name in first._flat}
-        self.grad = {
-            name: batched.aligned_empty(len(members), self.flat[name].shape[1]).zero_()
+        # The members' rows: 64-byte aligned, as the single run's flat buffers are (batched.ALIGNMENT).
+        host: dict[str, torch.Tensor] = {
+            name: batched.aligned_stack([m._flat[name] for m in members]) for name in first._flat
+        }
+        host_grad = {
+            name: batched.aligned_empty(len(members), host[name].shape[1]).zero_()
             for name in ("actor", "critic")
         }
         self.adams: dict[str, list[FlatAdam]] = {
             "actor": [m.actor_optimizer for m in members],
             "critic": [m.critic_optimizer for m in members],
         }
-        moments = {
+        host_moments = {
             name: (
                 batched.aligned_stack([a.exp_avg for a in adams]),
                 batched.aligned_stack([a.exp_avg_sq for a in adams]),
@@ -282,10 +295,10 @@ class PopulationDDPG:
         }
         # Each network's Adam step counts as one (K,) tensor, each member's FlatAdam.step_count a
         # 0-d view of its element (``flat.count_steps``).
-        self.step_counts = {name: torch.zeros(len(members)) for name in self.adams}
+        host_steps = {name: torch.stack([a.step_count for a in adams]) for name, adams in self.adams.items()}
         for i, m in enumerate(members):
-            m._flat = {name: flat[i] for name, flat in self.flat.items()}
-            m._grad = {name: grad[i] for name, grad in self.grad.items()}
+            m._flat = {name: flat[i] for name, flat in host.items()}
+            m._grad = {name: grad[i] for name, grad in host_grad.items()}
             for name, adams in self.adams.items():
                 adam = adams[i]
                 # The very views the agent holds, as in a single run (where the optimizer's
@@ -293,14 +306,23 @@ class PopulationDDPG:
                 adam.rebind(
                     m._flat[name],
                     m._grad[name],
-                    moments[name][0][i],
-                    moments[name][1][i],
-                    self.step_counts[name][i],
+                    host_moments[name][0][i],
+                    host_moments[name][1][i],
+                    host_steps[name][i],
                 )
             m._bind()
+        #: (host tensor, its place on the device) of everything the update changes; one
+        #: tensor where not mirrored.
+        self.host_pairs: list[tuple[torch.Tensor, torch.Tensor]] = []
+        self.flat = {name: self.placed(t) for name, t in host.items()}
+        self.grad = {name: self.placed(t) for name, t in host_grad.items()}
+        moments = {name: (self.placed(a), self.placed(b)) for name, (a, b) in host_moments.items()}
+        self.step_counts = {name: self.placed(t) for name, t in host_steps.items()}
+        self.host_actor = host["actor"]
+        self.host_fresh = True  # the members' rows hold the latest values
         self.replay = PopulationReplay(members)  # type: ignore[arg-type]
         self.target_range = first.target_range
-        self.mean = torch.zeros(len(members), 1, first.normalizer.mean.shape[0])
+        self.mean = torch.zeros(len(members), 1, first.normalizer.mean.shape[0], device=self.device)
         self.std = torch.ones_like(self.mean)
         self.normalizes = c.normalize_observations
         self.seen = [-1.0] * len(members)  # each member's normalizer count at the last copy
@@ -310,17 +332,52 @@ class PopulationDDPG:
         self.actors["grad"] = self.actor_net(self.grad["actor"])
         self.critics = {name: self.critic_net(self.flat[name]) for name in ("critic", "target_critic")}
         self.critics["grad"] = self.critic_net(self.grad["critic"])
+        k = len(members)
         self._adam_lists: dict[str, tuple[list[torch.Tensor], ...]] = {
             name: (
-                [a.param for a in adams],
-                [a.grad for a in adams],
-                [a.exp_avg for a in adams],
-                [a.exp_avg_sq for a in adams],
+                [self.flat[name][i] for i in range(k)],
+                [self.grad[name][i] for i in range(k)],
+                [moments[name][0][i] for i in range(k)],
+                [moments[name][1][i] for i in range(k)],
                 [],
-                [a.step_count for a in adams],
+                [self.step_counts[name][i] for i in range(k)],
             )
-            for name, adams in self.adams.items()
+            for name in self.adams
         }
+
+    def placed(self, host: torch.Tensor, pulled: bool = True) -> torch.Tensor:
+        """``host`` itself where not mirrored, else its copy on the device (on the CPU in rows of
+        the same alignment); ``pulled``: one that the update changes, which ``to_host`` copies
+        back."""
+        if not self.mirrored:
+            return host
+        if self.device.type != "cpu":
+            copy = host.to(self.device, copy=True)
+        elif host.dim() == 2:
+            copy = batched.aligned_empty(host.shape[0], host.shape[1], host.dtype).copy_(host)
+        else:
+            copy = host.clone()
+        if pulled:
+            self.host_pairs.append((host, copy))
+        return copy
+
+    def to_host(self) -> None:
+        """The members' rows brought up to date with the device's (no-op where they are the
+        same tensors, or already are)."""
+        if self.host_fresh:
+            return
+        for host, placed in self.host_pairs:
+            host.copy_(placed)
+        self.host_fresh = True
+
+    def pull_actor(self) -> None:
+        """The members' actors alone brought up to date (what parameter noise reads each step)."""
+        if self.mirrored and not self.host_fresh:
+            self.host_actor.copy_(self.flat["actor"])
+
+    def index(self, positions: list[int]) -> torch.Tensor:
+        """``positions`` as an index tensor on the device."""
+        return torch.tensor(positions, device=self.device)
 
     # -- normalization ----------------------------------------------------------------------
 
@@ -345,9 +402,9 @@ class PopulationDDPG:
             self.mean[:, 0].copy_(torch.from_numpy(mean))
             self.std[:, 0].copy_(torch.from_numpy(std))
         else:
-            rows = torch.tensor(fresh)
-            self.mean.index_copy_(0, rows, torch.from_numpy(mean).unsqueeze(1))
-            self.std.index_copy_(0, rows, torch.from_numpy(std).unsqueeze(1))
+            rows = self.index(fresh)
+            self.mean.index_copy_(0, rows, torch.from_numpy(mean).unsqueeze(1).to(self.device))
+            self.std.index_copy_(0, rows, torch.from_numpy(std).unsqueeze(1).to(self.device))
         self.seen = counts
 
     def normalize(self, obs: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
@@ -376,7 +433,7 @@ class PopulationDDPG:
         ``DDPGAgent.act_with`` returns for each."""
         self.refresh_normalizers()
         obs_t = torch.from_numpy(np.asarray(obs, dtype=np.float32)).reshape(len(self.members), 1, -1)
-        return net.forward(self.normalize(obs_t))[0][:, 0].numpy()
+        return net.forward(self.normalize(obs_t.to(self.device)))[0][:, 0].cpu().numpy()
 
     # -- learning ---------------------------------------------------------------------------
 
@@ -390,7 +447,8 @@ class PopulationDDPG:
         self.refresh_normalizers()
         steps = len(self.members[learners[0]].pending)
         assert all(len(self.members[i].pending) == steps for i in learners), "one schedule"
-        rows = None if len(learners) == len(self.members) else torch.tensor(learners)
+        self.host_fresh = False
+        rows = None if len(learners) == len(self.members) else self.index(learners)
         reported: dict[int, dict[str, float]] = {}
         per_update = c.target_update == "update"
         # The learners whose actor steps (``DDPGAgent.actor_learns``: all of them, unless
@@ -399,7 +457,7 @@ class PopulationDDPG:
         actor_positions = [j for j, i in enumerate(learners) if self.members[i].actor_learns()]
         for g in range(steps):
             indices = np.stack([self.members[i].pending[g] for i in learners])
-            fields = self.replay.gather(learners, indices).fields
+            fields = tuple(f.to(self.device) for f in self.replay.gather(learners, indices).fields)
             due = []  # (position among the learners, member) of those reporting this step's loss
             for j, i in enumerate(learners):
                 member = self.members[i]
@@ -483,8 +541,8 @@ class PopulationDDPG:
             return torch.empty(0), torch.empty(0)
         if len(positions) < len(learners):
             learners = [learners[j] for j in positions]
-            rows = torch.tensor(learners)
-            obs = obs.index_select(0, torch.tensor(positions))
+            rows = self.index(learners)
+            obs = obs.index_select(0, self.index(positions))
         actor_grad = (
             self.actors["grad"] if rows is None else self.actor_net(self.gradient_rows("actor", rows))
         )
@@ -511,7 +569,7 @@ class PopulationDDPG:
     def gradient_rows(self, name: str, rows: torch.Tensor) -> torch.Tensor:
         """Where some learners' gradients go before ``adam_step`` copies them into their rows
         (every slot is written: no zeroing); when all learn, the rows themselves are used."""
-        return batched.aligned_empty(len(rows), self.grad[name].shape[1])
+        return batched.aligned_empty(len(rows), self.grad[name].shape[1], device=self.device)
 
     def critic_gradients(
         self,

@@ -102,6 +102,9 @@ def sweep(
     if population < 1:  # before the grid is read: nothing printed, nothing opened
         raise UsageError(f"--population must be >= 1, got {population}")
     check_backend(on, address, jobs)
+    # With --population, --device is where the populations train; the cells themselves stay
+    # CPU configs (a population on a GPU stores ordinary runs, the device in their provenance).
+    trains_on = population_device(device) if population != 1 else None
     configs = sweep_configs(
         agent,
         explore,
@@ -111,7 +114,7 @@ def sweep(
         episodes,
         steps,
         set_ or [],
-        device,
+        None if population != 1 else device,
     )
     # Before the database is opened: a sweep Ray cannot run stores nothing.
     cluster = connect_ray(address, db) if on is Backend.ray and not dry_run else None
@@ -133,7 +136,7 @@ def sweep(
 
         # Refuses what cannot train, or fit (on Ray: in the largest node), before any runs.
         memory = None if cluster is None else cluster.node_memory
-        chunks = populations(todo, population, memory)
+        chunks = populations(todo, population, memory, trains_on)
     if dry_run or not todo:
         for c in todo:
             stdout.print(
@@ -145,17 +148,44 @@ def sweep(
         from pnoise_cli.cli import sweep_ray
 
         failures = sweep_ray.run_cells(
-            cluster, todo, tag, restart, sweep_progress(), report_cell, cell_label, populations=chunks
+            cluster,
+            todo,
+            tag,
+            restart,
+            sweep_progress(),
+            report_cell,
+            cell_label,
+            populations=chunks,
+            population_device=trains_on,
         )
     elif chunks is not None:
         from pnoise_cli.cli.sweep_population import run_populations
 
-        failures = run_populations(chunks, db, tag, jobs, restart, run_in_workers)
+        failures = run_populations(chunks, db, tag, jobs, restart, run_in_workers, trains_on)
     else:
         failures = run_cells(todo, db, tag, jobs, restart)
     if failures:
         # Not "marked failed in the database": a cell can fail before its run row exists.
         raise UsageError(f"{failures} of {len(todo)} sweep cells failed (each one's error is above)")
+
+
+def population_device(device: str | None) -> str | None:
+    """``--device`` of a sweep with ``--population``: where its populations train. Left out, or
+    cpu: on the CPU, in the members' own rows (each member its single run bit for bit); cuda or
+    cuda:N (auto: where torch sees a GPU): on that GPU, where members agree with their single
+    runs to floating-point tolerance (``agents/population_ddpg.py``)."""
+    from pnoise_cli.config.agents import device_problem
+
+    if device is None or device == "cpu":
+        return None
+    problem = device_problem(device)
+    if problem is not None:
+        raise UsageError(f"--device {device}: {problem}")
+    if device == "auto":
+        import torch
+
+        return "cuda" if torch.cuda.is_available() else None
+    return device
 
 
 def check_backend(on: Backend, address: str | None, jobs: int) -> None:

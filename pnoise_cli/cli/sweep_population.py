@@ -27,17 +27,26 @@ if TYPE_CHECKING:
     from storage.db import Database
 
 
-def populations(todo: Sequence[RunConfig], size: int, memory: float | None = None) -> list[list[RunConfig]]:
+def populations(
+    todo: Sequence[RunConfig], size: int, memory: float | None = None, device: str | None = None
+) -> list[list[RunConfig]]:
     """The cells grouped by ``population_key``, cut into populations of at most ``size``;
-    refuses, in one line, cells that cannot train in a population, and a population that would
-    not fit in memory (``memory`` bytes, where given: a Ray cluster's largest node; else what
-    this machine has available).
+    refuses, in one line, cells that cannot train in a population (or not on ``device``), and a
+    population that would not fit in memory (``memory`` bytes, where given: a Ray cluster's
+    largest node; else what this machine has available).
 
     Within a group the cells keep sweep order, explorer by explorer: cells of one explorer tend
     to run about as long (on the chain, parameter noise solves within a few hundred episodes
     where eps-greedy runs to the cap from n = 31 on, docs/results/chain.md), so its populations
     stay full longer; a population runs at the width of its members still running."""
-    from pnoise_cli.training.population import check_population, input_width, population_key
+    import torch
+
+    from pnoise_cli.training.population import (
+        check_population,
+        check_population_device,
+        input_width,
+        population_key,
+    )
 
     if size < 1:
         raise UsageError(f"--population must be >= 1, got {size}")
@@ -52,6 +61,7 @@ def populations(todo: Sequence[RunConfig], size: int, memory: float | None = Non
     # run of one width (``population_dqn.Net.widths``).
     chunks = [sorted(chunk, key=input_width) for chunk in chunks]
     for chunk in chunks:
+        check_population_device(chunk, None if device is None else torch.device(device))
         if memory is None:
             check_population(chunk)
         else:
@@ -66,12 +76,13 @@ def run_populations(
     jobs: int,
     restart: bool,
     run_in_workers: Callable[..., int],
+    device: str | None = None,
 ) -> int:
     """``sweep.run_cells`` for the populations ``chunks`` (from ``populations``): each worker
     process trains one population at a time; one line per cell as its population ends. Returns
     the failed cells. ``run_in_workers``: ``sweep.run_in_workers`` (``cli/sweep.py`` imports this
-    module)."""
-    tasks = [(run_population_cells, (chunk, db, tag, restart), chunk) for chunk in chunks]
+    module). ``device``: where the populations train (``--device cuda``; None: the CPU)."""
+    tasks = [(run_population_cells, (chunk, db, tag, restart, device), chunk) for chunk in chunks]
     return run_in_workers(tasks, jobs, cell_futures)
 
 
@@ -93,7 +104,7 @@ def cell_futures(future: Future[Any], cells: int) -> list[Future[Any]]:
 
 
 def run_population_cells(
-    configs: list[RunConfig], db: str | None, tag: str | None, restart: bool
+    configs: list[RunConfig], db: str | None, tag: str | None, restart: bool, device: str | None = None
 ) -> list[CellOutcome] | None:
     """Worker entry point (``sweep_worker.run_one_cell`` for a population): None when the sweep
     was stopped before it started."""
@@ -106,11 +117,11 @@ def run_population_cells(
     sigterm_as_interrupt()
     watch = sweep_worker._watch if sweep_worker._watch is not None else sweep_worker.WorkerWatch(os.getppid())
     with watch.cell():
-        return train_claimed_population(configs, db, tag, restart)
+        return train_claimed_population(configs, db, tag, restart, device)
 
 
 def train_claimed_population(
-    configs: list[RunConfig], db: str | None, tag: str | None, restart: bool
+    configs: list[RunConfig], db: str | None, tag: str | None, restart: bool, device: str | None = None
 ) -> list[CellOutcome]:
     """Claim each cell; resume on its own a cell with a resumable run (unless ``restart``); train
     the rest as one population; finish or release each claim as its member ended."""
@@ -130,7 +141,8 @@ def train_claimed_population(
                 outcomes[i] = CellOutcome(None, "skipped", note=claim.describe())
         try:
             members, notes = resume_singly(database, configs, claimed, restart, outcomes)
-            results = train_members(database, [configs[i] for i, _ in members], [c for _, c in members], tag)
+            cells = [configs[i] for i, _ in members]
+            results = train_members(database, cells, [c for _, c in members], tag, device)
         except BaseException:
             for i, claim in claimed:
                 if i not in outcomes:
@@ -179,10 +191,16 @@ def resume_singly(
 
 
 def train_members(
-    database: Database, configs: list[RunConfig], claims: list[CellClaim], tag: str | None
+    database: Database,
+    configs: list[RunConfig],
+    claims: list[CellClaim],
+    tag: str | None,
+    device: str | None = None,
 ) -> list[Any]:
-    """The population of ``configs``, each member's row linked to its cell's claim, the claims
-    heartbeating while it trains."""
+    """The population of ``configs`` (on ``device``; None: the CPU), each member's row linked to
+    its cell's claim, the claims heartbeating while it trains."""
+    import torch
+
     from pnoise_cli.training.population import Population, create_member_store
     from storage.claims import beat, claim_for_next_run
 
@@ -195,7 +213,9 @@ def train_members(
             with claim_for_next_run(by_hash[config.config_hash()]):
                 return create_member_store(self.db, config, tag=tag, population=population)
 
-    population = ClaimedPopulation(configs, database, tag=tag)
+    population = ClaimedPopulation(
+        configs, database, tag=tag, device=None if device is None else torch.device(device)
+    )
 
     def beat_claims() -> None:
         for claim in claims:

@@ -191,14 +191,16 @@ def cell_resources(config: RunConfig) -> dict[str, Any]:
     return {"num_cpus": max(1, config.protocol.threads), "num_gpus": 1 if device.startswith("cuda") else 0}
 
 
-def population_resources(cells: list[RunConfig]) -> dict[str, Any]:
+def population_resources(cells: list[RunConfig], device: str | None = None) -> dict[str, Any]:
     """What a population's task declares: its members' torch threads as CPUs (they share
-    ``protocol.threads``) and the memory its K members need, so that Ray packs no node past it."""
+    ``protocol.threads``), the memory its K members need, so that Ray packs no node past it, and
+    a GPU where it trains on one (``device``, ``--device cuda``)."""
     from pnoise_cli.training.population import population_memory
 
     threads = max(c.protocol.threads for c in cells)
     needs = sum(e.total for e in population_memory(cells))
-    return {"num_cpus": max(1, threads), "num_gpus": 0, "memory": needs}
+    gpus = 1 if device is not None and device.startswith("cuda") else 0
+    return {"num_cpus": max(1, threads), "num_gpus": gpus, "memory": needs}
 
 
 # --- in the Ray worker -----------------------------------------------------------------------------
@@ -232,18 +234,20 @@ def train_cell_task(
 
 
 def train_population_task(
-    configs: list[RunConfig], db_url: str, tag: str | None, restart: bool, owner: str
+    population: tuple[list[RunConfig], str | None], db_url: str, tag: str | None, restart: bool, owner: str
 ) -> list[CellOutcome] | None:
     """The Ray task of one population: the local pool's population function, claiming every cell
     under ``owner`` (one token per population, the same for each retry: a retry takes over the
     claims its dead attempt left and resumes each member's run singly from its last resume
-    checkpoint, as a local sweep resumes a stopped member)."""
+    checkpoint, as a local sweep resumes a stopped member). ``population``: its cells and the
+    device it trains on (None: the CPU)."""
     from pnoise_cli.cli.sweep_population import run_population_cells
     from storage.claims import claims_owned_by
 
+    configs, device = population
     ready_worker()
     with claims_owned_by(owner):
-        return run_population_cells(configs, db_url, tag, restart)
+        return run_population_cells(configs, db_url, tag, restart, device)
 
 
 # --- in the sweep ----------------------------------------------------------------------------------
@@ -262,10 +266,12 @@ def run_cells(
     report: Callable[[Progress, Future[Any], str], bool],
     label: Callable[[RunConfig], str],
     populations: list[list[RunConfig]] | None = None,
+    population_device: str | None = None,
 ) -> int:
     """Submit every cell (or, with ``populations``, every population: ``sweep_population.populations``
-    of ``todo``), then print one line per cell as it ends (``report``, as a local sweep does) and
-    per retried task, under the live count ``progress``; returns how many cells failed."""
+    of ``todo``, trained on ``population_device``), then print one line per cell as it ends
+    (``report``, as a local sweep does) and per retried task, under the live count ``progress``;
+    returns how many cells failed."""
     import ray
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
@@ -286,9 +292,9 @@ def run_cells(
         kind, task = "population", ray.remote(train_population_task)
         units = [
             (
+                (cells, population_device),
                 cells,
-                cells,
-                population_resources(cells),
+                population_resources(cells, population_device),
                 f"population {i + 1} of {len(populations)} ({len(cells)} cells)",
             )
             for i, cells in enumerate(populations)

@@ -39,6 +39,7 @@ from collections.abc import Callable, Generator, Sequence
 from typing import Any
 
 import numpy as np
+import torch
 from gymnasium.vector import SyncVectorEnv
 from torch import nn
 
@@ -188,15 +189,31 @@ def create_member_store(
     return create_run_store(db, config, name=None, tag=tag, provenance_extra={"population": population})
 
 
-def population_record(configs: Sequence[RunConfig], index: int, first_run: int | None) -> dict[str, Any]:
+def population_record(
+    configs: Sequence[RunConfig], index: int, first_run: int | None, device: torch.device | None = None
+) -> dict[str, Any]:
     """What a member's row records of its population: its size, this member's place, the run id
-    of its first member (None for the first itself) and every member's explorer and seed."""
-    return {
+    of its first member (None for the first itself), every member's explorer and seed, and the
+    device of its batched computation where not the members' own CPU rows (there a member is its
+    single run up to floating-point differences only)."""
+    record: dict[str, Any] = {
         "size": len(configs),
         "index": index,
         "first_run": first_run,
         "members": [f"{c.explorer_name} seed {c.seed}" for c in configs],
     }
+    if device is not None:
+        record["device"] = str(device)
+    return record
+
+
+def check_population_device(configs: Sequence[RunConfig], device: torch.device | None) -> None:
+    """One line (UsageError) where the population cannot run on ``device`` (None: the CPU)."""
+    if device is not None and configs[0].agent_name != "ddpg":
+        raise UsageError(
+            f"--device {device} trains ddpg populations (so far), not {configs[0].agent_name}: leave"
+            " --device out to train this population on the CPU"
+        )
 
 
 class MemberTrainer(Trainer):
@@ -214,6 +231,8 @@ class MemberTrainer(Trainer):
         self.transition: tuple[Any, ...] = ()
         self.result: TrainResult | None = None
         self.evaluation_due: Evaluation | None = None
+        #: Brings the member's own tensors up to date with the population's (``Learner.to_host``).
+        self.host_sync: Callable[[], None] = lambda: None
         # Fixed for the run (parameter noise perturbs its copy in place): looked up once.
         self.policy = self.acting_policy()
 
@@ -292,10 +311,15 @@ class MemberTrainer(Trainer):
     def save_own_resume_point(self) -> None:
         self.save_resume_point(self.obs)
 
+    def checkpoint(self) -> None:
+        self.host_sync()  # a policy checkpoint, and the final one (``Trainer.close``)
+        super().checkpoint()
+
     def save_resume_point(self, obs: Any) -> None:
         """A single run's resume checkpoint: the member's state is its single run's (the agent
         saved in its single-run form), so ``pnoise resume`` continues it as a single run, to the
         episodes the uninterrupted single run stores."""
+        self.host_sync()
         with single_run_form(self.member):
             super().save_resume_point(obs)
 
@@ -306,23 +330,37 @@ class MemberTrainer(Trainer):
 class Population:
     """K members trained in lockstep; ``run()`` returns each member's result, in order."""
 
-    def __init__(self, configs: Sequence[RunConfig], db: Database, *, tag: str | None = None) -> None:
+    def __init__(
+        self,
+        configs: Sequence[RunConfig],
+        db: Database,
+        *,
+        tag: str | None = None,
+        device: torch.device | None = None,
+    ) -> None:
         check_population(configs)
+        check_population_device(configs, device)
         self.db = db
+        self.device = device
         self.members: list[MemberTrainer] = []
         first_run: int | None = None
         for i, config in enumerate(configs):
-            store = self.create_store(config, tag, population_record(configs, i, first_run))
+            store = self.create_store(config, tag, population_record(configs, i, first_run, device))
             first_run = first_run if first_run is not None else store.run_id
             self.members.append(MemberTrainer(config, db, store, i))
         #: The members in ``learner`` (each at its ``position``): all of them, then, where the
         #: learner compacts, those still running.
         self.active = list(self.members)
-        self.learner = learner_for([m.member for m in self.members], [m.policy for m in self.members])
+        self.learner = learner_for([m.member for m in self.members], [m.policy for m in self.members], device)
+        for m in self.members:
+            m.host_sync = self.sync_host
         self.stop = DeferredStop()
         self.on_heartbeat: Callable[[], None] | None = None
         self._beat = time.monotonic()
         self._in_step = False
+
+    def sync_host(self) -> None:
+        self.learner.to_host()
 
     def create_store(self, config: RunConfig, tag: str | None, population: dict[str, Any]) -> RunStore:
         """Overridden by the sweep to link each member's row to its cell's claim."""
@@ -355,6 +393,8 @@ class Population:
                 learners.append(m.position)  # in member order, as ``running`` is
         for i, losses in self.update(learners).items():
             self.active[i].last_losses = losses
+        if any(m.transition[0] for m in alive):
+            self.learner.episodes_started()  # each at its next ``start_episode`` (after_evaluation)
         evaluating = []
         for m in alive:
             if self.guard(m, m.after_update_to_evaluation) and m.evaluation_due is not None:

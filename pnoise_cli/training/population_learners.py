@@ -75,10 +75,23 @@ class Learner(Protocol):
         """Member ``index`` (acting with ``policy``) leaves: what it holds of the batched tensors
         becomes its own, as its single run's, so the population can be rebuilt without it."""
 
+    def to_host(self) -> None:
+        """The members' own tensors up to date, before a member's own code reads all of them (its
+        checkpoints); a no-op where the batched tensors are the members' own."""
 
-def learner_for(members: Sequence[Any], policies: Sequence[nn.Module]) -> Learner:
+    def episodes_started(self) -> None:
+        """Some members began episodes: their explorers may have perturbed their acting copies."""
+
+
+def learner_for(
+    members: Sequence[Any], policies: Sequence[nn.Module], device: torch.device | None = None
+) -> Learner:
     """The batched part of a population of ``members`` acting with ``policies`` (each its agent's
-    policy, or parameter noise's perturbed copy of it)."""
+    policy, or parameter noise's perturbed copy of it); ``device``: where DDPG's runs
+    (``PopulationDDPG``; None: in the members' own rows)."""
+    if device is not None:
+        assert isinstance(members[0], MemberDDPG), "populations run on a device for DDPG (so far)"
+        return DDPGLearner(list(members), policies, device)
     if isinstance(members[0], MemberBootstrapped):
         return BootstrappedLearner(list(members), policies)
     if isinstance(members[0], MemberDQN):
@@ -146,6 +159,12 @@ class DQNLearner:
     def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
         return reported_losses(self.q.members, learners, self.q.update(learners))
 
+    def to_host(self) -> None:
+        pass  # the members' buffers are the population's rows
+
+    def episodes_started(self) -> None:
+        pass  # the perturbed copies are views of the acting rows
+
 
 def detach_dqn(member: MemberDQN, policy: nn.Module, replay_fields: Sequence[str]) -> None:
     """A leaving DQN member's buffers, Adam state and replay become its own (copies of its rows)."""
@@ -202,25 +221,41 @@ class BootstrappedLearner:
     def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
         return reported_losses(self.heads.members, learners, self.heads.update(learners))
 
+    def to_host(self) -> None:
+        pass  # the members' buffers are the population's rows
+
+    def episodes_started(self) -> None:
+        pass  # no perturbed copies
+
 
 class DDPGLearner:
     #: Members with the same budget stop together; with a replay of 10^5-10^6 transitions per
     #: member a rebuild would copy it, so the population keeps its rows to the end.
     COMPACTS = False
 
-    def __init__(self, members: list[MemberDDPG], policies: Sequence[nn.Module]) -> None:
-        self.ddpg = PopulationDDPG(members)
-        rows = batched.aligned_empty(*self.ddpg.flat["actor"].shape).zero_()
+    def __init__(
+        self, members: list[MemberDDPG], policies: Sequence[nn.Module], device: torch.device | None = None
+    ) -> None:
+        self.ddpg = PopulationDDPG(members, device)
+        # Parameter noise's perturbed copies are views of these rows (the members' own code
+        # perturbs them, eq. 4.4); where the population is mirrored on a device, the forward
+        # reads their copy there, brought up to date after episodes start (``push_acting``).
+        self.host_acting = batched.aligned_empty(*self.ddpg.host_actor.shape).zero_()
+        self.device_acting = self.ddpg.placed(self.host_acting, pulled=False)
         self.acting = bind_acting(
             policies,
             members,
-            rows,
+            self.host_acting,
             self.ddpg.bind_policy,
-            self.ddpg.actor_net,
+            lambda _: self.ddpg.actor_net(self.device_acting),
             self.ddpg.actors["actor"],
         )
+        self.acting_stale = self.ddpg.mirrored
 
     def actions(self, obs: np.ndarray) -> list[Any]:
+        if self.acting_stale:
+            self.device_acting.copy_(self.host_acting)
+            self.acting_stale = False
         return self.acting.pick(lambda net: self.ddpg.actions(net, obs))
 
     def greedy_actions(self, obs: np.ndarray) -> list[Any]:
@@ -230,7 +265,18 @@ class DDPGLearner:
         raise NotImplementedError("a DDPG population keeps its members to the end (COMPACTS)")
 
     def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
-        return self.ddpg.update(learners)
+        losses = self.ddpg.update(learners)
+        if self.acting.perturbed is not None:
+            # Parameter noise reads each actor after the update (its distance every T_adapt
+            # steps, eq. 4.8; its next perturbation, eq. 4.4).
+            self.ddpg.pull_actor()
+        return losses
+
+    def to_host(self) -> None:
+        self.ddpg.to_host()
+
+    def episodes_started(self) -> None:
+        self.acting_stale = self.ddpg.mirrored and self.acting.perturbed is not None
 
 
 __all__ = ["ActorNet", "Learner", "Member", "adopt", "learner_for"]
