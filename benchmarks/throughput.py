@@ -338,11 +338,12 @@ POPULATION_SPLIT = PopulationSplit()
 
 
 def population_runner(
-    configs_of: Callable[[int, int], Any], size: int, db_dir: Path
+    configs_of: Callable[[int, int], Any], size: int, db_dir: Path, device: str | None = None
 ) -> Callable[[int, int], tuple[int, float]]:
-    """A population of ``configs_of(steps, seed + i)`` for i < ``size``; returns the env steps of
-    all members together and the seconds of ``Population.run()``, and leaves the round's time
-    split in ``POPULATION_SPLIT`` (its two clocks cost ~1 us a population step)."""
+    """A population of ``configs_of(steps, seed + i)`` for i < ``size`` (on ``device``; None: in
+    the members' own CPU rows); returns the env steps of all members together and the seconds of
+    ``Population.run()``, and leaves the round's time split in ``POPULATION_SPLIT`` (its two
+    clocks cost ~1 us a population step; on a GPU they include the waits for its results)."""
     from pnoise_cli.training.population import Population
     from storage.db import open_database
 
@@ -364,7 +365,11 @@ def population_runner(
     def run(steps: int, seed: int) -> tuple[int, float]:
         db = open_database(str(db_dir / "bench.db"))
         try:
-            population = TimedPopulation([configs_of(steps, seed + i) for i in range(size)], db)
+            population = TimedPopulation(
+                [configs_of(steps, seed + i) for i in range(size)],
+                db,
+                device=None if device is None else torch.device(device),
+            )
             start = time.perf_counter()
             population.run()
             seconds = time.perf_counter() - start
@@ -764,9 +769,12 @@ def case_ddpg_halfcheetah(args: argparse.Namespace) -> float:
 DDPG_POPULATION_SIZE = 8
 
 
-def pnoise_ddpg_population(size: int, db_dir: Path) -> Callable[[int, int], tuple[int, float]]:
-    """``size`` runs of ``ddpg_config`` (seeds seed .. seed + size - 1) as one population."""
-    return population_runner(ddpg_config, size, db_dir)
+def pnoise_ddpg_population(
+    size: int, db_dir: Path, device: str | None = None
+) -> Callable[[int, int], tuple[int, float]]:
+    """``size`` runs of ``ddpg_config`` (seeds seed .. seed + size - 1) as one population (on
+    ``device``; None: in the members' own CPU rows)."""
+    return population_runner(ddpg_config, size, db_dir, device)
 
 
 def case_population_ddpg(args: argparse.Namespace) -> float:
@@ -783,6 +791,36 @@ def case_population_ddpg(args: argparse.Namespace) -> float:
             ),
             Variant("pnoise ddpg gaussian, one run", pnoise_ddpg(Path(tmp)), "info"),
             Variant("sb3 ddpg, same nets + obs norm + L2", sb3_ddpg(matched=True), "sb3"),
+        )
+
+
+#: Issue #13's GPU target: 32 DDPG members on one GPU, >= 10x one (CPU) pnoise run.
+DDPG_DEVICE_POPULATION_SIZE = 32
+
+
+def case_population_ddpg_device(args: argparse.Namespace) -> float:
+    """DDPG + Gaussian noise on HalfCheetah: a population of ``--size`` (default 32) whose batched
+    computation runs on ``--device`` (default cuda), against one pnoise run and SB3 on the CPU (#13).
+    ``--device cpu`` runs the same path on the CPU (the members' rows mirrored): what the
+    bookkeeping costs there."""
+    torch.set_num_threads(1)
+    device = args.device or "cuda"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit(f"--device {device}: torch.cuda.is_available() is False here")
+    size = args.size or DDPG_DEVICE_POPULATION_SIZE
+    with tempfile.TemporaryDirectory(prefix="pnoise-bench-") as tmp:
+        return run_population_case(
+            args,
+            f"population ddpg-halfcheetah on {device}, K={size}, {args.steps} steps per member",
+            Variant(
+                f"pnoise ddpg gaussian, population of {size} on {device} (all members)",
+                pnoise_ddpg_population(size, Path(tmp), device),
+                "pnoise",
+            ),
+            Variant("pnoise ddpg gaussian, one run (cpu)", pnoise_ddpg(Path(tmp)), "info"),
+            Variant(
+                "sb3 ddpg, same nets + obs norm + L2 (cpu)", sb3_ddpg(matched=True), "sb3", max_repeats=1
+            ),
         )
 
 
@@ -1028,6 +1066,7 @@ CASES: dict[str, Callable[[argparse.Namespace], float]] = {
     "population": case_population,
     "her-fetch": case_her_fetch,
     "population-ddpg": case_population_ddpg,
+    "population-ddpg-device": case_population_ddpg_device,
     "bootstrapped-chain": case_bootstrapped_chain,
     "population-bootstrapped": case_population_bootstrapped,
 }
@@ -1039,6 +1078,7 @@ CASE_DEFAULTS: dict[str, dict[str, int]] = {
     "population": {"steps": 10_000, "warmup": 1200},
     "her-fetch": {"steps": 3000, "warmup": 600},
     "population-ddpg": {"steps": 4000, "warmup": 1200},
+    "population-ddpg-device": {"steps": 3000, "warmup": 1200},
     "bootstrapped-chain": {"steps": 10_000, "warmup": 1200},
     "population-bootstrapped": {"steps": 5000, "warmup": 1200},
 }
@@ -1060,6 +1100,12 @@ def main(argv: list[str] | None = None) -> None:
         type=int,
         default=1,
         help="rounds the informational variants run in (default 1, to keep the run short)",
+    )
+    parser.add_argument(
+        "--device", default=None, help="population-ddpg-device: where the population runs (default cuda)"
+    )
+    parser.add_argument(
+        "--size", type=int, default=None, help="population-ddpg-device: its members (default 32)"
     )
     args = parser.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # envs/, storage/ from a checkout

@@ -344,3 +344,56 @@ def test_device_refusals_are_one_line(tmp_path: Path) -> None:
     with pytest.raises(UsageError, match="trains ddpg populations"):
         check_population_device(chain, torch.device("cuda"))
     check_population_device(chain, None)  # on the CPU: as ever
+
+
+needs_gpu = pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs a GPU (torch.cuda.is_available())"
+)
+
+
+@needs_gpu
+@pytest.mark.parametrize(
+    ("env", "explorers"),
+    [("SparseMountainCar-v0", ["param", "gaussian", "ou"]), ("HalfCheetah-v5", ["gaussian", "param"])],
+)
+def test_on_a_gpu_members_match_their_single_runs_to_float_tolerance(
+    db: Database, env: str, explorers: list[str]
+) -> None:
+    """Issue #13: on a GPU, for the first hundred updates (learning from step 200 of 300), each
+    member's four networks are its single (CPU) run's to float tolerance; beyond that a run may
+    part from its single run (a ReLU's kink turns a last bit into another path)."""
+    configs = [ddpg_config(explorer, env, seed, 300) for seed, explorer in enumerate(explorers)]
+    singles = single_runs(db, configs)
+    population = Population(configs, db, device=torch.device("cuda"))
+    assert [r.status for r in population.run()] == ["finished"] * len(configs)
+    for single, member in zip(singles, population.members, strict=True):
+        assert member.agent.gradient_steps == single.agent.gradient_steps == 101
+        for name in ("actor", "critic", "target_actor", "target_critic"):
+            mine, theirs = member.agent._flat[name], single.agent._flat[name]
+            gap = (mine - theirs).abs().max().item()
+            torch.testing.assert_close(mine, theirs, rtol=1e-3, atol=1e-4, msg=f"{name}: {gap}")
+
+
+@needs_gpu
+def test_on_a_gpu_a_sweep_of_populations_stores_ordinary_runs(tmp_path: Path) -> None:
+    """`pnoise sweep --population 4 --device cuda`: four finished runs, each with the device of its
+    population in its provenance, and a second sweep skips them all."""
+    from typer.testing import CliRunner
+
+    from pnoise_cli.cli.app import app
+
+    db = tmp_path / "gpu.db"
+    args = ["sweep", "--agent", "ddpg", "--explore", "gaussian,param", "--env", "SparseMountainCar-v0"]
+    args += ["--seeds", "2", "--steps", "400", "--set", "agent.learning_starts_steps=150"]
+    args += ["--population", "4", "--device", "cuda", "--db", str(db)]
+    result = CliRunner().invoke(app, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    assert result.output.count(" finished: ddpg+") == 4, result.output
+    from storage.db import open_database
+
+    with open_database(str(db)) as database, database.session() as session:
+        rows = session.scalars(select(Run)).all()
+        assert len(rows) == 4
+        assert all(row.package_versions["population"]["device"].startswith("cuda") for row in rows)
+    again = CliRunner().invoke(app, args, catch_exceptions=False)
+    assert "4 cells, 4 already finished, 0 to run" in again.output
