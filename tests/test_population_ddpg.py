@@ -8,9 +8,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import torch
 from sqlalchemy import select
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_flatten
 
 from pnoise_cli.agents import batched
 from pnoise_cli.registry import resolve_config
@@ -283,19 +286,79 @@ def test_a_population_mirrored_on_a_device_keeps_each_member_its_single_run(db: 
         assert row is not None and row.package_versions["population"]["device"] == "cpu"
 
 
-def test_off_the_cpu_every_call_is_batched_unchecked() -> None:
+def test_off_the_cpu_every_call_is_batched_unchecked(monkeypatch: pytest.MonkeyPatch) -> None:
     """On a GPU no call is a member's single run's (that is a CPU run), so nothing is checked:
-    the batched form runs from the first call, the per-member calls never."""
-    ran = {"batched": 0, "reference": 0}
+    the batched form runs from the first call, no per-member call, no verdict. Tensors on the
+    meta device (shapes without values) stand for a GPU's here."""
 
-    def count(name: str) -> torch.Tensor:
-        ran[name] += 1
-        return torch.zeros(1)
+    def refuse(*_: object) -> None:
+        raise AssertionError("a per-member check off the CPU")
 
-    kind = ("test-off-cpu", id(ran))
-    for _ in range(batched.CHECKS + 2):
-        batched.exact_or_reference(kind, lambda: count("batched"), lambda: count("reference"), on_cpu=False)
-    assert ran == {"batched": batched.CHECKS + 2, "reference": 0}
+    monkeypatch.setattr(batched, "exact_or_reference", refuse)
+    x, w, b = (torch.empty(*shape, device="meta") for shape in [(3, 5, 4), (3, 2, 4), (3, 2)])
+    gain, shift = torch.empty(3, 2, device="meta"), torch.empty(3, 2, device="meta")
+    assert batched.linear(x, w, b).shape == (3, 5, 2)
+    assert batched.mm(x, x.transpose(1, 2), b_is_parameter=False).shape == (3, 5, 5)
+    assert batched.column_sums(x).shape == (3, 4)
+    y = torch.empty(3, 5, 2, device="meta")
+    out, mean, rstd = batched.layer_norm(y, gain, shift, 1e-5)
+    assert out.shape == (3, 5, 2) and mean.shape == rstd.shape == (3, 5, 1)
+    d_z, d_gain, d_shift = batched.layer_norm_backward(y, y, mean, rstd, gain, shift, True)
+    assert d_z.shape == (3, 5, 2) and d_gain is not None and d_gain.shape == (3, 2)
+    assert d_shift is not None and d_shift.shape == (3, 2)
+
+
+class TensorsOffTheDevice(TorchDispatchMode):
+    """Records every tensor call that reads tensors of more than one device (a transfer apart):
+    on a GPU such a call fails, or moves data each time it runs."""
+
+    TRANSFERS = (torch.ops.aten.copy_.default, torch.ops.aten._to_copy.default)
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.mixed: list[tuple[str, set[str]]] = []
+
+    def __torch_dispatch__(self, func: Any, types: Any, args: Any = (), kwargs: Any = None) -> Any:
+        tensors = [t for t in tree_flatten((args, kwargs or {}))[0] if isinstance(t, torch.Tensor)]
+        devices = {t.device.type for t in tensors if t.dim() > 0}  # 0-d CPU scalars are allowed
+        if len(devices) > 1 and func not in self.TRANSFERS:
+            self.mixed.append((str(func), devices))
+        return func(*args, **(kwargs or {}))
+
+
+def test_a_population_on_a_device_computes_there(db: Database) -> None:
+    """The batched update (every member, then a subset) and the acting forward of a population
+    placed on another device read no CPU tensor but by a copy: run on the meta device (shapes
+    without values), where a CPU tensor in a call fails or is recorded, as on a GPU it would fail
+    (or move data at every call)."""
+    from pnoise_cli.training.population import MemberTrainer, create_member_store, population_record
+
+    configs = [
+        ddpg_config(e, "HalfCheetah-v5", seed, 1000) for seed, e in enumerate(["param", "gaussian", "ou"])
+    ]
+    trainers = []
+    for i, config in enumerate(configs):
+        store = create_member_store(db, config, tag=None, population=population_record(configs, i, None))
+        trainers.append(MemberTrainer(config, db, store, i))
+    for m in trainers:
+        m.begin()
+        for _ in range(300):
+            m.action = m.env.action_space.sample()
+            m.step_env()
+    learner = DDPGLearner([m.member for m in trainers], [m.policy for m in trainers], torch.device("meta"))
+    ddpg = learner.ddpg
+    assert ddpg.flat["critic"].is_meta and ddpg.mean.is_meta and ddpg.step_counts["actor"].is_meta
+    observations = np.stack([m.obs[0] for m in trainers])
+    with TensorsOffTheDevice() as watch:
+        for learners in ([0, 1, 2], [0, 2]):
+            for i in learners:
+                trainers[i].member.pending = [trainers[i].member.replay.sample_indices(64)]
+            ddpg.update(learners)
+        assert ddpg.placed_actions(ddpg.actors["actor"], observations).shape == (3, 6)
+        assert learner.acting.perturbed is not None
+        assert ddpg.placed_actions(learner.acting.perturbed, observations).is_meta
+    assert watch.mixed == []
+    assert [m.member.gradient_steps for m in trainers] == [2, 1, 2]
 
 
 @pytest.mark.parametrize(("members", "rows", "width"), [(4, 32, 64), (8, 128, 64), (3, 5, 17)])

@@ -121,10 +121,7 @@ def kind_of(name: str, *tensors: torch.Tensor) -> tuple[object, ...]:
 
 
 def exact_or_reference(
-    kind: tuple[object, ...],
-    batched: Callable[[], Result],
-    reference: Callable[[], Result],
-    on_cpu: bool = True,
+    kind: tuple[object, ...], batched: Callable[[], Result], reference: Callable[[], Result]
 ) -> Result:
     """``reference()`` (the per-member calls, stacked), or ``batched()`` where the first
     ``CHECKS`` calls of this ``kind`` found it equal to ``reference()`` every time and faster:
@@ -132,11 +129,9 @@ def exact_or_reference(
     always the faster: at K = 8, batch 128 and 64 units, its LayerNorm took as long as eight
     calls until it normalized through the kernel's vectorized path, ``networks.normalized``).
 
-    Not ``on_cpu`` (a population on a GPU) the batched call, unchecked: a member's single run is
-    a CPU run, whose bits no GPU call reproduces, so there members agree with their single runs
-    to floating-point tolerance only."""
-    if not on_cpu:
-        return batched()
+    Off the CPU (a population on a GPU) the calls below run their batched form without this: a
+    member's single run is a CPU run, whose bits no GPU call reproduces, so there members agree
+    with their single runs to floating-point tolerance only (and the kind is not even made)."""
     verdict = _VERDICTS.get(kind)
     if verdict is None:
         verdict = _VERDICTS[kind] = Verdict()
@@ -167,16 +162,21 @@ def _equal(a: torch.Tensor | tuple[torch.Tensor, ...], b: torch.Tensor | tuple[t
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """Per member ``F.linear(x[k], weight[k], bias[k])``: x (K, B, in), weight (K, out, in),
     bias (K, out) -> (K, B, out)."""
+
+    def batched() -> torch.Tensor:
+        return torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+
+    if not x.is_cpu:
+        return batched()
     return exact_or_reference(
         kind_of("linear", x, weight, bias),
-        lambda: torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2)),
+        batched,
         lambda: torch.stack(
             [
                 F.linear(a, w, b)
                 for a, w, b in zip(member_slices(x), weight.unbind(0), bias.unbind(0), strict=True)
             ]
         ),
-        x.is_cpu,
     )
 
 
@@ -188,21 +188,23 @@ def mm(a: torch.Tensor, b: torch.Tensor, *, b_is_parameter: bool) -> torch.Tenso
     def second(y: torch.Tensor) -> tuple[torch.Tensor, ...]:
         return y.unbind(0) if b_is_parameter else member_slices(y)
 
+    if not a.is_cpu:
+        return torch.bmm(a, b)
     return exact_or_reference(
         kind_of("mm", a, b),
         lambda: torch.bmm(a, b),
         lambda: torch.stack([torch.mm(x, y) for x, y in zip(member_slices(a), second(b), strict=True)]),
-        a.is_cpu,
     )
 
 
 def column_sums(a: torch.Tensor) -> torch.Tensor:
     """Per member ``torch.sum(a[k], 0)`` (a bias gradient): (K, B, n) -> (K, n)."""
+    if not a.is_cpu:
+        return a.sum(dim=1)
     return exact_or_reference(
         kind_of("sum", a),
         lambda: a.sum(dim=1),
         lambda: torch.stack([torch.sum(x, 0) for x in member_slices(a)]),
-        a.is_cpu,
     )
 
 
@@ -224,7 +226,9 @@ def layer_norm(
         ]
         return tuple(torch.stack([p[i] for p in parts]) for i in range(3))
 
-    return exact_or_reference(kind_of("layer_norm", z, gain, shift), batched, reference, z.is_cpu)
+    if not z.is_cpu:
+        return batched()
+    return exact_or_reference(kind_of("layer_norm", z, gain, shift), batched, reference)
 
 
 def layer_norm_backward(

@@ -431,9 +431,14 @@ class PopulationDDPG:
     def actions(self, net: ActorNet, obs: np.ndarray) -> np.ndarray:
         """pi(s) of each member's actor in ``net`` on its observation: (K, act_dim) float32, what
         ``DDPGAgent.act_with`` returns for each."""
+        return self.placed_actions(net, obs).cpu().numpy()
+
+    @torch.no_grad()
+    def placed_actions(self, net: ActorNet, obs: np.ndarray) -> torch.Tensor:
+        """``actions`` where the population computes them (on its device)."""
         self.refresh_normalizers()
         obs_t = torch.from_numpy(np.asarray(obs, dtype=np.float32)).reshape(len(self.members), 1, -1)
-        return net.forward(self.normalize(obs_t.to(self.device)))[0][:, 0].cpu().numpy()
+        return net.forward(self.normalize(obs_t.to(self.device)))[0][:, 0]
 
     # -- learning ---------------------------------------------------------------------------
 
