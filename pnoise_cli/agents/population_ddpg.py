@@ -38,6 +38,7 @@ from pnoise_cli.agents.ddpg import DDPGAgent
 from pnoise_cli.agents.flat import FlatAdam, bind_keeping_values, count_steps
 from pnoise_cli.agents.networks import Dense
 from pnoise_cli.agents.normalizer import float32_statistics
+from pnoise_cli.agents.placement import Placement
 from pnoise_cli.agents.population_dqn import PopulationReplay, Slot
 
 _relu_backward = torch.ops.aten.threshold_backward
@@ -244,14 +245,13 @@ class CriticNet:
 class PopulationDDPG:
     """The K members' four networks, gradients and Adam states as (K, P) tensors.
 
-    ``device`` None: the tensors are the members' own (every member's parameters a view of its
-    row, on the CPU), and each member's arithmetic is its single run's. A device (a GPU): the
-    batched computation runs on copies there, every call batched (``batched.on_cpu``), and the
-    members' rows (``host``) are brought up to date where a member's own code reads them:
-    ``to_host`` before its checkpoints, ``pull_actor`` after each update where parameter noise
-    reads the actor (its perturbation and distance, eq. 4.4 and 4.8), ``push_acting`` after its
-    perturbed copies changed. The CPU as ``device`` runs that same path on the CPU, where each
-    member is still its single run bit for bit: what the tests check the bookkeeping with."""
+    ``device`` None: the tensors are the members' own rows (on the CPU), and each member's
+    arithmetic is its single run's. A device (a GPU): the batched computation runs on copies
+    there (``placement.Placement``), every call batched (``agents/batched.py``), and the members'
+    rows are brought up to date where a member's own code reads them: ``to_host`` before its
+    checkpoints, ``pull_actor`` after each update where parameter noise reads the actor (its
+    perturbation and distance, eq. 4.4 and 4.8); the learner copies the perturbed acting rows up
+    after episodes start (``DDPGLearner``)."""
 
     def __init__(self, members: list[MemberDDPG], device: torch.device | None = None) -> None:
         assert members, "a population has members"
@@ -259,8 +259,8 @@ class PopulationDDPG:
         first = members[0]
         self.config = c = first.config
         self.act_dim = first.act_dim
-        self.device = torch.device("cpu") if device is None else device
-        self.mirrored = device is not None
+        self.placement = placement = Placement(device)
+        self.device = placement.device
         actor_base, critic_base = first._flat["actor"], first._flat["critic"]
         w_pi, b_pi = first.actor.body.output_tensors
         self.actor_layout = ActorLayout(
@@ -311,15 +311,11 @@ class PopulationDDPG:
                     host_steps[name][i],
                 )
             m._bind()
-        #: (host tensor, its place on the device) of everything the update changes; one
-        #: tensor where not mirrored.
-        self.host_pairs: list[tuple[torch.Tensor, torch.Tensor]] = []
-        self.flat = {name: self.placed(t) for name, t in host.items()}
-        self.grad = {name: self.placed(t) for name, t in host_grad.items()}
-        moments = {name: (self.placed(a), self.placed(b)) for name, (a, b) in host_moments.items()}
-        self.step_counts = {name: self.placed(t) for name, t in host_steps.items()}
+        self.flat = {name: placement.placed(t) for name, t in host.items()}
+        self.grad = {name: placement.placed(t) for name, t in host_grad.items()}
+        moments = {name: (placement.placed(a), placement.placed(b)) for name, (a, b) in host_moments.items()}
+        self.step_counts = {name: placement.placed(t) for name, t in host_steps.items()}
         self.host_actor = host["actor"]
-        self.host_fresh = True  # the members' rows hold the latest values
         self.replay = PopulationReplay(members)  # type: ignore[arg-type]
         self.target_range = first.target_range
         self.mean = torch.zeros(len(members), 1, first.normalizer.mean.shape[0], device=self.device)
@@ -345,39 +341,20 @@ class PopulationDDPG:
             for name in self.adams
         }
 
-    def placed(self, host: torch.Tensor, pulled: bool = True) -> torch.Tensor:
-        """``host`` itself where not mirrored, else its copy on the device (on the CPU in rows of
-        the same alignment); ``pulled``: one that the update changes, which ``to_host`` copies
-        back."""
-        if not self.mirrored:
-            return host
-        if self.device.type != "cpu":
-            copy = host.to(self.device, copy=True)
-        elif host.dim() == 2:
-            copy = batched.aligned_empty(host.shape[0], host.shape[1], host.dtype).copy_(host)
-        else:
-            copy = host.clone()
-        if pulled:
-            self.host_pairs.append((host, copy))
-        return copy
+    @property
+    def mirrored(self) -> bool:
+        return self.placement.mirrored
 
     def to_host(self) -> None:
-        """The members' rows brought up to date with the device's (no-op where they are the
-        same tensors, or already are)."""
-        if self.host_fresh:
-            return
-        for host, placed in self.host_pairs:
-            host.copy_(placed)
-        self.host_fresh = True
+        """The members' rows brought up to date (``Placement.to_host``)."""
+        self.placement.to_host()
 
     def pull_actor(self) -> None:
         """The members' actors alone brought up to date (what parameter noise reads each step)."""
-        if self.mirrored and not self.host_fresh:
-            self.host_actor.copy_(self.flat["actor"])
+        self.placement.pull(self.host_actor, self.flat["actor"])
 
     def index(self, positions: list[int]) -> torch.Tensor:
-        """``positions`` as an index tensor on the device."""
-        return torch.tensor(positions, device=self.device)
+        return self.placement.index(positions)
 
     # -- normalization ----------------------------------------------------------------------
 
@@ -452,7 +429,7 @@ class PopulationDDPG:
         self.refresh_normalizers()
         steps = len(self.members[learners[0]].pending)
         assert all(len(self.members[i].pending) == steps for i in learners), "one schedule"
-        self.host_fresh = False
+        self.placement.changed()
         rows = None if len(learners) == len(self.members) else self.index(learners)
         reported: dict[int, dict[str, float]] = {}
         per_update = c.target_update == "update"

@@ -241,7 +241,7 @@ class DDPGLearner:
         # perturbs them, eq. 4.4); where the population is mirrored on a device, the forward
         # reads their copy there, brought up to date after episodes start (``push_acting``).
         self.host_acting = batched.aligned_empty(*self.ddpg.host_actor.shape).zero_()
-        self.device_acting = self.ddpg.placed(self.host_acting, pulled=False)
+        self.device_acting = self.ddpg.placement.placed(self.host_acting, pulled=False)
         self.acting = bind_acting(
             policies,
             members,
