@@ -304,12 +304,27 @@ def case_dqn_chain(args: argparse.Namespace) -> float:
 POPULATION_SIZE = 16
 
 
-def pnoise_dqn_chain_population(n: int, size: int, db_dir: Path) -> Callable[[int, int], tuple[int, float]]:
+def pnoise_dqn_chain_population(
+    n: int, size: int, db_dir: Path, device: str | None = None
+) -> Callable[[int, int], tuple[int, float]]:
     """``size`` DQN eps-greedy runs of ``pnoise_dqn_chain``'s settings (seeds seed .. seed + size
-    - 1) trained as one population (pnoise_cli/training/population.py)."""
+    - 1) trained as one population (pnoise_cli/training/population.py), on ``device``."""
     return population_runner(
-        pnoise_dqn_chain(n, "eps-greedy", False, db_dir, configs_only=True), size, db_dir
+        pnoise_dqn_chain(n, "eps-greedy", False, db_dir, configs_only=True), size, db_dir, device
     )
+
+
+def population_device(args: argparse.Namespace) -> str | None:
+    """``--device`` of the population cases: None (the members' own CPU rows) unless given; one
+    line and exit where torch sees no GPU for cuda."""
+    device = args.device
+    if device is not None and device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit(f"--device {device}: torch.cuda.is_available() is False here")
+    return device
+
+
+def on(device: str | None) -> str:
+    return "" if device is None else f" on {device}"
 
 
 @dataclass
@@ -401,14 +416,15 @@ def run_population_case(
 def case_population(args: argparse.Namespace) -> float:
     """Chain DQN eps-greedy, n = 50: a population of 16 against one pnoise run and SB3 (#13)."""
     torch.set_num_threads(1)
-    n = args.n
+    n, device = args.n, population_device(args)
+    size = args.size or POPULATION_SIZE
     with tempfile.TemporaryDirectory(prefix="pnoise-bench-") as tmp:
         return run_population_case(
             args,
-            f"population dqn-chain n={n}, K={POPULATION_SIZE}, {args.steps} steps per member",
+            f"population dqn-chain n={n}, K={size}{on(device)}, {args.steps} steps per member",
             Variant(
-                f"pnoise dqn eps-greedy, population of {POPULATION_SIZE} (all members)",
-                pnoise_dqn_chain_population(n, POPULATION_SIZE, Path(tmp)),
+                f"pnoise dqn eps-greedy, population of {size}{on(device)} (all members)",
+                pnoise_dqn_chain_population(n, size, Path(tmp), device),
                 "pnoise",
             ),
             Variant(
@@ -778,49 +794,22 @@ def pnoise_ddpg_population(
 
 
 def case_population_ddpg(args: argparse.Namespace) -> float:
-    """DDPG + Gaussian noise on HalfCheetah: a population of 8 against one pnoise run and SB3 (#13)."""
+    """DDPG + Gaussian noise on HalfCheetah: a population of 8 against one pnoise run and SB3 (#13);
+    with ``--device cuda --size 32``, issue #13's GPU target (10x one run)."""
     torch.set_num_threads(1)
+    device = population_device(args)
+    size = args.size or DDPG_POPULATION_SIZE
     with tempfile.TemporaryDirectory(prefix="pnoise-bench-") as tmp:
         return run_population_case(
             args,
-            f"population ddpg-halfcheetah, K={DDPG_POPULATION_SIZE}, {args.steps} steps per member",
+            f"population ddpg-halfcheetah, K={size}{on(device)}, {args.steps} steps per member",
             Variant(
-                f"pnoise ddpg gaussian, population of {DDPG_POPULATION_SIZE} (all members)",
-                pnoise_ddpg_population(DDPG_POPULATION_SIZE, Path(tmp)),
+                f"pnoise ddpg gaussian, population of {size}{on(device)} (all members)",
+                pnoise_ddpg_population(size, Path(tmp), device),
                 "pnoise",
             ),
             Variant("pnoise ddpg gaussian, one run", pnoise_ddpg(Path(tmp)), "info"),
             Variant("sb3 ddpg, same nets + obs norm + L2", sb3_ddpg(matched=True), "sb3"),
-        )
-
-
-#: Issue #13's GPU target: 32 DDPG members on one GPU, >= 10x one (CPU) pnoise run.
-DDPG_DEVICE_POPULATION_SIZE = 32
-
-
-def case_population_ddpg_device(args: argparse.Namespace) -> float:
-    """DDPG + Gaussian noise on HalfCheetah: a population of ``--size`` (default 32) whose batched
-    computation runs on ``--device`` (default cuda), against one pnoise run and SB3 on the CPU (#13).
-    ``--device cpu`` runs the same path on the CPU (the members' rows mirrored): what the
-    bookkeeping costs there."""
-    torch.set_num_threads(1)
-    device = args.device or "cuda"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise SystemExit(f"--device {device}: torch.cuda.is_available() is False here")
-    size = args.size or DDPG_DEVICE_POPULATION_SIZE
-    with tempfile.TemporaryDirectory(prefix="pnoise-bench-") as tmp:
-        return run_population_case(
-            args,
-            f"population ddpg-halfcheetah on {device}, K={size}, {args.steps} steps per member",
-            Variant(
-                f"pnoise ddpg gaussian, population of {size} on {device} (all members)",
-                pnoise_ddpg_population(size, Path(tmp), device),
-                "pnoise",
-            ),
-            Variant("pnoise ddpg gaussian, one run (cpu)", pnoise_ddpg(Path(tmp)), "info"),
-            Variant(
-                "sb3 ddpg, same nets + obs norm + L2 (cpu)", sb3_ddpg(matched=True), "sb3", max_repeats=1
-            ),
         )
 
 
@@ -1066,7 +1055,6 @@ CASES: dict[str, Callable[[argparse.Namespace], float]] = {
     "population": case_population,
     "her-fetch": case_her_fetch,
     "population-ddpg": case_population_ddpg,
-    "population-ddpg-device": case_population_ddpg_device,
     "bootstrapped-chain": case_bootstrapped_chain,
     "population-bootstrapped": case_population_bootstrapped,
 }
@@ -1078,7 +1066,6 @@ CASE_DEFAULTS: dict[str, dict[str, int]] = {
     "population": {"steps": 10_000, "warmup": 1200},
     "her-fetch": {"steps": 3000, "warmup": 600},
     "population-ddpg": {"steps": 4000, "warmup": 1200},
-    "population-ddpg-device": {"steps": 3000, "warmup": 1200},
     "bootstrapped-chain": {"steps": 10_000, "warmup": 1200},
     "population-bootstrapped": {"steps": 5000, "warmup": 1200},
 }
@@ -1102,10 +1089,13 @@ def main(argv: list[str] | None = None) -> None:
         help="rounds the informational variants run in (default 1, to keep the run short)",
     )
     parser.add_argument(
-        "--device", default=None, help="population-ddpg-device: where the population runs (default cuda)"
+        "--device",
+        default=None,
+        help="population cases: where the population's batched computation runs (cuda, cuda:N, cpu;"
+        " default: on the members' own CPU rows); the single run and SB3 stay on the CPU",
     )
     parser.add_argument(
-        "--size", type=int, default=None, help="population-ddpg-device: its members (default 32)"
+        "--size", type=int, default=None, help="population cases: its members (default 16 DQN, 8 DDPG)"
     )
     args = parser.parse_args(argv)
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # envs/, storage/ from a checkout

@@ -18,7 +18,7 @@ from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.errors import UsageError
 from pnoise_cli.registry import resolve_config
 from pnoise_cli.training.loop import Trainer
-from pnoise_cli.training.population import Population, check_population
+from pnoise_cli.training.population import Population, check_population, observation_rows
 from storage.db import Database
 from storage.models import Episode, Metric, Run
 from tests.conftest import chain_config
@@ -378,3 +378,86 @@ def test_batched_layer_norm_backward_is_the_per_member_kernel_bit_for_bit() -> N
             batched = batched_layer_norm_backward(grad, z, mean, rstd, gain, lanes)
             for expected, got in zip(reference, batched, strict=True):
                 assert torch.equal(expected, got)
+
+
+def test_a_dqn_population_mirrored_on_a_device_keeps_each_member_its_single_run(db: Database) -> None:
+    """On a device (``agents/placement.py``) the batched tensors are copies and the members'
+    rows are brought up to date where their code reads them; with the CPU as that device every
+    call is still the single run's, so a missed copy shows as a member that is not its single
+    run. Eight members on four chain lengths (first linear per width, the batched LayerNorm
+    backward from 8 learners), parameter noise and eps-greedy, budgets of 12 to 19 episodes (the
+    learner is rebuilt as members stop: from the members' rows, brought up to date first)."""
+    from pnoise_cli.training.population_learners import DQNLearner
+
+    lengths = (8, 12, 10, 15)
+    configs = [
+        chain_config("param" if i % 2 else "eps-greedy", n=lengths[i % 4], seed=i, episodes=12 + i)
+        for i in range(8)
+    ]
+    singles = single_runs(db, configs)
+    population = Population(configs, db, device=torch.device("cpu"))
+    learner = population.learner
+    assert isinstance(learner, DQNLearner) and learner.q.placement.mirrored
+    assert learner.q.params.data_ptr() != population.members[0].agent._flat["q_net"].data_ptr()
+    results = population.run()
+    assert [r.train_episodes for r in results] == [12 + i for i in range(8)]
+    for single, member in zip(singles, population.members, strict=True):
+        assert single.agent.gradient_steps == member.agent.gradient_steps > 100
+        for name in ("q_net", "target_net"):
+            assert torch.equal(single.agent._flat[name], member.agent._flat[name])
+        adam, theirs = member.agent.optimizer, single.agent.optimizer
+        assert torch.equal(adam.exp_avg_sq, theirs.exp_avg_sq) and adam.step_count == theirs.step_count
+        assert episode_rows(db, single.run_id) == episode_rows(db, member.run_id)
+        assert loss_rows(db, single.run_id) == loss_rows(db, member.run_id)
+    assert len(population.active) == 1  # rebuilt as members stopped
+
+
+def test_a_dqn_population_on_a_device_computes_there(db: Database) -> None:
+    """The DQN update (every member, then a subset; chains of two lengths) and the acting
+    forward of a population on another device read no CPU tensor but by a copy: on the meta
+    device, under the dispatch mode of the DDPG test."""
+    from pnoise_cli.agents.population_dqn import batched_forward
+    from tests.test_population_ddpg import TensorsOffTheDevice
+
+    configs = [
+        chain_config(e, n=n, seed=i, episodes=50)
+        for i, (e, n) in enumerate([("param", 8), ("eps-greedy", 8), ("param", 11)])
+    ]
+    population = Population(configs, db, device=torch.device("meta"))
+    q = population.learner.q
+    assert q.params.is_meta and q.step_counts.is_meta and q.gammas.is_meta
+    rng = np.random.default_rng(0)
+    for m in population.members:
+        m.begin()
+        for _ in range(100):
+            m.action = int(rng.integers(2))
+            m.step_env()
+    with TensorsOffTheDevice() as watch:
+        for learners in ([0, 1, 2], [0, 2]):
+            for i in learners:
+                member = population.members[i].member
+                member.pending = member.replay.sample_indices(member.config.batch_size)
+                member.pending_target = True
+            q.update(learners)
+        obs = torch.from_numpy(observation_rows([m.obs[0] for m in population.members])).to("meta")
+        assert batched_forward(q.q_net, obs.unsqueeze(1)).shape == (3, 1, 2)
+        perturbed = population.learner.acting.perturbed
+        assert perturbed is not None and batched_forward(perturbed, obs.unsqueeze(1)).is_meta
+    assert watch.mixed == []
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU (torch.cuda.is_available())")
+@pytest.mark.parametrize("explorer", ["eps-greedy", "param"])
+def test_on_a_gpu_dqn_members_match_their_single_runs_to_float_tolerance(db: Database, explorer: str) -> None:
+    """Issue #13: on a GPU, after about a hundred updates (10 episodes of 19 steps, learning from
+    episode 5), each member's Q-network and target are its single (CPU) run's to float tolerance."""
+    configs = [chain_config(explorer, seed=seed, episodes=10) for seed in range(3)]
+    singles = single_runs(db, configs)
+    population = Population(configs, db, device=torch.device("cuda"))
+    assert [r.status for r in population.run()] == ["finished"] * 3
+    for single, member in zip(singles, population.members, strict=True):
+        assert member.agent.gradient_steps == single.agent.gradient_steps > 80
+        for name in ("q_net", "target_net"):
+            mine, theirs = member.agent._flat[name], single.agent._flat[name]
+            gap = (mine - theirs).abs().max().item()
+            torch.testing.assert_close(mine, theirs, rtol=1e-3, atol=1e-4, msg=f"{name}: {gap}")

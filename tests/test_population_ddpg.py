@@ -385,7 +385,7 @@ def test_the_folded_layer_norm_backward_is_the_per_member_kernels_up_to_rounding
 
 
 def test_device_refusals_are_one_line(tmp_path: Path) -> None:
-    """--device cuda where torch sees no GPU, and a DQN population on a device (not built):
+    """--device cuda where torch sees no GPU, and a Bootstrapped DQN population on a device (not built):
     one line each, exit 2, nothing stored."""
     from typer.testing import CliRunner
 
@@ -403,8 +403,8 @@ def test_device_refusals_are_one_line(tmp_path: Path) -> None:
         assert "--device cuda: torch.cuda.is_available() is False here" in refused.output
         assert len(refused.output.strip().splitlines()) == 1
         assert not db.exists() or stored_cells(str(db)) == []
-    chain = [resolve_config("dqn", "eps-greedy", "Chain-v0", {"n": 10}, seed, {}) for seed in (0, 1)]
-    with pytest.raises(UsageError, match="trains ddpg populations"):
+    chain = [resolve_config("bootstrapped-dqn", "none", "Chain-v0", {"n": 10}, seed, {}) for seed in (0, 1)]
+    with pytest.raises(UsageError, match="trains dqn and ddpg populations"):
         check_population_device(chain, torch.device("cuda"))
     check_population_device(chain, None)  # on the CPU: as ever
 

@@ -17,8 +17,6 @@ from collections.abc import Sequence
 
 import torch
 
-from pnoise_cli.agents import batched
-
 
 class Placement:
     """The device of a population's batched tensors and the pairs (member rows, their copy)."""
@@ -32,18 +30,17 @@ class Placement:
         self.fresh = True  # the members' rows hold the copies' values
 
     def placed(self, host: torch.Tensor, pulled: bool = True) -> torch.Tensor:
-        """``host`` itself where not mirrored, else its copy on the device (on the CPU a 2-d one
-        in rows of the same alignment, ``batched.aligned_empty``); ``pulled``: one that the
-        update changes, which ``to_host`` copies back (not a member's acting copy, which the
-        member writes)."""
+        """``host`` itself where not mirrored, else its copy on the device (on the CPU with the
+        same strides); ``pulled``: one that the update changes, which ``to_host`` copies back
+        (not a member's acting copy, which the member writes)."""
         if not self.mirrored:
             return host
         if self.device.type != "cpu":
             copy = host.to(self.device, copy=True)
-        elif host.dim() == 2:
-            copy = batched.aligned_empty(host.shape[0], host.shape[1], host.dtype).copy_(host)
         else:
-            copy = host.clone()
+            # The members' rows' own layout (their strides, so their alignment): the calls on the
+            # copy are the calls on the rows.
+            copy = torch.empty_strided(host.shape, host.stride(), dtype=host.dtype).copy_(host)
         if pulled:
             self.pairs.append((host, copy))
         return copy

@@ -43,6 +43,7 @@ from pnoise_cli.agents import batched
 from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.agents.flat import FlatAdam, bind_keeping_values, count_steps
 from pnoise_cli.agents.networks import normalized
+from pnoise_cli.agents.placement import Placement
 
 _layer_norm_backward = torch.ops.aten.native_layer_norm_backward
 _relu_backward = torch.ops.aten.threshold_backward
@@ -351,44 +352,59 @@ class PopulationRows:
     Q-network, its target, the gradient and Adam's two moments) as rows of (K, P) tensors laid
     out by ``layout`` (right-aligned, ``Layout``), every member's parameters views of its row;
     the replay; the update's schedule (the batches the learners sampled, then the target copies
-    due) and Adam over the learners' rows. ``gradient_step`` is the agent's own."""
+    due) and Adam over the learners' rows. ``gradient_step`` is the agent's own.
 
-    def __init__(self, members: Sequence[MemberDQN], layout: Layout) -> None:
+    ``device`` None: those tensors are the members' own rows (on the CPU), and each member's
+    arithmetic is its single run's. A device (a GPU; DQN only): the batched computation runs on
+    copies there (``placement.Placement``), every call batched, and the members' rows are brought
+    up to date where a member's own code reads them (``to_host`` before its checkpoints,
+    ``pull_params`` after each update where parameter noise reads the Q-network)."""
+
+    def __init__(
+        self, members: Sequence[MemberDQN], layout: Layout, device: torch.device | None = None
+    ) -> None:
         assert members, "a population has members"
         self.members = members
         self.rows = layout
+        self.placement = placement = Placement(device)
+        self.device = placement.device
         k = len(members)
         # Q-networks and targets in one (2K, P) tensor: with every member learning, the
         # forward on s (Q-network) and on s' (target) can be one batched pass.
         # Each member's buffers right-aligned in their rows (``Layout``); the rest stays zero.
-        self.both = torch.zeros(2 * k, layout.size)
-        self.params, self.target = self.both[:k], self.both[k:]
-        self.grad = torch.zeros_like(self.params)
-        self.exp_avg = torch.zeros_like(self.params)
-        self.exp_avg_sq = torch.zeros_like(self.params)
+        both = torch.zeros(2 * k, layout.size)
+        params, target = both[:k], both[k:]
+        grad, exp_avg, exp_avg_sq = (torch.zeros_like(params) for _ in range(3))
         # Adam's step counts as one (K,) tensor, each member's FlatAdam.step_count a 0-d view of
         # its element (``flat.count_steps``).
-        self.step_counts = torch.zeros(k)
-        self.gammas = torch.tensor([m.config.gamma for m in members], dtype=torch.float32)
+        step_counts = torch.zeros(k)
         self.huber = members[0].config.loss == "huber"
         for i, m in enumerate(members):
             adam = flat_adam(m)
-            layout.row(self.params, i).copy_(m._flat["q_net"])
-            layout.row(self.target, i).copy_(m._flat["target_net"])
-            layout.row(self.exp_avg, i).copy_(adam.exp_avg)
-            layout.row(self.exp_avg_sq, i).copy_(adam.exp_avg_sq)
-            m._flat = {"q_net": layout.row(self.params, i), "target_net": layout.row(self.target, i)}
-            m._grad = layout.row(self.grad, i)
+            layout.row(params, i).copy_(m._flat["q_net"])
+            layout.row(target, i).copy_(m._flat["target_net"])
+            layout.row(exp_avg, i).copy_(adam.exp_avg)
+            layout.row(exp_avg_sq, i).copy_(adam.exp_avg_sq)
+            m._flat = {"q_net": layout.row(params, i), "target_net": layout.row(target, i)}
+            m._grad = layout.row(grad, i)
             # The very views the agent holds, as in a single run (where the optimizer's param is
             # the agent's flat buffer): a resume checkpoint has the same sharing.
             adam.rebind(
                 m._flat["q_net"],
                 m._grad,
-                layout.row(self.exp_avg, i),
-                layout.row(self.exp_avg_sq, i),
-                self.step_counts[i],
+                layout.row(exp_avg, i),
+                layout.row(exp_avg_sq, i),
+                step_counts[i],
             )
             m._bind()
+        self.host_params = params
+        self.both = placement.placed(both)
+        self.params, self.target = self.both[:k], self.both[k:]
+        self.grad = placement.placed(grad)
+        self.exp_avg = placement.placed(exp_avg)
+        self.exp_avg_sq = placement.placed(exp_avg_sq)
+        self.step_counts = placement.placed(step_counts)
+        self.gammas = torch.tensor([m.config.gamma for m in members], dtype=torch.float32, device=self.device)
         self.replay = PopulationReplay(members)
         self._adam_groups: dict[tuple[int, ...], list[AdamGroup]] = {}
 
@@ -398,6 +414,7 @@ class PopulationRows:
         (``MemberDQN.pending``), then the hard target copies due; returns the learners' losses
         where one of them reports its loss (None otherwise)."""
         losses = None
+        self.placement.changed()
         if learners:
             indices = []
             loss_due = False
@@ -409,7 +426,8 @@ class PopulationRows:
                 member.pending = None
                 loss_due = loss_due or member.loss_due
             # The loss itself only where a learner reports it (its gradient does not need it).
-            losses = self.gradient_step(learners, self.replay.gather(learners, np.stack(indices)), loss_due)
+            batch = self.replay.gather(learners, np.stack(indices)).to(self.device)
+            losses = self.gradient_step(learners, batch, loss_due)
         for i, m in enumerate(self.members):
             if m.pending_target:
                 # "update the target network every 100 timesteps" (thesis 5.1.1)
@@ -462,15 +480,30 @@ class PopulationRows:
             lists: tuple[list[torch.Tensor], ...] = ([], [], [], [], [])
             for i in rows:
                 adam = flat_adam(self.members[i])
-                assert adam.step_count.data_ptr() == self.step_counts[i].data_ptr(), "counted here"
-                parts = adam.tensor_lists()
+                parts = self.adam_tensors(i, adam.sizes)
                 for field in range(4):
                     lists[field].extend(parts[field])
-                lists[4].extend([adam.step_count] * len(parts[0]))
+                lists[4].extend([self.step_counts[i]] * len(parts[0]))
             every = len(rows) == len(self.members)
             first = flat_adam(self.members[rows[0]])
-            groups.append((lr, lists, None if every else torch.tensor(rows), first.betas, first.eps))
+            index = None if every else self.placement.index(rows)
+            groups.append((lr, lists, index, first.betas, first.eps))
         return groups
+
+    def adam_tensors(self, i: int, sizes: list[int] | None) -> list[list[torch.Tensor]]:
+        """Member ``i``'s ``FlatAdam.tensor_lists`` in the batched tensors: its rows of the
+        Q-networks, gradients and moments, whole or split into its parameters (``sizes``);
+        without a device, the very views its optimizer holds."""
+        rows = [self.rows.row(t, i) for t in (self.params, self.grad, self.exp_avg, self.exp_avg_sq)]
+        return [[row] if sizes is None else list(row.split(sizes)) for row in rows]
+
+    def to_host(self) -> None:
+        """The members' rows brought up to date (``Placement.to_host``)."""
+        self.placement.to_host()
+
+    def pull_params(self) -> None:
+        """The members' Q-networks alone brought up to date (what parameter noise reads)."""
+        self.placement.pull(self.host_params, self.params)
 
 
 class PopulationQ(PopulationRows):
@@ -479,9 +512,9 @@ class PopulationQ(PopulationRows):
     #: False: the LayerNorm backward per member always (the reference the tests compare with).
     batched_layer_norm = True
 
-    def __init__(self, members: list[MemberDQN]) -> None:
+    def __init__(self, members: list[MemberDQN], device: torch.device | None = None) -> None:
         self.layout = layout = Layout.of(members)
-        super().__init__(members, layout)
+        super().__init__(members, layout, device)
         k = len(members)
         self.q_net = Net.of(layout, self.params)
         self.target_net = Net.of(layout, self.target)
@@ -522,7 +555,7 @@ class PopulationQ(PopulationRows):
             q_all, next_q = both[:s], both[s:].amax(dim=2)  # max's values, without indices
             hidden = hidden[:s]
         else:
-            rows = torch.tensor(learners)
+            rows = self.placement.index(learners)
             q_net = Net.of(self.layout, self.params.index_select(0, rows), learners)
             target_net = Net.of(self.layout, self.target.index_select(0, rows), learners)
             gammas = self.gammas.index_select(0, rows)
@@ -827,3 +860,15 @@ class Gathered:
     fields: tuple[torch.Tensor, ...]
     obs_pairs: torch.Tensor
     masks: torch.Tensor | None = None
+
+    def to(self, device: torch.device) -> Gathered:
+        """The batches on ``device`` (themselves where they are: on the CPU)."""
+        if device.type == "cpu":
+            return self
+        pairs = self.obs_pairs.to(device)
+        shape = self.fields[0].shape
+        _, actions, rewards, _, dones = (
+            f.to(device) if i in (1, 2, 4) else f for i, f in enumerate(self.fields)
+        )
+        masks = None if self.masks is None else self.masks.to(device)
+        return Gathered((pairs[0].view(shape), actions, rewards, pairs[1].view(shape), dones), pairs, masks)

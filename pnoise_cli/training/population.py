@@ -63,6 +63,8 @@ SHARED_AGENT_SETTINGS = ("hidden_sizes", "layer_norm", "batch_size", "buffer_siz
 #: (the bootstrap masks' probability may differ).
 SHARED_HEAD_SETTINGS = ("heads", "shared_layers")
 POPULATION_AGENTS = ("dqn", "bootstrapped-dqn", "ddpg")
+#: The agents whose populations can run on a device (``--device cuda``, ``agents/placement.py``).
+DEVICE_AGENTS = ("dqn", "ddpg")
 #: The families whose agent is the population's DQN or DDPG (Atari's DQN is the CNN agent, Fetch's
 #: DDPG the goal agent).
 POPULATION_FAMILIES = {"dqn": ("chain",), "bootstrapped-dqn": ("chain",), "ddpg": ("dense", "sparse")}
@@ -209,10 +211,10 @@ def population_record(
 
 def check_population_device(configs: Sequence[RunConfig], device: torch.device | None) -> None:
     """One line (UsageError) where the population cannot run on ``device`` (None: the CPU)."""
-    if device is not None and configs[0].agent_name != "ddpg":
+    if device is not None and configs[0].agent_name not in DEVICE_AGENTS:
         raise UsageError(
-            f"--device {device} trains ddpg populations (so far), not {configs[0].agent_name}: leave"
-            " --device out to train this population on the CPU"
+            f"--device {device} trains {' and '.join(DEVICE_AGENTS)} populations (so far), not"
+            f" {configs[0].agent_name}: leave --device out to train this population on the CPU"
         )
 
 
@@ -410,12 +412,13 @@ class Population:
         """Rebuild the learner for the ``running`` members only (each keeps its values, in the
         same order); the stopped ones take their tensors along as their own."""
         stopped = [m for m in self.active if m.result is not None]
+        self.learner.to_host()  # the rebuilt learner starts from the members' own rows
         for m in stopped:
             self.learner.detach(m.position, m.policy)
         for position, m in enumerate(running):
             m.position = position
         self.active = running
-        self.learner = learner_for([m.member for m in running], [m.policy for m in running])
+        self.learner = learner_for([m.member for m in running], [m.policy for m in running], self.device)
 
     def evaluate(self, members: list[MemberTrainer]) -> None:
         """The members' due evaluations (``Trainer.evaluation``) stepped side by side: at each

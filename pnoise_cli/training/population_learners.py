@@ -87,16 +87,14 @@ def learner_for(
     members: Sequence[Any], policies: Sequence[nn.Module], device: torch.device | None = None
 ) -> Learner:
     """The batched part of a population of ``members`` acting with ``policies`` (each its agent's
-    policy, or parameter noise's perturbed copy of it); ``device``: where DDPG's runs
-    (``PopulationDDPG``; None: in the members' own rows)."""
-    if device is not None:
-        assert isinstance(members[0], MemberDDPG), "populations run on a device for DDPG (so far)"
-        return DDPGLearner(list(members), policies, device)
+    policy, or parameter noise's perturbed copy of it); ``device``: where the batched
+    computation runs (``placement.Placement``; None: on the members' own rows)."""
     if isinstance(members[0], MemberBootstrapped):
+        assert device is None, "Bootstrapped DQN populations train on the CPU (so far)"
         return BootstrappedLearner(list(members), policies)
     if isinstance(members[0], MemberDQN):
-        return DQNLearner(list(members), policies)
-    return DDPGLearner(list(members), policies)
+        return DQNLearner(list(members), policies, device)
+    return DDPGLearner(list(members), policies, device)
 
 
 class Acting:
@@ -139,31 +137,52 @@ class DQNLearner:
     #: population slower than its single runs (measured at n = 20: 0.79x their CPU time).
     COMPACTS = True
 
-    def __init__(self, members: list[MemberDQN], policies: Sequence[nn.Module]) -> None:
-        self.q = PopulationQ(members)
-        rows = torch.zeros_like(self.q.params)
+    def __init__(
+        self, members: list[MemberDQN], policies: Sequence[nn.Module], device: torch.device | None = None
+    ) -> None:
+        self.q = PopulationQ(members, device)
+        # Parameter noise's perturbed copies are views of these rows; where the population is
+        # on a device, the forward reads their copy there, brought up to date after episodes
+        # start (the member perturbs its copy then, eq. 4.4).
+        self.host_acting = torch.zeros(self.q.host_params.shape)
+        self.device_acting = self.q.placement.placed(self.host_acting, pulled=False)
         self.acting = bind_acting(
-            policies, members, rows, self.q.bind_policy, lambda r: Net.of(self.q.layout, r), self.q.q_net
+            policies,
+            members,
+            self.host_acting,
+            self.q.bind_policy,
+            lambda _: Net.of(self.q.layout, self.device_acting),
+            self.q.q_net,
         )
+        self.acting_stale = self.q.placement.mirrored
 
     def actions(self, obs: np.ndarray) -> list[Any]:
-        obs_t = torch.from_numpy(obs)
+        if self.acting_stale:
+            self.device_acting.copy_(self.host_acting)
+            self.acting_stale = False
+        obs_t = torch.from_numpy(obs).to(self.q.device)
         return self.acting.pick(lambda net: self.q.greedy(net, obs_t))
 
     def greedy_actions(self, obs: np.ndarray) -> list[Any]:
-        return self.q.greedy(self.q.q_net, torch.from_numpy(obs))
+        return self.q.greedy(self.q.q_net, torch.from_numpy(obs).to(self.q.device))
 
     def detach(self, index: int, policy: nn.Module) -> None:
+        self.q.to_host()
         detach_dqn(self.q.members[index], policy, self.q.replay.fields)
 
     def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
-        return reported_losses(self.q.members, learners, self.q.update(learners))
+        losses = self.q.update(learners)
+        if self.acting.perturbed is not None:
+            # Parameter noise reads each Q-network after the update (its distance every T_adapt
+            # steps, eq. 4.9; its next perturbation, eq. 4.4).
+            self.q.pull_params()
+        return reported_losses(self.q.members, learners, losses)
 
     def to_host(self) -> None:
-        pass  # the members' buffers are the population's rows
+        self.q.to_host()
 
     def episodes_started(self) -> None:
-        pass  # the perturbed copies are views of the acting rows
+        self.acting_stale = self.q.placement.mirrored and self.acting.perturbed is not None
 
 
 def detach_dqn(member: MemberDQN, policy: nn.Module, replay_fields: Sequence[str]) -> None:
