@@ -439,7 +439,7 @@ class PopulationDDPG:
         actor_positions = [j for j, i in enumerate(learners) if self.members[i].actor_learns()]
         for g in range(steps):
             indices = np.stack([self.members[i].pending[g] for i in learners])
-            fields = tuple(f.to(self.device) for f in self.replay.gather(learners, indices).fields)
+            fields = self.replay.gather(learners, indices).to(self.device).fields
             due = []  # (position among the learners, member) of those reporting this step's loss
             for j, i in enumerate(learners):
                 member = self.members[i]

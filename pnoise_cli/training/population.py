@@ -28,6 +28,12 @@ closes every running member ``interrupted``. Each member takes the resume checkp
 run takes (every ``protocol.checkpoint_every_steps`` and when stopped), in the single run's
 format: its state is its single run's, so ``pnoise resume`` (or the next sweep) continues a
 stopped member as a single run, to the episodes the uninterrupted run stores.
+
+With a ``device`` (``--device cuda``: DQN and DDPG) the batched computation runs on copies of the
+members' rows there (``agents/placement.py``): the learner brings the rows up to date where a
+member's own code reads them (its checkpoints call ``Learner.to_host``; what parameter noise
+reads at every step, the learner copies itself), and members match their single runs to
+floating-point tolerance rather than bit for bit.
 """
 
 from __future__ import annotations

@@ -73,7 +73,8 @@ class Learner(Protocol):
 
     def detach(self, index: int, policy: nn.Module) -> None:
         """Member ``index`` (acting with ``policy``) leaves: what it holds of the batched tensors
-        becomes its own, as its single run's, so the population can be rebuilt without it."""
+        becomes its own, as its single run's, so the population can be rebuilt without it (after
+        ``to_host``)."""
 
     def to_host(self) -> None:
         """The members' own tensors up to date, before a member's own code reads all of them (its
@@ -167,7 +168,6 @@ class DQNLearner:
         return self.q.greedy(self.q.q_net, torch.from_numpy(obs).to(self.q.device))
 
     def detach(self, index: int, policy: nn.Module) -> None:
-        self.q.to_host()
         detach_dqn(self.q.members[index], policy, self.q.replay.fields)
 
     def update(self, learners: list[int]) -> dict[int, dict[str, float]]:
