@@ -11,26 +11,32 @@ import envs  # noqa: F401  (registers Chain-v0)
 from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
 from pnoise_cli.agents.population_bootstrapped import MemberBootstrapped, PopulationHeads
 from pnoise_cli.config.agents import DQNConfig
-from pnoise_cli.training.population import Population
+from pnoise_cli.training.population import Population, observation_rows
 from storage.db import Database
 from tests.conftest import chain_config
 from tests.test_population import chain_agent, episode_rows, loss_rows, single_runs
 
 
-@pytest.mark.parametrize(("members", "lengths"), [(3, (10,)), (8, (8, 12, 10, 15))])
+@pytest.mark.parametrize(
+    ("members", "lengths", "device"),
+    [(3, (10,), None), (8, (8, 12, 10, 15), None), (8, (8, 12, 10, 15), "cpu")],
+)
 def test_members_store_the_single_runs_episodes_and_parameters(
-    db: Database, members: int, lengths: tuple[int, ...]
+    db: Database, members: int, lengths: tuple[int, ...], device: str | None
 ) -> None:
     """Each member's Q-network, target, episodes (the head that acted, the evaluations' majority
     votes) and losses are its single run's; members of several chain lengths, with different
     budgets, so that they stop at different steps and the population is rebuilt without them;
-    from 8 members through the batched LayerNorm backward of the torso."""
+    from 8 members through the batched LayerNorm backward of the torso. With the CPU as a device
+    (``agents/placement.py``: the batched tensors copies of the members' rows, brought up to date
+    where a member's code reads them), still bit for bit."""
     configs = [
         chain_config("none", agent="bootstrapped-dqn", n=lengths[i % len(lengths)], seed=i, episodes=12 + i)
         for i in range(members)
     ]
     singles = single_runs(db, configs)
-    population = Population(configs, db)
+    population = Population(configs, db, device=None if device is None else torch.device(device))
+    assert population.learner.heads.placement.mirrored == (device is not None)  # type: ignore[attr-defined]
     results = population.run()
     assert [r.train_episodes for r in results] == [12 + i for i in range(members)]
     for single, member in zip(singles, population.members, strict=True):
@@ -103,3 +109,49 @@ def test_acting_and_the_majority_vote_are_the_single_runs_ties_included() -> Non
         values = population.head_values(torch.from_numpy(obs))
         ties += int((values.argmax(dim=2)[:, 0] != values.argmax(dim=2)[:, 1]).sum())
     assert ties > 100
+
+
+def test_a_bootstrapped_population_on_a_device_computes_there(db: Database) -> None:
+    """The update (every member, then a subset; chains of two lengths), the behaviour heads' and
+    the majority vote's forward of a population on another device read no CPU tensor but by a
+    copy: on the meta device, under the dispatch check of the DDPG test."""
+    from tests.test_population_ddpg import TensorsOffTheDevice
+
+    configs = [
+        chain_config("none", agent="bootstrapped-dqn", n=n, seed=i, episodes=50)
+        for i, n in enumerate([8, 8, 11])
+    ]
+    population = Population(configs, db, device=torch.device("meta"))
+    heads = population.learner.heads  # type: ignore[attr-defined]
+    assert heads.params.is_meta and heads.step_counts.is_meta
+    rng = np.random.default_rng(0)
+    for m in population.members:
+        m.begin()
+        for _ in range(100):
+            m.action = int(rng.integers(2))
+            m.step_env()
+    with TensorsOffTheDevice() as watch:
+        for learners in ([0, 1, 2], [0, 2]):
+            for i in learners:
+                member = population.members[i].member
+                member.pending = member.replay.sample_indices(member.config.batch_size)
+            heads.update(learners)
+        obs = torch.from_numpy(observation_rows([m.obs[0] for m in population.members])).to("meta")
+        assert heads.head_values(obs).shape == (3, 20, 2)
+    assert watch.mixed == []
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU (torch.cuda.is_available())")
+def test_on_a_gpu_bootstrapped_members_match_their_single_runs_to_float_tolerance(db: Database) -> None:
+    """Issue #13: on a GPU, after about a hundred updates, each member's network is its single
+    (CPU) run's to float tolerance."""
+    configs = [chain_config("none", agent="bootstrapped-dqn", seed=seed, episodes=10) for seed in range(3)]
+    singles = single_runs(db, configs)
+    population = Population(configs, db, device=torch.device("cuda"))
+    assert [r.status for r in population.run()] == ["finished"] * 3
+    for single, member in zip(singles, population.members, strict=True):
+        assert member.agent.gradient_steps == single.agent.gradient_steps > 80
+        for name in ("q_net", "target_net"):
+            mine, theirs = member.agent._flat[name], single.agent._flat[name]
+            gap = (mine - theirs).abs().max().item()
+            torch.testing.assert_close(mine, theirs, rtol=1e-3, atol=1e-4, msg=f"{name}: {gap}")

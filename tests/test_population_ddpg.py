@@ -384,29 +384,23 @@ def test_the_folded_layer_norm_backward_is_the_per_member_kernels_up_to_rounding
     assert torch.equal(d_z, folded[0]) and none is None and also_none is None
 
 
-def test_device_refusals_are_one_line(tmp_path: Path) -> None:
-    """--device cuda where torch sees no GPU, and a Bootstrapped DQN population on a device (not built):
-    one line each, exit 2, nothing stored."""
+def test_device_refusal_is_one_line(tmp_path: Path) -> None:
+    """--device cuda where torch sees no GPU: one line, exit 2, nothing stored."""
     from typer.testing import CliRunner
 
     from pnoise_cli.cli.app import app
-    from pnoise_cli.errors import UsageError
-    from pnoise_cli.training.population import check_population_device
     from tests.test_population import stored_cells
 
     db = tmp_path / "runs.db"
     args = ["sweep", "--agent", "ddpg", "--explore", "gaussian", "--env", "SparseMountainCar-v0"]
     args += ["--seeds", "2", "--steps", "300", "--population", "2", "--db", str(db)]
-    if not torch.cuda.is_available():
-        refused = CliRunner().invoke(app, [*args, "--device", "cuda"])
-        assert refused.exit_code == 2, refused.output
-        assert "--device cuda: torch.cuda.is_available() is False here" in refused.output
-        assert len(refused.output.strip().splitlines()) == 1
-        assert not db.exists() or stored_cells(str(db)) == []
-    chain = [resolve_config("bootstrapped-dqn", "none", "Chain-v0", {"n": 10}, seed, {}) for seed in (0, 1)]
-    with pytest.raises(UsageError, match="trains dqn and ddpg populations"):
-        check_population_device(chain, torch.device("cuda"))
-    check_population_device(chain, None)  # on the CPU: as ever
+    if torch.cuda.is_available():
+        pytest.skip("torch sees a GPU here")
+    refused = CliRunner().invoke(app, [*args, "--device", "cuda"])
+    assert refused.exit_code == 2, refused.output
+    assert "--device cuda: torch.cuda.is_available() is False here" in refused.output
+    assert len(refused.output.strip().splitlines()) == 1
+    assert not db.exists() or stored_cells(str(db)) == []
 
 
 needs_gpu = pytest.mark.skipif(

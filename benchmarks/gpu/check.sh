@@ -5,7 +5,7 @@
 #   run(command="bash benchmarks/gpu/check.sh", carry=[".whl"], timeout_s=540)
 #
 # 1. the device and torch's view of it;
-# 2. the GPU tests: DQN and DDPG members on a GPU against their single CPU runs (float
+# 2. the GPU tests: DQN, Bootstrapped DQN and DDPG members on a GPU against their single CPU runs (float
 #    tolerance over their first hundred updates) and a `pnoise sweep --population 4 --device cuda`;
 # 3. the throughput case population-ddpg with 32 members on the GPU against one CPU run (the
 #    target: ratio_vs_single >= 10), then case population (DQN on the chain) with 64 on it.
@@ -27,6 +27,7 @@ fi
   python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available(), torch.cuda.get_device_name() if torch.cuda.is_available() else '')"
 } 2>&1 | tee "$out/device.txt"
 timeout 200 python3 -m pytest -q -p no:cacheprovider tests/test_population_ddpg.py tests/test_population.py \
+  tests/test_population_bootstrapped.py \
   -k "on_a_gpu or on_a_device or mirrored or folded" 2>&1 | tee "$out/tests.txt"
 timeout 240 python3 benchmarks/throughput.py --case population-ddpg --device cuda --size 32 --steps 3000 --repeats 2 \
   2>&1 | tee "$out/throughput_ddpg.txt"

@@ -152,9 +152,9 @@ def expand_heads(features: torch.Tensor, heads: int) -> torch.Tensor:
 class PopulationHeads(PopulationRows):
     """The K members' multi-head Q-networks, targets, gradients and Adam states as (K, P) tensors."""
 
-    def __init__(self, members: list[MemberBootstrapped]) -> None:
+    def __init__(self, members: list[MemberBootstrapped], device: torch.device | None = None) -> None:
         self.layout = layout = HeadsLayout.of(members)
-        super().__init__(members, layout.torso)
+        super().__init__(members, layout.torso, device)
         self.members: list[MemberBootstrapped] = members
         self.q_torso = Blocks.of(layout.torso, self.params)
         self.t_torso = Blocks.of(layout.torso, self.target)
@@ -174,16 +174,17 @@ class PopulationHeads(PopulationRows):
     def behaviour_actions(self, obs: torch.Tensor) -> list[int]:
         """Each member's active head's greedy action (Algorithm 2: one head acts per episode)."""
         values = self.head_values(obs)
-        active = torch.tensor([m.active_head for m in self.members])
-        return values[torch.arange(len(self.members)), active].argmax(dim=1).tolist()
+        active = torch.tensor([m.active_head for m in self.members], device=self.device)
+        members = torch.arange(len(self.members), device=self.device)
+        return values[members, active].argmax(dim=1).tolist()
 
     def majority_actions(self, obs: torch.Tensor) -> list[int]:
         """Each member's ``eval_action``: the majority vote over its heads' greedy actions, a tie
         going to the larger mean Q-value (computed as the single run computes it)."""
         values = self.head_values(obs)
         greedy = values.argmax(dim=2)  # (K, H)
-        votes = torch.zeros(values.shape[0], values.shape[2])
-        votes.scatter_add_(1, greedy, torch.ones(greedy.shape))
+        votes = values.new_zeros(values.shape[0], values.shape[2])
+        votes.scatter_add_(1, greedy, values.new_ones(greedy.shape))
         tied = votes == votes.amax(dim=1, keepdim=True)
         actions = votes.argmax(dim=1).tolist()
         for i in torch.nonzero(tied.sum(dim=1) > 1).flatten().tolist():
@@ -204,7 +205,7 @@ class PopulationHeads(PopulationRows):
         layout, count = self.layout, self.layout.count
         s, size = obs.shape[0], obs.shape[1]
         every = s == len(self.members)
-        rows = None if every else torch.tensor(learners)
+        rows = None if every else self.placement.index(learners)
         params = self.params if rows is None else self.params.index_select(0, rows)
         target = self.target if rows is None else self.target.index_select(0, rows)
         gammas = self.gammas if rows is None else self.gammas.index_select(0, rows)
@@ -235,7 +236,7 @@ class PopulationHeads(PopulationRows):
             per_member = td.view(s, count, size)
             loss = torch.stack([(batch.masks[i].T * per_member[i]).sum() / size for i in range(s)])
         # The single run's backward: d/d(sum) = 1 / B, times the mask, then td's derivative.
-        d_td = (torch.ones(()) / size).expand(s * count, size) * masks
+        d_td = (masks.new_ones(()) / size).expand(s * count, size) * masks
         if self.huber:
             d_q = torch.ops.aten.smooth_l1_loss_backward(d_td, q, td_target, 0, 1.0)
         else:

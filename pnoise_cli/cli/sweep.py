@@ -136,7 +136,7 @@ def sweep(
 
         # Refuses what cannot train, or fit (on Ray: in the largest node), before any runs.
         memory = None if cluster is None else cluster.node_memory
-        chunks = populations(todo, population, memory, trains_on)
+        chunks = populations(todo, population, memory)
     if dry_run or not todo:
         for c in todo:
             stdout.print(

@@ -27,26 +27,17 @@ if TYPE_CHECKING:
     from storage.db import Database
 
 
-def populations(
-    todo: Sequence[RunConfig], size: int, memory: float | None = None, device: str | None = None
-) -> list[list[RunConfig]]:
+def populations(todo: Sequence[RunConfig], size: int, memory: float | None = None) -> list[list[RunConfig]]:
     """The cells grouped by ``population_key``, cut into populations of at most ``size``;
-    refuses, in one line, cells that cannot train in a population (or not on ``device``), and a
-    population that would not fit in memory (``memory`` bytes, where given: a Ray cluster's
+    refuses, in one line, cells that cannot train in a population, and a population that would
+    not fit in memory (``memory`` bytes, where given: a Ray cluster's
     largest node; else what this machine has available).
 
     Within a group the cells keep sweep order, explorer by explorer: cells of one explorer tend
     to run about as long (on the chain, parameter noise solves within a few hundred episodes
     where eps-greedy runs to the cap from n = 31 on, docs/results/chain.md), so its populations
     stay full longer; a population runs at the width of its members still running."""
-    import torch
-
-    from pnoise_cli.training.population import (
-        check_population,
-        check_population_device,
-        input_width,
-        population_key,
-    )
+    from pnoise_cli.training.population import check_population, input_width, population_key
 
     if size < 1:
         raise UsageError(f"--population must be >= 1, got {size}")
@@ -61,7 +52,6 @@ def populations(
     # run of one width (``population_dqn.Net.widths``).
     chunks = [sorted(chunk, key=input_width) for chunk in chunks]
     for chunk in chunks:
-        check_population_device(chunk, None if device is None else torch.device(device))
         if memory is None:
             check_population(chunk)
         else:

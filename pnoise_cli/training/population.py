@@ -29,7 +29,7 @@ run takes (every ``protocol.checkpoint_every_steps`` and when stopped), in the s
 format: its state is its single run's, so ``pnoise resume`` (or the next sweep) continues a
 stopped member as a single run, to the episodes the uninterrupted run stores.
 
-With a ``device`` (``--device cuda``: DQN and DDPG) the batched computation runs on copies of the
+With a ``device`` (``--device cuda``) the batched computation runs on copies of the
 members' rows there (``agents/placement.py``): the learner brings the rows up to date where a
 member's own code reads them (its checkpoints call ``Learner.to_host``; what parameter noise
 reads at every step, the learner copies itself), and members match their single runs to
@@ -69,8 +69,6 @@ SHARED_AGENT_SETTINGS = ("hidden_sizes", "layer_norm", "batch_size", "buffer_siz
 #: (the bootstrap masks' probability may differ).
 SHARED_HEAD_SETTINGS = ("heads", "shared_layers")
 POPULATION_AGENTS = ("dqn", "bootstrapped-dqn", "ddpg")
-#: The agents whose populations can run on a device (``--device cuda``, ``agents/placement.py``).
-DEVICE_AGENTS = ("dqn", "ddpg")
 #: The families whose agent is the population's DQN or DDPG (Atari's DQN is the CNN agent, Fetch's
 #: DDPG the goal agent).
 POPULATION_FAMILIES = {"dqn": ("chain",), "bootstrapped-dqn": ("chain",), "ddpg": ("dense", "sparse")}
@@ -215,15 +213,6 @@ def population_record(
     return record
 
 
-def check_population_device(configs: Sequence[RunConfig], device: torch.device | None) -> None:
-    """One line (UsageError) where the population cannot run on ``device`` (None: the CPU)."""
-    if device is not None and configs[0].agent_name not in DEVICE_AGENTS:
-        raise UsageError(
-            f"--device {device} trains {' and '.join(DEVICE_AGENTS)} populations (so far), not"
-            f" {configs[0].agent_name}: leave --device out to train this population on the CPU"
-        )
-
-
 class MemberTrainer(Trainer):
     """One member: its ``Trainer`` as the single run builds it, stepped by the population."""
 
@@ -347,7 +336,6 @@ class Population:
         device: torch.device | None = None,
     ) -> None:
         check_population(configs)
-        check_population_device(configs, device)
         self.db = db
         self.device = device
         self.members: list[MemberTrainer] = []

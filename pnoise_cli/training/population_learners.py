@@ -91,8 +91,7 @@ def learner_for(
     policy, or parameter noise's perturbed copy of it); ``device``: where the batched
     computation runs (``placement.Placement``; None: on the members' own rows)."""
     if isinstance(members[0], MemberBootstrapped):
-        assert device is None, "Bootstrapped DQN populations train on the CPU (so far)"
-        return BootstrappedLearner(list(members), policies)
+        return BootstrappedLearner(list(members), policies, device)
     if isinstance(members[0], MemberDQN):
         return DQNLearner(list(members), policies, device)
     return DDPGLearner(list(members), policies, device)
@@ -224,15 +223,20 @@ class BootstrappedLearner:
     #: As DQN's: chain members stop when solved, at very different episodes.
     COMPACTS = True
 
-    def __init__(self, members: list[MemberBootstrapped], policies: Sequence[nn.Module]) -> None:
+    def __init__(
+        self,
+        members: list[MemberBootstrapped],
+        policies: Sequence[nn.Module],
+        device: torch.device | None = None,
+    ) -> None:
         assert all(p is m.policy for p, m in zip(policies, members, strict=True)), "no perturbed copies"
-        self.heads = PopulationHeads(members)
+        self.heads = PopulationHeads(members, device)
 
     def actions(self, obs: np.ndarray) -> list[Any]:
-        return self.heads.behaviour_actions(torch.from_numpy(obs))
+        return self.heads.behaviour_actions(torch.from_numpy(obs).to(self.heads.device))
 
     def greedy_actions(self, obs: np.ndarray) -> list[Any]:
-        return self.heads.majority_actions(torch.from_numpy(obs))
+        return self.heads.majority_actions(torch.from_numpy(obs).to(self.heads.device))
 
     def detach(self, index: int, policy: nn.Module) -> None:
         detach_dqn(self.heads.members[index], policy, self.heads.replay.fields)
@@ -241,10 +245,10 @@ class BootstrappedLearner:
         return reported_losses(self.heads.members, learners, self.heads.update(learners))
 
     def to_host(self) -> None:
-        pass  # the members' buffers are the population's rows
+        self.heads.to_host()
 
     def episodes_started(self) -> None:
-        pass  # no perturbed copies
+        pass  # no perturbed copies: the members explore through their heads
 
 
 class DDPGLearner:
