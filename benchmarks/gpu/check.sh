@@ -2,7 +2,10 @@
 # Issue #13's GPU checks, run THERE (a GPU machine lent through the device tool), from the
 # repository root, with .whl/ from benchmarks/gpu/wheels.sh carried along:
 #
-#   run(command="bash benchmarks/gpu/check.sh", carry=[".whl"], timeout_s=540)
+#   run(command="bash benchmarks/gpu/check.sh", carry=[".whl"], timeout_s=560)
+#
+# (its steps stop at 150 + 200 + 150 s: about 9 of the 15 minutes a task is lent a GPU for, the
+# start included)
 #
 # 1. the device and torch's view of it;
 # 2. the GPU tests: DQN, Bootstrapped DQN and DDPG members on a GPU against their single CPU runs (float
@@ -26,10 +29,10 @@ fi
   nproc
   python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available(), torch.cuda.get_device_name() if torch.cuda.is_available() else '')"
 } 2>&1 | tee "$out/device.txt"
-timeout 200 python3 -m pytest -q -p no:cacheprovider tests/test_population_ddpg.py tests/test_population.py \
+timeout 150 python3 -m pytest -q -p no:cacheprovider tests/test_population_ddpg.py tests/test_population.py \
   tests/test_population_bootstrapped.py \
   -k "on_a_gpu or on_a_device or mirrored or folded" 2>&1 | tee "$out/tests.txt"
-timeout 240 python3 benchmarks/throughput.py --case population-ddpg --device cuda --size 32 --steps 3000 --repeats 2 \
+timeout 200 python3 benchmarks/throughput.py --case population-ddpg --device cuda --size 32 --steps 3000 --repeats 2 \
   2>&1 | tee "$out/throughput_ddpg.txt"
-timeout 120 python3 benchmarks/throughput.py --case population --device cuda --size 64 --repeats 2 \
+timeout 150 python3 benchmarks/throughput.py --case population --device cuda --size 64 --repeats 2 \
   2>&1 | tee "$out/throughput_dqn.txt"
