@@ -423,27 +423,54 @@ def test_a_dqn_population_on_a_device_computes_there(db: Database) -> None:
         chain_config(e, n=n, seed=i, episodes=50)
         for i, (e, n) in enumerate([("param", 8), ("eps-greedy", 8), ("param", 11)])
     ]
-    population = Population(configs, db, device=torch.device("meta"))
+    population, obs = chain_population_on_meta(db, configs)
     q = population.learner.q
     assert q.params.is_meta and q.step_counts.is_meta and q.gammas.is_meta
+    with TensorsOffTheDevice() as watch:
+        update_all_then_some(population, q.update)
+        assert batched_forward(q.q_net, obs.unsqueeze(1)).shape == (3, 1, 2)
+        perturbed = population.learner.acting.perturbed
+        assert perturbed is not None and batched_forward(perturbed, obs.unsqueeze(1)).is_meta
+    assert watch.mixed == []
+
+
+def chain_population_on_meta(db: Database, configs: list[RunConfig]) -> tuple[Population, torch.Tensor]:
+    """A population of chain ``configs`` on the meta device, each member 100 random steps in
+    (its replay filled), and the members' observations on that device."""
+    population = Population(configs, db, device=torch.device("meta"))
     rng = np.random.default_rng(0)
     for m in population.members:
         m.begin()
         for _ in range(100):
             m.action = int(rng.integers(2))
             m.step_env()
-    with TensorsOffTheDevice() as watch:
-        for learners in ([0, 1, 2], [0, 2]):
-            for i in learners:
-                member = population.members[i].member
-                member.pending = member.replay.sample_indices(member.config.batch_size)
-                member.pending_target = True
-            q.update(learners)
-        obs = torch.from_numpy(observation_rows([m.obs[0] for m in population.members])).to("meta")
-        assert batched_forward(q.q_net, obs.unsqueeze(1)).shape == (3, 1, 2)
-        perturbed = population.learner.acting.perturbed
-        assert perturbed is not None and batched_forward(perturbed, obs.unsqueeze(1)).is_meta
-    assert watch.mixed == []
+    obs = torch.from_numpy(observation_rows([m.obs[0] for m in population.members])).to("meta")
+    return population, obs
+
+
+def update_all_then_some(population: Population, update: Any) -> None:
+    """``update(learners)`` of every member of a 3-member chain population, then of two, each
+    learner with its batch drawn and its target copy due."""
+    for learners in ([0, 1, 2], [0, 2]):
+        for i in learners:
+            member = population.members[i].member
+            member.pending = member.replay.sample_indices(member.config.batch_size)
+            member.pending_target = True
+        update(learners)
+
+
+def assert_close_to_single_runs(singles: list[Trainer], population: Population) -> None:
+    """After about a hundred updates on a GPU, each member's Q-network and target are its single
+    (CPU) run's to float tolerance (issue #13)."""
+    assert [m.result is not None and m.result.status for m in population.members] == ["finished"] * len(
+        singles
+    )
+    for single, member in zip(singles, population.members, strict=True):
+        assert member.agent.gradient_steps == single.agent.gradient_steps > 80
+        for name in ("q_net", "target_net"):
+            mine, theirs = member.agent._flat[name], single.agent._flat[name]
+            gap = (mine - theirs).abs().max().item()
+            torch.testing.assert_close(mine, theirs, rtol=1e-3, atol=1e-4, msg=f"{name}: {gap}")
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU (torch.cuda.is_available())")
@@ -454,10 +481,5 @@ def test_on_a_gpu_dqn_members_match_their_single_runs_to_float_tolerance(db: Dat
     configs = [chain_config(explorer, seed=seed, episodes=10) for seed in range(3)]
     singles = single_runs(db, configs)
     population = Population(configs, db, device=torch.device("cuda"))
-    assert [r.status for r in population.run()] == ["finished"] * 3
-    for single, member in zip(singles, population.members, strict=True):
-        assert member.agent.gradient_steps == single.agent.gradient_steps > 80
-        for name in ("q_net", "target_net"):
-            mine, theirs = member.agent._flat[name], single.agent._flat[name]
-            gap = (mine - theirs).abs().max().item()
-            torch.testing.assert_close(mine, theirs, rtol=1e-3, atol=1e-4, msg=f"{name}: {gap}")
+    population.run()
+    assert_close_to_single_runs(singles, population)

@@ -11,10 +11,18 @@ import envs  # noqa: F401  (registers Chain-v0)
 from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
 from pnoise_cli.agents.population_bootstrapped import MemberBootstrapped, PopulationHeads
 from pnoise_cli.config.agents import DQNConfig
-from pnoise_cli.training.population import Population, observation_rows
+from pnoise_cli.training.population import Population
 from storage.db import Database
 from tests.conftest import chain_config
-from tests.test_population import chain_agent, episode_rows, loss_rows, single_runs
+from tests.test_population import (
+    assert_close_to_single_runs,
+    chain_agent,
+    chain_population_on_meta,
+    episode_rows,
+    loss_rows,
+    single_runs,
+    update_all_then_some,
+)
 
 
 @pytest.mark.parametrize(
@@ -121,22 +129,11 @@ def test_a_bootstrapped_population_on_a_device_computes_there(db: Database) -> N
         chain_config("none", agent="bootstrapped-dqn", n=n, seed=i, episodes=50)
         for i, n in enumerate([8, 8, 11])
     ]
-    population = Population(configs, db, device=torch.device("meta"))
+    population, obs = chain_population_on_meta(db, configs)
     heads = population.learner.heads  # type: ignore[attr-defined]
     assert heads.params.is_meta and heads.step_counts.is_meta
-    rng = np.random.default_rng(0)
-    for m in population.members:
-        m.begin()
-        for _ in range(100):
-            m.action = int(rng.integers(2))
-            m.step_env()
     with TensorsOffTheDevice() as watch:
-        for learners in ([0, 1, 2], [0, 2]):
-            for i in learners:
-                member = population.members[i].member
-                member.pending = member.replay.sample_indices(member.config.batch_size)
-            heads.update(learners)
-        obs = torch.from_numpy(observation_rows([m.obs[0] for m in population.members])).to("meta")
+        update_all_then_some(population, heads.update)
         assert heads.head_values(obs).shape == (3, 20, 2)
     assert watch.mixed == []
 
@@ -148,10 +145,5 @@ def test_on_a_gpu_bootstrapped_members_match_their_single_runs_to_float_toleranc
     configs = [chain_config("none", agent="bootstrapped-dqn", seed=seed, episodes=10) for seed in range(3)]
     singles = single_runs(db, configs)
     population = Population(configs, db, device=torch.device("cuda"))
-    assert [r.status for r in population.run()] == ["finished"] * 3
-    for single, member in zip(singles, population.members, strict=True):
-        assert member.agent.gradient_steps == single.agent.gradient_steps > 80
-        for name in ("q_net", "target_net"):
-            mine, theirs = member.agent._flat[name], single.agent._flat[name]
-            gap = (mine - theirs).abs().max().item()
-            torch.testing.assert_close(mine, theirs, rtol=1e-3, atol=1e-4, msg=f"{name}: {gap}")
+    population.run()
+    assert_close_to_single_runs(singles, population)
