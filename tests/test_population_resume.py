@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import torch
 
 from pnoise_cli.registry import resolve_config
 from pnoise_cli.training.loop import Trainer
@@ -139,11 +140,16 @@ def stop_after(count: int, step: Any) -> Any:
     return stepping
 
 
-def test_a_stopped_population_saves_each_member_and_resumes_it_as_a_single_run(tmp_path: Path) -> None:
+@pytest.mark.parametrize("device", [None, "cpu"])
+def test_a_stopped_population_saves_each_member_and_resumes_it_as_a_single_run(
+    tmp_path: Path, device: str | None
+) -> None:
     """SIGTERM at a step boundary (the population's deferred stop): every running member saves a
     resume checkpoint and ends interrupted; each then resumes, as a single run, to the episodes of
     its uninterrupted single run. Chain DQN and Bootstrapped DQN members (on two lengths: a
-    member's replay is then a view of wider rows) and DDPG members."""
+    member's replay is then a view of wider rows) and DDPG members; and the same with the CPU as
+    the population's device (``agents/placement.py``: the resume checkpoints are taken from the
+    members' rows, brought up to date first)."""
     cases = [
         [
             resolve_config("dqn", explorer, "Chain-v0", {"n": n}, seed, {"protocol.episodes": 60})
@@ -172,7 +178,7 @@ def test_a_stopped_population_saves_each_member_and_resumes_it_as_a_single_run(t
                 Trainer(config, db, show_progress=False).run()
         path = tmp_path / f"stopped-{i}.db"
         with open_database(str(path)) as db:
-            population = Population(configs, db)
+            population = Population(configs, db, device=None if device is None else torch.device(device))
             stepping = stop_after(300, Population.step)
 
             handlers = {signum: signal.getsignal(signum) for signum in (signal.SIGINT, signal.SIGTERM)}
