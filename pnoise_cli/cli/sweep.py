@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 from rich.text import Text
 
-from pnoise_cli.cli.app import DbOption, DeviceOption, app, stderr, stdout, user_errors
+from pnoise_cli.cli.app import DbOption, app, stderr, stdout, user_errors
 from pnoise_cli.cli.common import split_list
 from pnoise_cli.errors import UsageError
 
@@ -61,7 +61,15 @@ def sweep(
             show_default=False,
         ),
     ] = 1,
-    device: DeviceOption = None,
+    device: Annotated[
+        str | None,
+        typer.Option(
+            "--device",
+            help="auto|cpu|cuda|cuda:N: where the Atari agents run (default auto: a GPU if present); with"
+            " --population, where the populations' batched computation runs (default the CPU, each member"
+            " its single run bit for bit; on a GPU to floating-point tolerance).",
+        ),
+    ] = None,
     db: DbOption = None,
     dry_run: Annotated[
         bool, typer.Option(help="List the cells and what would be skipped; run nothing.")
