@@ -265,6 +265,47 @@ def test_a_population_no_node_can_hold_is_refused_before_anything_runs(
     assert query(str(db), "SELECT count(*) FROM runs") == [(0,)]
 
 
+@pytest.mark.parametrize(
+    "grid",
+    [
+        ["--agent", "ddpg", "--explore", "gaussian", "--env", "SparseMountainCar-v0", "--population", "2"],
+        ["--agent", "dqn", "--explore", "eps-greedy", "--env", "Breakout"],
+    ],
+    ids=["population", "atari"],
+)
+def test_cuda_on_a_ray_cluster_without_a_gpu_is_one_line(
+    ray_address: str, tmp_path: Path, grid: list[str]
+) -> None:
+    """On Ray, --device cuda is the cluster's to have, not the sweep machine's: asked of the
+    cluster once connected (this head has no GPU), one line, exit 2, no run stored (Ray would
+    wait for a GPU forever). A population or an Atari cell."""
+    db = tmp_path / "gpu.db"
+    proc = sweep(
+        str(db),
+        tmp_path,
+        "--on",
+        "ray",
+        "--address",
+        ray_address,
+        *grid,
+        "--seeds",
+        "2",
+        "--steps",
+        "300",
+        "--device",
+        "cuda",
+    )
+    _, err = proc.communicate(timeout=SWEEP_TIMEOUT_S)
+    assert proc.returncode == 2, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(
+        f"error: --device cuda: the Ray cluster has no GPU (on Ray ({ray_address}): 1 node, "
+    )
+    assert last.endswith("leave --device out, or add a node with one"), last
+    assert "torch.cuda.is_available()" not in err
+    assert not db.exists() or query(str(db), "SELECT count(*) FROM runs") == [(0,)]
+
+
 def test_a_single_node_ray_head_may_write_an_sqlite_file(ray_address: str, tmp_path: Path) -> None:
     db = tmp_path / "one-node.db"
     proc = sweep(

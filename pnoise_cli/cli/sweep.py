@@ -6,6 +6,7 @@ sweeps that overlap, on one machine or many, train each cell once."""
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 from collections.abc import Callable
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
@@ -110,22 +111,32 @@ def sweep(
     if population < 1:  # before the grid is read: nothing printed, nothing opened
         raise UsageError(f"--population must be >= 1, got {population}")
     check_backend(on, address, jobs)
-    # With --population, --device is where the populations train; the cells themselves stay
-    # CPU configs (a population on a GPU stores ordinary runs, the device in their provenance).
-    trains_on = population_device(device) if population != 1 else None
-    configs = sweep_configs(
-        agent,
-        explore,
-        env,
-        env_kwarg or [],
-        range(first_seed, first_seed + seeds),
-        episodes,
-        steps,
-        set_ or [],
-        None if population != 1 else device,
-    )
+    from pnoise_cli.config.agents import trained_elsewhere
+
+    # On Ray the cluster's GPUs, not this machine's, decide whether cuda is there: asked below.
+    with trained_elsewhere() if on is Backend.ray else contextlib.nullcontext():
+        # With --population, --device is where the populations train; the cells themselves stay
+        # CPU configs (a population on a GPU stores ordinary runs, the device in their provenance).
+        trains_on = population_device(device) if population != 1 else None
+        configs = sweep_configs(
+            agent,
+            explore,
+            env,
+            env_kwarg or [],
+            range(first_seed, first_seed + seeds),
+            episodes,
+            steps,
+            set_ or [],
+            None if population != 1 else device,
+        )
     # Before the database is opened: a sweep Ray cannot run stores nothing.
     cluster = connect_ray(address, db) if on is Backend.ray and not dry_run else None
+    if cluster is not None:
+        from pnoise_cli.cli import sweep_ray
+
+        trains_on = sweep_ray.check_gpus(cluster, configs, trains_on)
+    elif trains_on == "auto":
+        trains_on = None  # a dry run on Ray: nothing trains
     with open_database(db) as database:
         todo = [c for c in configs if find_finished(database, c.config_hash()) is None]
         claimed = held_cells(database)
@@ -182,14 +193,14 @@ def population_device(device: str | None) -> str | None:
     cpu: on the CPU, in the members' own rows (each member its single run bit for bit); cuda or
     cuda:N (auto: where torch sees a GPU): on that GPU, where members agree with their single
     runs to floating-point tolerance (``agents/population_ddpg.py``)."""
-    from pnoise_cli.config.agents import device_problem
+    from pnoise_cli.config.agents import device_problem, is_trained_elsewhere
 
     if device is None or device == "cpu":
         return None
     problem = device_problem(device)
     if problem is not None:
         raise UsageError(f"--device {device}: {problem}")
-    if device == "auto":
+    if device == "auto" and not is_trained_elsewhere():  # on Ray: the cluster decides (check_gpus)
         import torch
 
         return "cuda" if torch.cuda.is_available() else None

@@ -191,6 +191,23 @@ def cell_resources(config: RunConfig) -> dict[str, Any]:
     return {"num_cpus": max(1, config.protocol.threads), "num_gpus": 1 if device.startswith("cuda") else 0}
 
 
+def check_gpus(cluster: RayCluster, configs: list[RunConfig], population_device: str | None) -> str | None:
+    """The populations' device on ``cluster`` (``auto``: cuda where the cluster has a GPU, else
+    the CPU); a one-line UsageError where cells (Atari agents told ``--device cuda``) or
+    populations need a GPU and none of the cluster's nodes has one: Ray would wait for it
+    forever."""
+    if population_device == "auto":
+        return "cuda" if cluster.gpus else None
+    wanted = population_device is not None and population_device.startswith("cuda")
+    wanted = wanted or any(cell_resources(c)["num_gpus"] for c in configs)
+    if wanted and not cluster.gpus:
+        raise UsageError(
+            f"--device cuda: the Ray cluster has no GPU ({cluster.describe()}): leave --device out,"
+            " or add a node with one"
+        )
+    return population_device
+
+
 def population_resources(cells: list[RunConfig], device: str | None = None) -> dict[str, Any]:
     """What a population's task declares: its members' torch threads as CPUs (they share
     ``protocol.threads``), the memory its K members need, so that Ray packs no node past it, and

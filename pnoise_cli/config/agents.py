@@ -8,6 +8,9 @@ renaming a field or changing a default changes what a stored config means.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass, field
 
 from pnoise_cli.config.checks import check_settings
@@ -151,13 +154,33 @@ class DDPGConfig:
 
 DEVICES = ("auto", "cpu", "cuda")
 
+#: Set while configs are checked for a Ray cluster (``trained_elsewhere``): its GPUs, not this
+#: machine's, decide whether cuda is there (the sweep asks the cluster once it is connected).
+_TRAINED_ELSEWHERE: ContextVar[bool] = ContextVar("trained_elsewhere", default=False)
+
+
+@contextmanager
+def trained_elsewhere() -> Iterator[None]:
+    """While entered, ``device_problem`` checks a device's name only, not this machine's CUDA:
+    the runs train on other machines (a Ray sweep's workers)."""
+    token = _TRAINED_ELSEWHERE.set(True)
+    try:
+        yield
+    finally:
+        _TRAINED_ELSEWHERE.reset(token)
+
+
+def is_trained_elsewhere() -> bool:
+    """Whether configs are checked for other machines now (``trained_elsewhere``)."""
+    return _TRAINED_ELSEWHERE.get()
+
 
 def device_problem(name: str) -> str | None:
     """Why ``name`` is no device this machine can train on, or None. The same rule as
     ``agents.atari.resolve_device``, which turns the name into a torch device."""
     if name != "auto" and name != "cpu" and name != "cuda" and not name.startswith("cuda:"):
         return f"use one of {', '.join(DEVICES)} (or cuda:N)"
-    if name.startswith("cuda"):
+    if name.startswith("cuda") and not _TRAINED_ELSEWHERE.get():
         import torch  # only here: configs are read (and checked) without loading torch otherwise
 
         if not torch.cuda.is_available():
