@@ -275,7 +275,7 @@ def test_a_population_mirrored_on_a_device_keeps_each_member_its_single_run(db: 
     singles = single_runs(db, configs)
     population = Population(configs, db, device=torch.device("cpu"))
     learner = population.learner
-    assert isinstance(learner, DDPGLearner) and learner.ddpg.mirrored
+    assert isinstance(learner, DDPGLearner) and learner.ddpg.placement.mirrored
     # The members' rows are not the tensors the update runs on.
     assert learner.ddpg.flat["actor"].data_ptr() != population.members[0].agent._flat["actor"].data_ptr()
     population.run()

@@ -341,10 +341,6 @@ class PopulationDDPG:
             for name in self.adams
         }
 
-    @property
-    def mirrored(self) -> bool:
-        return self.placement.mirrored
-
     def to_host(self) -> None:
         """The members' rows brought up to date (``Placement.to_host``)."""
         self.placement.to_host()

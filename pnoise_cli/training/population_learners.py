@@ -18,6 +18,7 @@ from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
 from pnoise_cli.agents.ddpg import DDPGAgent
 from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.agents.flat import bind_keeping_values
+from pnoise_cli.agents.placement import Placement
 from pnoise_cli.agents.population_bootstrapped import MemberBootstrapped, PopulationHeads
 from pnoise_cli.agents.population_ddpg import ActorNet, MemberDDPG, PopulationDDPG
 from pnoise_cli.agents.population_dqn import MemberDQN, Net, PopulationQ, flat_adam
@@ -99,13 +100,33 @@ def learner_for(
 
 class Acting:
     """Which networks are evaluated to act: the members' own (``own``), the perturbed copies
-    (rows of ``perturbed``), or both, and per member which one it acts with."""
+    (rows of ``perturbed``), or both, and per member which one it acts with.
 
-    def __init__(self, own: Any, perturbed: Any, uses_perturbed: list[bool]) -> None:
+    The perturbed copies are views of ``host_rows`` (the members' own code perturbs them, eq.
+    4.4); ``perturbed`` reads ``device_rows``, the same tensor unless the population is on a
+    device, where they are brought up to date after episodes start (``episodes_started``)."""
+
+    def __init__(
+        self,
+        own: Any,
+        perturbed: Any,
+        uses_perturbed: list[bool],
+        rows: tuple[torch.Tensor, torch.Tensor],
+        mirrored: bool,
+    ) -> None:
         self.own, self.perturbed, self.uses_perturbed = own, perturbed, uses_perturbed
+        self.host_rows, self.device_rows = rows
+        self.mirrored = mirrored and perturbed is not None
+        self.stale = self.mirrored
+
+    def episodes_started(self) -> None:
+        self.stale = self.mirrored
 
     def pick(self, run: Any) -> list[Any]:
         """Each member's action from ``run(net)`` (one row per member) of the network it uses."""
+        if self.stale:
+            self.device_rows.copy_(self.host_rows)
+            self.stale = False
         own = run(self.own) if not all(self.uses_perturbed) else []
         if self.perturbed is None:
             return list(own)
@@ -120,14 +141,17 @@ def bind_acting(
     bind: Any,
     net_of: Any,
     own: Any,
+    placement: Placement,
 ) -> Acting:
-    """The perturbed copies among ``policies`` made views of ``rows`` (``bind(i, policy, rows)``)."""
+    """The perturbed copies among ``policies`` made views of ``rows`` (``bind(i, policy, rows)``),
+    evaluated as ``net_of`` of their place on the population's device."""
     uses = []
     for i, (policy, agent) in enumerate(zip(policies, agents, strict=True)):
         uses.append(policy is not agent.policy)
         if uses[-1]:
             bind(i, policy, rows)
-    return Acting(own, net_of(rows) if any(uses) else None, uses)
+    placed = placement.placed(rows, pulled=False)
+    return Acting(own, net_of(placed) if any(uses) else None, uses, (rows, placed), placement.mirrored)
 
 
 class DQNLearner:
@@ -141,25 +165,17 @@ class DQNLearner:
         self, members: list[MemberDQN], policies: Sequence[nn.Module], device: torch.device | None = None
     ) -> None:
         self.q = PopulationQ(members, device)
-        # Parameter noise's perturbed copies are views of these rows; where the population is
-        # on a device, the forward reads their copy there, brought up to date after episodes
-        # start (the member perturbs its copy then, eq. 4.4).
-        self.host_acting = torch.zeros(self.q.host_params.shape)
-        self.device_acting = self.q.placement.placed(self.host_acting, pulled=False)
         self.acting = bind_acting(
             policies,
             members,
-            self.host_acting,
+            torch.zeros(self.q.host_params.shape),
             self.q.bind_policy,
-            lambda _: Net.of(self.q.layout, self.device_acting),
+            lambda rows: Net.of(self.q.layout, rows),
             self.q.q_net,
+            self.q.placement,
         )
-        self.acting_stale = self.q.placement.mirrored
 
     def actions(self, obs: np.ndarray) -> list[Any]:
-        if self.acting_stale:
-            self.device_acting.copy_(self.host_acting)
-            self.acting_stale = False
         obs_t = torch.from_numpy(obs).to(self.q.device)
         return self.acting.pick(lambda net: self.q.greedy(net, obs_t))
 
@@ -181,7 +197,7 @@ class DQNLearner:
         self.q.to_host()
 
     def episodes_started(self) -> None:
-        self.acting_stale = self.q.placement.mirrored and self.acting.perturbed is not None
+        self.acting.episodes_started()
 
 
 def detach_dqn(member: MemberDQN, policy: nn.Module, replay_fields: Sequence[str]) -> None:
@@ -260,25 +276,17 @@ class DDPGLearner:
         self, members: list[MemberDDPG], policies: Sequence[nn.Module], device: torch.device | None = None
     ) -> None:
         self.ddpg = PopulationDDPG(members, device)
-        # Parameter noise's perturbed copies are views of these rows (the members' own code
-        # perturbs them, eq. 4.4); where the population is mirrored on a device, the forward
-        # reads their copy there, brought up to date after episodes start (``push_acting``).
-        self.host_acting = batched.aligned_empty(*self.ddpg.host_actor.shape).zero_()
-        self.device_acting = self.ddpg.placement.placed(self.host_acting, pulled=False)
         self.acting = bind_acting(
             policies,
             members,
-            self.host_acting,
+            batched.aligned_empty(*self.ddpg.host_actor.shape).zero_(),
             self.ddpg.bind_policy,
-            lambda _: self.ddpg.actor_net(self.device_acting),
+            self.ddpg.actor_net,
             self.ddpg.actors["actor"],
+            self.ddpg.placement,
         )
-        self.acting_stale = self.ddpg.mirrored
 
     def actions(self, obs: np.ndarray) -> list[Any]:
-        if self.acting_stale:
-            self.device_acting.copy_(self.host_acting)
-            self.acting_stale = False
         return self.acting.pick(lambda net: self.ddpg.actions(net, obs))
 
     def greedy_actions(self, obs: np.ndarray) -> list[Any]:
@@ -299,7 +307,7 @@ class DDPGLearner:
         self.ddpg.to_host()
 
     def episodes_started(self) -> None:
-        self.acting_stale = self.ddpg.mirrored and self.acting.perturbed is not None
+        self.acting.episodes_started()
 
 
 __all__ = ["ActorNet", "Learner", "Member", "adopt", "learner_for"]
