@@ -238,6 +238,15 @@ def test_a_killed_population_on_ray_is_retried_and_stores_what_a_local_populatio
     assert compare_json(postgres_url) == compare_json(local_db)
 
 
+def refused_on_ray(db: Path, cwd: Path, ray_address: str, *args: str) -> tuple[str, str]:
+    """A sweep on the Ray head with ``args`` that must be refused: exit 2; its last stderr line
+    and all of stderr."""
+    proc = sweep(str(db), cwd, "--on", "ray", "--address", ray_address, *args)
+    _, err = proc.communicate(timeout=SWEEP_TIMEOUT_S)
+    assert proc.returncode == 2, err
+    return err.strip().splitlines()[-1], err
+
+
 def test_a_population_no_node_can_hold_is_refused_before_anything_runs(
     ray_address: str, tmp_path: Path
 ) -> None:
@@ -246,20 +255,7 @@ def test_a_population_no_node_can_hold_is_refused_before_anything_runs(
     and no run is stored."""
     db = tmp_path / "big.db"
     grid = ["--seeds", "64", "--episodes", "3", "--env-kwarg", "n=100", "--population", "64"]
-    proc = sweep(
-        str(db),
-        tmp_path,
-        "--on",
-        "ray",
-        "--address",
-        ray_address,
-        *grid,
-        "--set",
-        "agent.buffer_size=2500000",
-    )
-    _, err = proc.communicate(timeout=SWEEP_TIMEOUT_S)
-    assert proc.returncode == 2, err
-    last = err.strip().splitlines()[-1]
+    last, _ = refused_on_ray(db, tmp_path, ray_address, *grid, "--set", "agent.buffer_size=2500000")
     assert last.startswith("error: --population 64 needs about ")
     assert " is available on the largest Ray node: lower --population or agent.buffer_size" in last
     assert query(str(db), "SELECT count(*) FROM runs") == [(0,)]
@@ -280,24 +276,9 @@ def test_cuda_on_a_ray_cluster_without_a_gpu_is_one_line(
     cluster once connected (this head has no GPU), one line, exit 2, no run stored (Ray would
     wait for a GPU forever). A population or an Atari cell."""
     db = tmp_path / "gpu.db"
-    proc = sweep(
-        str(db),
-        tmp_path,
-        "--on",
-        "ray",
-        "--address",
-        ray_address,
-        *grid,
-        "--seeds",
-        "2",
-        "--steps",
-        "300",
-        "--device",
-        "cuda",
+    last, err = refused_on_ray(
+        db, tmp_path, ray_address, *grid, "--seeds", "2", "--steps", "300", "--device", "cuda"
     )
-    _, err = proc.communicate(timeout=SWEEP_TIMEOUT_S)
-    assert proc.returncode == 2, err
-    last = err.strip().splitlines()[-1]
     assert last.startswith(
         f"error: --device cuda: the Ray cluster has no GPU (on Ray ({ray_address}): 1 node, "
     )
