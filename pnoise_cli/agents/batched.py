@@ -75,7 +75,8 @@ def aligned_empty(
 ) -> torch.Tensor:
     """A (rows, width) tensor whose every row starts ``ALIGNMENT``-byte aligned (a view of a
     wider one): a member's row holds its tensors at the alignment of its single run's. On
-    another device than the CPU a plain tensor: no call there is a single run's (``on_cpu``)."""
+    another device than the CPU a plain tensor: no call there is a single run's, so alignment
+    changes no member's arithmetic."""
     if device is not None and device.type != "cpu":
         return torch.empty(rows, width, dtype=dtype, device=device)
     return torch.empty(rows, _padded(width, dtype), dtype=dtype)[:, :width]
@@ -245,7 +246,7 @@ def layer_norm_backward(
     own order of sums (a batched rewrite is exact only for rows of one vector:
     ``population_dqn.batched_layer_norm_backward``). On another device than the CPU:
     :func:`folded_layer_norm_backward`, one call for all members."""
-    if z.device.type != "cpu":
+    if not z.is_cpu:
         return folded_layer_norm_backward(grad, z, mean, rstd, gain, parameter_grads)
     width = (z.shape[-1],)
     mask = [True, parameter_grads, parameter_grads]

@@ -250,8 +250,8 @@ class PopulationDDPG:
     there (``placement.Placement``), every call batched (``agents/batched.py``), and the members'
     rows are brought up to date where a member's own code reads them: ``to_host`` before its
     checkpoints, ``pull_actor`` after each update where parameter noise reads the actor (its
-    perturbation and distance, eq. 4.4 and 4.8); the learner copies the perturbed acting rows up
-    after episodes start (``DDPGLearner``)."""
+    perturbation and distance, eq. 4.4 and 4.8); the perturbed acting rows go up after episodes
+    start (``population_learners.Acting``)."""
 
     def __init__(self, members: list[MemberDDPG], device: torch.device | None = None) -> None:
         assert members, "a population has members"
@@ -349,9 +349,6 @@ class PopulationDDPG:
         """The members' actors alone brought up to date (what parameter noise reads each step)."""
         self.placement.pull(self.host_actor, self.flat["actor"])
 
-    def index(self, positions: list[int]) -> torch.Tensor:
-        return self.placement.index(positions)
-
     # -- normalization ----------------------------------------------------------------------
 
     def refresh_normalizers(self) -> None:
@@ -375,7 +372,7 @@ class PopulationDDPG:
             self.mean[:, 0].copy_(torch.from_numpy(mean))
             self.std[:, 0].copy_(torch.from_numpy(std))
         else:
-            rows = self.index(fresh)
+            rows = self.placement.index(fresh)
             self.mean.index_copy_(0, rows, torch.from_numpy(mean).unsqueeze(1).to(self.device))
             self.std.index_copy_(0, rows, torch.from_numpy(std).unsqueeze(1).to(self.device))
         self.seen = counts
@@ -426,7 +423,7 @@ class PopulationDDPG:
         steps = len(self.members[learners[0]].pending)
         assert all(len(self.members[i].pending) == steps for i in learners), "one schedule"
         self.placement.changed()
-        rows = None if len(learners) == len(self.members) else self.index(learners)
+        rows = None if len(learners) == len(self.members) else self.placement.index(learners)
         reported: dict[int, dict[str, float]] = {}
         per_update = c.target_update == "update"
         # The learners whose actor steps (``DDPGAgent.actor_learns``: all of them, unless
@@ -519,8 +516,8 @@ class PopulationDDPG:
             return torch.empty(0), torch.empty(0)
         if len(positions) < len(learners):
             learners = [learners[j] for j in positions]
-            rows = self.index(learners)
-            obs = obs.index_select(0, self.index(positions))
+            rows = self.placement.index(learners)
+            obs = obs.index_select(0, self.placement.index(positions))
         actor_grad = (
             self.actors["grad"] if rows is None else self.actor_net(self.gradient_rows("actor", rows))
         )

@@ -355,7 +355,7 @@ class PopulationRows:
     due) and Adam over the learners' rows. ``gradient_step`` is the agent's own.
 
     ``device`` None: those tensors are the members' own rows (on the CPU), and each member's
-    arithmetic is its single run's. A device (a GPU; DQN only): the batched computation runs on
+    arithmetic is its single run's. A device (a GPU): the batched computation runs on
     copies there (``placement.Placement``), every call batched, and the members' rows are brought
     up to date where a member's own code reads them (``to_host`` before its checkpoints,
     ``pull_params`` after each update where parameter noise reads the Q-network)."""
@@ -865,10 +865,9 @@ class Gathered:
         """The batches on ``device`` (themselves where they are: on the CPU)."""
         if device.type == "cpu":
             return self
+        # obs and next_obs are views of obs_pairs: one copy moves both.
+        obs, actions, rewards, _, dones = self.fields
         pairs = self.obs_pairs.to(device)
-        shape = self.fields[0].shape
-        _, actions, rewards, _, dones = (
-            f.to(device) if i in (1, 2, 4) else f for i, f in enumerate(self.fields)
-        )
+        fields = (pairs[0].view(obs.shape), actions.to(device), rewards.to(device), pairs[1].view(obs.shape))
         masks = None if self.masks is None else self.masks.to(device)
-        return Gathered((pairs[0].view(shape), actions, rewards, pairs[1].view(shape), dones), pairs, masks)
+        return Gathered((*fields, dones.to(device)), pairs, masks)

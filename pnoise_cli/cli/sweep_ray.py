@@ -187,8 +187,15 @@ def first_line(exc: BaseException) -> str:
 def cell_resources(config: RunConfig) -> dict[str, Any]:
     """What a cell's task declares: its torch threads as CPUs, and a GPU when its agent was told
     to use CUDA (``auto`` takes no GPU from the scheduler, so it may land on a node without)."""
-    device = str(getattr(config.agent, "device", "cpu"))
-    return {"num_cpus": max(1, config.protocol.threads), "num_gpus": 1 if device.startswith("cuda") else 0}
+    return {
+        "num_cpus": max(1, config.protocol.threads),
+        "num_gpus": gpus_for(getattr(config.agent, "device", None)),
+    }
+
+
+def gpus_for(device: str | None) -> int:
+    """The GPUs a task asks Ray for: one where it was told cuda (or cuda:N), else none."""
+    return 1 if device is not None and device.startswith("cuda") else 0
 
 
 def check_gpus(cluster: RayCluster, configs: list[RunConfig], population_device: str | None) -> str | None:
@@ -198,8 +205,7 @@ def check_gpus(cluster: RayCluster, configs: list[RunConfig], population_device:
     forever."""
     if population_device == "auto":
         return "cuda" if cluster.gpus else None
-    wanted = population_device is not None and population_device.startswith("cuda")
-    wanted = wanted or any(cell_resources(c)["num_gpus"] for c in configs)
+    wanted = gpus_for(population_device) or any(cell_resources(c)["num_gpus"] for c in configs)
     if wanted and not cluster.gpus:
         raise UsageError(
             f"--device cuda: the Ray cluster has no GPU ({cluster.describe()}): leave --device out,"
@@ -216,8 +222,7 @@ def population_resources(cells: list[RunConfig], device: str | None = None) -> d
 
     threads = max(c.protocol.threads for c in cells)
     needs = sum(e.total for e in population_memory(cells))
-    gpus = 1 if device is not None and device.startswith("cuda") else 0
-    return {"num_cpus": max(1, threads), "num_gpus": gpus, "memory": needs}
+    return {"num_cpus": max(1, threads), "num_gpus": gpus_for(device), "memory": needs}
 
 
 # --- in the Ray worker -----------------------------------------------------------------------------
