@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from datetime import UTC, datetime
 from typing import Any
+from uuid import uuid4
 
 from sqlalchemy import (
     JSON,
@@ -63,6 +64,15 @@ class Run(Base):
     config: Mapped[dict[str, Any]] = mapped_column(JSON)
     # sha256 of the canonical resolved config: a sweep skips cells whose hash already finished.
     config_hash: Mapped[str] = mapped_column(String(64), index=True)
+    # The config hash with the seed left out (pnoise_cli.config.run_config.setting_hash_of): the
+    # runs of one setting share it, so compare and report group seeds by it. Backfilled from the
+    # stored config by migration 0007; nullable only so that ADD COLUMN needs no table rewrite.
+    setting_hash: Mapped[str] = mapped_column(String(64), index=True, nullable=True)
+    # A stable unique id (uuid4 hex) that survives `pnoise export` / `import`, where ``id`` is
+    # only this database's row number: importing a bundle twice adds nothing.
+    uuid: Mapped[str] = mapped_column(
+        String(32), index=True, unique=True, nullable=True, default=lambda: uuid4().hex
+    )
     status: Mapped[str] = mapped_column(String(16), index=True, default="running")
     error: Mapped[str | None] = mapped_column(Text)
     started: Mapped[datetime] = mapped_column(DateTime, default=utcnow)

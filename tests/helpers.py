@@ -14,6 +14,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
+from pnoise_cli.config.run_config import setting_hash_of
 from storage.models import Run
 
 # Every run its own seed, so that no two share a config hash.
@@ -44,6 +45,7 @@ def add_run(
     ``columns`` are further Run columns (tag, train_episodes, solved, ...)."""
     kwargs = {"n": n} if n is not None else {}
     seed = next(_seeds)
+    stored = {"env": {"id": env_id, "kwargs": kwargs}, "seed": seed, **(config or {})}
     run = Run(
         agent=agent,
         explorer=explorer,
@@ -52,8 +54,9 @@ def add_run(
         env_kwargs=kwargs,
         env_key=env_key_of(env_id, kwargs),
         seed=seed,
-        config={"env": {"id": env_id, "kwargs": kwargs}, "seed": seed, **(config or {})},
+        config=stored,
         config_hash=f"{seed:064d}",
+        setting_hash=setting_hash_of(stored),
         status=status,
         code_version=code_version,
         host="test",

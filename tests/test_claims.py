@@ -52,6 +52,7 @@ def fields(**overrides: Any) -> dict[str, Any]:
         "seed": 0,
         "config": {},
         "config_hash": HASH,
+        "setting_hash": "s" * 64,
         "code_version": "test",
         "package_versions": {},
         "host": "testhost",

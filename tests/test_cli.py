@@ -65,6 +65,7 @@ def stored(tmp_path_factory) -> Path:
             seed=0,
             config=config.to_dict(),
             config_hash="x",
+            setting_hash=config.setting_hash(),
             code_version="test",
             package_versions={},
             host="test",

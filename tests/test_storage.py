@@ -26,7 +26,8 @@ from storage.run_store import RunStore
 POSTGRES_URL_ENV = "PNOISE_TEST_POSTGRES_URL"
 # The newest schema revision: 0003 added the sweeps' cell claims, 0004 the artifacts' problem column,
 # 0005 resume checkpoints, 0006 the claims' owner (a Ray retry takes over its dead attempt's claim).
-HEAD_REVISION = "pnoise_0006"
+# 0007 the runs' setting hash (config hash without the seed) and uuid (survives export and import).
+HEAD_REVISION = "pnoise_0007"
 
 
 def run_fields(**overrides: Any) -> dict[str, Any]:
@@ -43,6 +44,7 @@ def run_fields(**overrides: Any) -> dict[str, Any]:
         "seed": 0,
         "config": {"lr": 1e-3, "layers": [64, 64]},
         "config_hash": "0" * 64,
+        "setting_hash": "s" * 64,
         "code_version": "test",
         "package_versions": {"torch": "2.4.0"},
         "host": "testhost",

@@ -10,6 +10,7 @@ stored with the run, so a stored run says exactly what it ran with.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import json
@@ -98,17 +99,36 @@ class RunConfig:
         }
 
     def config_hash(self) -> str:
-        """sha256 of the canonical JSON of the resolved config: equal configs, equal hashes.
-        Settings that cannot change what a run stores (``RESULT_NEUTRAL``) are left out, so the
-        hashes of runs made before they existed stay as they were and a sweep still skips them."""
-        config = self.to_dict()
-        for section, key in RESULT_NEUTRAL:
+        """sha256 of the canonical JSON of the resolved config (``hash_config``): equal configs,
+        equal hashes; the seed included, so one hash names one run's cell and seed."""
+        return hash_config(self.to_dict())
+
+    def setting_hash(self) -> str:
+        """The config hash with the seed left out (``setting_hash_of``): runs that differ only in
+        their seed share it, so a comparison groups a setting's seeds by it."""
+        return setting_hash_of(self.to_dict())
+
+
+def hash_config(config: dict[str, Any]) -> str:
+    """sha256 of the canonical JSON of a stored config (RunConfig.to_dict). Settings that cannot
+    change what a run stores (``RESULT_NEUTRAL``) are left out, and so are settings added later
+    at the value that does what earlier runs did (``ADDED_LATER``), so the hashes of runs made
+    before they existed stay as they were and a sweep still skips them."""
+    config = copy.deepcopy(config)
+    for section, key in RESULT_NEUTRAL:
+        config.get(section, {}).pop(key, None)
+    for (section, key), earlier in ADDED_LATER.items():
+        if section in config and config[section].get(key, earlier) == earlier:
             config[section].pop(key, None)
-        for (section, key), earlier in ADDED_LATER.items():
-            if config[section].get(key, earlier) == earlier:
-                config[section].pop(key, None)
-        canonical = json.dumps(config, sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(canonical.encode()).hexdigest()
+    canonical = json.dumps(config, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+def setting_hash_of(config: dict[str, Any]) -> str:
+    """``hash_config`` of a stored config without its seed: the hash of a setting, one per
+    (agent, explorer, env with kwargs, every result-changing setting). The stored config is the
+    source, so a migration backfills it from each row (storage/migrations, 0007)."""
+    return hash_config({key: value for key, value in config.items() if key != "seed"})
 
 
 SECTIONS = ("agent", "explorer", "protocol")

@@ -35,6 +35,7 @@ def create_run_store(
         seed=config.seed,
         config=config.to_dict(),
         config_hash=config.config_hash(),
+        setting_hash=config.setting_hash(),
         code_version=provenance.code_version(),
         package_versions={**provenance.package_versions(), **(provenance_extra or {})},
         host=provenance.host(),
