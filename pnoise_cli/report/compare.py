@@ -144,6 +144,15 @@ class CompareRow:
     stopped: int = 0  # unsolved runs that did not finish: not in median_episodes_to_solve
     stopped_at: tuple[int, ...] = ()  # their training episodes, ascending
     reading: Reading = DEFAULT_READING
+    # Solved runs whose first evaluation window already solved them (the initial policy, or one
+    # episode of learning, was already optimal): solved, but not by exploring.
+    solved_from_start: int = 0
+    # The setting of the row's runs (their setting hash), None when the row pools several
+    # settings (``pool``); ``setting`` its values of the keys that tell it apart from the other
+    # settings of its (env, group), empty when it is the only one.
+    setting_hash: str | None = None
+    setting: tuple[tuple[str, Any], ...] = ()
+    settings_pooled: int = 1  # how many settings the row's runs span (> 1 only when pooled)
 
     @property
     def group_values(self) -> tuple[Any, ...]:
