@@ -263,10 +263,21 @@ def test_compare_by_config_key(session: Session) -> None:
         ((0.0001, "param"), 1),
         ((0.001, "param"), 2),
     ]
-    # A list-valued key groups by its JSON value.
-    (row,) = compare_rows(session, CompareFilters(), by=("config.agent.hidden_sizes",))
-    assert row.group_values == ([16, 16],) and row.runs == 4
+    # A list-valued key groups by its JSON value; the runs are of three settings (two learning
+    # rates, two explorers), split unless pooled, and the pooled row says what it merged.
+    split = compare_rows(session, CompareFilters(), by=("config.agent.hidden_sizes",))
+    assert [(r.group_values, r.runs, r.setting) for r in split] == [
+        (([16, 16],), 1, (("agent.learning_rate", 0.0001), ("explorer_name", "eps-greedy"))),
+        (([16, 16],), 1, (("agent.learning_rate", 0.0001), ("explorer_name", "param"))),
+        (([16, 16],), 2, (("agent.learning_rate", 0.001), ("explorer_name", "param"))),
+    ]
+    (row,) = compare_rows(session, CompareFilters(), by=("config.agent.hidden_sizes",), pool=True)
+    assert row.group_values == ([16, 16],) and row.runs == 4 and row.settings_pooled == 3
     assert "[16, 16]" in render([row], "markdown")
+    assert (
+        "merges 3 settings: agent.learning_rate=0.0001 | 0.0001 | 0.001; "
+        "explorer_name=eps-greedy | param | param"
+    ) in render([row], "markdown")
     agg = aggregate_rows(session, CompareFilters(), by=["agent.learning_rate"], reps=100)
     assert [r.group for r in agg.scores] == [
         (("agent.learning_rate", 0.0001),),

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from rich.console import Group
 from sqlalchemy.orm import Session
 from typer.testing import CliRunner
 
@@ -139,8 +140,11 @@ def check_eval_metric_at_a_step(session: Session) -> None:
     assert param.final_success_rate is not None and param.final_success_rate.median == 0.5
     assert param.final_return.median == -25.0
     assert (param.successful_eval_episodes, param.eval_episodes) == (1, 4)
-    # The gaussian run stopped at step 1000: it never reached 2500, so it is not in the table.
-    assert [r.explorer for r in rows] == ["param"]
+    # The gaussian run stopped unsolved at step 1000: it never reached 2500, so it is left out,
+    # and its row says so (0 runs, 1 left out at its budget) instead of vanishing.
+    assert [r.explorer for r in rows] == ["gaussian", "param"]
+    gaussian = _one(rows, "gaussian")
+    assert (gaussian.runs, gaussian.left_out) == (0, (("budget", 1),))
 
 
 def check_train_metric_at_a_step(session: Session) -> None:
@@ -195,8 +199,17 @@ def test_tables_say_what_they_read(session_db: Session) -> None:
     assert isinstance(markdown, str)
     assert f"Train return, last {TRAIN_WINDOW} episodes" in markdown
     assert "Successful train episodes k/n" in markdown
+    # At 2500, the runs that stopped unsolved before it (gaussian's and eps-greedy's, at 1000) are
+    # counted under the table; the chain run that solved before it counts.
+    later = render(_rows(session_db, metric="train", at=2500), "markdown")
+    assert "left out at env step 2500: 2 runs that stopped unsolved before it (2 budget)" in later
     table = render(rows, "table")
     assert getattr(table, "title", None) == "pnoise compare: training episodes (noise on), at env step 600"
+    drawn = render(_rows(session_db, metric="train", at=2500), "table")
+    assert isinstance(drawn, Group)  # the table, then its notes
+    assert getattr(drawn.renderables[0], "title", None) == (
+        "pnoise compare: training episodes (noise on), at env step 2500"
+    )
     records = json.loads(str(render(rows, "json")))
     assert {(r["metric"], r["at"]) for r in records} == {("train", 600)}
 
@@ -253,9 +266,13 @@ def test_cli_bad_readings(db_file: str, args: list[str], message: str) -> None:
 
 
 def test_cli_at_a_step_no_run_reached(db_file: str) -> None:
+    """No run reached the step: the one that had solved before it still counts as solved, the
+    three that stopped unsolved are left out, and the table says so rather than going empty."""
     result = CliRunner().invoke(app, ["compare", "--db", db_file, "--at", "999999"])
     assert result.exit_code == 0
-    assert result.output.strip() == "no finished runs that reached env step 999999 match"
+    lines = result.output.strip().splitlines()
+    assert "Chain-v0(n=10)\tdqn\tparam\t1\t-\t1/1\t30\t" in result.output
+    assert lines[-1] == "left out at env step 999999: 3 runs that stopped unsolved before it (3 budget)"
 
 
 def test_report_reads_the_metric(db_file: str, tmp_path: Path) -> None:

@@ -168,6 +168,15 @@ ByOption = Annotated[
     ),
 ]
 
+PoolOption = Annotated[
+    bool,
+    typer.Option(
+        "--pool",
+        help="Merge the runs of different settings of one group into one row (by default they are "
+        "split by setting hash, with the keys that differ named); the output says what it merged.",
+    ),
+]
+
 app = typer.Typer(
     name="pnoise",
     cls=PnoiseGroup,

@@ -13,6 +13,7 @@ from pnoise_cli.cli.app import (
     DbOption,
     EnvFilter,
     ExploreFilter,
+    PoolOption,
     StatusFilter,
     TagFilter,
     app,
@@ -46,6 +47,7 @@ def compare(
     tag: TagFilter = None,
     status: StatusFilter = None,
     by: ByOption = None,
+    pool: PoolOption = False,
     aggregate: Annotated[
         bool,
         typer.Option(
@@ -63,7 +65,8 @@ def compare(
 ) -> None:
     """Median final evaluation return [IQR], solved k/n, episodes to solve, per (env, agent, explorer);
     on sparse and Fetch envs also the median final success rate [IQR] and successful eval episodes k/n.
-    With --metric train, the training episodes (noise on) instead; with --at, as of an env step."""
+    With --metric train, the training episodes (noise on) instead; with --at, as of an env step.
+    Runs of different settings (config without the seed) are split into rows, unless --pool."""
     from pnoise_cli.report.aggregate import aggregate_rows, render_aggregate
     from pnoise_cli.report.compare import compare_rows, empty_message, render
     from storage.db import open_database
@@ -81,7 +84,7 @@ def compare(
                 )
             else:
                 output = render(
-                    compare_rows(session, filters, fields, reading),
+                    compare_rows(session, filters, fields, reading, pool=pool),
                     fmt,
                     empty=empty_message(filters, reading),
                     by=fields,

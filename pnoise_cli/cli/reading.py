@@ -37,8 +37,9 @@ AtOption = Annotated[
     typer.Option(
         "--at",
         metavar="STEP",
-        help="Read every run as of this env step (runs that stopped earlier are left out), "
-        "to compare runs of different budgets at an equal one.",
+        help="Read every run as of this env step, to compare runs of different budgets at an equal "
+        "one: a run that solved earlier counts as solved, one that stopped unsolved earlier is left "
+        "out and counted under the table.",
     ),
 ]
 

@@ -38,6 +38,7 @@ Cells are (env, group), where the group is the runs' values of the ``by`` fields
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -45,11 +46,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from rich.console import Group, RenderableType
 from rich.table import Table
 from rich.text import Text
 from sqlalchemy import and_, case, func, literal, or_, select
 from sqlalchemy.orm import Session
 
+from pnoise_cli.report.settings import configs_of, describe_setting, describe_split, differing_settings
 from pnoise_cli.report.stats import Summary, median, summarize
 from storage.models import Episode, Run
 
@@ -153,6 +156,12 @@ class CompareRow:
     setting_hash: str | None = None
     setting: tuple[tuple[str, Any], ...] = ()
     settings_pooled: int = 1  # how many settings the row's runs span (> 1 only when pooled)
+    # Read at a step: (reason, runs) of the runs left out because they stopped unsolved before it
+    # (LEFT_OUT_REASONS: budget, failed, interrupted, running); not in ``runs``.
+    left_out: tuple[tuple[str, int], ...] = ()
+    # A pooled row of several settings (``settings_pooled`` > 1): the keys in which they differ,
+    # with their values ("protocol.episodes=5 | 2000"), so the merge is said, not silent.
+    pooled: str = ""
 
     @property
     def group_values(self) -> tuple[Any, ...]:
@@ -173,6 +182,7 @@ RUN_FIELDS: dict[str, Any] = {
     "host": Run.host,
     "seed": Run.seed,
     "config_hash": Run.config_hash,
+    "setting_hash": Run.setting_hash,
 }
 _ENV_FIELDS = frozenset({"env", "env_id", "env_key", "env_family", "env_kwargs"})
 #: Top-level sections of a stored config (RunConfig.to_dict) that dotted keys may start with.
@@ -335,30 +345,61 @@ def _success_columns(reading: Reading) -> list[Any]:
     ]
 
 
+def _solve_step() -> Any:
+    """The env step at which the run solved: its ``episodes_to_solve``-th training episode (index
+    episodes_to_solve - 1) ended there, and the evaluation that completed the rule followed it."""
+    return (
+        select(func.min(Episode.global_step))
+        .where(Episode.run_id == Run.id, Episode.phase == "train", Episode.index == Run.episodes_to_solve - 1)
+        .correlate(Run)
+        .scalar_subquery()
+    )
+
+
 def _solved_columns(reading: Reading) -> list[Any]:
     """Whether the run solved (by ``at``), its episodes to solve, and its training episodes (up
     to ``at``). A run solved at its ``episodes_to_solve``-th training episode; with ``at``, it
     counts as solved when that episode (index episodes_to_solve - 1) ended by ``at``."""
     if reading.at is None:
         return [Run.solved.label("solved"), Run.episodes_to_solve, Run.train_episodes]
-    solve_step = (
-        select(func.min(Episode.global_step))
-        .where(Episode.run_id == Run.id, Episode.phase == "train", Episode.index == Run.episodes_to_solve - 1)
-        .correlate(Run)
-        .scalar_subquery()
-    )
     train_episodes = (
         select(func.count(Episode.id))
         .where(Episode.run_id == Run.id, Episode.phase == "train", *_up_to(Episode, reading))
         .correlate(Run)
         .scalar_subquery()
     )
-    solved = and_(Run.solved.is_(True), solve_step <= reading.at)
+    solved = and_(Run.solved.is_(True), _solve_step() <= reading.at)
     return [
         case((solved, True), else_=False).label("solved"),
         case((solved, Run.episodes_to_solve), else_=None).label("episodes_to_solve"),
         train_episodes.label("train_episodes"),
     ]
+
+
+def _from_start_column() -> Any:
+    """Whether a solved run was solved from the start: no training-time evaluation episode before
+    its solving step failed the rule, so its first evaluation window (the chain: its first 100
+    rollouts; a block rule: its first block) already solved it, the initial policy or one
+    episode of learning being optimal. Such a run says nothing about exploration. (Where
+    evaluation blocks come more often than training episodes end, a failed block between the
+    solving episode's end and the solving block is not seen; the chain evaluates once per
+    episode, so there it is exact.)"""
+    failed_before = (
+        select(Episode.id)
+        .where(*_training_eval(Episode), Episode.solved.is_not(True), Episode.global_step < _solve_step())
+        .correlate(Run)
+        .exists()
+    )
+    # Without an evaluation by the solving step (rows of other tools), nothing shows it.
+    evaluated = (
+        select(Episode.id)
+        .where(*_training_eval(Episode), Episode.global_step <= _solve_step())
+        .correlate(Run)
+        .exists()
+    )
+    return case((and_(Run.solved.is_(True), evaluated, ~failed_before), True), else_=False).label(
+        "from_start"
+    )
 
 
 def _run_query(
@@ -394,12 +435,14 @@ def _run_query(
         ),
         solved_train.label("solved_train"),
         *_success_columns(reading),
+        Run.setting_hash,
+        Run.total_steps,
+        _from_start_column(),
         *(group_column(name).label(f"by_{i}") for i, name in enumerate(by)),
     )
-    clauses = filter_clauses(filters)
-    if reading.at is not None:
-        clauses.append(Run.total_steps >= reading.at)  # a run that stopped short never got there
-    return stmt.where(*clauses)
+    # Read at a step, every run is selected: one that stopped before the step is either counted
+    # (it had solved by then) or left out and counted as such (compare_rows), never dropped.
+    return stmt.where(*filter_clauses(filters)).order_by(Run.id)
 
 
 def _value_key(value: Any) -> tuple[int, Any]:
@@ -430,7 +473,8 @@ def group_sort_key(values: Sequence[Any]) -> tuple[tuple[int, Any], ...]:
 
 def _row_sort_key(row: CompareRow) -> tuple[Any, ...]:
     env = env_sort_key(row.env_family, row.env_id, row.env_kwargs, row.env_key)
-    return (*env, group_sort_key(row.group_values))
+    setting = group_sort_key([value for _, value in row.setting])
+    return (*env, group_sort_key(row.group_values), setting, row.setting_hash or "")
 
 
 def _common(values: list[str]) -> str:
@@ -438,64 +482,144 @@ def _common(values: list[str]) -> str:
     return values[0] if len(set(values)) == 1 else "*"
 
 
+#: Why a run read at a step is left out, by its status: it stopped unsolved before the step.
+LEFT_OUT_REASONS: dict[str, str] = {
+    "finished": "budget",  # its episode or step cap ended it
+    "failed": "failed",
+    "interrupted": "interrupted",
+    "running": "running",  # still going, not there yet
+}
+
+
+def _left_out_reason(run: Any, reading: Reading) -> str | None:
+    """Why ``run`` is left out of a reading at a step, or None when it counts: a run counts when
+    it reached the step, or when it had solved by then (it stopped because it solved, and is read
+    with its values at its end); one that stopped unsolved before the step is left out."""
+    if reading.at is None or run.total_steps >= reading.at or run.solved:
+        return None
+    return LEFT_OUT_REASONS.get(run.status, run.status)
+
+
+@dataclass
+class _Cell:
+    """The runs of one row while compare_rows collects them."""
+
+    first: Any  # any run of the cell, counted or not: the env and group values come from it
+    values: tuple[Any, ...]
+    runs: list[Any] = field(default_factory=list)
+    left_out: dict[str, int] = field(default_factory=dict)
+
+
 def compare_rows(
     session: Session,
     filters: CompareFilters | None = None,
     by: Sequence[str] = DEFAULT_BY,
     reading: Reading = DEFAULT_READING,
+    pool: bool = False,
 ) -> list[CompareRow]:
-    """One CompareRow per (env_key, group) among the runs that pass ``filters``, where the group is
-    the runs' values of the ``by`` fields (default agent and explorer); sorted by env family, env
-    id, env kwargs (numerically) and the group values. Raises ValueError for a bad ``by`` (see
+    """One CompareRow per (env_key, group, setting) among the runs that pass ``filters``, where
+    the group is the runs' values of the ``by`` fields (default agent and explorer) and the
+    setting their setting hash (their config without the seed): runs of different settings are
+    never pooled unless ``pool`` says so, and a row split off from others of its (env, group)
+    names the keys that tell it apart (``CompareRow.setting``). Read at a step, runs that stopped
+    unsolved before it are left out and counted (``CompareRow.left_out``); a cell whose every run
+    was left out is still a row, of 0 runs. Sorted by env family, env id, env kwargs
+    (numerically), the group values and the setting. Raises ValueError for a bad ``by`` (see
     check_by), and when a config key is missing from every matching run's config (a typo)."""
     filters = filters if filters is not None else CompareFilters()
     by = check_by(by)
-    cells: dict[tuple[Any, ...], list[Any]] = {}
-    groups: dict[tuple[Any, ...], tuple[Any, ...]] = {}
+    split = not pool and "setting_hash" not in by
+    cells: dict[tuple[Any, ...], _Cell] = {}
     for run in session.execute(_run_query(filters, by, reading)):
         values = tuple(run[-len(by) :])
-        key = (run.env_key, *map(hashable, values))
-        cells.setdefault(key, []).append(run)
-        groups.setdefault(key, values)
-    _check_config_keys_found(by, groups.values())
-
-    rows = []
-    for key, runs in cells.items():
-        env_key = key[0]
-        to_solve, at_cap, stopped_at = _episodes_to_solve(runs, reached=reading.at is not None)
-        caps = [run.cap for run in runs if run.cap is not None]
-        first = runs[0]
-        success = first.env_family in SUCCESS_FAMILIES  # one env per cell, so one family
-        rows.append(
-            CompareRow(
-                env_family=first.env_family,
-                env_id=first.env_id,
-                env_kwargs=dict(first.env_kwargs or {}),
-                env_key=env_key,
-                agent=_common([r.agent for r in runs]),
-                explorer=_common([r.explorer for r in runs]),
-                runs=len(runs),
-                final_return=summarize(r.final_eval_return for r in runs if r.final_eval_return is not None),
-                solved_runs=sum(1 for r in runs if r.solved),
-                median_episodes_to_solve=median(to_solve),
-                unsolved_at_cap=at_cap,
-                cap=max(caps) if caps else None,
-                median_solved_train_episodes=median(r.solved_train for r in runs),
-                final_success_rate=(
-                    summarize(r.final_success for r in runs if r.final_success is not None)
-                    if success
-                    else None
-                ),
-                successful_eval_episodes=sum(r.eval_successes or 0 for r in runs) if success else None,
-                eval_episodes=sum(r.eval_total or 0 for r in runs) if success else None,
-                group=tuple(zip(by, groups[key], strict=True)),
-                stopped=len(stopped_at),
-                stopped_at=tuple(sorted(stopped_at)),
-                reading=reading,
-            )
-        )
+        key = (run.env_key, *map(hashable, values), run.setting_hash if split else None)
+        cell = cells.setdefault(key, _Cell(first=run, values=values))
+        reason = _left_out_reason(run, reading)
+        if reason is None:
+            cell.runs.append(run)
+        else:
+            cell.left_out[reason] = cell.left_out.get(reason, 0) + 1
+    _check_config_keys_found(by, [cell.values for cell in cells.values()])
+    settings = _setting_differences(session, cells) if split else {}
+    rows = [_row(key, cell, by, reading, settings.get(key, {})) for key, cell in cells.items()]
+    if not split:
+        rows = _with_pooled_settings(session, rows, cells)
     rows.sort(key=_row_sort_key)
     return rows
+
+
+def _with_pooled_settings(
+    session: Session, rows: list[CompareRow], cells: dict[tuple[Any, ...], _Cell]
+) -> list[CompareRow]:
+    """``rows`` with each row that pools several settings saying in which keys they differ."""
+    hashes_of = [
+        sorted({run.setting_hash for run in cell.runs if run.setting_hash}) for cell in cells.values()
+    ]
+    configs = configs_of(session, [h for hashes in hashes_of if len(hashes) > 1 for h in hashes])
+    described = []
+    for row, hashes in zip(rows, hashes_of, strict=True):
+        if len(hashes) > 1:
+            differing = differing_settings({h: configs.get(h, {}) for h in hashes})
+            ordered = sorted(differing.values(), key=lambda values: group_sort_key(list(values.values())))
+            row = dataclasses.replace(row, pooled=describe_split(ordered))
+        described.append(row)
+    return described
+
+
+def _setting_differences(
+    session: Session, cells: dict[tuple[Any, ...], _Cell]
+) -> dict[tuple[Any, ...], dict]:
+    """For each cell key whose (env, group) holds several settings, its values of the keys that
+    tell them apart (see report.settings); other cells are absent."""
+    by_group: dict[tuple[Any, ...], list[tuple[Any, ...]]] = {}
+    for key in cells:
+        by_group.setdefault(key[:-1], []).append(key)
+    split_groups = [keys for keys in by_group.values() if len(keys) > 1]
+    configs = configs_of(session, [key[-1] for keys in split_groups for key in keys if key[-1] is not None])
+    differences: dict[tuple[Any, ...], dict] = {}
+    for keys in split_groups:
+        differing = differing_settings({key[-1]: configs.get(key[-1], {}) for key in keys})
+        differences.update({key: differing[key[-1]] for key in keys})
+    return differences
+
+
+def _row(
+    key: tuple[Any, ...], cell: _Cell, by: Sequence[str], reading: Reading, setting: dict[str, Any]
+) -> CompareRow:
+    runs, first = cell.runs, cell.first
+    to_solve, at_cap, stopped_at = _episodes_to_solve(runs, reached=reading.at is not None)
+    caps = [run.cap for run in runs if run.cap is not None]
+    success = first.env_family in SUCCESS_FAMILIES  # one env per cell, so one family
+    hashes = {run.setting_hash for run in runs} or {first.setting_hash}
+    return CompareRow(
+        env_family=first.env_family,
+        env_id=first.env_id,
+        env_kwargs=dict(first.env_kwargs or {}),
+        env_key=key[0],
+        agent=_common([r.agent for r in runs] or [first.agent]),
+        explorer=_common([r.explorer for r in runs] or [first.explorer]),
+        runs=len(runs),
+        final_return=summarize(r.final_eval_return for r in runs if r.final_eval_return is not None),
+        solved_runs=sum(1 for r in runs if r.solved),
+        median_episodes_to_solve=median(to_solve),
+        unsolved_at_cap=at_cap,
+        cap=max(caps) if caps else None,
+        median_solved_train_episodes=median(r.solved_train for r in runs),
+        final_success_rate=(
+            summarize(r.final_success for r in runs if r.final_success is not None) if success else None
+        ),
+        successful_eval_episodes=sum(r.eval_successes or 0 for r in runs) if success else None,
+        eval_episodes=sum(r.eval_total or 0 for r in runs) if success else None,
+        group=tuple(zip(by, cell.values, strict=True)),
+        stopped=len(stopped_at),
+        stopped_at=tuple(sorted(stopped_at)),
+        reading=reading,
+        solved_from_start=sum(1 for r in runs if r.solved and r.from_start),
+        setting_hash=next(iter(hashes)) if len(hashes) == 1 else None,
+        setting=tuple(setting.items()),
+        settings_pooled=len(hashes),
+        left_out=tuple(sorted(cell.left_out.items())),
+    )
 
 
 def _episodes_to_solve(runs: Sequence[Any], reached: bool = False) -> tuple[list[float], int, list[int]]:
@@ -529,12 +653,10 @@ def _check_config_keys_found(by: Sequence[str], groups: Any) -> None:
 
 
 def empty_message(filters: CompareFilters | None = None, reading: Reading = DEFAULT_READING) -> str:
-    """What to print when no run matches, naming the statuses that were asked for (and the step
-    they must have reached, when read at one)."""
+    """What to print when no run matches, naming the statuses that were asked for. (Read at a
+    step, a run that stopped before it still makes a row, of 0 runs with the run left out.)"""
     statuses = (filters or CompareFilters()).status
     runs = f"{'/'.join(statuses)} runs" if statuses else "runs"
-    if reading.at is not None:
-        return f"no {runs} that reached env step {reading.at} match"
     return f"no {runs} match"
 
 
@@ -655,15 +777,30 @@ def field_header(name: str) -> str:
     return name
 
 
+#: The column naming a split row's setting (shows_setting): its values of the differing keys.
+SETTING_COLUMN = "Setting"
+
+
+def shows_setting(rows: Sequence[CompareRow]) -> bool:
+    """Whether the human tables of ``rows`` get SETTING_COLUMN: only when a row was split off
+    from others of its (env, group) by its setting."""
+    return any(row.setting for row in rows)
+
+
 def columns(
-    by: Sequence[str] = DEFAULT_BY, success: bool = False, reading: Reading = DEFAULT_READING
+    by: Sequence[str] = DEFAULT_BY,
+    success: bool = False,
+    reading: Reading = DEFAULT_READING,
+    setting: bool = False,
 ) -> tuple[str, ...]:
     """The human-readable column headers for a comparison grouped by ``by`` (default: COLUMNS),
-    followed by SUCCESS_COLUMNS when ``success`` (see shows_success); reading the training
-    episodes, the return and success columns say so (TRAIN_COLUMN_NAMES)."""
+    with SETTING_COLUMN after the group when ``setting`` (see shows_setting), followed by
+    SUCCESS_COLUMNS when ``success`` (see shows_success); reading the training episodes, the
+    return and success columns say so (TRAIN_COLUMN_NAMES)."""
     names = (
         COLUMNS[0],
         *(field_header(name) for name in by),
+        *((SETTING_COLUMN,) if setting else ()),
         *COLUMNS[3:],
         *(SUCCESS_COLUMNS if success else ()),
     )
@@ -703,14 +840,24 @@ def _group_values(row: CompareRow, by: Sequence[str]) -> list[Any]:
     return [getattr(row, name) for name in by]
 
 
-def display_cells(row: CompareRow, by: Sequence[str] = DEFAULT_BY, success: bool = False) -> list[str]:
-    """The human-readable cells of a row, in the order of ``columns(by, success)``."""
+def format_solved(row: CompareRow) -> str:
+    """Solved k/n, with the runs solved from the start (no exploration needed) flagged:
+    "3/5 (1 from start)"."""
+    text = f"{row.solved_runs}/{row.runs}"
+    return f"{text} ({row.solved_from_start} from start)" if row.solved_from_start else text
+
+
+def display_cells(
+    row: CompareRow, by: Sequence[str] = DEFAULT_BY, success: bool = False, setting: bool = False
+) -> list[str]:
+    """The human-readable cells of a row, in the order of ``columns(by, success, setting=setting)``."""
     cells = [
         row.env_key,
         *(format_value(v) for v in _group_values(row, by)),
+        *((describe_setting(dict(row.setting)) or MISSING,) if setting else ()),
         str(row.runs),
         format_final_return(row.final_return),
-        f"{row.solved_runs}/{row.runs}",
+        format_solved(row),
         format_episodes_to_solve(row),
         format_number(row.median_solved_train_episodes),
     ]
@@ -751,6 +898,12 @@ def to_records(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> l
             "cap": row.cap,
             "stopped": row.stopped,
             "solved_train_episodes_median": row.median_solved_train_episodes,
+            "solved_from_start": row.solved_from_start,
+            "setting_hash": row.setting_hash,
+            "setting": dict(row.setting),
+            "settings_pooled": row.settings_pooled,
+            "left_out": sum(count for _, count in row.left_out),
+            "left_out_reasons": dict(row.left_out),
             **_success_record(row),
         }
         for row in rows
@@ -789,6 +942,12 @@ RECORD_FIELDS: tuple[str, ...] = (
     "cap",
     "stopped",
     "solved_train_episodes_median",
+    "solved_from_start",
+    "setting_hash",
+    "setting",
+    "settings_pooled",
+    "left_out",
+    "left_out_reasons",
     "final_success_n",
     "final_success_median",
     "final_success_q25",
@@ -798,19 +957,80 @@ RECORD_FIELDS: tuple[str, ...] = (
 )
 
 
-def render_table(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> Table:
-    """A rich Table titled "pnoise compare"."""
+# -- notes under a table: what a reading split, merged or left out ---------------------------
+
+
+def _group_text(row: CompareRow) -> str:
+    return " ".join(format_value(value) for value in row.group_values) or row.agent
+
+
+def split_notes(rows: Sequence[CompareRow]) -> list[str]:
+    """One line per (env, group) that the rows split into several settings, naming the keys
+    that differ with their values in the rows' order: "split: Chain-v0(n=10) dqn param, 2
+    settings: protocol.episodes=5 | 2000 (--pool merges them)"."""
+    groups: dict[tuple[Any, ...], list[CompareRow]] = {}
+    for row in rows:
+        if row.setting:
+            groups.setdefault((row.env_key, *map(hashable, row.group_values)), []).append(row)
+    return [
+        f"split: {split[0].env_key} {_group_text(split[0])}, {len(split)} settings: "
+        f"{describe_split([dict(row.setting) for row in split])} (--pool merges them)"
+        for split in groups.values()
+    ]
+
+
+def pooled_notes(rows: Sequence[CompareRow]) -> list[str]:
+    """One line per row that pools several settings (``--pool``), with the keys that differ."""
+    return [
+        f"pooled: {row.env_key} {_group_text(row)} merges {row.settings_pooled} settings: {row.pooled}"
+        for row in rows
+        if row.settings_pooled > 1
+    ]
+
+
+def left_out_note(rows: Sequence[CompareRow]) -> str | None:
+    """Read at a step, how many runs were left out because they stopped unsolved before it, and
+    why: "left out at env step 1901: 2 runs that stopped unsolved before it (1 budget, 1
+    failed)"; None when none was."""
+    reasons: dict[str, int] = {}
+    for row in rows:
+        for reason, count in row.left_out:
+            reasons[reason] = reasons.get(reason, 0) + count
+    total = sum(reasons.values())
+    if not total:
+        return None
+    why = ", ".join(f"{count} {reason}" for reason, count in sorted(reasons.items()))
+    runs = "run that" if total == 1 else "runs that"
+    return f"left out at env step {reading_of(rows).at}: {total} {runs} stopped unsolved before it ({why})"
+
+
+def from_start_note(rows: Sequence[CompareRow]) -> str | None:
+    """What "from start" in the solved column means, when a row has such runs."""
+    if not any(row.solved_from_start for row in rows):
+        return None
+    return "from start: solved at the first evaluation window, before exploration could matter"
+
+
+def notes(rows: Sequence[CompareRow]) -> list[str]:
+    """Every note under a table of ``rows``: splits, pools, runs left out, solved from start."""
+    lines = [*split_notes(rows), *pooled_notes(rows), left_out_note(rows), from_start_note(rows)]
+    return [line for line in lines if line]
+
+
+def render_table(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> RenderableType:
+    """A rich Table titled "pnoise compare", followed by its notes (see ``notes``) if any."""
     by = by_of(rows, by)
-    success = shows_success(rows)
+    success, setting = shows_success(rows), shows_setting(rows)
     table = Table(title=table_title(rows))  # our words only: no markup in them
     # Text, not str: rich would read "[q25, q75]" (or brackets in an env key) as console markup.
     # Fold, never "…": a cut name or number is a wrong answer (a pipe gets plain rows instead,
     # pnoise_cli.cli.output).
-    for name in columns(by, success, reading_of(rows)):
+    for name in columns(by, success, reading_of(rows), setting):
         table.add_column(Text(name), justify="right" if name in NUMERIC_COLUMNS else "left", overflow="fold")
     for row in rows:
-        table.add_row(*(Text(cell) for cell in display_cells(row, by, success)))
-    return table
+        table.add_row(*(Text(cell) for cell in display_cells(row, by, success, setting)))
+    lines = notes(rows)
+    return Group(table, *(Text(line) for line in lines)) if lines else table
 
 
 def _csv_value(value: Any) -> Any:
@@ -846,14 +1066,18 @@ _markdown_cell = markdown_cell
 def render_markdown(rows: Sequence[CompareRow], by: Sequence[str] | None = None) -> str:
     """A GitHub pipe table with the same columns and cells as the rich table."""
     by = by_of(rows, by)
-    success = shows_success(rows)
-    names = columns(by, success, reading_of(rows))
+    success, setting = shows_success(rows), shows_setting(rows)
+    names = columns(by, success, reading_of(rows), setting)
     header = "| " + " | ".join(markdown_cell(name) for name in names) + " |"
     rule = "|" + "|".join("---:" if name in NUMERIC_COLUMNS else "---" for name in names) + "|"
     lines = [header, rule]
     lines += [
-        "| " + " | ".join(markdown_cell(c) for c in display_cells(row, by, success)) + " |" for row in rows
+        "| " + " | ".join(markdown_cell(c) for c in display_cells(row, by, success, setting)) + " |"
+        for row in rows
     ]
+    # The notes as paragraphs after the table (a blank line ends a pipe table).
+    for note in notes(rows):
+        lines += ["", note]
     return "\n".join(lines) + "\n"
 
 
@@ -862,7 +1086,7 @@ def render(
     fmt: Format = "table",
     empty: str | None = None,
     by: Sequence[str] | None = None,
-) -> str | Table:
+) -> str | RenderableType:
     """Render rows as a rich Table ("table") or as text ("csv", "json", "markdown"). ``by`` names
     the group columns (default: those of the rows, else agent and explorer), which matters for the
     csv header when there are no rows.
