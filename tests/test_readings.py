@@ -132,3 +132,17 @@ def test_notes_read_at_80_columns(db: str) -> None:
     assert (
         "split: Chain-v0(n=10) dqn param, 2 settings: protocol.episodes=5 | 2000 (--pool merges them)" in flat
     )
+
+
+def test_aggregate_says_what_it_pools(db: str) -> None:
+    """An aggregate scores a group over a family's envs, so it cannot split settings (a setting
+    includes its env), but it names what it pooled and the --by that splits it."""
+    text = invoke("compare", "--db", db, "--aggregate")
+    note = (
+        "pooled: dqn / param on Chain-v0(n=10): 2 settings (protocol.episodes=5 | 2000);"
+        " --by agent,explorer,protocol.episodes splits them"
+    )
+    assert note in " ".join(text.split())
+    assert "pooled:" not in invoke(
+        "compare", "--db", db, "--aggregate", "--by", "agent,explorer,protocol.episodes"
+    )

@@ -62,6 +62,7 @@ from pnoise_cli.report.compare import (
     markdown_cell,
 )
 from pnoise_cli.report.curves import during_training
+from pnoise_cli.report.settings import configs_of, describe_split, differing_settings
 from pnoise_cli.report.stats import (
     BOOTSTRAP_REPS,
     BOOTSTRAP_SEED,
@@ -165,6 +166,7 @@ class RunScore:
     group: tuple[Any, ...]  # the run's values of the by fields
     raw: float
     score: float
+    setting_hash: str | None = None  # the run's setting (config without the seed)
 
 
 def final_success_rates(
@@ -204,6 +206,7 @@ def run_scores(
         Run.env_kwargs,
         Run.env_key,
         Run.final_eval_return,
+        Run.setting_hash,
         *(group_column(name).label(f"by_{i}") for i, name in enumerate(by)),
     ).where(*filter_clauses(filters))
     rows = list(session.execute(stmt))
@@ -249,6 +252,7 @@ def run_scores(
                 group=tuple(row[-len(by) :]),
                 raw=value,
                 score=float(score),
+                setting_hash=row.setting_hash,
             )
         )
     return scores, len(rows) - len(raw)
@@ -382,6 +386,7 @@ def aggregate_rows(
                         probability=interval,
                     )
                 )
+    notes += pooled_setting_notes(session, scores, by)
     if unscored:
         notes.append(f"{unscored} selected run(s) have no final evaluation and are left out")
     notes.append(
@@ -398,6 +403,31 @@ def aggregate_rows(
         confidence=confidence,
         unscored_runs=unscored,
     )
+
+
+def pooled_setting_notes(session: Session, scores: Sequence[RunScore], by: Sequence[str]) -> list[str]:
+    """A note per (env, group) whose runs are of several settings: an aggregate scores a group over
+    the envs of a family, so it cannot split them as compare does (a setting includes its env),
+    but it says which it pooled and in which keys they differ; grouping ``by`` those keys splits
+    them."""
+    hashes: dict[tuple[Any, ...], set[str]] = {}
+    labels: dict[tuple[Any, ...], str] = {}
+    for s in scores:
+        key = (s.env_key, *map(hashable, s.group))
+        hashes.setdefault(key, set()).add(s.setting_hash or "")
+        labels[key] = f"{group_label(tuple(zip(by, s.group, strict=True)))} on {s.env_key}"
+    pooled = {key: sorted(found) for key, found in hashes.items() if len(found) > 1}
+    configs = configs_of(session, [h for found in pooled.values() for h in found])
+    notes = []
+    for key, found in sorted(pooled.items(), key=lambda item: labels[item[0]]):
+        differing = differing_settings({h: configs.get(h, {}) for h in found})
+        ordered = sorted(differing.values(), key=lambda values: group_sort_key(list(values.values())))
+        split_by = ",".join([*by, *(k for k in ordered[0] if k not in by)])
+        notes.append(
+            f"pooled: {labels[key]}: {len(found)} settings ({describe_split(ordered)});"
+            f" --by {split_by} splits them"
+        )
+    return notes
 
 
 # -- formatting ---------------------------------------------------------------------------------

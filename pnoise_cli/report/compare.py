@@ -27,12 +27,18 @@ its last TRAIN_WINDOW training episodes (stable-baselines3's ``ep_rew_mean`` and
 ``return_history`` window), and its success rate the fraction of them that met the solve rule.
 ``at = STEP`` reads every run as of env step STEP (its last evaluation block, or its last
 training episodes, up to that step; solved only if it solved by then), so that runs of different
-budgets in one database are compared at an equal budget; runs that stopped before STEP are left
-out, since they never reached it.
+budgets in one database are compared at an equal budget. A run that solved and stopped before
+STEP counts as solved, with its values at its end (leaving it out would bias every equal-budget
+comparison against the fastest runs); a run that stopped unsolved before STEP (its budget, a
+failure, an interruption) never got there and is left out, and each row counts what it left out
+and why (``CompareRow.left_out``, a note under the table).
 
-Cells are (env, group), where the group is the runs' values of the ``by`` fields: by default
-(agent, explorer); any stored run field (code_version, tag, ...) or a config key such as
-``agent.learning_rate`` may be used instead, to compare two code versions or two settings.
+Cells are (env, group, setting), where the group is the runs' values of the ``by`` fields: by
+default (agent, explorer); any stored run field (code_version, tag, setting_hash, ...) or a config
+key such as ``agent.learning_rate`` may be used instead, to compare two code versions or two
+settings. The setting is the runs' setting hash (their config without the seed): runs of one
+group with different settings are split into rows that name the keys in which they differ, and
+merged only when asked (``pool``), which the merged row then says (``CompareRow.pooled``).
 """
 
 from __future__ import annotations
