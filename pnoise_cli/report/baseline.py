@@ -1,7 +1,9 @@
 """`pnoise report --check BASELINE.json`: has any cell got significantly worse than a saved baseline?
 
-A baseline stores, per cell (env key + the ``by`` group, default agent/explorer), the final
-evaluation returns of its runs. A cell counts as a regression when
+A baseline stores, per cell (env key + the ``by`` group, default agent/explorer, + the setting
+hash, so that runs of different settings are never pooled), the final evaluation returns of its
+runs; a version-1 baseline, saved before settings were told apart, pooled them, and its cells are
+checked against pooled runs. A cell counts as a regression when
 
 1. the current median final return is below the baseline's, and
 2. a one-sided Mann-Whitney U test of "current runs tend to score lower than baseline runs" gives
@@ -46,7 +48,8 @@ from pnoise_cli.report.compare import (
 from pnoise_cli.report.stats import holm, mann_whitney_less, median
 from storage.models import Run
 
-BASELINE_VERSION = 1
+#: 2: cells are settings (a setting hash each); 1: cells pooled the settings of a group.
+BASELINE_VERSION = 2
 ALPHA = 0.05
 
 
@@ -61,9 +64,13 @@ class Regression:
     baseline_runs: int
     current_runs: int
     p_value: float  # one-sided Mann-Whitney (Holm-adjusted when asked for)
+    # The cell's setting, where the baseline has several of its env and group (else None).
+    setting_hash: str | None = None
 
     def describe(self) -> str:
         group = ", ".join(f"{k}={v}" for k, v in self.group.items())
+        if self.setting_hash:
+            group += f", setting={self.setting_hash}"
         return (
             f"{self.env_key} [{group}]: median final return {format_number(self.current_median)} "
             f"({self.current_runs} runs) < baseline {format_number(self.baseline_median)} "
@@ -72,22 +79,35 @@ class Regression:
 
 
 def _cells(
-    session: Session, filters: CompareFilters, by: Sequence[str]
+    session: Session, filters: CompareFilters, by: Sequence[str], split: bool = True
 ) -> dict[tuple[Any, ...], dict[str, Any]]:
-    """Cell key -> {"env_key", "group", "final_returns"} over runs with a final evaluation return."""
+    """Cell key -> {"env_key", "group", "setting_hash", "final_returns"} over runs with a final
+    evaluation return. A cell is one setting of its (env, group), as compare's rows are, so a
+    baseline never pools settings; ``split=False`` pools them (the cells of a version-1 baseline,
+    saved before settings were told apart), "setting_hash" then absent."""
     stmt = (
         select(
-            Run.env_key, Run.final_eval_return, *(group_column(n).label(f"by_{i}") for i, n in enumerate(by))
+            Run.env_key,
+            Run.final_eval_return,
+            Run.setting_hash,
+            *(group_column(n).label(f"by_{i}") for i, n in enumerate(by)),
         )
         .where(*filter_clauses(filters), Run.final_eval_return.is_not(None))
         .order_by(Run.id)
     )
     cells: dict[tuple[Any, ...], dict[str, Any]] = {}
     for row in session.execute(stmt):
-        values = tuple(row[2:])
-        key = (row.env_key, *map(hashable, values))
+        values = tuple(row[3:])
+        setting = {"setting_hash": row.setting_hash} if split else {}
+        key = _key(row.env_key, dict(zip(by, values, strict=True)), by, setting.get("setting_hash"))
         cell = cells.setdefault(
-            key, {"env_key": row.env_key, "group": dict(zip(by, values, strict=True)), "final_returns": []}
+            key,
+            {
+                "env_key": row.env_key,
+                "group": dict(zip(by, values, strict=True)),
+                **setting,
+                "final_returns": [],
+            },
         )
         cell["final_returns"].append(float(row.final_eval_return))
     return cells
@@ -98,13 +118,29 @@ def cells_of(session: Session, filters: CompareFilters, by: Sequence[str] = DEFA
     return len(_cells(session, filters, check_by(by)))
 
 
-def _key(env_key: str, group: dict[str, Any], by: Sequence[str]) -> tuple[Any, ...]:
-    return (env_key, *(hashable(group.get(name)) for name in by))
+def _key(
+    env_key: str, group: dict[str, Any], by: Sequence[str], setting: str | None = None
+) -> tuple[Any, ...]:
+    return (env_key, *(hashable(group.get(name)) for name in by), setting)
 
 
-def cell_name(cell: dict[str, Any]) -> str:
-    """A baseline cell as a user reads it: ``"env_key [field=value, ...]"``."""
-    return f"{cell['env_key']} [{', '.join(f'{k}={v}' for k, v in cell['group'].items())}]"
+def cell_name(cell: dict[str, Any], with_setting: bool = False) -> str:
+    """A baseline cell as a user reads it: ``"env_key [field=value, ...]"``; ``with_setting``
+    (a baseline with several settings of the cell's env and group) adds its setting hash
+    (``setting=...``, whole: a prefix could name two settings)."""
+    group = [f"{k}={v}" for k, v in cell["group"].items()]
+    if with_setting and cell.get("setting_hash"):
+        group.append(f"setting={cell['setting_hash']}")
+    return f"{cell['env_key']} [{', '.join(group)}]"
+
+
+def _shared_groups(cells: Sequence[dict[str, Any]], by: Sequence[str]) -> set[tuple[Any, ...]]:
+    """The (env, group) keys that several cells of a baseline share: their names need a setting."""
+    seen: dict[tuple[Any, ...], int] = {}
+    for cell in cells:
+        key = _key(cell["env_key"], cell["group"], by)
+        seen[key] = seen.get(key, 0) + 1
+    return {key for key, count in seen.items() if count > 1}
 
 
 def save_baseline(
@@ -198,6 +234,8 @@ def _shape_problem(document: dict[str, Any]) -> str | None:
 def _is_cell(cell: Any) -> bool:
     if not isinstance(cell, dict) or not isinstance(cell.get("env_key"), str):
         return False
+    if not isinstance(cell.get("setting_hash", ""), str):
+        return False
     returns = cell.get("final_returns")
     return (
         isinstance(cell.get("group"), dict)
@@ -250,13 +288,18 @@ def compare_with_baseline(
     one reading of the baseline and one query. ``compared == 0`` means the check proved nothing."""
     document = load_baseline(path)
     by = check_by(document.get("by", DEFAULT_BY))
-    current = _cells(session, _filters_of(document, filters), by)
+    chosen = _filters_of(document, filters)
+    current = _cells(session, chosen, by)
+    # A version-1 baseline pooled a group's settings: its cells are checked against pooled runs.
+    pooled = _cells(session, chosen, by, split=False) if document["pnoise_baseline"] < 2 else {}
+    shared = _shared_groups(document["cells"], by)
     tested: list[tuple[dict[str, Any], list[float], list[float], float]] = []
     missing: list[str] = []
     for cell in document["cells"]:
-        now = current.get(_key(cell["env_key"], cell["group"], by))
+        setting = cell.get("setting_hash")
+        now = (current if setting else pooled).get(_key(cell["env_key"], cell["group"], by, setting))
         if now is None:
-            missing.append(cell_name(cell))
+            missing.append(cell_name(cell, _key(cell["env_key"], cell["group"], by) in shared))
             continue
         base, cur = cell["final_returns"], now["final_returns"]
         p = mann_whitney_less(cur, base)
@@ -276,6 +319,9 @@ def compare_with_baseline(
                 Regression(
                     env_key=cell["env_key"],
                     group=cell["group"],
+                    setting_hash=cell.get("setting_hash")
+                    if _key(cell["env_key"], cell["group"], by) in shared
+                    else None,
                     baseline_median=base_median,
                     current_median=cur_median,
                     baseline_runs=len(base),
