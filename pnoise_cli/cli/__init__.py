@@ -10,6 +10,20 @@ from pnoise_cli.cli import app
 from pnoise_cli.cli import train, sweep, evaluate, compare, report, reap, listing
 from pnoise_cli.cli import verify as verify
 from pnoise_cli.cli import resume as resume
+from pnoise_cli.cli import export as export
+from pnoise_cli.cli import import_bundle as import_bundle
 # isort: on
 
-__all__ = ["app", "compare", "evaluate", "listing", "reap", "report", "resume", "sweep", "train"]
+__all__ = [
+    "app",
+    "compare",
+    "evaluate",
+    "export",
+    "import_bundle",
+    "listing",
+    "reap",
+    "report",
+    "resume",
+    "sweep",
+    "train",
+]

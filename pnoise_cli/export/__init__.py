@@ -1,0 +1,1 @@
+"""Results out of the database: bundles of Parquet files (`pnoise export`, `pnoise import`)."""
