@@ -66,10 +66,19 @@ def report(
     by: ByOption = None,
     metric: MetricOption = ReadMetric.eval,
     at: AtOption = None,
+    pool: Annotated[
+        bool,
+        typer.Option(
+            "--pool",
+            help="merge runs of different settings of one agent and explorer into one curve; "
+            "the report says so",
+        ),
+    ] = False,
     db: DbOption = None,
 ) -> None:
     """What the database holds; with --out, a self-contained HTML report with the thesis' figures
-    (its comparison table reads --metric and --at as `compare` does)."""
+    (its comparison table reads --metric and --at as `compare` does; runs of different settings
+    of one group are separate rows and curves unless --pool)."""
     from pnoise_cli.report.summary import database_summary, render_summary
     from storage.db import open_database
 
@@ -92,7 +101,9 @@ def report(
             # is printed: a refusal is its one line, not a summary followed by an error.
             path = None
             if out is not None:
-                path = write_html(session, database.data_dir, out, filters, fields, reading=reading)
+                path = write_html(
+                    session, database.data_dir, out, filters, fields, reading=reading, pool=pool
+                )
             if baseline_file is not None:
                 write_baseline(session, baseline_file, filters, fields)
             show(summary)
@@ -177,6 +188,7 @@ def write_html(
     by: list[str],
     *,
     reading: Reading,
+    pool: bool = False,
 ) -> Path:
     """Write the report into a folder beside ``out`` and move it into place when complete, so a
     failure (a full disk, a kill) leaves ``out`` as it was. It is written in place instead (see
@@ -195,8 +207,8 @@ def write_html(
             staging = None
     try:
         if staging is None:
-            return write_in_place(session, data_dir, out, filters, by, reading=reading)
-        written = write_report(session, data_dir, staging, filters, by=by, reading=reading)
+            return write_in_place(session, data_dir, out, filters, by, reading=reading, pool=pool)
+        written = write_report(session, data_dir, staging, filters, by=by, reading=reading, pool=pool)
         publish(staging, out)
         return out / written.name
     except OSError as exc:
@@ -209,7 +221,14 @@ def write_html(
 
 
 def write_in_place(
-    session: Session, data_dir: Path, out: Path, filters: CompareFilters, by: list[str], *, reading: Reading
+    session: Session,
+    data_dir: Path,
+    out: Path,
+    filters: CompareFilters,
+    by: list[str],
+    *,
+    reading: Reading,
+    pool: bool = False,
 ) -> Path:
     """Write the report into ``out`` itself. The files a report writes (report.html and the
     figures) that are there already are first moved aside, into a folder in ``out`` (a rename
@@ -219,7 +238,7 @@ def write_in_place(
 
     if not out.exists():
         try:
-            return write_report(session, data_dir, out, filters, by=by, reading=reading)
+            return write_report(session, data_dir, out, filters, by=by, reading=reading, pool=pool)
         except BaseException:
             shutil.rmtree(out, ignore_errors=True)
             raise
@@ -229,7 +248,7 @@ def write_in_place(
     try:
         for path in moved:
             os.rename(path, aside / path.name)
-        written = write_report(session, data_dir, out, filters, by=by, reading=reading)
+        written = write_report(session, data_dir, out, filters, by=by, reading=reading, pool=pool)
     except BaseException:
         for path in set(out.iterdir()) - before - {aside}:
             remove(path)

@@ -9,6 +9,16 @@ compute, are taken in numpy on that small (runs x bins) array.
 The success rate of the sparse and Fetch envs is a rate per evaluation block, not a value per
 episode, so it is read differently: one query for all selected runs returns each run's block
 success rates (runs x blocks rows), which are averaged into the same bins in numpy.
+
+What a curve holds, bin by bin (``Band.counts``): the runs of its group with a value there. A run
+that solved is carried forward at its final value (its last bin's) into every later bin of the
+panel that holds a value of any run, so a seed that solved and stopped keeps counting as solved
+(on the chain it stays solved: its return stays optimal) instead of leaving the median to the
+seeds that are still trying; ``Band.carried`` counts those. A run that stopped unsolved (its
+budget, a failure, an interruption) ends where its values end. Only outcome series (returns,
+success rates) are carried: a stopped run's sigma or loss no longer exists, so those series end
+with every run. Runs of one group with different settings (``runs.setting_hash``) are separate
+curves, labelled with the keys that differ, unless ``pool`` merges them, and the label says so.
 """
 
 from __future__ import annotations
@@ -16,7 +26,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -36,19 +46,28 @@ from pnoise_cli.report.compare import (
     group_sort_key,
     hashable,
 )
+from pnoise_cli.report.settings import configs_of, describe_setting, differing_settings
 from storage.models import Episode, Metric, Run
 
 DEFAULT_BINS = 50
 #: The explorer series of parameter-space-noise runs, as stored by training (metrics keys, and the
 #: episodes columns of the same names).
 NOISE_KEYS = ("sigma", "distance", "delta")
+#: The losses the agents' ``learn`` returns, stored as metrics by the training loop: DQN and
+#: Bootstrapped DQN (and their populations) "loss", DDPG and HER "critic_loss" and "actor_loss",
+#: the Atari agents "loss" and "policy_loss". An agent that logs another key adds it here.
+LOSS_KEYS = ("loss", "critic_loss", "actor_loss", "policy_loss")
 
 
 @dataclass(frozen=True)
 class Band:
     """One group's series on one env: the median across its runs and the interquartile range, per
     bin. ``steps`` are bin centres in env steps; bins where no run of the group has a value are
-    left out. ``runs`` counts the runs with any value."""
+    left out. ``runs`` counts the runs with any value, ``group_runs`` all the curve's selected runs
+    (more where some have no value in this series); ``counts`` (per step) the runs with a value
+    in each bin, solved runs carried forward included, and ``carried`` how many of those are
+    carried (see the module docstring); None: every run in every bin. ``setting_hash`` is the
+    setting of the band's runs, None where it pools several (``settings_pooled`` of them)."""
 
     label: str
     group: tuple[Any, ...]
@@ -57,6 +76,23 @@ class Band:
     q25: np.ndarray
     q75: np.ndarray
     runs: int
+    counts: np.ndarray | None = None
+    carried: np.ndarray | None = None
+    setting_hash: str | None = None
+    settings_pooled: int = 1
+    group_runs: int | None = None  # the curve's selected runs, with a value or not (None: ``runs``)
+
+    def runs_per_bin(self) -> np.ndarray:
+        """``counts``, or ``runs`` in every bin where no counts were given."""
+        return self.counts if self.counts is not None else np.full(len(self.steps), self.runs)
+
+    def carried_per_bin(self) -> np.ndarray:
+        return self.carried if self.carried is not None else np.zeros(len(self.steps), dtype=int)
+
+    def colour_key(self) -> str:
+        """The key of its colour: a pooled curve takes its group's, so a group keeps one colour in
+        the panels where it pools settings and in those where it has one."""
+        return group_label(self.group) if self.settings_pooled > 1 else self.label
 
 
 @dataclass(frozen=True)
@@ -69,6 +105,11 @@ class Panel:
 
 @dataclass(frozen=True)
 class SelectedRun:
+    """A run a figure draws: its env, ``group`` (its ``by`` values), whether it solved, and the
+    curve it belongs to: ``curve`` is its setting hash where runs of different settings are drawn
+    apart, None where they are pooled; ``label`` the curve's legend label (a pooled curve's says
+    how many settings it merges once its values are read: ``_bands``)."""
+
     id: int
     explorer: str
     env_key: str
@@ -77,6 +118,14 @@ class SelectedRun:
     env_kwargs: dict[str, Any]
     total_steps: int
     group: tuple[Any, ...]
+    solved: bool = False
+    setting_hash: str | None = None
+    curve: str | None = None
+    label: str = ""
+
+    def curve_key(self) -> tuple[Any, ...]:
+        """What tells this run's curve apart from the others of its env."""
+        return (*map(hashable, self.group), self.curve)
 
 
 def group_label(values: Sequence[Any]) -> str:
@@ -85,9 +134,17 @@ def group_label(values: Sequence[Any]) -> str:
 
 
 def selected_runs(
-    session: Session, filters: CompareFilters | None = None, by: Sequence[str] = DEFAULT_BY
+    session: Session,
+    filters: CompareFilters | None = None,
+    by: Sequence[str] = DEFAULT_BY,
+    *,
+    pool: bool = False,
 ) -> list[SelectedRun]:
-    """The runs that pass ``filters``, with their ``by`` values: one query over runs."""
+    """The runs that pass ``filters``, with their ``by`` values and curve labels: one query over
+    runs, and one over the configs of groups that hold several settings. Runs of one (env, group)
+    with different setting hashes are separate curves, each labelled with its values of the keys
+    that differ ("dqn / param (protocol.episodes=5)"); with ``pool`` they are one curve, labelled
+    "(pooled: N settings)" where it merges several. Grouping by setting_hash splits them anyway."""
     filters = filters if filters is not None else CompareFilters()
     by = check_by(by)
     stmt = select(
@@ -98,9 +155,12 @@ def selected_runs(
         Run.env_id,
         Run.env_kwargs,
         Run.total_steps,
+        Run.solved,
+        Run.setting_hash,
         *(group_column(name).label(f"by_{i}") for i, name in enumerate(by)),
     ).where(*filter_clauses(filters))
-    return [
+    split = not pool and "setting_hash" not in by
+    runs = [
         SelectedRun(
             id=int(r.id),
             explorer=r.explorer,
@@ -110,9 +170,80 @@ def selected_runs(
             env_kwargs=dict(r.env_kwargs or {}),
             total_steps=int(r.total_steps or 0),
             group=tuple(r[-len(by) :]),
+            solved=bool(r.solved),
+            setting_hash=r.setting_hash,
+            curve=r.setting_hash if split else None,
+            label=group_label(r[-len(by) :]),
         )
         for r in session.execute(stmt)
     ]
+    return _split_labels(session, runs) if split else runs
+
+
+def _settings_per_group(runs: Sequence[SelectedRun]) -> dict[tuple[Any, ...], set[str | None]]:
+    """The setting hashes of each (env, group) among ``runs``."""
+    settings: dict[tuple[Any, ...], set[str | None]] = {}
+    for run in runs:
+        settings.setdefault(_env_group(run), set()).add(run.setting_hash)
+    return settings
+
+
+def _split_labels(session: Session, runs: list[SelectedRun]) -> list[SelectedRun]:
+    """Each run of a group that holds several settings on some env labelled with its setting's
+    values of the keys that differ among them (report.settings, as compare's split rows name
+    them). The keys are found across the group's envs of one family, leaving out the env's own
+    keys (``env.*``), so one setting keeps one label, and one colour, in every panel; on an env
+    where those do not tell its settings apart, the keys that differ there name them."""
+    per_env = _settings_per_group(runs)
+    families: dict[tuple[Any, ...], set[str | None]] = {}
+    for run in runs:
+        families.setdefault(_family_group(run), set()).add(run.setting_hash)
+    split = {_family_group(run) for run in runs if len(per_env[_env_group(run)]) > 1}
+    if not split:
+        return runs
+    wanted = {h for key in split for h in families[key] if h is not None}
+    configs = configs_of(session, sorted(wanted))
+    named = {key: _setting_names(families[key], configs, drop_env=True) for key in split}
+    labels: dict[tuple[Any, ...], dict[str | None, str]] = {}
+    for run in runs:
+        env_group, names = _env_group(run), named.get(_family_group(run), {})
+        hashes = per_env[env_group]
+        if env_group in labels or not names or (len(hashes) == 1 and not names[next(iter(hashes))]):
+            continue  # done, a group never split, or an env whose one setting no key names
+        if len(hashes) > 1 and (
+            len({names[h] for h in hashes}) < len(hashes) or not all(names[h] for h in hashes)
+        ):
+            names = _setting_names(hashes, configs, drop_env=False)
+        # A setting that no key names (its config is not stored) is named by its hash.
+        labels[env_group] = {h: names[h] or f"setting {(h or 'unknown')[:8]}" for h in hashes}
+    return [
+        replace(run, label=f"{run.label} ({labels[_env_group(run)][run.setting_hash]})")
+        if _env_group(run) in labels
+        else run
+        for run in runs
+    ]
+
+
+def _env_group(run: SelectedRun) -> tuple[Any, ...]:
+    return (run.env_key, *map(hashable, run.group))
+
+
+def _family_group(run: SelectedRun) -> tuple[Any, ...]:
+    return (run.env_family, *map(hashable, run.group))
+
+
+def _setting_names(
+    hashes: set[str | None], configs: dict[str, dict[str, Any]], *, drop_env: bool
+) -> dict[str | None, str]:
+    """Each setting hash named by its values of the keys that differ among ``hashes`` (without the
+    env's keys where ``drop_env``); "" where no key is left to name it."""
+    differing = differing_settings({h or "": configs.get(h or "", {}) for h in hashes})
+    return {
+        h: describe_setting(
+            {k: v for k, v in differing[h or ""].items() if not (drop_env and k.startswith("env."))}
+        )
+        for h in hashes
+    }
 
 
 def runs_by_env(runs: Sequence[SelectedRun]) -> dict[str, list[SelectedRun]]:
@@ -180,6 +311,7 @@ def binned_panels(
     key: str,
     *,
     bins: int = DEFAULT_BINS,
+    carry: bool | None = None,
 ) -> list[Panel]:
     """Median and IQR across each group's runs of a binned series, one Panel per env that has data.
     ``runs`` are the selected_runs of ``filters`` (the filters are repeated in SQL rather than a
@@ -188,7 +320,11 @@ def binned_panels(
     ``kind``/``key``: ("episodes", "train") training returns (exploration on), ("episodes", "eval")
     evaluation returns (noise off), ("episodes", "train:sigma") an explorer column of training
     episodes, ("metric", "sigma") a metrics key. Values are in the series' units; steps in env steps.
+    ``carry``: whether solved runs are carried forward at their final value (module docstring);
+    None: for the returns, not for the explorer columns and metrics.
     """
+    if carry is None:
+        carry = kind == "episodes" and ":" not in key
     panels = []
     for env_key, env_runs in runs_by_env(runs).items():
         where = [*filter_clauses(filters), Run.env_key == env_key]
@@ -203,7 +339,7 @@ def binned_panels(
         )
         grid = _grid(env_runs, session.execute(stmt).all())
         if grid is not None:
-            panels.append(Panel(env_key, _bands(env_runs, grid, width)))
+            panels.append(Panel(env_key, _bands(env_runs, grid, width, carry)))
     return panels
 
 
@@ -225,26 +361,73 @@ def _grid(env_runs: Sequence[SelectedRun], rows: Sequence[Sequence[Any]]) -> np.
     return np.divide(total, count, out=np.full(shape, np.nan), where=count > 0)
 
 
-def _bands(env_runs: Sequence[SelectedRun], grid: np.ndarray, width: int) -> list[Band]:
-    groups: dict[Any, list[int]] = {}
-    values: dict[Any, tuple[Any, ...]] = {}
+def carry_solved(env_runs: Sequence[SelectedRun], grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``grid`` with each solved run's last value carried into the later bins where any run of
+    the env has a value of its own (so up to the end of the panel's step range, and only where a
+    curve is drawn: a bin that only carried values would fill gaps that no run measured), and the
+    mask of the carried cells. A run that did not solve ends where its values end."""
+    measured = ~np.isnan(grid)
+    drawn = measured.any(axis=0)
+    filled, carried = grid.copy(), np.zeros(grid.shape, dtype=bool)
     for i, run in enumerate(env_runs):
-        key = tuple(map(hashable, run.group))
-        groups.setdefault(key, []).append(i)
-        values.setdefault(key, run.group)
-    bands = []
-    centres = (np.arange(grid.shape[1]) + 0.5) * width
-    for key in sorted(groups, key=lambda k: group_sort_key(values[k])):
-        block = grid[groups[key]]
-        has = ~np.isnan(block).all(axis=0)
-        runs = int((~np.isnan(block)).any(axis=1).sum())
-        if runs == 0:
+        have = np.flatnonzero(measured[i])
+        if not run.solved or have.size == 0:
             continue
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns are dropped below
-            q25, mid, q75 = np.nanpercentile(block[:, has], [25.0, 50.0, 75.0], axis=0)
-        bands.append(Band(group_label(values[key]), values[key], centres[has], mid, q25, q75, runs))
+        later = np.zeros(grid.shape[1], dtype=bool)
+        later[have[-1] + 1 :] = True
+        carried[i] = later & drawn
+        filled[i, carried[i]] = grid[i, have[-1]]
+    return filled, carried
+
+
+def _bands(env_runs: Sequence[SelectedRun], grid: np.ndarray, width: int, carry: bool) -> list[Band]:
+    """One Band per curve (group and setting) of ``env_runs``, in compare's order of groups."""
+    filled, carried = carry_solved(env_runs, grid) if carry else (grid, np.zeros(grid.shape, dtype=bool))
+    curves: dict[tuple[Any, ...], list[int]] = {}
+    for i, run in enumerate(env_runs):
+        curves.setdefault(run.curve_key(), []).append(i)
+    first = {key: env_runs[rows[0]] for key, rows in curves.items()}
+    centres = (np.arange(grid.shape[1]) + 0.5) * width
+    bands = []
+    for key in sorted(curves, key=lambda k: (group_sort_key(first[k].group), first[k].label)):
+        rows = curves[key]
+        band = _band([env_runs[i] for i in rows], filled[rows], carried[rows], centres)
+        if band is not None:
+            bands.append(band)
     return bands
+
+
+def _band(
+    runs: Sequence[SelectedRun], block: np.ndarray, carried: np.ndarray, centres: np.ndarray
+) -> Band | None:
+    """The Band of one curve's ``runs`` (rows of ``block``, carried cells marked in ``carried``);
+    None when none of them has a value."""
+    present = ~np.isnan(block)
+    has = present.any(axis=0)
+    with_values = present.any(axis=1)
+    if not with_values.any():
+        return None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns are dropped below
+        q25, mid, q75 = np.nanpercentile(block[:, has], [25.0, 50.0, 75.0], axis=0)
+    run = runs[0]
+    # The settings of the runs the curve holds values of: a pooled curve says how many it merges.
+    pooled = len({r.setting_hash for r, counted in zip(runs, with_values, strict=True) if counted})
+    merges = run.curve is None and pooled > 1
+    return Band(
+        f"{run.label} (pooled: {pooled} settings)" if merges else run.label,
+        run.group,
+        centres[has],
+        mid,
+        q25,
+        q75,
+        int(with_values.sum()),
+        counts=present[:, has].sum(axis=0),
+        carried=carried[:, has].sum(axis=0),
+        setting_hash=run.curve,
+        settings_pooled=pooled if merges else 1,
+        group_runs=len(runs),
+    )
 
 
 def noise_panels(
@@ -311,9 +494,9 @@ def success_panels(
 ) -> list[Panel]:
     """Evaluation success rate (in [0, 1]) against env steps, one Panel per SUCCESS_FAMILIES env
     with an evaluation block: each run's block success rates (block_success_rates) averaged per bin,
-    then the median and IQR across each group's runs. The bins are those of binned_panels for the
-    same runs, so the curve lines up with the evaluation returns. No query when no run in ``runs``
-    is of a success family."""
+    then the median and IQR across each group's runs, solved runs carried forward at their final
+    rate as the returns are. The bins are those of binned_panels for the same runs, so the curve
+    lines up with the evaluation returns. No query when no run in ``runs`` is of a success family."""
     success_runs = [run for run in runs if run.env_family in SUCCESS_FAMILIES]
     if not success_runs:
         return []
@@ -328,5 +511,23 @@ def success_panels(
         width = _bin_width(max_step, bins)
         grid = _grid(env_runs, [(run_id, step // width, rate) for run_id, step, rate in blocks])
         if grid is not None:
-            panels.append(Panel(env_key, _bands(env_runs, grid, width)))
+            panels.append(Panel(env_key, _bands(env_runs, grid, width, carry=True)))
     return panels
+
+
+def loss_panels(
+    session: Session,
+    runs: Sequence[SelectedRun],
+    filters: CompareFilters,
+    *,
+    bins: int = DEFAULT_BINS,
+) -> dict[str, list[Panel]]:
+    """The agents' training losses (LOSS_KEYS, from the metrics table), median and IQR over each
+    curve's runs per bin: one list of Panels (one per env whose runs logged it) per loss key that
+    any run logged. A stopped run's loss ends with it (nothing is carried forward)."""
+    found = {}
+    for key in LOSS_KEYS:
+        panels = binned_panels(session, runs, filters, "metric", key, bins=bins, carry=False)
+        if panels:
+            found[key] = panels
+    return found

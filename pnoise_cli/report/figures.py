@@ -1,5 +1,12 @@
 """The report's figures (matplotlib, Agg backend), in the thesis' style: the median over seeds as
-a line with the interquartile range shaded, one panel per env, one colour per group.
+a line with the interquartile range shaded, one panel per env, one colour per curve.
+
+Under every curve panel a thin strip shows how many runs each bin holds, per curve in its colour
+(solid: all runs with a value there; dotted: of them, solved runs carried forward at their final
+value; dashed: the curve's runs, where some have no value in this series at all), so a stretch
+drawn from fewer runs than its group has reads as such. A series of few
+points is drawn with markers (a single point, which a line cannot show, with its IQR as a bar),
+so no panel with data is empty.
 
 Every function returns a matplotlib Figure (or None when there is nothing to draw); ``save``
 writes it as PNG and SVG and returns the PNG bytes for inlining.
@@ -9,7 +16,7 @@ from __future__ import annotations
 
 import io
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -18,11 +25,16 @@ import matplotlib
 matplotlib.use("Agg")  # no display: the report is written by a CLI and in CI
 
 import matplotlib.pyplot as plt
+import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.gridspec import GridSpec
 from matplotlib.lines import Line2D
+from matplotlib.ticker import MaxNLocator
+from matplotlib.transforms import blended_transform_factory, offset_copy
 
 from pnoise_cli.report.compare import CompareRow
-from pnoise_cli.report.curves import Panel, group_label
+from pnoise_cli.report.curves import Band, Panel, group_label
+from pnoise_cli.report.settings import describe_setting, differing_settings
 
 if TYPE_CHECKING:
     from matplotlib.typing import RcKeyType
@@ -42,6 +54,11 @@ STYLE: dict[RcKeyType, Any] = {
 }
 IQR_ALPHA = 0.25
 PANEL_SIZE = (3.6, 2.7)  # inches per panel
+# Inches of the runs-per-bin strip under a curve panel, and of the gap between the two.
+STRIP_HEIGHT = 0.5
+STRIP_GAP = 0.08
+#: A series of at most this many points gets markers (a line through one point draws nothing).
+FEW_POINTS = 5
 MAX_COLUMNS = 3
 LEGEND_COLUMNS = 4
 # Inches a legend entry takes at legend.fontsize 8: the handle and padding, and per character.
@@ -50,6 +67,12 @@ LEGEND_CHAR_WIDTH = 0.065
 DPI = 110
 SOLVED_COLOUR = "tab:green"
 UNSOLVED_COLOUR = "tab:blue"
+FROM_START_COLOUR = "tab:orange"
+COUNTS_LABEL = "runs per bin (strip under each panel)"
+CARRIED_LABEL = "of them solved and carried forward (dotted)"
+GROUP_LABEL = "runs of the curve, some without a value here (dashed)"
+#: The config key a chain figure's x axis is: never a reason to draw a chain's cells apart.
+CHAIN_LENGTH_KEY = "env.kwargs.n"
 
 
 def colours(labels: Sequence[str]) -> dict[str, Any]:
@@ -59,31 +82,61 @@ def colours(labels: Sequence[str]) -> dict[str, Any]:
     return {label: cmap(i % cmap.N) for i, label in enumerate(unique)}
 
 
-def _grid(
-    count: int, columns: int = MAX_COLUMNS, legend_labels: Sequence[str] = ()
-) -> tuple[Figure, list[Any]]:
-    """A figure of ``count`` panels, ``columns`` per row, with room for a suptitle on top and a
-    legend of ``legend_labels`` below. Margins are fixed in inches rather than found by
-    tight_layout, which measures every tick label and took most of a report's time."""
+def _layout(
+    count: int, columns: int, legend_labels: Sequence[str], cell_height: float
+) -> tuple[Figure, GridSpec, int]:
+    """A figure for ``count`` cells of ``cell_height`` inches of axes, ``columns`` per row, with
+    room for a suptitle on top and a legend of ``legend_labels`` below; its grid and columns.
+    Margins are fixed in inches rather than found by tight_layout, which measures every tick label
+    and took most of a report's time."""
     cols = min(columns, count)
     rows = math.ceil(count / cols)
     width = PANEL_SIZE[0] * cols
     legend_rows = _legend_layout(legend_labels, width)[1]
     top, bottom = 0.8, 0.5 + (0.22 * legend_rows + 0.3 if legend_rows else 0.0)
-    height = PANEL_SIZE[1] * rows + top + bottom - 0.5
-    fig, axes = plt.subplots(rows, cols, figsize=(width, height), squeeze=False)
-    fig.subplots_adjust(
+    height = (cell_height + 0.85) * rows + top + bottom - 0.5
+    fig = plt.figure(figsize=(width, height))
+    grid = fig.add_gridspec(
+        rows,
+        cols,
         left=0.85 / width,
         right=1 - 0.15 / width,
         top=1 - top / height,
         bottom=bottom / height,
         wspace=0.85 / (PANEL_SIZE[0] - 0.85),
-        hspace=0.85 / (PANEL_SIZE[1] - 0.85),
+        hspace=0.85 / cell_height,
     )
-    flat = list(axes.flat)
-    for ax in flat[count:]:
-        ax.set_visible(False)
-    return fig, flat[:count]
+    return fig, grid, cols
+
+
+def _grid(
+    count: int, columns: int = MAX_COLUMNS, legend_labels: Sequence[str] = ()
+) -> tuple[Figure, list[Any]]:
+    """A figure of ``count`` panels (see _layout)."""
+    fig, grid, cols = _layout(count, columns, legend_labels, PANEL_SIZE[1] - 0.85)
+    return fig, [fig.add_subplot(grid[k // cols, k % cols]) for k in range(count)]
+
+
+def _strip_grid(
+    count: int, columns: int = MAX_COLUMNS, legend_labels: Sequence[str] = ()
+) -> tuple[Figure, list[tuple[Any, Any]]]:
+    """A figure of ``count`` curve panels, each with its runs-per-bin strip under it sharing its
+    x axis: (panel, strip) pairs. The panels are made first, so ``fig.axes[:count]`` are the
+    panels in order, as in a figure without strips."""
+    main = PANEL_SIZE[1] - 0.85
+    fig, grid, cols = _layout(count, columns, legend_labels, main + STRIP_GAP + STRIP_HEIGHT)
+    cells = [
+        grid[k // cols, k % cols].subgridspec(
+            2, 1, height_ratios=[main, STRIP_HEIGHT], hspace=STRIP_GAP / ((main + STRIP_HEIGHT) / 2)
+        )
+        for k in range(count)
+    ]
+    axes = [fig.add_subplot(cell[0]) for cell in cells]
+    pairs = []
+    for ax, cell in zip(axes, cells, strict=True):
+        ax.tick_params(labelbottom=False)
+        pairs.append((ax, fig.add_subplot(cell[1], sharex=ax)))
+    return fig, pairs
 
 
 def _legend_layout(labels: Sequence[str], width: float) -> tuple[int, int]:
@@ -114,6 +167,68 @@ def _steps_axis(ax: Any) -> None:
     ax.ticklabel_format(axis="x", style="sci", scilimits=(-3, 4), useMathText=True)
 
 
+def _runs_without_values(band: Band) -> bool:
+    """Whether some of the band's selected runs have no value in its series at all."""
+    return band.group_runs is not None and band.group_runs > band.runs
+
+
+def _count_handles(bands: Sequence[Band]) -> dict[str, Any]:
+    """The legend's key to the strips: grey proxies, the dotted and dashed ones only where a band
+    has carried runs or runs without a value."""
+    handles = {COUNTS_LABEL: Line2D([], [], color="grey", linewidth=1)}
+    if any(band.carried_per_bin().any() for band in bands):
+        handles[CARRIED_LABEL] = Line2D([], [], color="grey", linewidth=1, linestyle=":")
+    if any(_runs_without_values(band) for band in bands):
+        handles[GROUP_LABEL] = Line2D([], [], color="grey", linewidth=0.8, linestyle="--")
+    return handles
+
+
+def _draw_band(ax: Any, band: Band, colour: Any) -> Any:
+    """``band``'s median line and IQR on ``ax``; markers where it has few points, and a bar for
+    the IQR of a single point (fill_between of one point is nothing). Returns the line."""
+    few = len(band.steps) <= FEW_POINTS
+    (line,) = ax.plot(band.steps, band.median, color=colour, marker="o" if few else None, markersize=4)
+    if len(band.steps) == 1:
+        ax.vlines(band.steps, band.q25, band.q75, color=colour, alpha=0.6, linewidth=3)
+    else:
+        ax.fill_between(band.steps, band.q25, band.q75, color=colour, alpha=IQR_ALPHA, linewidth=0)
+    return line
+
+
+def _draw_counts(strip: Any, bands: Sequence[Band], palette: Mapping[str, Any]) -> None:
+    """The runs per bin of each band, a step line per band in its colour (dotted: the carried
+    ones). Bands of equal counts would hide each other, so each is drawn a point and a half off
+    the next (an offset on the page, not in runs, so it reads the same at any count)."""
+    top = 1
+    for j, band in enumerate(bands):
+        lift = offset_copy(
+            strip.transData, fig=strip.figure, y=1.5 * (j - (len(bands) - 1) / 2), units="points"
+        )
+        counts, carried = band.runs_per_bin(), band.carried_per_bin()
+        colour = palette.get(band.colour_key(), "black")
+        marker = "." if len(band.steps) <= FEW_POINTS else None
+        strip.step(band.steps, counts, where="mid", color=colour, linewidth=1, marker=marker, transform=lift)
+        if carried.any():
+            strip.step(
+                band.steps, carried, where="mid", color=colour, linewidth=1, linestyle=":", transform=lift
+            )
+        if _runs_without_values(band):
+            across = blended_transform_factory(strip.transAxes, lift)  # the strip's width, at a count
+            strip.plot([0, 1], [band.group_runs] * 2, color=colour, linewidth=0.8, linestyle="--", alpha=0.7,
+                       transform=across)  # fmt: skip
+        top = max(top, int(counts.max(initial=0)), band.group_runs or 0)
+    strip.set_ylim(-0.15 * top - 0.2, 1.2 * top + 0.2)
+    strip.set_yticks([0, top])
+    strip.set_ylabel("runs")
+    strip.set_xlabel("env steps")
+    _steps_axis(strip)
+
+
+def _log_fits(bands: Sequence[Band]) -> bool:
+    """Whether every value of ``bands`` is > 0, so a log y axis can show them all."""
+    return all(np.all(band.q25 > 0) and np.all(band.median > 0) for band in bands)
+
+
 def curve_figure(
     panels: Sequence[Panel],
     title: str,
@@ -121,31 +236,35 @@ def curve_figure(
     palette: dict[str, Any],
     legend_title: str,
     ylim: tuple[float, float] | None = None,
+    *,
+    log_scale: bool = False,
 ) -> Figure | None:
-    """One panel per env: each group's median over seeds against env steps, IQR shaded. ``ylim``
-    fixes every panel's y range (a rate's 0..1), else matplotlib fits it to the data."""
+    """One panel per env: each curve's median over seeds against env steps, IQR shaded, and its
+    runs per bin in the strip under the panel. ``ylim`` fixes every panel's y range (a rate's
+    0..1), else matplotlib fits it to the data; ``log_scale`` asks for a log y axis (losses),
+    used in the panels whose values are all positive."""
     if not panels:
         return None
+    bands = [b for p in panels for b in p.bands]
+    counts = _count_handles(bands)
     with plt.rc_context(STYLE):
-        labels = sorted({b.label for p in panels for b in p.bands})
-        fig, axes = _grid(len(panels), legend_labels=labels)
+        labels = sorted({b.label for b in bands})
+        fig, pairs = _strip_grid(len(panels), legend_labels=[*labels, *counts])
         handles: dict[str, Any] = {}
-        for ax, panel in zip(axes, panels, strict=True):
+        for (ax, strip), panel in zip(pairs, panels, strict=True):
             for band in panel.bands:
-                colour = palette.get(band.label, "black")
-                (line,) = ax.plot(band.steps, band.median, color=colour)
-                ax.fill_between(band.steps, band.q25, band.q75, color=colour, alpha=IQR_ALPHA, linewidth=0)
-                handles.setdefault(band.label, line)
+                handles.setdefault(band.label, _draw_band(ax, band, palette.get(band.colour_key(), "black")))
+            _draw_counts(strip, panel.bands, palette)
             ax.set_title(panel.env_key)
-            ax.set_xlabel("env steps")
             ax.set_ylabel(ylabel)
             if ylim is not None:
                 # A little margin, so a median at exactly 0 or 1 is not drawn on the frame.
                 pad = 0.02 * (ylim[1] - ylim[0])
                 ax.set_ylim(ylim[0] - pad, ylim[1] + pad)
-            _steps_axis(ax)
+            if log_scale and _log_fits(panel.bands):
+                ax.set_yscale("log")
         fig.suptitle(title)
-        _legend(fig, handles, legend_title)
+        _legend(fig, {**handles, **counts}, legend_title)
     return fig
 
 
@@ -156,61 +275,87 @@ def noise_figure(
     legend_title: str,
     delta: Sequence[Panel] = (),
 ) -> Figure | None:
-    """Parameter noise over time, per env (columns): the perturbation scale sigma (top row) and
-    the measured policy distance (bottom row), median over seeds with IQR shaded; the distance
-    panel draws each group's target delta (eq. 4.7) dashed, so a reader sees at a glance whether
-    sigma has brought the distance to it."""
+    """Parameter noise over time, per env: the perturbation scale sigma and the measured policy
+    distance side by side, median over seeds with IQR shaded and the runs per bin under each; the
+    distance panel draws each group's target delta (eq. 4.7) dashed, so a reader sees at a glance
+    whether sigma has brought the distance to it."""
     envs = list(dict.fromkeys([p.env_key for p in sigma] + [p.env_key for p in distance]))
     if not envs:
         return None
     series = {"sigma": {p.env_key: p for p in sigma}, "distance": {p.env_key: p for p in distance}}
     targets = {p.env_key: p for p in delta}
-    labels = sorted({b.label for panels in (sigma, distance) for p in panels for b in p.bands})
+    bands = [b for panels in (sigma, distance) for p in panels for b in p.bands]
+    counts = _count_handles(bands)
+    labels = sorted({b.label for b in bands})
     with plt.rc_context(STYLE):
         # Each env gets a (sigma, distance) pair of panels side by side, two envs per row.
-        fig, axes = _grid(2 * len(envs), columns=4 if len(envs) > 1 else 2, legend_labels=labels)
+        fig, pairs = _strip_grid(
+            2 * len(envs), columns=4 if len(envs) > 1 else 2, legend_labels=[*labels, *counts]
+        )
         handles: dict[str, Any] = {}
         for k, env in enumerate(envs):
             for j, (name, ylabel) in enumerate(
                 (("sigma", "sigma (parameter std)"), ("distance", "distance"))
             ):
-                ax = axes[2 * k + j]
+                ax, strip = pairs[2 * k + j]
                 panel = series[name].get(env)
                 for band in panel.bands if panel else []:
-                    colour = palette.get(band.label, "black")
-                    (line,) = ax.plot(band.steps, band.median, color=colour)
-                    ax.fill_between(
-                        band.steps, band.q25, band.q75, color=colour, alpha=IQR_ALPHA, linewidth=0
+                    handles.setdefault(
+                        band.label, _draw_band(ax, band, palette.get(band.colour_key(), "black"))
                     )
-                    handles.setdefault(band.label, line)
+                _draw_counts(strip, panel.bands if panel else [], palette)
                 for band in targets[env].bands if name == "distance" and env in targets else []:
-                    ax.plot(band.steps, band.median, color=palette.get(band.label, "black"), linestyle="--")
+                    ax.plot(
+                        band.steps, band.median, color=palette.get(band.colour_key(), "black"), linestyle="--"
+                    )
                 if name == "distance" and env in targets:
                     ax.text(0.99, 0.98, "dashed: delta", ha="right", va="top", transform=ax.transAxes)
                 if panel is None:
                     ax.text(0.5, 0.5, "not logged", ha="center", va="center", transform=ax.transAxes)
                 ax.set_title(f"{env}: {name}")
-                ax.set_xlabel("env steps")
                 ax.set_ylabel(ylabel)
-                _steps_axis(ax)
         fig.suptitle("Adaptive parameter noise: sigma and measured distance")
-        _legend(fig, handles, legend_title)
+        _legend(fig, {**handles, **counts}, legend_title)
     return fig
 
 
-def chain_figure(rows: Sequence[CompareRow]) -> Figure | None:
-    """Thesis Fig. 5.2: median training episodes until solved against chain length N, one panel per
-    group. A filled marker is a median reached by solving runs; a hollow one rests on runs that did
-    not solve within the cap (at least half of them), so it is only a lower bound."""
+def chain_panels(
+    rows: Sequence[CompareRow], configs: Mapping[str, Mapping[str, Any]] | None = None
+) -> dict[str, list[CompareRow]]:
+    """The chain rows of ``rows`` per panel of the chain figure: one panel per group and setting.
+    A group's rows of different settings (other than the chain length, the figure's x axis) are
+    different panels, titled with the keys that differ ("dqn / param (protocol.episodes=5)"), so
+    a 5-episode test run is not drawn beside 2000-episode runs under two caps. ``configs`` (setting
+    hash -> stored config, report.settings.configs_of) tells the settings apart across chain
+    lengths; without it, each row's own ``setting`` (the keys that differ within its env) does.
+    A row that pools settings says so in its panel's title."""
     chain = [r for r in rows if r.env_id == "Chain-v0" and "n" in r.env_kwargs]
-    if not chain:
-        return None
     groups: dict[str, list[CompareRow]] = {}
     for row in chain:
-        groups.setdefault(
-            group_label(row.group_values) if row.group else f"{row.agent} / {row.explorer}", []
-        ).append(row)
-    caps = [r.cap for r in chain if r.cap is not None]
+        label = group_label(row.group_values) if row.group else f"{row.agent} / {row.explorer}"
+        groups.setdefault(label, []).append(row)
+    panels: dict[str, list[CompareRow]] = {}
+    for label, cells in groups.items():
+        for row, text in zip(cells, _chain_settings(cells, configs), strict=True):
+            panels.setdefault(f"{label} ({text})" if text else label, []).append(row)
+    return panels
+
+
+def _chain_settings(
+    cells: Sequence[CompareRow], configs: Mapping[str, Mapping[str, Any]] | None
+) -> list[str]:
+    """Each of one group's chain rows described by its values of the keys, other than the chain
+    length, that differ among the group's settings; "" where none differ."""
+    hashes = [row.setting_hash for row in cells]
+    if configs is not None and all(h is not None and h in configs for h in hashes):
+        differing = differing_settings({h: configs[h] for h in hashes if h is not None})
+        values = [differing[h] for h in hashes if h is not None]
+    else:
+        values = [dict(row.setting) for row in cells]
+    return [describe_setting({k: v for k, v in each.items() if k != CHAIN_LENGTH_KEY}) for each in values]
+
+
+def _chain_handles(rows: Sequence[CompareRow], caps: bool) -> dict[str, Any]:
     handles = {
         "solved (median over seeds)": Line2D(
             [], [], marker="o", linestyle="none", color=SOLVED_COLOUR, markerfacecolor=SOLVED_COLOUR
@@ -219,29 +364,82 @@ def chain_figure(rows: Sequence[CompareRow]) -> Figure | None:
             [], [], marker="o", linestyle="none", color=UNSOLVED_COLOUR, markerfacecolor="none"
         ),
     }
+    if any(row.solved_from_start for row in rows):
+        handles["seeds solved at their first evaluation window (count beside)"] = Line2D(
+            [], [], marker="v", linestyle="none", color=FROM_START_COLOUR
+        )
     if caps:
         handles["episode cap"] = Line2D([], [], color="grey", linestyle=":")
+    return handles
+
+
+def _chain_cell(ax: Any, cell: CompareRow) -> None:
+    """One cell's median marker, and its solved-from-start seeds as a marker at the panel's foot
+    with their count: they solved before exploring, so they are not evidence for the explorer."""
+    n = cell.env_kwargs["n"]
+    if cell.median_episodes_to_solve is not None:
+        # The median is over the runs that finished or solved; stopped runs are not in it.
+        censored = 2 * cell.unsolved_at_cap >= cell.runs - cell.stopped
+        ax.plot(
+            n,
+            cell.median_episodes_to_solve,
+            marker="o",
+            linestyle="none",
+            markersize=6,
+            color=UNSOLVED_COLOUR if censored else SOLVED_COLOUR,
+            markerfacecolor="none" if censored else SOLVED_COLOUR,
+        )
+    if cell.solved_from_start:
+        # At the panel's foot, below any median a cell can have (a median is at least the solve
+        # window), with the count to its right, so it crowds neither the medians nor the caps.
+        foot = blended_transform_factory(ax.transData, ax.transAxes)
+        ax.plot(n, 0.02, marker="v", linestyle="none", markersize=6, color=FROM_START_COLOUR, transform=foot,
+                clip_on=False)  # fmt: skip
+        ax.annotate(f"{cell.solved_from_start}/{cell.runs}", (n, 0.02), xycoords=foot, xytext=(5, 0),
+                    textcoords="offset points", ha="left", va="center", fontsize=7,
+                    color=FROM_START_COLOUR)  # fmt: skip
+
+
+def _pooled_note(cells: Sequence[CompareRow]) -> str:
+    """ "pooled: 2 settings at N=10, 3 at N=20" for a panel's rows that pool settings; "" for none."""
+    pooled = [(c.settings_pooled, c.env_kwargs["n"]) for c in cells if c.settings_pooled > 1]
+    if not pooled:
+        return ""
+    parts = [
+        f"{count} settings at N={n}" if i == 0 else f"{count} at N={n}" for i, (count, n) in enumerate(pooled)
+    ]
+    return "pooled: " + ", ".join(parts)
+
+
+def chain_figure(
+    rows: Sequence[CompareRow], configs: Mapping[str, Mapping[str, Any]] | None = None
+) -> Figure | None:
+    """Thesis Fig. 5.2: median training episodes until solved against chain length N, one panel per
+    group and setting (chain_panels). A filled marker is a median reached by solving runs; a hollow
+    one rests on runs that did not solve within the cap (at least half of them), so it is only a
+    lower bound. An orange triangle at the panel's foot counts the seeds solved at their first
+    evaluation window (CompareRow.solved_from_start). Each panel draws its own rows' caps."""
+    panels = chain_panels(rows, configs)
+    if not panels:
+        return None
+    chain = [row for cells in panels.values() for row in cells]
+    handles = _chain_handles(chain, any(r.cap is not None for r in chain))
     with plt.rc_context(STYLE):
-        fig, axes = _grid(len(groups), legend_labels=list(handles))
-        for ax, (label, cells) in zip(axes, groups.items(), strict=True):
+        fig, axes = _grid(len(panels), legend_labels=list(handles))
+        for ax, (label, cells) in zip(axes, panels.items(), strict=True):
             cells = sorted(cells, key=lambda r: r.env_kwargs["n"])
             for cell in cells:
-                if cell.median_episodes_to_solve is None:
-                    continue
-                # The median is over the runs that finished or solved; stopped runs are not in it.
-                censored = 2 * cell.unsolved_at_cap >= cell.runs - cell.stopped
-                ax.plot(
-                    cell.env_kwargs["n"],
-                    cell.median_episodes_to_solve,
-                    marker="o",
-                    linestyle="none",
-                    markersize=6,
-                    color=UNSOLVED_COLOUR if censored else SOLVED_COLOUR,
-                    markerfacecolor="none" if censored else SOLVED_COLOUR,
-                )
-            for cap in sorted(set(caps)):
+                _chain_cell(ax, cell)
+            caps = sorted({c.cap for c in cells if c.cap is not None})
+            for cap in caps:
                 ax.axhline(cap, color="grey", linestyle=":", linewidth=1)
-            ax.set_title(label)
+            note = _pooled_note(cells)
+            ax.set_title(f"{label}\n{note}" if note else label)
+            lengths = sorted({c.env_kwargs["n"] for c in cells})
+            if len(lengths) <= 8:
+                ax.set_xticks(lengths)  # the lengths run, not fractions of one (a single N: 9.6 .. 10.4)
+            else:
+                ax.xaxis.set_major_locator(MaxNLocator(integer=True))
             ax.set_xlabel("chain length N")
             ax.set_ylabel("episodes to solve (median)")
             if caps:

@@ -51,11 +51,15 @@ from pnoise_cli.report.compare import (
 )
 from pnoise_cli.report.curves import (
     DEFAULT_BINS,
+    Panel,
     binned_panels,
+    group_label,
+    loss_panels,
     noise_panels,
     selected_runs,
     success_panels,
 )
+from pnoise_cli.report.settings import configs_of
 from pnoise_cli.report.summary import database_summary
 from storage.models import Recording, Run
 from storage.verify import MISSING, FileProblem, check_recording
@@ -99,9 +103,9 @@ def _escaped(cells: Iterable[str]) -> list[str]:
 
 
 def _compare_section(
-    session: Session, filters: CompareFilters, by: Sequence[str], reading: Reading
+    session: Session, filters: CompareFilters, by: Sequence[str], reading: Reading, pool: bool = False
 ) -> tuple[str, list[Any]]:
-    rows = compare_rows(session, filters, by, reading)
+    rows = compare_rows(session, filters, by, reading, pool=pool)
     success = shows_success(rows)
     names = columns(by, success, reading)
     if not rows:
@@ -179,6 +183,40 @@ def _figure_html(fig: FigureFile) -> str:
     )
 
 
+#: What every curve figure's caption says about its bins and its strips (see report.curves).
+CURVE_NOTE = (
+    "The strip under each panel counts the runs each bin holds, per curve: a stretch drawn from fewer "
+    "runs than its group has shows there."
+)
+CARRY_NOTE = (
+    " A run that solved and stopped is carried forward at its final value to the end of the panel "
+    "(dotted in the strip: how many are); a run that stopped unsolved ends its line."
+)
+#: The losses' names in a figure title.
+LOSS_NAMES = {
+    "loss": "TD loss",
+    "critic_loss": "critic loss",
+    "actor_loss": "actor loss (-Q of the policy's action)",
+    "policy_loss": "policy-head loss (cross-entropy)",
+}
+
+
+def _settings_note(panels: Sequence[Panel], pool: bool) -> str:
+    """What a figure's legend says about settings: split curves, or pooled ones."""
+    bands = [b for p in panels for b in p.bands]
+    if any(b.settings_pooled > 1 for b in bands):
+        return (
+            ' Curves labelled "pooled: N settings" merge the runs of N settings of one group (--pool); '
+            "their median mixes those settings."
+        )
+    if not pool and any(b.label != group_label(b.group) for b in bands):
+        return (
+            " A group whose runs have different settings is drawn as one curve per setting, labelled "
+            "with the keys that differ."
+        )
+    return ""
+
+
 def _figures(
     session: Session,
     filters: CompareFilters,
@@ -186,32 +224,42 @@ def _figures(
     rows: Sequence[Any],
     out_dir: Path,
     bins: int,
+    pool: bool = False,
 ) -> list[FigureFile]:
-    runs = selected_runs(session, filters, by)
+    runs = selected_runs(session, filters, by, pool=pool)
     train = binned_panels(session, runs, filters, "episodes", "train", bins=bins)
     evals = binned_panels(session, runs, filters, "episodes", "eval", bins=bins)
     sigma = noise_panels(session, runs, filters, "sigma", bins=bins)
     distance = noise_panels(session, runs, filters, "distance", bins=bins)
     delta = noise_panels(session, runs, filters, "delta", bins=bins)
     success = success_panels(session, runs, filters, bins=bins)  # [] without a sparse or Fetch env
-    # The success groups come last, so they do not shift the colours of the other figures.
-    labels = [b.label for panels in (train, evals, sigma, distance, success) for p in panels for b in p.bands]
+    losses = loss_panels(session, runs, filters, bins=bins)
+    # The success and loss groups come last, so they do not shift the colours of the other figures.
+    labels = [
+        b.colour_key()
+        for panels in (train, evals, sigma, distance, success, *losses.values())
+        for p in panels
+        for b in p.bands
+    ]
     palette = figures.colours(labels)
     legend = by_header(by)
     what = (
-        "Median over seeds (line) and interquartile range (shaded), returns averaged per run within each bin."
+        "Median over seeds (line) and interquartile range (shaded), returns averaged per run within each "
+        f"bin. {CURVE_NOTE}{CARRY_NOTE}"
     )
     made = [
         (
             "learning_curves_train",
             "Training returns (exploration on)",
-            f"Training episode returns with exploration noise on, against env steps. {what}",
+            f"Training episode returns with exploration noise on, against env steps. {what}"
+            + _settings_note(train, pool),
             figures.curve_figure(train, "Training returns (exploration on)", "return", palette, legend),
         ),
         (
             "learning_curves_eval",
             "Evaluation returns (noise off)",
-            f"Evaluation episode returns with exploration off, against env steps. {what}",
+            f"Evaluation episode returns with exploration off, against env steps. {what}"
+            + _settings_note(evals, pool),
             figures.curve_figure(evals, "Evaluation returns (noise off)", "return", palette, legend),
         ),
         (
@@ -221,32 +269,64 @@ def _figures(
             "steps, for the sparse-reward and Fetch envs: the fraction of a block's episodes that succeeded. "
             'Fetch: info["is_success"] at the episode\'s final step; sparse: the sparse goal was reached. '
             "Evaluations of a later `pnoise eval` are not included. Median over seeds (line) and "
-            "interquartile range (shaded), block success rates averaged per run within each bin.",
+            "interquartile range (shaded), block success rates averaged per run within each bin. "
+            f"{CURVE_NOTE}{CARRY_NOTE}" + _settings_note(success, pool),
             figures.curve_figure(
                 success, "Evaluation success rate (noise off)", "success rate", palette, legend, (0.0, 1.0)
             ),
         ),
-        (
-            "chain_episodes_to_solve",
-            "Chain: episodes to solve",
-            "Median training episodes until solved against chain length N (thesis Fig. 5.2). Filled: solved; "
-            "hollow: at least half the seeds did not solve within the cap, so the median is a lower bound.",
-            figures.chain_figure(rows),
-        ),
+        _chain_figure(session, rows),
         (
             "parameter_noise",
             "Parameter noise",
             "Perturbation scale sigma and measured policy distance of the parameter-noise runs, against env "
             "steps; median over seeds with interquartile range. Dashed: the target distance delta that "
-            "sigma adapts towards (eq. 4.7), where the runs stored it.",
+            f"sigma adapts towards (eq. 4.7), where the runs stored it. {CURVE_NOTE} A stopped run's "
+            "sigma ends with it." + _settings_note([*sigma, *distance], pool),
             figures.noise_figure(sigma, distance, palette, legend, delta),
         ),
+        *(_loss_figure(key, panels, palette, legend, pool) for key, panels in losses.items()),
     ]
     return [
         FigureFile(name, title, caption, figures.save(fig, out_dir, name))
         for name, title, caption, fig in made
         if fig is not None
     ]
+
+
+def _chain_figure(session: Session, rows: Sequence[Any]) -> tuple[str, str, str, Any]:
+    """The chain figure and its caption; the configs of its rows' settings tell its panels apart."""
+    hashes = [r.setting_hash for r in rows if r.env_id == "Chain-v0" and r.setting_hash is not None]
+    fig = figures.chain_figure(rows, configs_of(session, hashes) if hashes else {})
+    return (
+        "chain_episodes_to_solve",
+        "Chain: episodes to solve",
+        "Median training episodes until solved against chain length N (thesis Fig. 5.2). Filled: solved; "
+        "hollow: at least half the seeds did not solve within the cap, so the median is a lower bound. "
+        "Orange triangle at a panel's foot: seeds (of the cell's) solved at their first evaluation window, "
+        "before any exploring; they are in the median. One panel per group and setting; dotted: the "
+        "panel's episode caps.",
+        fig,
+    )
+
+
+def _loss_figure(
+    key: str, panels: Sequence[Panel], palette: dict[str, Any], legend: str, pool: bool
+) -> tuple[str, str, str, Any]:
+    """One loss key's figure: a panel per env whose runs logged it."""
+    title = f"Training loss: {LOSS_NAMES.get(key, key)}"
+    caption = (
+        f"The agents' stored {key!r} (the metrics table: the last update's loss, every "
+        "protocol.metrics_every_steps env steps) against env steps; median over seeds (line) and "
+        f"interquartile range (shaded), averaged per run within each bin; a log axis where every value "
+        f"is positive. {CURVE_NOTE} A stopped run's loss ends with it." + _settings_note(panels, pool)
+    )
+    return (
+        f"loss_{key}",
+        title,
+        caption,
+        figures.curve_figure(panels, title, key, palette, legend, log_scale=True),
+    )
 
 
 def _runs_section(session: Session, filters: CompareFilters, limit: int | None) -> str:
@@ -396,9 +476,12 @@ def _recording_counts(counts: dict[str, Any] | None, problem: FileProblem | None
     return ", ".join(f"{_e(topic)}: {n}" for topic, n in sorted((counts or {}).items())) or "-"
 
 
-def _filters_text(filters: CompareFilters, by: Sequence[str]) -> str:
+def _filters_text(filters: CompareFilters, by: Sequence[str], pool: bool = False) -> str:
     parts = [f"{name}: {', '.join(values)}" for name, values in vars(filters).items() if values]
     parts.append(f"grouped by: {', '.join(by)}")
+    parts.append(
+        "settings of one group pooled (--pool)" if pool else "each setting of a group apart (without --pool)"
+    )
     return "; ".join(parts)
 
 
@@ -444,6 +527,7 @@ def write_report(
     title: str = "pnoise report",
     max_runs_listed: int | None = None,
     reading: Reading = DEFAULT_READING,
+    pool: bool = False,
 ) -> Path:
     """Write ``out_dir/report.html`` and each figure as ``<name>.png`` and ``<name>.svg`` in
     ``out_dir`` (created if needed); return the HTML file's path.
@@ -452,7 +536,9 @@ def write_report(
     relative to. ``filters`` selects the runs (default: finished runs); ``by`` groups them as in
     ``compare`` (default agent and explorer); ``bins`` is the number of env-step bins of the
     learning curves; ``max_runs_listed`` caps the per-run configuration table (None: every run);
-    ``reading`` is what the comparison table reads (compare's ``--metric`` and ``--at``).
+    ``reading`` is what the comparison table reads (compare's ``--metric`` and ``--at``);
+    ``pool`` merges runs of different settings of one group into one row and one curve, which the
+    report then says, where by default each setting is its own (``--pool``).
     Raises ValueError for a bad ``by``.
     """
     filters = filters if filters is not None else CompareFilters()
@@ -461,9 +547,9 @@ def write_report(
     out_dir.mkdir(parents=True, exist_ok=True)
 
     summary = database_summary(session)
-    compare_html, rows = _compare_section(session, filters, by, reading)
+    compare_html, rows = _compare_section(session, filters, by, reading, pool)
     agg = aggregate_rows(session, filters, by)
-    figs = _figures(session, filters, by, rows, out_dir, bins)
+    figs = _figures(session, filters, by, rows, out_dir, bins, pool)
     status = ", ".join(f"{n} {s}" for s, n in summary.by_status.items() if n)
     generated = datetime.now(UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
     sections = [
@@ -485,7 +571,7 @@ def write_report(
         f"<style>{CSS}</style><script>{SCRIPT}</script></head><body>"
         f"<h1>{_e(title)}</h1>"
         f"<p class=note>Generated {generated}. Database: {summary.total_runs} runs ({_e(status)}). "
-        f"Selection: {_e(_filters_text(filters, by))}.</p>"
+        f"Selection: {_e(_filters_text(filters, by, pool))}.</p>"
         f"<nav>{nav}</nav>{body}</body></html>\n"
     )
     path = out_dir / REPORT_NAME
