@@ -146,3 +146,14 @@ def test_aggregate_says_what_it_pools(db: str) -> None:
     assert "pooled:" not in invoke(
         "compare", "--db", db, "--aggregate", "--by", "agent,explorer,protocol.episodes"
     )
+
+
+def test_the_report_tables_say_what_they_split_and_left_out(
+    db: str, tmp_path_factory: pytest.TempPathFactory
+) -> None:
+    out = tmp_path_factory.mktemp("report") / "r"
+    invoke("report", "--db", db, "--at", "1901", "--out", str(out))
+    html = (out / "report.html").read_text()
+    assert "left out at env step 1901: 1 run that stopped unsolved before it (1 budget)" in html
+    assert "split: Chain-v0(n=10) dqn param, 2 settings: protocol.episodes=5 | 2000" in html
+    assert "<th>Setting</th>" in html

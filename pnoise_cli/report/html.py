@@ -47,8 +47,10 @@ from pnoise_cli.report.compare import (
     display_cells,
     filter_clauses,
     format_number,
+    shows_setting,
     shows_success,
 )
+from pnoise_cli.report.compare import notes as compare_notes
 from pnoise_cli.report.curves import (
     DEFAULT_BINS,
     Panel,
@@ -106,13 +108,17 @@ def _compare_section(
     session: Session, filters: CompareFilters, by: Sequence[str], reading: Reading, pool: bool = False
 ) -> tuple[str, list[Any]]:
     rows = compare_rows(session, filters, by, reading, pool=pool)
-    success = shows_success(rows)
-    names = columns(by, success, reading)
+    success, setting = shows_success(rows), shows_setting(rows)
+    names = columns(by, success, reading, setting)
     if not rows:
         return "<p>No runs match.</p>", rows
     table = _table(
-        names, (_escaped(display_cells(r, by, success)) for r in rows), [n in NUMERIC_COLUMNS for n in names]
+        names,
+        (_escaped(display_cells(r, by, success, setting)) for r in rows),
+        [n in NUMERIC_COLUMNS for n in names],
     )
+    # What the reading split, merged or left out, as compare prints it under its table.
+    table += "".join(f"<p class=note>{_e(line)}</p>" for line in compare_notes(rows))
     if reading.metric == "train":
         what = (
             f"Train return: the mean return of a run's last {TRAIN_WINDOW} training episodes (exploration "
@@ -130,7 +136,8 @@ def _compare_section(
             "every training-time evaluation block."
         )
     at = (
-        f" Read at env step {reading.at}: each run as it stood then; runs that stopped earlier are left out."
+        f" Read at env step {reading.at}: each run as it stood then; a run that solved earlier counts as"
+        " solved with its values at its end, one that stopped unsolved earlier is left out (counted above)."
         if reading.at is not None
         else ""
     )
