@@ -11,7 +11,7 @@ The pipeline, innermost first:
    alternate frames), converted to luminance and area-resized to 84 x 84 uint8.
 3. :class:`LifeLossInfo`: ``info["life_lost"] = True`` on the step a life is lost. The episode
    goes on: the training loop makes that step terminal for learning only
-   (``DQNConfig.terminal_on_life_loss``), so the stored return is the real game score.
+   (``AtariDQNConfig.terminal_on_life_loss``), so the stored return is the real game score.
    Optional (``fire=1``, off by default as in Mnih et al.): :class:`FireAtLifeStart` presses
    FIRE at the start of every life, as baselines' ``FireResetEnv`` (with its EpisodicLifeEnv)
    does; in games such as Breakout nothing happens until FIRE, so a greedy policy that never

@@ -15,7 +15,7 @@ from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
 from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.agents.flat import FlatAdam
 from pnoise_cli.agents.networks import MultiHeadLayerNorm, MultiHeadMLP, normalized
-from pnoise_cli.config.agents import DQNConfig
+from pnoise_cli.config.agents import BootstrappedDQNConfig, DQNConfig
 from pnoise_cli.explorers.boltzmann import Boltzmann
 from pnoise_cli.explorers.eps_greedy import EpsGreedy, linear_schedule
 from pnoise_cli.registry import Seeds, build_agent, build_single_explorer, make_env
@@ -373,7 +373,7 @@ def test_target_copy_is_a_hard_copy_of_the_flat_buffer() -> None:
 
 def random_bootstrapped(hidden: tuple[int, ...], layer_norm: bool, **kw: object) -> BootstrappedDQNAgent:
     """A BootstrappedDQNAgent with 5 heads, as ``randomized`` makes it."""
-    config = DQNConfig(hidden_sizes=list(hidden), layer_norm=layer_norm, heads=5, **kw)  # type: ignore[arg-type]
+    config = BootstrappedDQNConfig(hidden_sizes=list(hidden), layer_norm=layer_norm, heads=5, **kw)  # type: ignore[arg-type]
     agent = randomized(BootstrappedDQNAgent, config)
     assert isinstance(agent, BootstrappedDQNAgent)
     return agent

@@ -10,7 +10,7 @@ import torch
 import envs  # noqa: F401  (registers Chain-v0)
 from pnoise_cli.agents.bootstrapped_dqn import BootstrappedDQNAgent
 from pnoise_cli.agents.population_bootstrapped import MemberBootstrapped, PopulationHeads
-from pnoise_cli.config.agents import DQNConfig
+from pnoise_cli.config.agents import BootstrappedDQNConfig
 from pnoise_cli.training.population import Population
 from storage.db import Database
 from tests.conftest import chain_config
@@ -55,7 +55,7 @@ def test_members_store_the_single_runs_episodes_and_parameters(
         assert loss_rows(db, single.run_id) == loss_rows(db, member.run_id)
 
 
-def bootstrapped_agent(seed: int, n: int, config: DQNConfig) -> BootstrappedDQNAgent:
+def bootstrapped_agent(seed: int, n: int, config: BootstrappedDQNConfig) -> BootstrappedDQNAgent:
     return chain_agent(BootstrappedDQNAgent, seed, n, config)
 
 
@@ -73,7 +73,7 @@ def test_the_batched_update_is_the_single_update_bit_for_bit(settings: dict[str,
     data and four chain lengths, over 150 steps in which a random subset of members learns
     (their rows gathered, as when some have not started): every network shape the config allows
     with a shared torso, both losses, with and without LayerNorm."""
-    config = DQNConfig(**settings)  # type: ignore[arg-type]
+    config = BootstrappedDQNConfig(**settings)  # type: ignore[arg-type]
     lengths = (18, 20, 23, 40)
     singles = [bootstrapped_agent(seed, lengths[seed % 4], config) for seed in range(12)]
     members = [
@@ -98,7 +98,7 @@ def test_acting_and_the_majority_vote_are_the_single_runs_ties_included() -> Non
     """The population's behaviour actions (each member's active head) and evaluation actions (the
     majority vote, ties to the larger mean Q) against the single agent's, on random observations;
     with 2 heads and 2 actions about half of the votes are ties."""
-    config = DQNConfig(heads=2)
+    config = BootstrappedDQNConfig(heads=2)
     singles = [bootstrapped_agent(seed, 20, config) for seed in range(6)]
     members = [MemberBootstrapped.adopt(bootstrapped_agent(seed, 20, config)) for seed in range(6)]
     population = PopulationHeads(members)

@@ -122,7 +122,9 @@ def test_a_key_no_cell_has_or_a_bad_value_is_one_line_and_runs_nothing(
 def test_train_still_refuses_a_key_its_config_lacks(tmp_path: Path) -> None:
     result = invoke("train", "--explore", "param", "--set", "anneal_length=5", "--db", str(tmp_path / "t.db"))
     assert result.exit_code == 2
-    assert result.stderr.startswith("error: --set anneal_length: no such setting for this run")
+    assert result.stderr.startswith(
+        "error: --set anneal_length: param does not use this setting (eps-greedy does); settings are: "
+    )
 
 
 def test_cells_are_named_by_the_axis_that_sets_them_apart() -> None:

@@ -124,6 +124,10 @@ class AtariDQNAgent(DQNAgent):
         info: Mapping[str, Any] | None = None,
     ) -> None:
         self.transitions_seen += 1
+        # A lost life is terminal for learning only (Mnih et al. 2015): the episode goes on. Only
+        # Atari's episodes have lives, so only Atari's config has this setting.
+        if info is not None and info.get("life_lost") and self.config.terminal_on_life_loss:
+            terminated = True
         super().observe(obs, action, reward, next_obs, terminated, truncated, env_index=env_index, info=info)
 
     def state_dict(self) -> dict[str, Any]:

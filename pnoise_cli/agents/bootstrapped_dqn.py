@@ -32,10 +32,13 @@ from pnoise_cli.agents.flat import (
 )
 from pnoise_cli.agents.networks import MultiHeadMLP
 from pnoise_cli.agents.replay import Batch
+from pnoise_cli.config.agents import BootstrappedDQNConfig
 
 
 class BootstrappedDQNAgent(DQNAgent):
     """Each head is its own Q-function with its own target head."""
+
+    config: BootstrappedDQNConfig  # DQN's settings and the heads'
 
     def build_network(self, obs_dim: int) -> nn.Module:
         c = self.config

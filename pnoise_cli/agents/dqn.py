@@ -168,9 +168,6 @@ class DQNAgent(FlatBound, Agent):
         env_index: int = 0,
         info: Mapping[str, Any] | None = None,
     ) -> None:
-        # A lost life is terminal for learning only (Atari, Mnih et al. 2015): the episode goes on.
-        if info is not None and info.get("life_lost") and self.config.terminal_on_life_loss:
-            terminated = True
         done = self.ends_bootstrap(terminated, truncated)
         self.replay.add(obs, action, self.learning_reward(reward), next_obs, done, self.bootstrap_mask())
 

@@ -40,14 +40,11 @@ class DQNConfig:
     # aliases states across time and keeps the greedy policy from staying optimal for 100
     # evaluations at large N (docs/results/chain.md).
     truncation_is_terminal: bool = False
-    reward_clip: float | None = None  # Atari: rewards clipped to [-1, 1] for learning only
-    # Atari: a lost life ends the TD target (info["life_lost"]); the episode, and the score
-    # that is stored, go on until the game is over (Mnih et al. 2015).
-    terminal_on_life_loss: bool = False
-    # Bootstrapped DQN (Osband et al. 2016); ignored by plain DQN.
-    heads: int = 20
-    mask_probability: float = 0.5
-    shared_layers: int = 1  # hidden blocks in the shared torso; the rest belong to each head
+    reward_clip: float | None = None  # rewards clipped to [-reward_clip, reward_clip] for learning only
+    # Only the settings this agent reads: `--set` of another agent's setting (Bootstrapped DQN's
+    # heads, Atari's life loss, which no chain episode has) is refused instead of changing the
+    # config hash and nothing else. Runs stored before they left this config keep their hashes
+    # (run_config.REMOVED_LATER).
 
     def check(self) -> None:
         check_settings(
@@ -60,10 +57,28 @@ class DQNConfig:
                 "buffer_size": (self.buffer_size >= self.batch_size, "must be >= agent.batch_size"),
                 "target_update_interval": (self.target_update_interval >= 1, "must be >= 1"),
                 "train_frequency": (self.train_frequency >= 1, "must be >= 1"),
-                "heads": (self.heads >= 1, "Bootstrapped DQN needs >= 1 head"),
-                "mask_probability": (0 < self.mask_probability <= 1, "must be in (0, 1]"),
                 "hidden_sizes": (all(size >= 1 for size in self.hidden_sizes), "every layer needs >= 1 unit"),
                 "loss": (self.loss in LOSSES, f"use one of {', '.join(LOSSES)}"),
+            },
+        )
+
+
+@dataclass
+class BootstrappedDQNConfig(DQNConfig):
+    """Bootstrapped DQN (Osband et al. 2016; thesis 5.1.1): DQN's settings and its heads."""
+
+    heads: int = 20
+    mask_probability: float = 0.5
+    shared_layers: int = 1  # hidden blocks in the shared torso; the rest belong to each head
+
+    def check(self) -> None:
+        super().check()
+        check_settings(
+            "agent",
+            self,
+            {
+                "heads": (self.heads >= 1, "Bootstrapped DQN needs >= 1 head"),
+                "mask_probability": (0 < self.mask_probability <= 1, "must be in (0, 1]"),
             },
         )
 

@@ -20,7 +20,13 @@ from dataclasses import dataclass
 from itertools import pairwise
 from pathlib import Path
 
-from pnoise_cli.config.agents import AtariDQNConfig, DDPGConfig, DQNConfig, GoalDDPGConfig
+from pnoise_cli.config.agents import (
+    AtariDQNConfig,
+    BootstrappedDQNConfig,
+    DDPGConfig,
+    DQNConfig,
+    GoalDDPGConfig,
+)
 from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.errors import UsageError
 
@@ -112,13 +118,14 @@ def format_bytes(count: int) -> str:
     return f"{count} B"
 
 
-def _dqn(config: DQNConfig, shape: EnvShape, bootstrapped: bool, policy_copies: int) -> dict[str, int]:
+def _dqn(config: DQNConfig, shape: EnvShape, policy_copies: int) -> dict[str, int]:
     """DQN and Bootstrapped DQN: the flat ReplayBuffer (obs, next obs, an int64 action, reward,
     done; a mask per head for Bootstrapped DQN) and the MLP Q-network (K heads)."""
-    heads = config.heads if bootstrapped else 1
-    row = 2 * shape.obs * FLOAT + INT64 + 2 * FLOAT + (heads * FLOAT if bootstrapped else 0)
+    heads = config.heads if isinstance(config, BootstrappedDQNConfig) else 1
+    row = 2 * shape.obs * FLOAT + INT64 + 2 * FLOAT
     widths = [shape.obs, *config.hidden_sizes, shape.n_actions]
-    if bootstrapped:
+    if isinstance(config, BootstrappedDQNConfig):
+        row += heads * FLOAT
         shared = min(config.shared_layers, len(config.hidden_sizes))
         # agents/networks.py MultiHeadMLP: a shared torso of hidden blocks, then K heads.
         params = hidden_params(widths[: shared + 1], config.layer_norm) + heads * mlp_params(
@@ -211,10 +218,10 @@ def estimate(config: RunConfig, family: str, *, perturbs_policy: bool) -> Memory
         nets = "agent.actor_hidden_sizes, agent.critic_hidden_sizes"
     else:
         assert isinstance(agent, DQNConfig), type(agent)
-        bootstrapped = config.agent_name == "bootstrapped-dqn"
-        parts = _dqn(agent, shape, bootstrapped, policy_copies)
-        nets = "agent.hidden_sizes" + (", agent.heads" if bootstrapped else "")
-        if bootstrapped:  # each row keeps a bootstrap mask with one entry per head
+        parts = _dqn(agent, shape, policy_copies)
+        nets = "agent.hidden_sizes"
+        if isinstance(agent, BootstrappedDQNConfig):  # each replay row keeps a mask entry per head
+            nets += ", agent.heads"
             buffer += f" and agent.heads={agent.heads}"
     # Parameter noise measures its distance (eq. 4.8) on a batch of replay states of its own.
     distance_batch = int(getattr(config.explorer, "distance_batch_size", 0))

@@ -110,18 +110,51 @@ class RunConfig:
 
 
 def hash_config(config: dict[str, Any]) -> str:
-    """sha256 of the canonical JSON of a stored config (RunConfig.to_dict). Settings that cannot
-    change what a run stores (``RESULT_NEUTRAL``) are left out, and so are settings added later
-    at the value that does what earlier runs did (``ADDED_LATER``), so the hashes of runs made
-    before they existed stay as they were and a sweep still skips them."""
+    """sha256 of the canonical JSON of a stored config (RunConfig.to_dict), taken over its
+    ``hashed_form``."""
+    canonical = json.dumps(hashed_form(config), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+def hashed_form(config: dict[str, Any]) -> dict[str, Any]:
+    """A copy of a stored config as the config hash sees it. Settings that cannot change what a
+    run stores (``RESULT_NEUTRAL``) are left out, and so are settings added later at the value
+    that does what earlier runs did (``ADDED_LATER``); settings an agent's config lost after
+    runs were stored (``REMOVED_LATER``) are put back at the value those runs had. So the
+    hashes of runs made before either change stay as they were, and a sweep still skips them."""
     config = copy.deepcopy(config)
     for section, key in RESULT_NEUTRAL:
         config.get(section, {}).pop(key, None)
     for (section, key), earlier in ADDED_LATER.items():
         if section in config and config[section].get(key, earlier) == earlier:
             config[section].pop(key, None)
-    canonical = json.dumps(config, sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(canonical.encode()).hexdigest()
+    for (section, key), earlier in removed_later(config).items():
+        if isinstance(config.get(section), dict):
+            config[section].setdefault(key, earlier)
+    return config
+
+
+def removed_later(config: dict[str, Any]) -> dict[tuple[str, str], object]:
+    """The ``REMOVED_LATER`` settings of a stored config's agent and env: (section, key) -> the
+    value the runs stored before the key left the config had."""
+    agent, env_id = config.get("agent_name"), config.get("env", {}).get("id")
+    return {
+        (section, key): value
+        for (a, e, section, key), value in REMOVED_LATER.items()
+        if (a, e) == (agent, env_id)
+    }
+
+
+def hash_as_stored(config: RunConfig, stored: dict[str, Any]) -> str:
+    """The config hash of ``config`` rebuilt from the stored config ``stored``, with the
+    ``REMOVED_LATER`` settings ``stored`` holds at its values: the hash that run was stored with
+    whenever ``config`` is what it ran with. A removed setting was never read by that agent, so
+    whatever value it had, the run goes on as it ran (`pnoise resume`)."""
+    rebuilt = config.to_dict()
+    for section, key in removed_later(rebuilt):
+        if key in stored.get(section, {}):
+            rebuilt[section][key] = stored[section][key]
+    return hash_config(rebuilt)
 
 
 def setting_hash_of(config: dict[str, Any]) -> str:
@@ -142,6 +175,20 @@ RESULT_NEUTRAL = (("protocol", "checkpoint_every_steps"),)
 ADDED_LATER: dict[tuple[str, str], object] = {
     ("explorer", "calibrate"): False,
     ("agent", "actor_waits_for_reward"): False,
+}
+#: (agent, env id, section, key) -> value of settings an agent's config held, unread, until runs
+#: were stored with them, and the value those runs stored (the default then): a config of that
+#: agent on that env that lacks the key is hashed with it at that value, so the earlier runs
+#: keep their config and setting hashes. Plain DQN's config held Bootstrapped DQN's settings,
+#: and the chain's DQN configs Atari's life loss, which no chain episode has; DQN on Atari
+#: (AtariDQNConfig) never held the head settings, hence the env id. A stored run that set one to
+#: another value keeps the hash it has, which no new run shares (README, "Storage").
+REMOVED_LATER: dict[tuple[str, str, str, str], object] = {
+    ("dqn", "Chain-v0", "agent", "heads"): 20,
+    ("dqn", "Chain-v0", "agent", "mask_probability"): 0.5,
+    ("dqn", "Chain-v0", "agent", "shared_layers"): 1,
+    ("dqn", "Chain-v0", "agent", "terminal_on_life_loss"): False,
+    ("bootstrapped-dqn", "Chain-v0", "agent", "terminal_on_life_loss"): False,
 }
 
 #: Other names ``--set`` accepts for a setting: the parallel-env settings of the goal-based agents

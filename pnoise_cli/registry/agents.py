@@ -10,6 +10,7 @@ from pnoise_cli.agents.dqn import DQNAgent
 from pnoise_cli.agents.her import GoalDDPGAgent
 from pnoise_cli.config.agents import (
     AtariDQNConfig,
+    BootstrappedDQNConfig,
     DDPGConfig,
     DQNConfig,
     FetchDDPGConfig,
@@ -34,7 +35,7 @@ AGENTS: dict[str, AgentSpec] = {
         "bootstrapped-dqn",
         "Bootstrapped DQN: K heads, Bernoulli masks, one head per episode, majority vote at eval",
         "discrete",
-        DQNConfig,
+        BootstrappedDQNConfig,
         BootstrappedDQNAgent,
     ),
     "ddpg": AgentSpec(

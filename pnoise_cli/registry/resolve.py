@@ -11,7 +11,15 @@ from typing import Any
 from pnoise_cli.agents.base import Agent
 from pnoise_cli.config.agents import DEVICES, device_problem
 from pnoise_cli.config.memory import check_memory
-from pnoise_cli.config.run_config import EnvConfig, ProtocolConfig, RunConfig, apply_overrides
+from pnoise_cli.config.run_config import (
+    SETTING_ALIASES,
+    EnvConfig,
+    ProtocolConfig,
+    RunConfig,
+    apply_overrides,
+    setting_section,
+    settings_of,
+)
 from pnoise_cli.errors import UsageError
 from pnoise_cli.registry.agents import AGENTS
 from pnoise_cli.registry.envs import ENVS, FAMILIES
@@ -196,6 +204,8 @@ def default_config(
 def finish_config(config: RunConfig, overrides: dict[str, Any], device: str | None = None) -> RunConfig:
     """The second half of ``resolve_config``: apply ``overrides`` (every key must exist in this
     config) and ``--device`` to ``config`` in place, check each section and return it."""
+    for given in overrides:
+        check_used(config, given)
     apply_overrides(config, overrides)
     if device is not None:
         apply_device(config, device)
@@ -207,6 +217,56 @@ def finish_config(config: RunConfig, overrides: dict[str, Any], device: str | No
         config, ENVS[config.env.id].family, perturbs_policy=EXPLORERS[config.explorer_name].perturbs_policy
     )
     return config
+
+
+def check_used(config: RunConfig, given: str) -> None:
+    """``--set given`` of a setting this run's config does not have, but another agent's or
+    explorer's does, is one line naming who uses it: a config holds only the settings its agent
+    and explorer read, so the setting would change nothing here. (A key nobody has is left to
+    ``apply_overrides``, which lists the settings.)"""
+    if setting_section(config, given) is not None:
+        return
+    key = SETTING_ALIASES.get(given, given)
+    section, _, name = key.partition(".") if "." in key else ("", "", key)
+    for candidate in (section,) if section else ("agent", "explorer"):
+        users = setting_users(candidate, name)
+        if users:
+            verb = "does" if len(users) == 1 else "do"
+            raise UsageError(
+                f"--set {given}: {_who(config, candidate, users)} does not use this setting"
+                f" ({', '.join(users)} {verb}); settings are: {', '.join(settings_of(config))}"
+            )
+
+
+def _who(config: RunConfig, section: str, users: list[str]) -> str:
+    """The run's agent or explorer, with the env when the agent has the setting elsewhere."""
+    if section == "explorer":
+        return config.explorer_name
+    elsewhere = any(user.startswith(f"{config.agent_name} on ") for user in users)
+    return f"{config.agent_name} on {config.env.id}" if elsewhere else config.agent_name
+
+
+def setting_users(section: str, name: str) -> list[str]:
+    """Who has setting ``section.name``: explorers by name; agents by name, or as "dqn on atari
+    envs" where only a family variant's config has it."""
+    if section == "explorer":
+        return [spec.name for spec in EXPLORERS.values() if _has_field(spec.config_type, name)]
+    if section != "agent":
+        return []
+    users = []
+    for spec in AGENTS.values():
+        if _has_field(spec.config_type, name):
+            users.append(spec.name)
+        users += [
+            f"{spec.name} on {family} envs"
+            for family, (config_type, _) in spec.family_variants.items()
+            if _has_field(config_type, name) and not _has_field(spec.config_type, name)
+        ]
+    return users
+
+
+def _has_field(config_type: type, name: str) -> bool:
+    return any(f.name == name for f in dataclasses.fields(config_type))
 
 
 def apply_device(config: RunConfig, device: str) -> None:
@@ -227,8 +287,10 @@ def apply_device(config: RunConfig, device: str) -> None:
 
 
 def config_from_dict(data: dict[str, Any]) -> RunConfig:
-    """Rebuild a stored config (``RunConfig.to_dict``) for eval. Keys a section no longer has are
-    dropped; fields the stored section lacks keep their defaults."""
+    """Rebuild a stored config (``RunConfig.to_dict``) for eval and resume. Keys a section no
+    longer has are dropped (``run_config.REMOVED_LATER``'s among them: settings the agent never
+    read, so any value of theirs is honoured); fields the stored section lacks keep their
+    defaults."""
     agent_type = agent_variant(data["agent_name"], ENVS[data["env"]["id"]].family)[0]
     explorer_spec = EXPLORERS[data["explorer_name"]]
 

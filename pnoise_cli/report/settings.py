@@ -2,9 +2,11 @@
 setting hashes, so that a reading which splits one (env, agent, explorer) into several settings
 can say why (``protocol.episodes=5 | 2000``) instead of pooling them without a word.
 
-A setting is a stored config without its seed (``run_config.setting_hash_of``); keys that the
-setting hash ignores (``RESULT_NEUTRAL``, and ``ADDED_LATER`` keys at the value earlier runs had)
-are ignored here too, so two configs this module calls equal always share one setting hash.
+A setting is a stored config without its seed (``run_config.setting_hash_of``); it is read as
+the setting hash reads it (``run_config.hashed_form``: ``RESULT_NEUTRAL`` keys, and ``ADDED_LATER``
+keys at the value earlier runs had, left out; ``REMOVED_LATER`` keys put back at the value earlier
+runs had), so two configs this module calls equal always share one setting hash, and an old run
+and a new one of one setting do not differ in a key that left the config.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from pnoise_cli.config.run_config import ADDED_LATER, RESULT_NEUTRAL
+from pnoise_cli.config.run_config import hashed_form
 from storage.models import Run
 
 #: Shown for a key that one setting's config has and another's lacks.
@@ -37,14 +39,9 @@ def flat_settings(config: Mapping[str, Any]) -> dict[str, Any]:
         else:
             flat[prefix] = value
 
-    for key, value in config.items():
+    for key, value in hashed_form(dict(config)).items():
         if key not in _NOT_SETTINGS:
             walk(key, value)
-    for section, key in RESULT_NEUTRAL:
-        flat.pop(f"{section}.{key}", None)
-    for (section, key), earlier in ADDED_LATER.items():
-        if flat.get(f"{section}.{key}", earlier) == earlier:
-            flat.pop(f"{section}.{key}", None)
     return flat
 
 

@@ -21,7 +21,7 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
-from pnoise_cli.config.run_config import RunConfig
+from pnoise_cli.config.run_config import RunConfig, hash_as_stored
 from pnoise_cli.errors import UsageError
 from pnoise_cli.registry import config_from_dict
 from pnoise_cli.training import provenance
@@ -88,7 +88,9 @@ def plan_resume(
         )
     path = checked_checkpoint_file(db, run_id, checkpoint, what="resume checkpoint")
     config = config_from_dict(run.config)
-    if config.config_hash() != run.config_hash and not force:
+    # With the settings its config has since lost at the values the run stored: they were never
+    # read, so the run goes on as it ran whatever they were (run_config.REMOVED_LATER).
+    if hash_as_stored(config, run.config) != run.config_hash and not force:
         raise UsageError(
             f"run {run_id}'s stored config no longer resolves to its config hash with this code"
             " (a setting's default changed?); --force resumes it anyway"
