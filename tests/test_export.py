@@ -337,3 +337,28 @@ def test_without_the_export_extra(results_db: Path, bundle: Path, tmp_path: Path
             f"error: pnoise {command} needs the export extra: pip install 'pnoise[export]'"
         )
     assert not (tmp_path / "x").exists() and not (tmp_path / "y.db").exists()
+
+
+def test_tensorboard(results_db: Path, tmp_path: Path) -> None:
+    """--tensorboard writes one folder per run that passes the filters (the event files' contents
+    are tests/test_export_tensorboard.py's), alone or beside a bundle."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    line = invoke("export", "--tensorboard", tmp_path / "tb", "--status", "finished", "--db", results_db)
+    assert line.startswith(f"wrote the TensorBoard files of 4 runs to {tmp_path / 'tb'}"), line
+    folders = sorted((tmp_path / "tb").iterdir())
+    assert len(folders) == 4 and not (tmp_path / "tb" / "manifest.json").exists()
+    events = EventAccumulator(str(folders[0]))
+    events.Reload()
+    assert "train/return" in events.Tags()["scalars"]
+    both = invoke("export", tmp_path / "bundle", "--tensorboard", tmp_path / "tb2", "--db", results_db)
+    assert "TensorBoard files of 5 runs" in both and "exported 5 runs" in both
+    assert (tmp_path / "bundle" / "manifest.json").is_file()
+    assert refused("export", "--db", results_db) == (
+        "error: name a folder for the bundle (pnoise export DIR), or --tensorboard DIR, or both"
+    )
+    # A bundle folder that cannot be used is refused before any TensorBoard file is written.
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("x")
+    refused("export", tmp_path / "full", "--tensorboard", tmp_path / "tb3", "--db", results_db)
+    assert not (tmp_path / "tb3").exists()

@@ -1,10 +1,11 @@
-"""`pnoise export`: the runs that pass compare's filters, as a bundle of Parquet files."""
+"""`pnoise export`: the runs that pass compare's filters, as a bundle of Parquet files, and with
+``--tensorboard`` as TensorBoard event files."""
 
 from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -23,11 +24,18 @@ from pnoise_cli.cli.app import (
 from pnoise_cli.cli.common import check_filter_names, compare_filters
 from pnoise_cli.errors import UsageError
 
+if TYPE_CHECKING:
+    from pnoise_cli.export.bundle import ExportSummary
+    from pnoise_cli.report.compare import CompareFilters
+    from storage.db import Database
+
 
 @app.command()
 @user_errors
 def export(
-    folder: Annotated[str, typer.Argument(metavar="DIR", help="A new or empty folder for the bundle.")],
+    folder: Annotated[
+        str | None, typer.Argument(metavar="[DIR]", help="A new or empty folder for the bundle.")
+    ] = None,
     env: EnvFilter = None,
     agent: AgentFilter = None,
     explore: ExploreFilter = None,
@@ -40,17 +48,29 @@ def export(
             help="Also copy each run's policy checkpoints and recordings (those matching their sha256).",
         ),
     ] = False,
+    tensorboard: Annotated[
+        str | None,
+        typer.Option(
+            "--tensorboard",
+            metavar="DIR",
+            help="Write each run's series as TensorBoard event files, one folder per run, into DIR.",
+        ),
+    ] = None,
     db: DbOption = None,
 ) -> None:
     """Write the runs that pass the filters (default: every run, whatever its status), with their
     episodes, evaluations, metrics, checkpoint and recording rows, as Parquet files and a manifest
-    in DIR; `pnoise import DIR` loads them into another database."""
-    from pnoise_cli.export.bundle import export_bundle
+    in DIR (`pnoise import DIR` loads them into another database); with --tensorboard, their
+    series as TensorBoard event files too (or alone, without DIR)."""
+    from pnoise_cli.export.bundle import check_target, selected_runs
     from storage.db import open_database
 
-    if not folder.strip():
-        raise UsageError("the bundle folder is empty: name a folder")
-    out = Path(folder).expanduser().absolute()
+    out = _folder("the bundle folder", folder) if folder is not None else None
+    board = _folder("--tensorboard", tensorboard) if tensorboard is not None else None
+    if out is None and board is None:
+        raise UsageError("name a folder for the bundle (pnoise export DIR), or --tensorboard DIR, or both")
+    if out is not None:
+        check_target(out)  # before anything is written anywhere
     # Every status unless asked: an export must not leave runs out silently (compare's default
     # is finished runs only); the line it prints counts each status.
     filters = dataclasses.replace(
@@ -60,16 +80,52 @@ def export(
     with open_database(db, create=False, read_only=True) as database:
         with database.session() as session:
             check_filter_names(session, filters)
-        summary = export_bundle(database, filters, out, with_files=with_files)
-    statuses = ", ".join(f"{n} {s}" for s, n in summary.by_status.items())
-    rows = ", ".join(f"{n} {name}" for name, n in summary.rows.items() if name != "runs")
-    files = f"; {summary.files_copied} files copied" if with_files else ""
+        if board is not None:
+            runs = selected_runs(database, filters)
+            _write_tensorboard(database, [run_id for _, run_id, _ in runs], board)
+        if out is not None:
+            _write_bundle(database, filters, out, with_files)
+
+
+def _folder(what: str, text: str) -> Path:
+    if not text.strip():
+        raise UsageError(f"{what} is empty: name a folder")
+    return Path(text).expanduser().absolute()
+
+
+def _write_tensorboard(database: Database, run_ids: list[int], board: Path) -> None:
+    # Imported here: the module is the tensorboard extra's, and says so in one line if missing.
+    from pnoise_cli.export.tensorboard import write_tensorboard
+
+    if not run_ids:
+        raise UsageError("no runs match: nothing exported")
+    try:
+        with database.session() as session:
+            folders = write_tensorboard(session, run_ids, board)
+    except OSError as exc:
+        raise UsageError(f"cannot write the TensorBoard files to {board}: {exc.strerror or exc}") from None
     stdout.print(
-        f"exported {summary.rows['runs']} runs ({statuses}) to {out}: {rows}{files}"
-        f" ({summary.bytes / 1e6:.2f} MB)",
+        f"wrote the TensorBoard files of {len(folders)} runs to {board} (tensorboard --logdir {board})",
         markup=False,
         highlight=False,
         soft_wrap=True,
     )
+
+
+def _write_bundle(database: Database, filters: CompareFilters, out: Path, with_files: bool) -> None:
+    from pnoise_cli.export.bundle import export_bundle
+
+    summary = export_bundle(database, filters, out, with_files=with_files)
+    stdout.print(_summary_line(summary, with_files), markup=False, highlight=False, soft_wrap=True)
     for skipped in summary.files_skipped:
         print_note(f"warning: not copied: {skipped}; `pnoise verify` checks the data folder")
+
+
+def _summary_line(summary: ExportSummary, with_files: bool) -> str:
+    statuses = ", ".join(f"{n} {s}" for s, n in summary.by_status.items())
+    rows = ", ".join(f"{n} {name}" for name, n in summary.rows.items() if name != "runs")
+    files = f"; {summary.files_copied} files copied" if with_files else ""
+    return (
+        f"exported {summary.rows['runs']} runs ({statuses}) to {summary.path}: {rows}{files}"
+        f" ({summary.bytes / 1e6:.2f} MB)"
+    )

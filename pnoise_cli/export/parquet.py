@@ -27,6 +27,11 @@ COMPRESSION_LEVEL = 9
 ROW_GROUP_ROWS = 65_536
 PARQUET_FORMAT_VERSION = "2.6"
 DATA_PAGE_VERSION = "1.0"
+#: Dictionaries for text (names, JSON configs repeat), deltas for integers and times (ids, steps
+#: and timestamps rise), floats plain: a dictionary of ids or timestamps, which never repeat,
+#: made the chain's bundle 70 % larger (236 kB against 138 kB for 50 runs; polars: 170 kB).
+DICTIONARY_KINDS = frozenset({"str", "json", "bool"})
+ENCODINGS = {"int": "DELTA_BINARY_PACKED", "time": "DELTA_BINARY_PACKED", "float": "PLAIN"}
 
 
 def require_pyarrow(command: str) -> ModuleType:
@@ -71,6 +76,7 @@ class TableWriter:
         self.rows = 0
         self._names = self.schema.names
         self._pending: list[RowDict] = []
+        columns = columns_of(table)
         self._writer = pq.ParquetWriter(
             str(path),
             self.schema,
@@ -78,7 +84,8 @@ class TableWriter:
             compression_level=COMPRESSION_LEVEL,
             version=PARQUET_FORMAT_VERSION,
             data_page_version=DATA_PAGE_VERSION,
-            use_dictionary=True,
+            use_dictionary=[c.name for c in columns if c.kind in DICTIONARY_KINDS],
+            column_encoding={c.name: ENCODINGS[c.kind] for c in columns if c.kind in ENCODINGS},
             write_statistics=True,
             store_schema=False,  # the Arrow schema is the bundle's, written out by schema_of
         )
