@@ -160,6 +160,52 @@ def test_a_sweep_sets_heads_on_its_bootstrapped_cells_only_and_says_so(tmp_path:
     assert dqn_hash == resolve_config("dqn", "eps-greedy", "Chain-v0", {"n": 4}, 0, episodes=2).config_hash()
 
 
+# -- settings a config holds but its run never reads ------------------------------------------
+
+UNREAD = [
+    (
+        ["--agent", "ddpg", "--explore", "param", "--env", "SparseMountainCar-v0", "--set", "delta_eps=0.2"],
+        "--set delta_eps: param on SparseMountainCar-v0 (continuous actions) does not use this setting:"
+        " on continuous actions delta is action_sigma (thesis 4.3.2)",
+    ),
+    (
+        ["--explore", "param", "--env-kwarg", "n=4", "--set", "explorer.action_sigma=0.3"],
+        "--set explorer.action_sigma: param on Chain-v0 (discrete actions) does not use this setting:"
+        " on discrete actions delta comes from delta_eps (eq. 4.11)",
+    ),
+    (
+        ["--explore", "param", "--env-kwarg", "n=4", "--set", "delta=0.1", "--set", "delta_eps=0.3"],
+        "--set delta_eps: param on Chain-v0 (discrete actions) does not use this setting: delta is set,"
+        " so it is not derived",
+    ),
+]
+
+
+@pytest.mark.parametrize(("args", "message"), UNREAD)
+def test_train_refuses_a_setting_its_run_never_reads(tmp_path: Path, args: list[str], message: str) -> None:
+    """Param noise's config holds delta_eps (discrete actions, eq. 4.11) and action_sigma
+    (continuous, 4.3.2) on every env; setting the one its run never reads changed the hash only."""
+    db = tmp_path / "t.db"
+    result = invoke("train", *args, "--episodes", "1", "--db", str(db), "--quiet")
+    assert result.exit_code == 2, result.output
+    assert result.stderr.strip().splitlines() == [f"error: {message}"]
+    assert not db.exists() or query(db, "SELECT count(*) FROM runs") == [(0,)]
+
+
+def test_a_sweep_sets_delta_eps_on_its_discrete_cells_only(tmp_path: Path) -> None:
+    db = tmp_path / "s.db"
+    result = invoke(
+        *("sweep", "--agent", "dqn,ddpg", "--explore", "param", "--env", "Chain-v0,SparseMountainCar-v0"),
+        *("--seeds", "1", "--steps", "30", "--set", "delta_eps=0.2", "--db", str(db)),
+    )
+    assert result.exit_code == 0, result.output
+    notes = [line for line in result.stderr.splitlines() if line.startswith("--set")]
+    assert notes == ["--set delta_eps applies to 1 of 2 cells (agent dqn)"]
+    stored = {agent: json.loads(config) for agent, config in query(db, "SELECT agent, config FROM runs")}
+    assert stored["dqn"]["explorer"]["delta_eps"] == 0.2
+    assert stored["ddpg"]["explorer"]["delta_eps"] == 0.1  # the default, so its hash is as without it
+
+
 # -- hashes of stored runs ----------------------------------------------------------------------
 
 

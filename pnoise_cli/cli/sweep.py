@@ -252,7 +252,7 @@ def sweep_configs(
     skipped because they cannot work, and the keys left out of some cells."""
     from pnoise_cli.config.run_config import parse_assignments
     from pnoise_cli.config.sweep_overrides import SweepOverrides, split_overrides
-    from pnoise_cli.registry import finish_config
+    from pnoise_cli.registry import finish_config, unused_setting
 
     set_values = parse_assignments(overrides, "--set")
     agent_names, explorer_names, env_ids = (
@@ -264,7 +264,11 @@ def sweep_configs(
     cells, skipped_invalid = sweep_grid(
         agent_names, explorer_names, env_ids, sweep_axes(env_kwargs), seeds, episodes, steps
     )
-    split = split_overrides(cells, set_values) if cells else SweepOverrides([], [])
+    split = (
+        split_overrides(cells, set_values, lambda cell, key: unused_setting(cell, key) is None)
+        if cells
+        else SweepOverrides([], [])
+    )
     configs = [finish_config(c, o, device) for c, o in zip(cells, split.per_cell, strict=True)]
     for line in skipped_invalid:
         stderr.print(f"skipping {line}", markup=False, highlight=False)

@@ -32,14 +32,22 @@ class SweepOverrides:
     notes: list[str]
 
 
-def split_overrides(cells: Sequence[RunConfig], overrides: dict[str, Any]) -> SweepOverrides:
+def split_overrides(
+    cells: Sequence[RunConfig],
+    overrides: dict[str, Any],
+    reads: Callable[[RunConfig, str], bool] = lambda cell, key: True,
+) -> SweepOverrides:
     """``cells``: the sweep's configs before any ``--set`` (``registry.default_config``). A key
-    no cell has, an unknown section or a key ambiguous in a cell is a UsageError; whether a value
-    parses is checked later, when it is applied to the cells that have it."""
+    goes to the cells that have it and ``reads`` it (a config may hold a setting its run never
+    reads: param noise's delta_eps on continuous actions); a key no cell has, an unknown section
+    or a key ambiguous in a cell is a UsageError; whether a value parses is checked later, when it
+    is applied to the cells that have it."""
     per_cell: list[dict[str, Any]] = [{} for _ in cells]
     notes: list[str] = []
     for key, value in overrides.items():
-        having = [i for i, cell in enumerate(cells) if setting_section(cell, key) is not None]
+        holding = [i for i, cell in enumerate(cells) if setting_section(cell, key) is not None]
+        # When no cell reads it, the cells holding it get it, and refuse it saying why.
+        having = [i for i in holding if reads(cells[i], key)] or holding
         if not having:
             known = sorted({s for cell in cells for s in settings_of(cell)})
             raise UsageError(

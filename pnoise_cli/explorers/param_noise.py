@@ -70,6 +70,19 @@ class ParamNoiseConfig:
     # Search sigma at the first measurement so the distance starts at delta (module docstring).
     calibrate: bool = False
 
+    def unused_settings(self, action_kind: str) -> dict[str, str]:
+        """The settings this config holds that a run on ``action_kind`` actions never reads, each
+        with why: delta is derived from delta_eps on discrete actions (a KL distance, eq. 4.11)
+        and is action_sigma on continuous ones (an RMS distance, thesis 4.3.2), and neither is
+        read once delta itself is set. `--set` of one is refused (registry.resolve), since it
+        would change the config hash and nothing else."""
+        if self.delta is not None:
+            given = "delta is set, so it is not derived"
+            return {"delta_eps": given, "action_sigma": given}
+        if action_kind == "discrete":
+            return {"action_sigma": "on discrete actions delta comes from delta_eps (eq. 4.11)"}
+        return {"delta_eps": "on continuous actions delta is action_sigma (thesis 4.3.2)"}
+
     def check(self) -> None:
         check_settings(
             "explorer",

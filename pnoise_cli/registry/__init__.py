@@ -36,6 +36,7 @@ from pnoise_cli.registry.resolve import (
     finish_config,
     kwarg_range,
     resolve_config,
+    unused_setting,
 )
 from pnoise_cli.registry.specs import AgentSpec, EnvEntry, EnvFamily, KwargSpec
 from pnoise_cli.training.seeding import Seeds
@@ -70,4 +71,5 @@ __all__ = [
     "resolve_config",
     "solve_rule",
     "unregister_explorer",
+    "unused_setting",
 ]

@@ -207,6 +207,14 @@ def finish_config(config: RunConfig, overrides: dict[str, Any], device: str | No
     for given in overrides:
         check_used(config, given)
     apply_overrides(config, overrides)
+    for given in overrides:
+        why = unused_setting(config, given)
+        if why is not None:
+            kind = ENVS[config.env.id].action_kind
+            raise UsageError(
+                f"--set {given}: {config.explorer_name} on {config.env.id} ({kind} actions) does not"
+                f" use this setting: {why}"
+            )
     if device is not None:
         apply_device(config, device)
     config.protocol.check()
@@ -236,6 +244,20 @@ def check_used(config: RunConfig, given: str) -> None:
                 f"--set {given}: {_who(config, candidate, users)} does not use this setting"
                 f" ({', '.join(users)} {verb}); settings are: {', '.join(settings_of(config))}"
             )
+
+
+def unused_setting(config: RunConfig, given: str) -> str | None:
+    """Why this run never reads the explorer setting ``--set given`` names, though its config
+    holds it (an explorer config's ``unused_settings``: param noise's delta_eps on continuous
+    actions, say), or None when it reads it or the key is not an explorer setting."""
+    key = SETTING_ALIASES.get(given, given)
+    if setting_section(config, key) != "explorer":
+        return None
+    unused = getattr(config.explorer, "unused_settings", None)
+    if unused is None:
+        return None
+    reasons: dict[str, str] = unused(ENVS[config.env.id].action_kind)
+    return reasons.get(key.partition(".")[2] if "." in key else key)
 
 
 def _who(config: RunConfig, section: str, users: list[str]) -> str:
