@@ -86,12 +86,13 @@ def readings(db: str | Path) -> dict[str, str]:
 
 
 def report_tables(db: str | Path, out: Path) -> dict[str, str]:
-    """The tables of the HTML report (comparison, across envs, code versions), by section."""
+    """The tables of the HTML report (comparison, across envs, runs and their configurations,
+    code versions), by section. (Into a new database, a whole database's runs keep their ids.)"""
     invoke("report", "--out", out, "--db", db)
     html = (out / "report.html").read_text()
     return {
         key: re.search(rf'<section id="{key}">(.*?)</section>', html, re.S).group(1)  # type: ignore[union-attr]
-        for key in ("compare", "aggregate", "versions")
+        for key in ("compare", "aggregate", "runs", "versions")
     }
 
 
@@ -362,3 +363,33 @@ def test_tensorboard(results_db: Path, tmp_path: Path) -> None:
     (tmp_path / "full" / "x").write_text("x")
     refused("export", tmp_path / "full", "--tensorboard", tmp_path / "tb3", "--db", results_db)
     assert not (tmp_path / "tb3").exists()
+
+
+def test_a_full_disk_mid_import_imports_nothing(results_db: Path, bundle: Path, tmp_path: Path) -> None:
+    """A real file-size limit (RLIMIT_FSIZE) in the importing process: the transaction fails
+    part way, one line says why, and the database holds what it held."""
+    import resource
+
+    invoke("export", tmp_path / "param", "--explore", "param", "--status", "finished", "--db", results_db)
+    target = tmp_path / "t.db"
+    invoke("import", tmp_path / "param", "--db", target)
+    before = counts(target)
+
+    def limit() -> None:
+        # Room for SQLite's 32 kB shared-memory file and a few pages of log, not for two runs.
+        resource.setrlimit(resource.RLIMIT_FSIZE, (40_000, 40_000))
+
+    done = subprocess.run(
+        [sys.executable, "-m", "pnoise_cli", "import", str(bundle), "--db", str(target)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        preexec_fn=limit,
+        cwd=Path(__file__).resolve().parent.parent,
+    )
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip() == (
+        f"error: cannot write the database {target} (disk I/O error): the disk is full (or a file-size"
+        " limit was hit); nothing imported"
+    )
+    assert counts(target) == before

@@ -21,6 +21,7 @@ from typing import Any
 
 from sqlalchemy import insert, select
 from sqlalchemy.engine import Connection
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from pnoise_cli.errors import UsageError
@@ -40,7 +41,7 @@ from pnoise_cli.export.tables import (
     sql_table,
 )
 from storage import migrate
-from storage.db import Database
+from storage.db import Database, no_room
 
 #: Uuids looked up in the target per query.
 LOOKUP_CHUNK = 500
@@ -226,7 +227,24 @@ def import_bundle(database: Database, bundle: Bundle) -> ImportSummary:
             raise
         return summary
 
-    return database.write(work)
+    try:
+        return database.write(work)
+    except (SQLAlchemyError, OSError) as exc:
+        # Rolled back (and the copied files removed): nothing imported. A full disk says so;
+        # anything else in the driver's (or the copy's) words. OSError: copying a data file.
+        room = no_room(exc)
+        if room is not None:
+            raise UsageError(
+                f"{room.describe(database.where, database.data_dir)}; nothing imported"
+            ) from None
+        problem = exc.strerror or str(exc) if isinstance(exc, OSError) else _one_line(exc)
+        raise UsageError(f"cannot import into {database.where}: {problem}; nothing imported") from None
+
+
+def _one_line(exc: BaseException) -> str:
+    inner = getattr(exc, "orig", None) or exc
+    lines = [line.strip() for line in str(inner).splitlines() if line.strip()]
+    return lines[0] if lines else type(inner).__name__
 
 
 def _existing(conn: Connection, uuids: list[str]) -> dict[str, int]:
