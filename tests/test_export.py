@@ -393,3 +393,27 @@ def test_a_full_disk_mid_import_imports_nothing(results_db: Path, bundle: Path, 
         " limit was hit); nothing imported"
     )
     assert counts(target) == before
+
+
+def test_a_bundle_without_a_later_column(results_db: Path, bundle: Path, tmp_path: Path) -> None:
+    """A bundle that lacks a column the schema has (as one of an older schema lacks the columns
+    added since) imports with that column at its default, and a second import skips its runs:
+    they are compared on the columns the bundle has."""
+    import pyarrow.parquet as pq
+
+    older = damaged_copy(bundle, tmp_path / "older")
+    path = older / "checkpoints.parquet"
+    pq.write_table(pq.read_table(path).drop_columns(["kind"]), path)
+    manifest = json.loads((older / "manifest.json").read_text())
+    manifest["files"]["checkpoints.parquet"].update(
+        bytes=path.stat().st_size, sha256=hashlib.sha256(path.read_bytes()).hexdigest()
+    )
+    (older / "manifest.json").write_text(json.dumps(manifest))
+    target = tmp_path / "t.db"
+    assert invoke("import", older, "--db", target).startswith("imported 5 runs")
+    conn = sqlite3.connect(target)
+    try:
+        assert {kind for (kind,) in conn.execute("SELECT kind FROM checkpoints")} == {"policy"}
+    finally:
+        conn.close()
+    assert "5 already there with the same content" in invoke("import", older, "--db", target)

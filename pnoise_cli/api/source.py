@@ -130,7 +130,7 @@ def _filtered_bundle_runs(table: Any, filters: CompareFilters) -> Any:
     import pyarrow as pa
     import pyarrow.compute as pc
 
-    mask = pa.array([True] * table.num_rows)
+    mask = pa.array([True] * table.num_rows, type=pa.bool_())
     if filters.env:
         wanted = pa.array(filters.env)
         mask = pc.and_(mask, pc.or_(pc.is_in(table["env_id"], wanted), pc.is_in(table["env_key"], wanted)))

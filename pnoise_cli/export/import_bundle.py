@@ -257,11 +257,13 @@ def _existing(conn: Connection, uuids: list[str]) -> dict[str, int]:
 
 
 def _refuse_clashes(conn: Connection, bundle: Bundle, existing: dict[str, int], where: str) -> None:
+    present = {name: set(table.column_names) for name, table in bundle.tables.items()}
     for run in bundle.runs:
         target_id = existing.get(run["uuid"])
         if target_id is None:
             continue
-        if content_digest(*run_rows(conn, target_id)) != content_digest(run, bundle.children(run["uuid"])):
+        there = content_digest(*run_rows(conn, target_id), present)
+        if there != content_digest(run, bundle.children(run["uuid"]), present):
             raise UsageError(
                 f"run {run['uuid']} (run {run['id']} in the bundle) is already in {where} as run {target_id}"
                 " with different content: a clash; nothing imported"

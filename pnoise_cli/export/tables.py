@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Collection, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -169,26 +169,36 @@ _LOCAL_IDS = frozenset({"id", "run_id"})
 _PATH_COLUMNS = frozenset({("checkpoints", "path"), ("recordings", "path")})
 
 
-def content_digest(run: Mapping[str, Any], children: Mapping[str, Sequence[Mapping[str, Any]]]) -> str:
+def content_digest(
+    run: Mapping[str, Any],
+    children: Mapping[str, Sequence[Mapping[str, Any]]],
+    columns: Mapping[str, Collection[str]] | None = None,
+) -> str:
     """sha256 of a run's content in any database: every value of the run and its child rows,
     in order, except the row numbers (ids), with each link written as the position of the row
     it points to among the run's rows of that table, and each path relative to the run's folder.
-    Two databases hold the same run exactly when its digests there are equal."""
+    Two databases hold the same run exactly when its digests there are equal. ``columns``: the
+    columns to compare per table (a bundle of an older schema lacks the columns added since;
+    its runs are compared on the columns it has), default all."""
     digest = hashlib.sha256()
 
     def feed(table: str, values: Iterable[Any]) -> None:
         digest.update(json.dumps([table, *values], default=str, separators=(",", ":")).encode())
 
-    feed(RUNS, (run[c.name] for c in columns_of(RUNS) if c.name != "id"))
+    def compared(table: str) -> list[Column]:
+        wanted = None if columns is None else columns.get(table)
+        return [c for c in columns_of(table) if wanted is None or c.name in wanted]
+
+    feed(RUNS, (run.get(c.name) for c in compared(RUNS) if c.name != "id"))
     positions: dict[str, dict[Any, int]] = {
         name: {row["id"]: index for index, row in enumerate(children.get(name, ()))} for name in CHILD_TABLES
     }
     prefix = run_folder_prefix(run["id"])
     for name in CHILD_TABLES:
-        columns = [c for c in columns_of(name) if c.name not in _LOCAL_IDS and c.name != RUN_UUID]
+        kept = [c for c in compared(name) if c.name not in _LOCAL_IDS and c.name != RUN_UUID]
         for row in children.get(name, ()):
             values: list[Any] = []
-            for c in columns:
+            for c in kept:
                 value = row.get(c.name)
                 if c.links_to is not None and value is not None:
                     value = ["link", positions[c.links_to].get(value)]
