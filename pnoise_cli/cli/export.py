@@ -14,9 +14,10 @@ from pnoise_cli.cli.app import (
     DbOption,
     EnvFilter,
     ExploreFilter,
-    StatusFilter,
+    RunStatus,
     TagFilter,
     app,
+    choice_option,
     print_note,
     stdout,
     user_errors,
@@ -29,18 +30,29 @@ if TYPE_CHECKING:
     from pnoise_cli.report.compare import CompareFilters
     from storage.db import Database
 
+# compare's --status, with the export's default: every status.
+ExportStatusFilter = Annotated[
+    list[RunStatus] | None,
+    choice_option(
+        RunStatus,
+        "--status",
+        metavar="STATUS",
+        help="Run status to include: running, finished, failed or interrupted (default every status).",
+    ),
+]
+
 
 @app.command()
 @user_errors
 def export(
     folder: Annotated[
-        str | None, typer.Argument(metavar="[DIR]", help="A new or empty folder for the bundle.")
+        str | None, typer.Argument(metavar="DIR", help="A new or empty folder for the bundle.")
     ] = None,
     env: EnvFilter = None,
     agent: AgentFilter = None,
     explore: ExploreFilter = None,
     tag: TagFilter = None,
-    status: StatusFilter = None,
+    status: ExportStatusFilter = None,
     with_files: Annotated[
         bool,
         typer.Option(
