@@ -310,7 +310,7 @@ def test_an_unknown_run_is_refused_before_anything_is_written(database: Database
 
 
 def test_without_tensorboard_one_line_names_the_extra(
-    database: Database, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    database: Database, db_path: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # A None entry in sys.modules makes an import raise ImportError, as an uninstalled package.
     for name in [name for name in sys.modules if name == "tensorboard" or name.startswith("tensorboard.")]:
@@ -322,4 +322,32 @@ def test_without_tensorboard_one_line_names_the_extra(
     assert str(raised.value) == (
         "pnoise export --tensorboard needs the tensorboard extra: pip install 'pnoise[tensorboard]'"
     )
+    # The command: that line alone, exit code 2, nothing written.
+    result = runner.invoke(app, ["export", "--tensorboard", str(tmp_path / "out"), "--db", str(db_path)])
+    assert result.exit_code == 2
+    assert result.stderr.strip().splitlines() == [f"error: {MISSING_EXTRA}"]
+    assert result.stdout == ""
     assert not (tmp_path / "out").exists()
+
+
+def test_the_export_command_writes_the_folders(
+    db_path: Path, folders: dict[int, Path], tmp_path: Path
+) -> None:
+    board = tmp_path / "board"
+    result = runner.invoke(app, ["export", "--tensorboard", str(board), "--db", str(db_path)])
+    assert result.exit_code == 0, result.output
+    assert (
+        result.stdout.strip()
+        == f"wrote the TensorBoard files of 3 runs to {board} (tensorboard --logdir {board})"
+    )
+    assert sorted(p.name for p in board.iterdir()) == sorted(p.name for p in folders.values())
+    for folder in folders.values():  # the files write_tensorboard wrote, byte for byte
+        (expected,) = folder.glob("events.out.tfevents.*")
+        assert (board / folder.name / expected.name).read_bytes() == expected.read_bytes()
+    # compare's filters choose the runs.
+    chain_only = tmp_path / "chain"
+    result = runner.invoke(
+        app, ["export", "--tensorboard", str(chain_only), "--env", "Chain-v0", "--db", str(db_path)]
+    )
+    assert result.exit_code == 0, result.output
+    assert [p.name for p in chain_only.iterdir()] == [folders[CHAIN].name]
