@@ -12,10 +12,12 @@ from pnoise_cli.cli import verify as verify
 from pnoise_cli.cli import resume as resume
 from pnoise_cli.cli import export as export
 from pnoise_cli.cli import import_bundle as import_bundle
+from pnoise_cli.cli import claims as claims
 # isort: on
 
 __all__ = [
     "app",
+    "claims",
     "compare",
     "evaluate",
     "export",

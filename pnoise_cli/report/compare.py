@@ -444,6 +444,7 @@ def _run_query(
         Run.setting_hash,
         Run.total_steps,
         _from_start_column(),
+        Run.id.label("run_id"),
         *(group_column(name).label(f"by_{i}") for i, name in enumerate(by)),
     )
     # Read at a step, every run is selected: one that stopped before the step is either counted
@@ -516,14 +517,21 @@ class _Cell:
     left_out: dict[str, int] = field(default_factory=dict)
 
 
-def compare_rows(
+def compare_cells(
     session: Session,
     filters: CompareFilters | None = None,
     by: Sequence[str] = DEFAULT_BY,
     reading: Reading = DEFAULT_READING,
     pool: bool = False,
-) -> list[CompareRow]:
-    """One CompareRow per (env_key, group, setting) among the runs that pass ``filters``, where
+    run_ids: Sequence[int] | None = None,
+) -> list[tuple[CompareRow, list[Any]]]:
+    """compare_rows' rows, each with the per-run rows it summarizes (the columns of the per-run
+    query: ``run_id``, ``solved``, ``episodes_to_solve``, ``cap``, ``final_eval_return``,
+    ``final_success``, ``eval_successes``, ...), so that a reading of single runs (a claim's
+    statistic, pnoise_cli.experiments) reads exactly the runs compare counts. ``run_ids``:
+    only these runs among those ``filters`` pass (an experiment's chosen runs).
+
+    One CompareRow per (env_key, group, setting) among the runs that pass ``filters``, where
     the group is the runs' values of the ``by`` fields (default agent and explorer) and the
     setting their setting hash (their config without the seed): runs of different settings are
     never pooled unless ``pool`` says so, and a row split off from others of its (env, group)
@@ -536,7 +544,10 @@ def compare_rows(
     by = check_by(by)
     split = not pool and "setting_hash" not in by
     cells: dict[tuple[Any, ...], _Cell] = {}
-    for run in session.execute(_run_query(filters, by, reading)):
+    query = _run_query(filters, by, reading)
+    if run_ids is not None:
+        query = query.where(Run.id.in_(list(run_ids)))
+    for run in session.execute(query):
         values = tuple(run[-len(by) :])
         key = (run.env_key, *map(hashable, values), run.setting_hash if split else None)
         cell = cells.setdefault(key, _Cell(first=run, values=values))
@@ -550,8 +561,20 @@ def compare_rows(
     rows = [_row(key, cell, by, reading, settings.get(key, {})) for key, cell in cells.items()]
     if not split:
         rows = _with_pooled_settings(session, rows, cells)
-    rows.sort(key=_row_sort_key)
-    return rows
+    pairs = list(zip(rows, [cell.runs for cell in cells.values()], strict=True))
+    pairs.sort(key=lambda pair: _row_sort_key(pair[0]))
+    return pairs
+
+
+def compare_rows(
+    session: Session,
+    filters: CompareFilters | None = None,
+    by: Sequence[str] = DEFAULT_BY,
+    reading: Reading = DEFAULT_READING,
+    pool: bool = False,
+) -> list[CompareRow]:
+    """The rows of ``compare_cells`` without their runs (see there)."""
+    return [row for row, _ in compare_cells(session, filters, by, reading, pool)]
 
 
 def _with_pooled_settings(

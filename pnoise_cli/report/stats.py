@@ -237,6 +237,50 @@ def _draw_counts(rng: np.random.Generator, size: int, reps: int) -> np.ndarray:
     return np.bincount(flat, minlength=reps * size).reshape(reps, size).astype(float)
 
 
+# -- a rank correlation, for "needs more episodes as N grows" ------------------------------------
+
+
+def spearman(x: Iterable[float], y: Iterable[float]) -> float | None:
+    """Spearman's rank correlation of paired values: the Pearson correlation of their midranks
+    (``scipy.stats.spearmanr``'s statistic, which tests/test_stats.py checks it against; scipy is
+    a test dependency only, see the module docstring). None with fewer than 2 pairs or when
+    either side is constant (no ranking to correlate)."""
+    xs, ys = _as_array(x), _as_array(y)
+    if xs.size != ys.size:
+        raise ValueError(f"spearman needs paired values, got {xs.size} and {ys.size}")
+    if xs.size < 2:
+        return None
+    rx, ry = _midranks(xs), _midranks(ys)
+    rx, ry = rx - rx.mean(), ry - ry.mean()
+    scale = math.sqrt(float((rx**2).sum() * (ry**2).sum()))
+    return None if scale == 0 else float((rx * ry).sum() / scale)
+
+
+def spearman_interval(
+    x: Iterable[float],
+    y: Iterable[float],
+    *,
+    reps: int = BOOTSTRAP_REPS,
+    seed: int = BOOTSTRAP_SEED,
+    confidence: float = CONFIDENCE,
+) -> Interval | None:
+    """Spearman's correlation with a percentile interval from a bootstrap over the pairs (each
+    resample draws as many (x, y) pairs as there are, with replacement); a resample whose x or y
+    is constant has no correlation and is left out of the percentiles. Seeded as
+    ``stratified_bootstrap``; None when ``spearman`` is."""
+    xs, ys = _as_array(x), _as_array(y)
+    estimate = spearman(xs, ys)
+    if estimate is None:
+        return None
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(0, xs.size, size=(reps, xs.size))
+    samples = [spearman(xs[d], ys[d]) for d in draws]
+    values = np.array([v for v in samples if v is not None])
+    if values.size == 0:
+        return Interval(estimate, estimate, estimate)
+    return _percentile_interval(estimate, values, confidence)
+
+
 # -- a one-sided two-sample test for regressions ---------------------------------------------------
 
 #: Above this many values in total, the Mann-Whitney p-value uses the normal approximation.
@@ -245,15 +289,9 @@ EXACT_MAX_VALUES = 60
 
 def _midranks(pooled: np.ndarray) -> np.ndarray:
     """1-based ranks of ``pooled`` with ties given the mean of the ranks they span."""
-    order = np.argsort(pooled, kind="stable")
-    sorted_values = pooled[order]
-    ranks = np.empty(pooled.size)
-    start = 0
-    for end in range(1, pooled.size + 1):
-        if end == pooled.size or sorted_values[end] != sorted_values[start]:
-            ranks[order[start:end]] = (start + 1 + end) / 2.0
-            start = end
-    return ranks
+    _, inverse, counts = np.unique(pooled, return_inverse=True, return_counts=True)
+    first = np.cumsum(counts) - counts  # 0-based position of each distinct value's first copy
+    return (first + (counts + 1) / 2.0)[inverse.reshape(-1)]
 
 
 def mann_whitney_less(x: Iterable[float], y: Iterable[float]) -> float | None:

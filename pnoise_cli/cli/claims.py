@@ -1,0 +1,75 @@
+"""`pnoise claims`: the thesis' claims checked against stored runs, each with its statistic,
+the runs it read and a computed verdict (pnoise_cli.experiments)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+
+from pnoise_cli.cli.app import DbOption, app, choice_option, stdout, user_errors
+from pnoise_cli.cli.compare import OutputFormat
+from pnoise_cli.cli.output import show
+from pnoise_cli.errors import UsageError
+
+if TYPE_CHECKING:
+    from pnoise_cli.experiments.spec import Experiment
+
+
+@app.command()
+@user_errors
+def claims(
+    experiment: Annotated[
+        list[str] | None,
+        typer.Argument(
+            help="Experiment ids (pnoise experiments lists them); default: all.", show_default=False
+        ),
+    ] = None,
+    db: DbOption = None,
+    bundle: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--bundle",
+            help="Read a bundle folder (pnoise export) instead of a database; repeatable.",
+            show_default=False,
+        ),
+    ] = None,
+    scale: Annotated[
+        float | None,
+        typer.Option(help="Only runs at this scale of the thesis' budget (default: every scale with runs)."),
+    ] = None,
+    format_: Annotated[
+        OutputFormat, choice_option(OutputFormat, "--format", help="table, csv, json or markdown.")
+    ] = OutputFormat.table,
+) -> None:
+    """Check the thesis' claims against the stored runs: per claim and scale, its statistic, the
+    runs it read, its 95 % CI where it has one, and the verdict (holds, fails, undecided, not run)."""
+    from pnoise_cli.experiments.evaluate import evaluate, session_of
+    from pnoise_cli.experiments.render import render
+
+    chosen = chosen_experiments(experiment or [])
+    if bundle and db is not None:
+        raise UsageError("give --db or --bundle, not both")
+    if scale is not None and scale <= 0:
+        raise UsageError(f"--scale must be > 0, got {scale:g}")
+    for folder in bundle or []:
+        if not folder.is_dir():
+            raise UsageError(f"--bundle {folder}: no such folder")
+    with session_of(db, bundle or []) as session:
+        results = evaluate(session, chosen, scale)
+    output = render(results, format_.value)
+    if isinstance(output, str):
+        stdout.file.write(output if output.endswith("\n") else output + "\n")
+    else:
+        show(output)
+
+
+def chosen_experiments(ids: list[str]) -> list[Experiment]:
+    """The experiments ``ids`` name (all when none), or one line naming the known ids."""
+    from pnoise_cli.experiments.catalog import EXPERIMENTS
+
+    unknown = [i for i in ids if i not in EXPERIMENTS]
+    if unknown:
+        raise UsageError(f"unknown experiment {unknown[0]!r}; experiments are: {', '.join(EXPERIMENTS)}")
+    return [EXPERIMENTS[i] for i in ids] if ids else list(EXPERIMENTS.values())
