@@ -42,12 +42,23 @@ def claims(
     format_: Annotated[
         OutputFormat, choice_option(OutputFormat, "--format", help="table, csv, json or markdown.")
     ] = OutputFormat.table,
+    page: Annotated[
+        Path | None,
+        typer.Option(
+            "--page",
+            help="Write DIR/README.md: every claim checked against the bundles in DIR/data/ (docs/results).",
+            show_default=False,
+        ),
+    ] = None,
 ) -> None:
     """Check the thesis' claims against the stored runs: per claim and scale, its statistic, the
     runs it read, its 95 % CI where it has one, and the verdict (holds, fails, undecided, not run)."""
     from pnoise_cli.experiments.evaluate import evaluate, session_of
     from pnoise_cli.experiments.render import render
 
+    if page is not None:
+        write_results_page(page, given=bool(experiment or db or bundle or scale is not None))
+        return
     chosen = chosen_experiments(experiment or [])
     if bundle and db is not None:
         raise UsageError("give --db or --bundle, not both")
@@ -56,7 +67,7 @@ def claims(
     for folder in bundle or []:
         if not folder.is_dir():
             raise UsageError(f"--bundle {folder}: no such folder")
-    with session_of(db, bundle or []) as session:
+    with session_of(db, bundle if bundle else None) as session:
         results = evaluate(session, chosen, scale)
     output = render(results, format_.value)
     if isinstance(output, str):
@@ -73,3 +84,16 @@ def chosen_experiments(ids: list[str]) -> list[Experiment]:
     if unknown:
         raise UsageError(f"unknown experiment {unknown[0]!r}; experiments are: {', '.join(EXPERIMENTS)}")
     return [EXPERIMENTS[i] for i in ids] if ids else list(EXPERIMENTS.values())
+
+
+def write_results_page(folder: Path, given: bool) -> None:
+    """``--page``: the generated results page (pnoise_cli.experiments.results_page)."""
+    from pnoise_cli.experiments.results_page import write_page
+
+    if given:
+        raise UsageError(
+            "--page reads the bundles in DIR/data/: give no experiment, --db, --bundle or --scale"
+        )
+    if not folder.is_dir():
+        raise UsageError(f"--page {folder}: no such folder")
+    stdout.print(f"wrote {write_page(folder)}", markup=False, highlight=False, soft_wrap=True)

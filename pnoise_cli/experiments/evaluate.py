@@ -58,14 +58,15 @@ def evaluate(
 
 
 @contextmanager
-def session_of(source: str | Path | None, bundles: Sequence[Path] = ()) -> Iterator[Session]:
-    """A session over a database (``source``: a URL or an SQLite file, opened read-only), or over
-    bundle folders imported into a temporary SQLite file (claims are SQL queries, as compare's)."""
+def session_of(source: str | Path | None, bundles: Sequence[Path] | None = None) -> Iterator[Session]:
+    """A session over a database (``source``: a URL or an SQLite file, opened read-only), or, when
+    ``bundles`` is given (even empty), over those bundle folders imported into a temporary SQLite
+    file (claims are SQL queries, as compare's)."""
     import tempfile
 
     from storage.db import open_database
 
-    if not bundles:
+    if bundles is None:
         db = None if source is None else str(source)
         with open_database(db, create=False, read_only=True) as database, database.session() as session:
             yield session
