@@ -27,6 +27,8 @@ from pnoise_cli.report.stats import (
     mann_whitney_less,
     probability_of_improvement,
     probability_of_improvement_interval,
+    spearman,
+    spearman_interval,
     stratified_bootstrap,
 )
 
@@ -238,6 +240,45 @@ def _brute_force_p(x: list[float], y: list[float]) -> float:
 
 def test_midranks() -> None:
     assert _midranks(np.array([3.0, 1.0, 1.0, 2.0, 1.0])).tolist() == [5, 2, 2, 4, 2]
+
+
+def test_midranks_equal_scipy_rankdata() -> None:
+    rng = np.random.default_rng(3)
+    for size in (1, 2, 7, 50):
+        values = rng.integers(0, 5, size).astype(float)
+        assert _midranks(values).tolist() == scipy.stats.rankdata(values).tolist()
+
+
+# -- Spearman -------------------------------------------------------------------------------------
+
+
+def test_spearman_equals_scipy_with_and_without_ties() -> None:
+    rng = np.random.default_rng(5)
+    for ties in (False, True):
+        x = rng.integers(0, 6, 40).astype(float) if ties else rng.random(40)
+        y = x + (rng.integers(0, 4, 40) if ties else rng.random(40))
+        assert spearman(x, y) == pytest.approx(scipy.stats.spearmanr(x, y).statistic, abs=1e-12)
+
+
+def test_spearman_undefined_cases() -> None:
+    assert spearman([1.0], [2.0]) is None
+    assert spearman([1.0, 1.0, 1.0], [1.0, 2.0, 3.0]) is None  # x constant: no ranking
+    with pytest.raises(ValueError, match="paired"):
+        spearman([1.0, 2.0], [1.0])
+
+
+def test_spearman_interval_is_reproducible_and_covers_the_estimate() -> None:
+    rng = np.random.default_rng(7)
+    x = rng.random(60)
+    y = x + rng.normal(0, 0.5, 60)
+    first, second = spearman_interval(x, y), spearman_interval(x, y)
+    assert first == second and first is not None
+    assert first.low <= first.estimate <= first.high
+    # A clear monotone trend: the interval is above 0; none at all: it spans 0.
+    trend = spearman_interval(np.arange(30.0), np.arange(30.0) + rng.normal(0, 3, 30))
+    assert trend is not None and trend.low > 0
+    noise = spearman_interval(rng.random(30), rng.random(30))
+    assert noise is not None and noise.low < 0 < noise.high
 
 
 def test_mann_whitney_by_hand() -> None:
