@@ -13,6 +13,8 @@ from pnoise_cli.cli import resume as resume
 from pnoise_cli.cli import export as export
 from pnoise_cli.cli import import_bundle as import_bundle
 from pnoise_cli.cli import claims as claims
+from pnoise_cli.cli import experiments as experiments
+from pnoise_cli.cli import reproduce as reproduce
 # isort: on
 
 __all__ = [
@@ -20,11 +22,13 @@ __all__ = [
     "claims",
     "compare",
     "evaluate",
+    "experiments",
     "export",
     "import_bundle",
     "listing",
     "reap",
     "report",
+    "reproduce",
     "resume",
     "sweep",
     "train",

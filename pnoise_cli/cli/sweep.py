@@ -100,21 +100,13 @@ def sweep(
 ) -> None:
     """Run a grid of agents x explorers x env kwargs x seeds; cells already finished are skipped,
     so running the same sweep again fills in only what is missing."""
-    from pnoise_cli.registry import env_key
-    from storage.claims import held_cells
-    from storage.db import open_database
-    from storage.run_store import find_finished
-
     check_seeds(first_seed, seeds)
     if jobs < 1:
         raise UsageError(f"--jobs must be >= 1, got {jobs}")
     if population < 1:  # before the grid is read: nothing printed, nothing opened
         raise UsageError(f"--population must be >= 1, got {population}")
     check_backend(on, address, jobs)
-    from pnoise_cli.config.agents import trained_elsewhere
-
-    # On Ray the cluster's GPUs, not this machine's, decide whether cuda is there: asked below.
-    with trained_elsewhere() if on is Backend.ray else contextlib.nullcontext():
+    with checking_for(on):
         # With --population, --device is where the populations train; the cells themselves stay
         # CPU configs (a population on a GPU stores ordinary runs, the device in their provenance).
         trains_on = population_device(device) if population != 1 else None
@@ -129,6 +121,42 @@ def sweep(
             set_ or [],
             None if population != 1 else device,
         )
+    run_sweep(
+        configs,
+        db=db,
+        tag=tag,
+        jobs=jobs,
+        population=population,
+        restart=restart,
+        on=on,
+        address=address,
+        dry_run=dry_run,
+        device=trains_on,
+    )
+
+
+def run_sweep(
+    configs: list[RunConfig],
+    *,
+    db: str | None,
+    tag: str | None,
+    jobs: int,
+    population: int,
+    restart: bool,
+    on: Backend,
+    address: str | None,
+    dry_run: bool,
+    device: str | None,
+) -> None:
+    """Run the sweep of ``configs`` (checked, as ``sweep_configs`` makes them): skip the finished
+    cells, say how many are left, train the rest (``jobs`` local processes, populations of up to
+    ``population`` cells, or Ray tasks), and raise one line naming how many failed. ``device`` is
+    where the populations train, as ``population_device`` says it (``auto``: ask the cluster);
+    the configs were built under ``trained_elsewhere`` where ``on`` is Ray. ``pnoise sweep`` and
+    ``pnoise reproduce`` both end here, so they skip, claim and resume cells alike."""
+    from pnoise_cli.registry import env_key
+
+    trains_on = device
     # Before the database is opened: a sweep Ray cannot run stores nothing.
     cluster = connect_ray(address, db) if on is Backend.ray and not dry_run else None
     if cluster is not None:
@@ -137,18 +165,8 @@ def sweep(
         trains_on = sweep_ray.check_gpus(cluster, configs, trains_on)
     elif trains_on == "auto":
         trains_on = None  # a dry run on Ray: nothing trains
-    with open_database(db) as database:
-        todo = [c for c in configs if find_finished(database, c.config_hash()) is None]
-        claimed = held_cells(database)
-    # Cells another sweep trains now stay in the list: each worker checks its cell again right
-    # before it would start it (that sweep may yet fail or be interrupted, releasing the cell).
-    busy = sum(c.config_hash() in claimed for c in todo)
-    stdout.print(
-        f"sweep: {len(configs)} cells, {len(configs) - len(todo)} already finished, {len(todo)} to run"
-        + (f" ({busy} of them claimed by another sweep now)" if busy else ""),
-        highlight=False,
-        soft_wrap=True,
-    )
+    todo, busy = pending_cells(configs, db)
+    print_sweep_line(configs, todo, busy)
     chunks = None
     if population != 1:
         from pnoise_cli.cli.sweep_population import populations
@@ -186,6 +204,57 @@ def sweep(
     if failures:
         # Not "marked failed in the database": a cell can fail before its run row exists.
         raise UsageError(f"{failures} of {len(todo)} sweep cells failed (each one's error is above)")
+
+
+def pending_cells(
+    configs: list[RunConfig], db: str | None, *, read_only: bool = False
+) -> tuple[list[RunConfig], int]:
+    """The cells of ``configs`` not finished in ``db``, and how many of them another sweep has
+    claimed now. ``read_only``: the database is only read, and one that does not exist yet (an
+    SQLite file) holds nothing finished: a dry run that must store nothing."""
+    from storage.claims import held_cells
+    from storage.db import open_database
+    from storage.run_store import find_finished
+
+    if read_only and not database_exists(db):
+        return list(configs), 0
+    with open_database(db, create=not read_only, read_only=read_only) as database:
+        todo = [c for c in configs if find_finished(database, c.config_hash()) is None]
+        claimed = held_cells(database)
+    # Cells another sweep trains now stay in the list: each worker checks its cell again right
+    # before it would start it (that sweep may yet fail or be interrupted, releasing the cell).
+    return todo, sum(c.config_hash() in claimed for c in todo)
+
+
+def database_exists(db: str | None) -> bool:
+    """False only for an SQLite file that is not there yet (a server's database is assumed)."""
+    from pathlib import Path
+
+    from sqlalchemy import make_url
+
+    from storage.db import resolve_url
+
+    url = make_url(resolve_url(db))
+    if url.get_backend_name() != "sqlite" or not url.database:
+        return True
+    return Path(url.database).expanduser().exists()
+
+
+def print_sweep_line(configs: list[RunConfig], todo: list[RunConfig], busy: int) -> None:
+    stdout.print(
+        f"sweep: {len(configs)} cells, {len(configs) - len(todo)} already finished, {len(todo)} to run"
+        + (f" ({busy} of them claimed by another sweep now)" if busy else ""),
+        highlight=False,
+        soft_wrap=True,
+    )
+
+
+def checking_for(on: Backend) -> contextlib.AbstractContextManager[None]:
+    """Where the configs of a sweep on ``on`` are checked: on Ray the cluster's GPUs, not this
+    machine's, decide whether cuda is there (``run_sweep`` asks the cluster once connected)."""
+    from pnoise_cli.config.agents import trained_elsewhere
+
+    return trained_elsewhere() if on is Backend.ray else contextlib.nullcontext()
 
 
 def population_device(device: str | None) -> str | None:

@@ -1,0 +1,198 @@
+"""`pnoise reproduce EXPERIMENT`: one of the thesis' experiments (pnoise_cli.experiments) run
+through the sweep machinery at F times its budget: finished cells are skipped, each cell is
+claimed before it trains and an interrupted one resumes, exactly as `pnoise sweep` does it, and
+its runs are the plain sweep's of the same grid (the same config hashes)."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+
+from pnoise_cli.cli.app import DbOption, app, stdout, user_errors
+from pnoise_cli.cli.sweep import Backend, check_backend, check_seeds, checking_for, run_sweep
+from pnoise_cli.errors import UsageError
+
+if TYPE_CHECKING:
+    from pnoise_cli.config.run_config import RunConfig
+    from pnoise_cli.experiments.spec import Experiment
+
+
+@app.command()
+@user_errors
+def reproduce(
+    experiment_id: Annotated[
+        str, typer.Argument(metavar="EXPERIMENT", help="Experiment id (pnoise experiments lists them).")
+    ],
+    scale: Annotated[
+        float,
+        typer.Option(help="F times the thesis' budget (episodes or steps, and the chain's solve window)."),
+    ] = 1.0,
+    seeds: Annotated[
+        int | None,
+        typer.Option(help="Seeds 0..K-1 per cell (default: the experiment's).", show_default=False),
+    ] = None,
+    population: Annotated[
+        int | None,
+        typer.Option(
+            help="Train up to K cells in one process, each stored as its own run (default: the"
+            " experiment's; 1: one process per cell).",
+            show_default=False,
+        ),
+    ] = None,
+    jobs: Annotated[int, typer.Option(help="Runs (or populations) in parallel (processes).")] = 1,
+    on: Annotated[
+        Backend,
+        typer.Option(
+            "--on", help="Where the cells run: local processes (--jobs), or tasks on a Ray cluster."
+        ),
+    ] = Backend.local,
+    address: Annotated[
+        str | None,
+        typer.Option(
+            help="With --on ray: the cluster's address, host:port (default: RAY_ADDRESS, else a local"
+            " Ray instance).",
+            show_default=False,
+        ),
+    ] = None,
+    db: DbOption = None,
+    tag: Annotated[
+        str | None,
+        typer.Option(help="A label for every run (default: the experiment id).", show_default=False),
+    ] = None,
+    restart: Annotated[
+        bool,
+        typer.Option(
+            "--restart",
+            help="Start interrupted or failed cells over as new runs (default: resume them from"
+            " their last resume checkpoint).",
+        ),
+    ] = False,
+    dry_run: Annotated[
+        bool,
+        typer.Option(
+            help="Print the grid, what is finished, the time estimate and the equivalent plain sweeps;"
+            " run nothing, write no database."
+        ),
+    ] = False,
+    force: Annotated[
+        bool,
+        typer.Option(
+            "--force", help="Train an experiment that needs a GPU on this machine's CPU anyway (Atari)."
+        ),
+    ] = False,
+) -> None:
+    """Run one of the thesis' experiments (its grid, at --scale times its budget) as a sweep:
+    finished cells are skipped, so running it again fills in what is missing."""
+    experiment = find_experiment(experiment_id)
+    check_options(scale, seeds, population, jobs)
+    check_backend(on, address, jobs)
+    count = experiment.seeds if seeds is None else seeds
+    size = experiment.population if population is None else population
+    label = experiment.id if tag is None else tag
+    if not dry_run:
+        check_gpu(experiment, on, scale, count, force)
+    with checking_for(on):
+        configs = experiment.configs(scale, count)
+    stdout.print(
+        f"reproduce {experiment.id} ({experiment.figure}) at scale {scale:g}: {len(configs)} runs of"
+        f" {experiment.budget.describe(scale)}, tag {label}",
+        markup=False,
+        highlight=False,
+        soft_wrap=True,
+    )
+    if dry_run:
+        print_plan(experiment, configs, scale, count, size, jobs, db, label)
+        return
+    run_sweep(
+        configs,
+        db=db,
+        tag=label,
+        jobs=jobs,
+        population=size,
+        restart=restart,
+        on=on,
+        address=address,
+        dry_run=False,
+        device=None,  # populations on the CPU, each member its single run bit for bit
+    )
+
+
+def find_experiment(experiment_id: str) -> Experiment:
+    from pnoise_cli.experiments.catalog import EXPERIMENTS
+
+    experiment = EXPERIMENTS.get(experiment_id)
+    if experiment is None:
+        raise UsageError(f"unknown experiment {experiment_id!r}; choose one of: {', '.join(EXPERIMENTS)}")
+    return experiment
+
+
+def check_options(scale: float, seeds: int | None, population: int | None, jobs: int) -> None:
+    if not math.isfinite(scale) or scale <= 0:
+        raise UsageError(f"--scale must be > 0 (a fraction or multiple of the thesis' budget), got {scale:g}")
+    if seeds is not None:
+        check_seeds(0, seeds)
+    if jobs < 1:
+        raise UsageError(f"--jobs must be >= 1, got {jobs}")
+    if population is not None and population < 1:
+        raise UsageError(f"--population must be >= 1, got {population}")
+
+
+def check_gpu(experiment: Experiment, on: Backend, scale: float, seeds: int, force: bool) -> None:
+    """An experiment whose budget needs a GPU (Atari's 40M frames) is refused on a machine where
+    torch sees none: on a CPU it would run for months. On Ray the cluster's nodes decide."""
+    if not experiment.needs_gpu or force or on is Backend.ray:
+        return
+    import torch
+
+    if torch.cuda.is_available():
+        return
+    raise UsageError(
+        f"{experiment.id} needs a GPU ({experiment.size(seeds)} runs of {experiment.budget.describe(scale)})"
+        " and torch sees none here: run it with --on ray on a cluster with GPU nodes, or add --force to"
+        " train on this CPU anyway (at a small --scale, e.g. 0.001; pnoise experiments estimates the time)"
+    )
+
+
+def print_plan(
+    experiment: Experiment,
+    configs: list[RunConfig],
+    scale: float,
+    seeds: int,
+    population: int,
+    jobs: int,
+    db: str | None,
+    tag: str,
+) -> None:
+    """The dry run: the grid, what the database has finished (read only: a database that is not
+    there is not made), the estimate and the plain sweeps that make the same runs."""
+    from pnoise_cli.cli.sweep import pending_cells, print_sweep_line
+    from pnoise_cli.experiments.plan import grid_lines, sweep_commands
+
+    def say(line: str) -> None:
+        stdout.print(line, markup=False, highlight=False, soft_wrap=True)
+
+    for line in grid_lines(experiment, seeds, scale):
+        say(f"  {line}")
+    todo, busy = pending_cells(configs, db, read_only=True)
+    print_sweep_line(configs, todo, busy)
+    if population != 1:
+        from pnoise_cli.cli.sweep_population import populations
+
+        chunks = populations(todo, population)  # refuses what cannot train as a population
+        say(f"populations: {len(chunks)}, of up to {population} cells each (not counted in the estimate)")
+    say(f"estimate on this machine: {estimate_line(experiment, scale, seeds, jobs)}")
+    say("the same runs as plain sweeps:")
+    for command in sweep_commands(experiment, scale, seeds, tag, population):
+        say(f"  {command}")
+
+
+def estimate_line(experiment: Experiment, scale: float, seeds: int, jobs: int) -> str:
+    """The grid's estimate from this host's cached rates, measuring the missing ones first."""
+    from pnoise_cli.cli.experiments import current_rates
+    from pnoise_cli.experiments.estimate import NOT_COUNTED, estimate
+
+    rates, failed = current_rates([experiment])
+    found = estimate(experiment, rates, scale=scale, seeds=seeds, jobs=jobs, failed=failed)
+    return f"{found.describe()}; {NOT_COUNTED}"

@@ -1,0 +1,348 @@
+"""How long an experiment's grid takes on this machine: an estimate from a short measured rate.
+
+The rate is env steps per second of one training process, measured by really training one short
+run of a representative cell (the experiment's first cell of the agent) through the training
+loop (``Trainer``) into a temporary SQLite database, and read from the steps/s metric the loop
+stores, over the intervals after learning has started (an agent that only acts, before its
+replay holds a batch, would look several times faster). One rate is measured per (agent, env
+family) and reused for the family's other envs and the agent's other explorers: a few seconds
+each, where a rate per env would take minutes. Rates are cached per (agent, env family, host) in
+``rates.json`` under the cache folder (``cache_dir``), with the date they were measured.
+
+The total: env steps of every run (``steps`` budgets: runs x steps; episode budgets: runs x
+episodes x the env's longest episode, an upper bound, as the chain stops a run once it is
+solved) over the rate, over the parallel jobs. Not counted: populations (which train K cells in
+one process, as one computation), and evaluation rollouts outside the chain (whose rollout after
+every training episode is in its measured rate)."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import tempfile
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from datetime import date
+from pathlib import Path
+from typing import Any
+
+from pnoise_cli.experiments.spec import Cell, Experiment
+
+CACHE_DIR_ENV = "PNOISE_CACHE_DIR"
+#: What every estimate rests on and leaves out, said beside it.
+BASIS = (
+    "estimated from a short measured training rate per (agent, env family), reused for the"
+    " family's other envs and explorers"
+)
+NOT_COUNTED = (
+    "not counted: populations (K cells in one process, faster) and evaluation rollouts (the"
+    " chain's are in its rate)"
+)
+RATES_FILE = "rates.json"
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """How one family's rate is measured: ``steps`` env steps in all, the steps/s metric stored
+    every ``every`` steps, read from step ``skip`` on (after learning has started), with
+    ``overrides`` that make the short run representative of the long one's steady state."""
+
+    steps: int
+    every: int
+    skip: int
+    overrides: Mapping[str, Any]
+
+
+#: Per env family. The chain: learning from the first episode's end (the run's five would be up
+#: to 545 steps at N = 100), never stopping when solved; DDPG learns once a batch of 128 is in the
+#: replay; on Fetch the 16 envs' episodes (16 x 50 steps) reach the goal replay only when they
+#: end; the Atari agents learn after 100 random steps instead of 50 000 (at their own pace from
+#: then on), with a replay of 10 000 frames instead of a million (the same work per update).
+MEASUREMENTS: dict[str, Measurement] = {
+    "chain": Measurement(
+        600, 50, 150, {"agent.learning_starts_episodes": 1, "protocol.stop_when_solved": False}
+    ),
+    "dense": Measurement(800, 100, 200, {}),
+    "sparse": Measurement(800, 100, 200, {}),
+    "fetch": Measurement(1400, 200, 800, {}),
+    "atari": Measurement(350, 50, 150, {"agent.learning_starts_steps": 100, "agent.buffer_size": 10_000}),
+}
+#: A family not listed above (one registered later): DDPG's measurement, which suits most.
+DEFAULT_MEASUREMENT = Measurement(800, 100, 200, {})
+
+
+@dataclass(frozen=True)
+class Rate:
+    """A measured rate: env steps per second of one training process of ``agent`` on an env of
+    ``family`` (measured on ``env_id`` with ``explorer``) on ``host``, on ``measured`` (a date)."""
+
+    agent: str
+    family: str
+    env_id: str
+    explorer: str
+    host: str
+    steps_per_second: float
+    measured: str
+    steps: int  # the env steps the rate was read over
+
+    def describe(self) -> str:
+        return (
+            f"{self.agent} on {self.family} ({self.env_id}, {self.explorer}):"
+            f" {self.steps_per_second:,.0f} steps/s, measured {self.measured} on {self.host}"
+        )
+
+
+def host() -> str:
+    return socket.gethostname() or "unknown-host"
+
+
+def cache_dir() -> Path:
+    """PNOISE_CACHE_DIR, else XDG_CACHE_HOME/pnoise, else ~/.cache/pnoise."""
+    given = os.environ.get(CACHE_DIR_ENV)
+    if given:
+        return Path(given).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg).expanduser() if xdg else Path.home() / ".cache") / "pnoise"
+
+
+def rates_path() -> Path:
+    return cache_dir() / RATES_FILE
+
+
+def load_rates(path: Path | None = None) -> list[Rate]:
+    """The cached rates; a missing or unreadable file is an empty cache (it is only a cache)."""
+    path = path or rates_path()
+    try:
+        entries = json.loads(path.read_text())["rates"]
+        return [Rate(**entry) for entry in entries]
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+
+
+def save_rates(rates: Iterable[Rate], path: Path | None = None) -> None:
+    """Replace the cached rates of the same (agent, family, host) with ``rates``, atomically."""
+    path = path or rates_path()
+    new = list(rates)
+    replaced = {(r.agent, r.family, r.host) for r in new}
+    kept = [r for r in load_rates(path) if (r.agent, r.family, r.host) not in replaced]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps({"rates": [asdict(r) for r in kept + new]}, indent=2) + "\n"
+    with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as tmp:
+        tmp.write(text)
+    os.replace(tmp.name, path)
+
+
+def family_of(env_id: str) -> str:
+    from pnoise_cli.registry import ENVS
+
+    return ENVS[env_id].family
+
+
+def rate_groups(experiments: Iterable[Experiment]) -> dict[tuple[str, str], tuple[Experiment, Cell]]:
+    """(agent, env family) -> the experiment and cell its rate is measured on: the first cell of
+    that agent on that family, in the order given."""
+    groups: dict[tuple[str, str], tuple[Experiment, Cell]] = {}
+    for experiment in experiments:
+        for cell in experiment.cells():
+            groups.setdefault((cell.agent, family_of(cell.env_id)), (experiment, cell))
+    return groups
+
+
+def measure(experiment: Experiment, cell: Cell, workdir: Path) -> Rate:
+    """Train one short run of ``cell`` (MEASUREMENTS of its family) into a database in
+    ``workdir`` and read its rate from the steps/s the loop stored."""
+    from sqlalchemy import select
+
+    from pnoise_cli.registry import resolve_config
+    from pnoise_cli.training.loop import Trainer
+    from storage.db import open_database
+    from storage.models import Metric
+
+    family = family_of(cell.env_id)
+    how = MEASUREMENTS.get(family, DEFAULT_MEASUREMENT)
+    overrides = {**experiment.overrides, **how.overrides, "protocol.metrics_every_steps": how.every}
+    # A steps cap, beside the episode cap of an episode budget.
+    config = resolve_config(
+        cell.agent, cell.explorer, cell.env_id, dict(cell.kwargs), 0, overrides, None, how.steps
+    )
+    with open_database(str(workdir / "measure.db")) as database:
+        result = Trainer(config, database, show_progress=False).run()
+        with database.session() as session:
+            points = session.execute(
+                select(Metric.step, Metric.value)
+                .where(Metric.run_id == result.run_id, Metric.key == "steps_per_second")
+                .order_by(Metric.step)
+            ).all()
+    rate, steps = read_rate([(int(step), float(value)) for step, value in points], how.every, how.skip)
+    return Rate(
+        cell.agent,
+        family,
+        cell.env_id,
+        cell.explorer,
+        host(),
+        rate,
+        date.today().isoformat(),
+        steps,
+    )
+
+
+def read_rate(points: Sequence[tuple[int, float]], every: int, skip: int) -> tuple[float, int]:
+    """The rate over the metric intervals that start at or after ``skip`` (each point: the step
+    an interval of ``every`` steps ended at, its steps/s): their steps over their seconds."""
+    used = [(step, value) for step, value in points if step - every >= skip and value > 0]
+    if not used:
+        raise ValueError(f"no steps/s measured after step {skip} (points: {len(points)})")
+    seconds = sum(every / value for _, value in used)
+    return len(used) * every / seconds, len(used) * every
+
+
+def measure_all(
+    groups: Mapping[tuple[str, str], tuple[Experiment, Cell]],
+) -> tuple[list[Rate], dict[tuple[str, str], str]]:
+    """Measure every group; a group whose run fails (an env not installed) gets a one-line why."""
+    rates: list[Rate] = []
+    failed: dict[tuple[str, str], str] = {}
+    with tempfile.TemporaryDirectory(prefix="pnoise-measure-") as folder:
+        for index, (key, (experiment, cell)) in enumerate(groups.items()):
+            workdir = Path(folder) / str(index)
+            workdir.mkdir()
+            try:
+                rates.append(measure(experiment, cell, workdir))
+            except Exception as exc:  # any failure leaves just this estimate open
+                failed[key] = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+    return rates, failed
+
+
+# -- the estimate ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """An experiment's grid at a scale and seeds: its env steps (an upper bound where
+    ``at_most``), and its wall time over ``jobs`` processes (None where a rate is missing)."""
+
+    env_steps: int
+    at_most: bool
+    seconds: float | None
+    jobs: int
+    rates: tuple[Rate, ...]
+    missing: tuple[str, ...]  # "agent on family: why", for groups without a rate
+
+    def describe(self) -> str:
+        """E.g. "at most ~2.1 h (1.3M env steps, 1 job)", or why there is no estimate."""
+        bound = "at most " if self.at_most else ""
+        jobs = f"{self.jobs} job{'' if self.jobs == 1 else 's'}"
+        steps = f"{format_count(self.env_steps)} env steps"
+        if self.seconds is None:
+            return f"no estimate: no rate for {'; '.join(self.missing)} ({bound}{steps})"
+        return f"{bound}~{format_duration(self.seconds)} ({steps}, {jobs})"
+
+
+def episode_bound(env_id: str, kwargs: Mapping[str, Any]) -> int | None:
+    """The longest episode of the env (the chain: N + 9 steps, envs/chain.py), or None."""
+    import gymnasium as gym
+
+    from pnoise_cli.registry import ENVS
+
+    entry = ENVS[env_id]
+    resolved = {**{k: v.default for k, v in entry.kwargs.items()}, **kwargs}
+    gym_id = entry.gym_id or env_id
+    limit = gym.spec(gym_id).max_episode_steps
+    if limit:
+        return int(limit)
+    env = gym.make(gym_id, **resolved)
+    try:
+        horizon = getattr(env.unwrapped, "horizon", None)
+    finally:
+        env.close()
+    return None if horizon is None else int(horizon)
+
+
+def cell_steps(experiment: Experiment, cell: Cell, scale: float) -> int | None:
+    """Env steps of one run of ``cell`` at ``scale`` (episode budgets: at most)."""
+    amount = experiment.budget.at(scale)
+    if experiment.budget.unit == "steps":
+        return amount
+    bound = episode_bound(cell.env_id, cell.kwargs)
+    return None if bound is None else amount * bound
+
+
+def find_rate(rates: Sequence[Rate], agent: str, env_id: str, family: str, here: str) -> Rate | None:
+    """This host's rate of ``agent`` on ``env_id`` if one was measured there, else on its family."""
+    mine = [r for r in rates if r.host == here and r.agent == agent and r.family == family]
+    exact = [r for r in mine if r.env_id == env_id]
+    found = exact or mine
+    return found[-1] if found else None
+
+
+def estimate(
+    experiment: Experiment,
+    rates: Sequence[Rate],
+    *,
+    scale: float = 1.0,
+    seeds: int | None = None,
+    jobs: int = 1,
+    failed: Mapping[tuple[str, str], str] | None = None,
+    here: str | None = None,
+) -> Estimate:
+    """The grid's env steps and wall time: per cell, seeds x its steps / its rate; over ``jobs``."""
+    here = host() if here is None else here
+    count = experiment.seeds if seeds is None else seeds
+    total_steps, seconds = 0, 0.0
+    used: dict[tuple[str, str], Rate] = {}
+    missing: dict[tuple[str, str], str] = {}
+    for cell in experiment.cells():
+        steps = cell_steps(experiment, cell, scale)
+        family = family_of(cell.env_id)
+        if steps is None:
+            missing[(cell.agent, family)] = f"{cell.env_id}: no episode length to bound its steps"
+            continue
+        total_steps += count * steps
+        rate = find_rate(rates, cell.agent, cell.env_id, family, here)
+        if rate is None:
+            why = (failed or {}).get((cell.agent, family), "not measured")
+            missing[(cell.agent, family)] = f"{cell.agent} on {family} ({why})"
+            continue
+        used[(rate.agent, rate.family)] = rate
+        seconds += count * steps / rate.steps_per_second
+    return Estimate(
+        env_steps=total_steps,
+        at_most=experiment.budget.unit == "episodes",
+        seconds=None if missing else seconds / jobs,
+        jobs=jobs,
+        rates=tuple(used.values()),
+        missing=tuple(missing.values()),
+    )
+
+
+def format_duration(seconds: float) -> str:
+    """45 s, 12 min, 3.4 h, 2.1 days: two significant digits, which is all an estimate has."""
+    if seconds < 90:
+        return f"{max(1, round(seconds))} s"
+    if seconds < 90 * 60:
+        return f"{round(seconds / 60)} min"
+    if seconds < 48 * 3600:
+        return f"{seconds / 3600:.2g} h"
+    days = seconds / 86400
+    return f"{days:.2g} days" if days < 100 else f"{days:,.0f} days"
+
+
+def format_count(n: int) -> str:
+    """1,234; 56k; 1.3M: env steps to two or three significant digits."""
+    if n < 10_000:
+        return f"{n:,}"
+    if n < 1_000_000:
+        return f"{n / 1000:.3g}k"
+    if n < 1_000_000_000:
+        return f"{n / 1e6:.3g}M"
+    return f"{n / 1e9:.3g}G"
+
+
+def missing_groups(
+    experiments: Iterable[Experiment], rates: Sequence[Rate], here: str | None = None
+) -> dict[tuple[str, str], tuple[Experiment, Cell]]:
+    """The (agent, family) groups of ``experiments`` that have no rate on this host."""
+    here = host() if here is None else here
+    have = {(r.agent, r.family) for r in rates if r.host == here}
+    return {key: value for key, value in rate_groups(experiments).items() if key not in have}
