@@ -6,15 +6,30 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pnoise_cli.experiments.results_page import bundles_in, generate
+from pnoise_cli.experiments.results_page import (
+    README_END,
+    README_START,
+    bundles_in,
+    checked_claims,
+    generate,
+    readme_block,
+)
 
-RESULTS = Path(__file__).parents[1] / "docs" / "results"
+ROOT = Path(__file__).parents[1]
+RESULTS = ROOT / "docs" / "results"
+REGENERATE = "run `pnoise claims --page docs/results --readme README.md`"
 
 
-def test_the_committed_page_is_what_the_bundles_give() -> None:
+def test_the_committed_page_and_readme_summary_are_what_the_bundles_give() -> None:
+    experiments, checked = checked_claims(RESULTS)
     committed = (RESULTS / "README.md").read_text()
-    assert generate(RESULTS) == committed, (
-        "docs/results/README.md differs from what its bundles give: run `pnoise claims --page docs/results`"
+    assert generate(RESULTS, (experiments, checked)) == committed, (
+        f"docs/results/README.md is stale: {REGENERATE}"
+    )
+    readme = (ROOT / "README.md").read_text()
+    block = readme[readme.index(README_START) : readme.index(README_END) + len(README_END)]
+    assert block == readme_block(experiments, checked, "docs/results/README.md"), (
+        f"README.md is stale: {REGENERATE}"
     )
 
 

@@ -50,6 +50,14 @@ def claims(
             show_default=False,
         ),
     ] = None,
+    readme: Annotated[
+        Path | None,
+        typer.Option(
+            "--readme",
+            help="With --page: also refresh this README's results summary (between its marker lines).",
+            show_default=False,
+        ),
+    ] = None,
 ) -> None:
     """Check the thesis' claims against the stored runs: per claim and scale, its statistic, the
     runs it read, its 95 % CI where it has one, and the verdict (holds, fails, undecided, not run)."""
@@ -57,8 +65,10 @@ def claims(
     from pnoise_cli.experiments.render import render
 
     if page is not None:
-        write_results_page(page, given=bool(experiment or db or bundle or scale is not None))
+        write_results_page(page, readme, given=bool(experiment or db or bundle or scale is not None))
         return
+    if readme is not None:
+        raise UsageError("--readme goes with --page")
     chosen = chosen_experiments(experiment or [])
     if bundle and db is not None:
         raise UsageError("give --db or --bundle, not both")
@@ -86,7 +96,7 @@ def chosen_experiments(ids: list[str]) -> list[Experiment]:
     return [EXPERIMENTS[i] for i in ids] if ids else list(EXPERIMENTS.values())
 
 
-def write_results_page(folder: Path, given: bool) -> None:
+def write_results_page(folder: Path, readme: Path | None, given: bool) -> None:
     """``--page``: the generated results page (pnoise_cli.experiments.results_page)."""
     from pnoise_cli.experiments.results_page import write_page
 
@@ -96,4 +106,10 @@ def write_results_page(folder: Path, given: bool) -> None:
         )
     if not folder.is_dir():
         raise UsageError(f"--page {folder}: no such folder")
-    stdout.print(f"wrote {write_page(folder)}", markup=False, highlight=False, soft_wrap=True)
+    if readme is not None:
+        from pnoise_cli.experiments.results_page import README_START
+
+        if not readme.is_file() or README_START not in readme.read_text():
+            raise UsageError(f"--readme {readme}: no results summary block (a line {README_START!r})")
+    for path in write_page(folder, readme):
+        stdout.print(f"wrote {path}", markup=False, highlight=False, soft_wrap=True)
