@@ -11,8 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from pnoise_cli.cli.app import app
+from pnoise_cli.training.run_row import create_run_store
 from storage.db import open_database
-from storage.run_store import RunStore
 from tests.conftest import chain_config
 
 runner = CliRunner()
@@ -34,24 +34,7 @@ def build(db: Path) -> Path:
     invoke("eval", "1", "--episodes", "3", "--record", "--db", db)
     config = chain_config("param", n=5, seed=7)
     with open_database(str(db)) as database:
-        store = RunStore.create(
-            database,
-            name="crashed",
-            tag=None,
-            agent="dqn",
-            explorer="param",
-            env_id="Chain-v0",
-            env_family="chain",
-            env_kwargs={"n": 5},
-            env_key="Chain-v0(n=5)",
-            seed=7,
-            config=config.to_dict(),
-            config_hash=config.config_hash(),
-            setting_hash=config.setting_hash(),
-            code_version="test",
-            package_versions={},
-            host="test",
-        )
+        store = create_run_store(database, config, name="crashed", tag=None)
         store.finish("failed", "crashed before its first episode")
     return db
 

@@ -321,10 +321,13 @@ def test_the_four_thesis_configurations_are_selectable() -> None:
 
 def test_envs_num_and_envs_mode_name_the_parallel_env_settings() -> None:
     """``--set envs.num=K`` and ``envs.mode`` are the agent's num_envs and vector_env; a run
-    without parallel envs (the chain's DQN) refuses them with the name the user typed."""
+    without parallel envs (the chain's DQN) refuses them with the name the user typed, and who
+    uses it (issue 28: a setting the run's agent does not read)."""
     config = resolve_config("her", "param", "FetchReach-v4", {}, 0, {"envs.num": 1, "envs.mode": "async"})
     assert (config.agent.num_envs, config.agent.vector_env) == (1, "async")
-    with pytest.raises(UsageError, match=r"--set envs\.num: no such setting"):
+    with pytest.raises(
+        UsageError, match=r"--set envs\.num: dqn does not use this setting \(ddpg on fetch envs, her"
+    ):
         resolve_config("dqn", "param", "Chain-v0", {}, 0, {"envs.num": 2})
 
 
