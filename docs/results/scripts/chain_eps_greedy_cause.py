@@ -1,0 +1,462 @@
+"""Why DQN with eps-greedy solves chains with N > 20 here (issue 29): network initialization and
+observation encoding, measured.
+
+The thesis (5.1.2) has eps-greedy solve no chain with N > 20; our full-range run solved 37 of 240.
+docs/results/chain.md suspects the thermometer code phi(s_n) = 1{x <= n}: a Q-network that
+prefers "right" in the states it has seen also prefers it in the longer codes it has not, and
+the untrained greedy policy is sometimes optimal. The thesis' code (openai/baselines' deepq,
+``models._mlp``) builds the MLP with tf.contrib.layers.fully_connected and layer_norm, whose
+defaults are Glorot-uniform weights, zero biases, LayerNorm gain 1 and shift 0; ours is
+PyTorch's default (kaiming-uniform a = sqrt(5) weights, uniform +-1/sqrt(fan_in) biases).
+Three variants of a ``dqn`` + ``eps-greedy`` chain run, everything else the registry's chain
+defaults (thesis 5.1.1):
+
+- ``torch``: the run as ``pnoise train`` makes it (PyTorch init, thermometer code);
+- ``tf``: the same run, its Q-network re-initialized TensorFlow's way before training, from a
+  generator seeded with the run's own torch-init seed (target network copied from it);
+- ``onehot``: PyTorch init, the observation one-hot (1{x = n}) instead of the thermometer.
+
+Nothing in the package changes. The one-hot code goes in through ``Trainer``'s ``env_factory``
+(the loop's hook for its envs); the training env is also wrapped to record the furthest state
+training has reached. The loop has no hook for the agent: the TF init is applied in place to
+the agent ``Trainer`` built, before ``run()``, when no gradient step has been taken and the
+optimizer has no state yet (the parameters are views into the agent's flat buffer, so that
+buffer is what changes). A ``Trainer`` subclass adds, after each training episode's evaluation,
+the greedy action in every state of the chain, stored as metrics ``cause.*``; it changes nothing
+the run does (forward passes only, no random draws).
+
+Commands (each prints its numbers; train skips runs the database already has):
+
+    python docs/results/scripts/chain_eps_greedy_cause.py init
+        [--lengths 21-100] [--seeds 30]
+    nice -n 10 python docs/results/scripts/chain_eps_greedy_cause.py train --db /tmp/cause.db
+        [--variants torch,tf,onehot] [--lengths 30,50] [--seeds 5] [--cpu-budget SECONDS]
+    python docs/results/scripts/chain_eps_greedy_cause.py summary --db /tmp/cause.db
+
+``init`` builds, for every N and seed, the initial Q-network exactly as a run of ``dqn`` +
+``eps-greedy`` seed s builds it (``registry.build_agent``: torch seeded with the run's torch-init
+seed), applies the variant's init, and rolls out its greedy policy on the chain in each
+encoding: the share of networks whose greedy policy is optimal, and, for the thermometer and
+one-hot codes, how often a network that prefers right in states 2..k prefers it in every
+longer state k+1..N (pooled over N and seeds).
+
+``summary`` prints, per variant and N, ``pnoise compare --format json``'s solved k/n and
+solved_from_start, then per run: solved, episodes to solve, solved from the start (its first
+100 evaluations optimal), the first training episode (0-based) that reached s_N and its eps,
+and what the greedy policy was at the evaluation just before it: the furthest state reached
+so far (k) and whether it preferred right in every state 2..k and in every unseen state
+k+1..N, and the furthest state reached after 100 episodes (eps = 0.1); and, pooled over every
+evaluation while s_N was unreached, how often "right in 2..k" came with "right in k+1..N".
+The numbers and what they say: docs/results/chain_eps_greedy_cause.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sqlite3
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+ROOT = Path(__file__).resolve().parents[3]
+sys.path.insert(0, str(ROOT))
+
+from envs.chain import RIGHT, optimal_return  # noqa: E402
+from pnoise_cli.agents.base import Agent  # noqa: E402
+from pnoise_cli.config.run_config import RunConfig  # noqa: E402
+from pnoise_cli.registry import build_agent, make_env, resolve_config  # noqa: E402
+from pnoise_cli.training.loop import Trainer, num_envs_of  # noqa: E402
+from pnoise_cli.training.seeding import Seeds  # noqa: E402
+
+#: variant -> (initialization, encoding)
+VARIANTS = {"torch": ("torch", "thermometer"), "tf": ("tf", "thermometer"), "onehot": ("torch", "onehot")}
+TAG = "cause-{}"
+#: The prefixes ("right in states 2..k") the init table conditions on.
+PREFIXES = (2, 3, 5, 10, 20)
+#: The ranges of N the init table is broken down by.
+RANGES = ((21, 30), (31, 50), (51, 100))
+#: The summary's generalization table: evaluations with at least this many unseen states.
+UNSEEN = (1, 2, 5)
+
+
+# -- the variants' pieces ----------------------------------------------------------------------
+
+
+class OneHot(gym.ObservationWrapper):
+    """The chain's observation as a one-hot code 1{x = n} (the thermometer's sum is n)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        n = int(env.observation_space.shape[0])
+        self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(n,), dtype=np.float32)
+        self._eye = np.eye(n, dtype=np.float32)
+
+    def observation(self, observation: np.ndarray) -> np.ndarray:
+        return self._eye[round(float(observation.sum())) - 1].copy()
+
+
+class FurthestState(gym.Wrapper):
+    """Records the furthest state any episode of this env has reached (the start is s_2)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.furthest = 2
+
+    def step(self, action: Any) -> Any:
+        out = self.env.step(action)
+        self.furthest = max(self.furthest, int(out[4]["state"]))
+        return out
+
+
+def codes(n: int, encoding: str) -> torch.Tensor:
+    """Row k - 1: the observation of s_k."""
+    table = np.tril(np.ones((n, n), np.float32)) if encoding == "thermometer" else np.eye(n, dtype=np.float32)
+    return torch.as_tensor(table)
+
+
+@torch.no_grad()
+def tf_init(agent: Agent, seed: int) -> None:
+    """TensorFlow's defaults for baselines' deepq MLP (fully_connected: Glorot-uniform weights,
+    zero biases; layer_norm: gain 1, shift 0), in place; the target network copies it."""
+    generator = torch.Generator().manual_seed(seed)
+    for module in agent.q_net.modules():
+        if isinstance(module, nn.Linear):
+            nn.init.xavier_uniform_(module.weight, generator=generator)
+            module.bias.zero_()
+        elif isinstance(module, nn.LayerNorm):
+            module.weight.fill_(1.0)
+            module.bias.zero_()
+    agent.target_net.load_state_dict(agent.q_net.state_dict())
+
+
+def apply_init(agent: Agent, init: str, seeds: Seeds) -> None:
+    if init == "tf":
+        tf_init(agent, seeds.torch_init)
+
+
+def chain_config(n: int, seed: int) -> RunConfig:
+    # Resume checkpoints off: result-neutral (not in the config hash), and none is needed here.
+    return resolve_config(
+        "dqn", "eps-greedy", "Chain-v0", {"n": n}, seed, {"protocol.checkpoint_every_steps": 0}
+    )
+
+
+@torch.no_grad()
+def prefers_right(agent: Agent, table: torch.Tensor) -> np.ndarray:
+    """Element k - 1: whether the greedy action in s_k is right (argmax, ties to left as
+    ``act_with``'s argmax has them)."""
+    return (agent.q_net(table).argmax(dim=1) == RIGHT).numpy()
+
+
+def greedy_return(agent: Agent, env: gym.Env) -> float:
+    """One noise-free rollout as the loop's evaluation does it (``agent.eval_action``)."""
+    obs, _ = env.reset()
+    total, done = 0.0, False
+    while not done:
+        obs, reward, terminated, truncated, _ = env.step(agent.eval_action(obs))
+        total += float(reward)
+        done = terminated or truncated
+    return total
+
+
+# -- init: the initial networks -----------------------------------------------------------------
+
+
+def initial_networks(lengths: list[int], seeds: int) -> None:
+    torch.set_num_threads(1)
+    optimal: dict[tuple[str, str], list[bool]] = defaultdict(list)
+    # (init, encoding, k) -> [networks right in 2..k, of those right in k+1..N]
+    prefix: dict[tuple[str, str, int], list[int]] = defaultdict(lambda: [0, 0])
+    # (init, encoding) -> P(right) per state 2..N, pooled
+    right_share: dict[tuple[str, str], list[float]] = defaultdict(list)
+    by_length: dict[tuple[str, str, int], list[bool]] = defaultdict(list)
+    for n in lengths:
+        best = optimal_return(n)
+        for seed in range(seeds):
+            config = chain_config(n, seed)
+            for init in ("torch", "tf"):
+                run_seeds = Seeds.from_seed(seed)
+                # As Trainer: the agent is built from the evaluation env (index K).
+                env = make_env(config, evaluation=True)
+                agent = build_agent(config, env, run_seeds)
+                apply_init(agent, init, run_seeds)
+                for encoding in ("thermometer", "onehot"):
+                    right = prefers_right(agent, codes(n, encoding))[1:]  # states 2..N
+                    rollout_env = OneHot(make_env(config, evaluation=True)) if encoding == "onehot" else env
+                    is_optimal = math.isclose(greedy_return(agent, rollout_env), best)
+                    assert is_optimal == bool(right.all()), (n, seed, init, encoding)
+                    optimal[init, encoding].append(is_optimal)
+                    by_length[init, encoding, n].append(is_optimal)
+                    right_share[init, encoding].append(float(right.mean()))
+                    for k in PREFIXES:
+                        if k < n and right[: k - 1].all():
+                            prefix[init, encoding, k][0] += 1
+                            prefix[init, encoding, k][1] += int(right[k - 1 :].all())
+    print(f"Initial Q-networks of dqn + eps-greedy, N = {lengths[0]}..{lengths[-1]}, seeds 0..{seeds - 1}")
+    print("(greedy policy optimal = prefers right in every state 2..N)\n")
+    print("| init | encoding | greedy optimal | share | mean share of states 2..N preferring right |")
+    print("|---|---|---:|---:|---:|")
+    for (init, encoding), flags in optimal.items():
+        share = np.mean(right_share[init, encoding])
+        print(f"| {init} | {encoding} | {sum(flags)}/{len(flags)} | {np.mean(flags):.3f} | {share:.3f} |")
+    print("\nGreedy optimal by chain length:\n")
+    print("| N | " + " | ".join(f"{i} {e}" for i, e in optimal) + " |")
+    print("|---|" + "---:|" * len(optimal))
+    for low, high in RANGES:
+        cells = []
+        for init, encoding in optimal:
+            flags = [f for n in lengths if low <= n <= high for f in by_length[init, encoding, n]]
+            cells.append(f"{sum(flags)}/{len(flags)}" if flags else "-")
+        if any(cell != "-" for cell in cells):
+            print(f"| {low}..{high} | " + " | ".join(cells) + " |")
+    print("\nOf the networks preferring right in every state 2..k, how many prefer it in every")
+    print("state k+1..N too (pooled over N and seeds):\n")
+    print("| k | " + " | ".join(f"{i} {e}" for i, e in optimal) + " |")
+    print("|---:|" + "---:|" * len(optimal))
+    for k in PREFIXES:
+        cells = []
+        for init, encoding in optimal:
+            given, also = prefix[init, encoding, k]
+            cells.append(f"{also}/{given}" + (f" ({also / given:.2f})" if given else ""))
+        print(f"| {k} | " + " | ".join(cells) + " |")
+
+
+# -- train: the runs ----------------------------------------------------------------------------
+
+
+def chain_env(
+    config: RunConfig, encoding: str, furthest: list[FurthestState], index: int, render: bool
+) -> gym.Env:
+    """``Trainer``'s env factory: env ``index`` (training 0..K-1, evaluation K) in the encoding;
+    the training env records the furthest state reached."""
+    env = make_env(config, render=render, evaluation=index >= num_envs_of(config))
+    if encoding == "onehot":
+        env = OneHot(env)
+    if index < num_envs_of(config):
+        tracked = FurthestState(env)
+        furthest.append(tracked)
+        return tracked
+    return env
+
+
+class CauseTrainer(Trainer):
+    """A chain run of one variant; after each training episode's evaluation it stores, as
+    metrics at that step, the furthest state training has reached (``cause.k``), whether the
+    greedy policy prefers right in every state 2..k (``cause.right_seen``) and in every state
+    k+1..N (``cause.right_unseen``, only while k < N), and the training episodes so far."""
+
+    def __init__(self, config: RunConfig, db: Any, variant: str) -> None:
+        init, encoding = VARIANTS[variant]
+        self._furthest: list[FurthestState] = []
+        factory = partial(chain_env, config, encoding, self._furthest)
+        super().__init__(config, db, tag=TAG.format(variant), show_progress=False, env_factory=factory)
+        apply_init(self.agent, init, self.seeds)
+        self._codes = codes(int(config.env.kwargs["n"]), encoding)
+
+    def evaluate_after_episode(self) -> None:
+        super().evaluate_after_episode()
+        right = prefers_right(self.agent, self._codes)
+        k = max(tracked.furthest for tracked in self._furthest)
+        step = self.global_step
+        self.store.add_metric(step, "cause.episodes", self.train_episodes)
+        self.store.add_metric(step, "cause.k", k)
+        self.store.add_metric(step, "cause.right_seen", float(right[1:k].all()))
+        if k < len(right):
+            self.store.add_metric(step, "cause.right_unseen", float(right[k:].all()))
+
+
+def stored(db_path: str) -> set[tuple[str, int, int]]:
+    if not Path(db_path).exists():
+        return set()
+    con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+    rows = con.execute("SELECT tag, env_kwargs, seed FROM runs WHERE status = 'finished'").fetchall()
+    con.close()
+    return {(tag, int(json.loads(kwargs)["n"]), int(seed)) for tag, kwargs, seed in rows}
+
+
+def train(db_path: str, variants: list[str], lengths: list[int], seeds: int, cpu_budget: float) -> None:
+    from storage.db import open_database
+
+    done = stored(db_path)
+    spent = 0.0
+    for n in lengths:
+        for variant in variants:
+            for seed in range(seeds):
+                if (TAG.format(variant), n, seed) in done:
+                    continue
+                if spent >= cpu_budget:
+                    print(
+                        f"CPU budget of {cpu_budget:.0f} s spent; stopping before {variant} N={n} seed {seed}"
+                    )
+                    return
+                started = time.process_time()
+                with open_database(db_path) as db:
+                    result = CauseTrainer(chain_config(n, seed), db, variant).run()
+                used = time.process_time() - started
+                spent += used
+                outcome = f"solved in {result.episodes_to_solve}" if result.solved else "not solved"
+                print(
+                    f"{variant} N={n} seed {seed}: {outcome} ({result.train_episodes} episodes, "
+                    f"{result.total_steps} steps, {used:.0f} s CPU; {spent:.0f} s so far)",
+                    flush=True,
+                )
+
+
+# -- summary ------------------------------------------------------------------------------------
+
+
+def compare_json(db_path: str, variant: str, n: int) -> dict[str, Any] | None:
+    command = [
+        sys.executable,
+        "-m",
+        "pnoise_cli",
+        "compare",
+        "--db",
+        db_path,
+        "--tag",
+        TAG.format(variant),
+        "--env",
+        f"Chain-v0(n={n})",
+        "--format",
+        "json",
+    ]
+    out = subprocess.run(command, capture_output=True, text=True, check=True, cwd=ROOT).stdout
+    rows = json.loads(out)
+    assert len(rows) <= 1, rows  # one setting per variant and N
+    return rows[0] if rows else None
+
+
+def summary(db_path: str) -> None:
+    con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+    runs = con.execute(
+        "SELECT id, tag, env_kwargs, seed, solved, episodes_to_solve, train_episodes FROM runs"
+        " WHERE status = 'finished' AND tag LIKE 'cause-%' ORDER BY tag, id"
+    ).fetchall()
+    cells = sorted({(tag.removeprefix("cause-"), int(json.loads(kw)["n"])) for _, tag, kw, *_ in runs})
+    print("pnoise compare --db DB --tag cause-VARIANT --env 'Chain-v0(n=N)' --format json:\n")
+    print("| variant | N | solved | solved from start | median episodes to solve (unsolved at cap) |")
+    print("|---|---:|---:|---:|---:|")
+    for variant, n in sorted(cells, key=lambda c: (list(VARIANTS).index(c[0]), c[1])):
+        row = compare_json(db_path, variant, n)
+        if row is None:
+            continue
+        median = row["episodes_to_solve_median"]
+        at_cap = f" ({row['unsolved_at_cap']} at cap)" if row["unsolved_at_cap"] else ""
+        print(
+            f"| {variant} | {n} | {row['solved_runs']}/{row['runs']} | {row['solved_from_start']} |"
+            f" {median:g}{at_cap} |"
+        )
+    print("\nPer run (episodes 0-based; k: furthest state training had reached at the evaluation")
+    print("before the first training episode that reached s_N; right 2..k / k+1..N: the greedy")
+    print("policy there; k after 100 episodes: the furthest state when eps reached 0.1):\n")
+    print(
+        "| variant | N | seed | solved | episodes to solve | from start | first train ep. at s_N | eps then"
+        " | k | right 2..k | right k+1..N | k after 100 episodes |"
+    )
+    print("|---|---:|---:|---|---:|---|---:|---:|---:|---|---|---:|")
+    # (variant, at least u unseen states) -> [evaluations right in 2..k, of those right in k+1..N]
+    pooled: dict[tuple[str, int], list[int]] = defaultdict(lambda: [0, 0])
+    for run_id, tag, kwargs, seed, solved, to_solve, _episodes in runs:
+        variant, n = tag.removeprefix("cause-"), int(json.loads(kwargs)["n"])
+        failed = con.execute(
+            "SELECT MIN(\"index\") FROM episodes WHERE run_id = ? AND phase = 'eval'"
+            " AND evaluation_id IS NULL AND NOT solved",
+            (run_id,),
+        ).fetchone()[0]
+        from_start = bool(solved) and (failed is None or failed >= to_solve)
+        first = con.execute(
+            'SELECT "index", epsilon FROM episodes WHERE run_id = ? AND phase = \'train\' AND "return" >= 1'
+            ' ORDER BY "index" LIMIT 1',
+            (run_id,),
+        ).fetchone()
+        metrics: dict[int, dict[str, float]] = defaultdict(dict)
+        for step, key, value in con.execute(
+            "SELECT step, key, value FROM metrics WHERE run_id = ? AND key LIKE 'cause.%'", (run_id,)
+        ):
+            metrics[step][key.removeprefix("cause.")] = value
+        by_episode = {int(m["episodes"]): m for m in metrics.values()}
+        for m in by_episode.values():
+            if "right_unseen" in m and m["right_seen"]:
+                for unseen_at_least in UNSEEN:
+                    if n - m["k"] >= unseen_at_least:
+                        pooled[variant, unseen_at_least][0] += 1
+                        pooled[variant, unseen_at_least][1] += int(m["right_unseen"])
+        k_100 = by_episode.get(100, {}).get("k")
+        k = seen = unseen = "-"
+        if first is not None and first[0] > 0 and first[0] in by_episode:
+            before = by_episode[first[0]]  # the evaluation after episode first - 1 (counted: first)
+            k = str(int(before["k"]))
+            seen = "yes" if before["right_seen"] else "no"
+            unseen = "yes" if before.get("right_unseen") else "no"
+        eps_then = "-" if first is None or first[1] is None else f"{first[1]:.2f}"
+        print(
+            f"| {variant} | {n} | {seed} | {'yes' if solved else 'no'} | {to_solve if solved else '-'} | "
+            f"{'yes' if from_start else ('no' if solved else '-')} | "
+            f"{first[0] if first else '-'} | {eps_then} | "
+            f"{k} | {seen} | {unseen} | {'-' if k_100 is None else int(k_100)} |"
+        )
+    con.close()
+    print("\nEvaluations after a training episode while s_N was unreached (k < N), pooled over the")
+    print("runs of each variant: greedy right in every seen state 2..k, and of those also right in")
+    print("every unseen state k+1..N, by the number of unseen states N - k:\n")
+    print("| variant | " + " | ".join(f"N - k >= {u}" for u in UNSEEN) + " |")
+    print("|---|" + "---:|" * len(UNSEEN))
+    for variant in VARIANTS:
+        cells = []
+        for unseen_at_least in UNSEEN:
+            given, also = pooled[variant, unseen_at_least]
+            cells.append(f"{also}/{given}" + (f" ({also / given:.2f})" if given else ""))
+        if any(pooled[variant, u][0] for u in UNSEEN):
+            print(f"| {variant} | " + " | ".join(cells) + " |")
+
+
+def parse_lengths(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        low, _, high = part.partition("-")
+        out += list(range(int(low), int(high or low) + 1))
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    init = sub.add_parser("init")
+    init.add_argument("--lengths", default="21-100")
+    init.add_argument("--seeds", type=int, default=30)
+    tr = sub.add_parser("train")
+    tr.add_argument("--db", required=True)
+    tr.add_argument("--variants", default="torch,tf,onehot")
+    tr.add_argument("--lengths", default="30,50")
+    tr.add_argument("--seeds", type=int, default=5)
+    tr.add_argument("--cpu-budget", type=float, default=3600.0, help="stop starting runs after this much CPU")
+    sm = sub.add_parser("summary")
+    sm.add_argument("--db", required=True)
+    args = parser.parse_args()
+    if args.command == "init":
+        initial_networks(parse_lengths(args.lengths), args.seeds)
+    elif args.command == "train":
+        variants = args.variants.split(",")
+        unknown = set(variants) - set(VARIANTS)
+        if unknown:
+            parser.error(f"unknown variant {sorted(unknown)[0]}; use {', '.join(VARIANTS)}")
+        train(args.db, variants, parse_lengths(args.lengths), args.seeds, args.cpu_budget)
+    else:
+        summary(args.db)
+
+
+if __name__ == "__main__":
+    main()
