@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -214,8 +215,12 @@ def outcome(run_id: int, n: int, pair: tuple[str, str], solved: bool, episodes: 
     )
 
 
-def runs_of(outcomes: list[Outcome]) -> ExperimentRuns:
-    return ExperimentRuns(TINY, 1.0, outcomes, [], session=None)  # type: ignore[arg-type]
+def runs_of(outcomes: list[Outcome], experiment: Experiment = TINY) -> ExperimentRuns:
+    return ExperimentRuns(experiment, 1.0, outcomes, [], session=None)  # type: ignore[arg-type]
+
+
+#: TINY with one length, n = 12: 3 runs per pair make its grid.
+ONE_LENGTH = replace(TINY, envs=(EnvSpec("Chain-v0", ({"n": 12},)),))
 
 
 def test_missing_runs_are_counted_both_ways() -> None:
@@ -241,19 +246,27 @@ def test_improvement_holds_fails_or_is_undecided_by_its_interval() -> None:
     check = improves(Scope(PARAM), Scope(EPS), fewer_episodes, "episodes")
     fast = [outcome(i, 12, PARAM, True, 10 + i) for i in range(3)]
     slow = [outcome(10 + i, 12, EPS, True, 40 + i) for i in range(3)]
-    holds = check(runs_of(fast + slow))
+    holds = check(runs_of(fast + slow, ONE_LENGTH))
     assert holds.verdict == "holds" and holds.interval == Interval(1.0, 1.0, 1.0)
     slow_param = [outcome(i, 12, PARAM, True, 40 + i) for i in range(3)]
     fast_eps = [outcome(10 + i, 12, EPS, True, 10 + i) for i in range(3)]
-    fails = check(runs_of(slow_param + fast_eps))
+    fails = check(runs_of(slow_param + fast_eps, ONE_LENGTH))
     assert fails.verdict == "fails" and fails.interval == Interval(0.0, 0.0, 0.0)
     mixed = [outcome(i, 12, PARAM, True, e) for i, e in enumerate((10, 30, 50))] + [
         outcome(10 + i, 12, EPS, True, e) for i, e in enumerate((20, 40, 60))
     ]
-    undecided = check(runs_of(mixed))
+    undecided = check(runs_of(mixed, ONE_LENGTH))
     assert undecided.verdict == "undecided" and undecided.reason == "the 95 % CI spans 0.5"
-    two = check(runs_of(fast[:2] + slow))
+    two = check(runs_of(fast[:2] + slow, ONE_LENGTH))
     assert (two.verdict, two.reason) == ("undecided", "fewer than 3 runs on a side of a task")
+    # TINY's grid has n = 16 too: with its runs not there, the same clear win is undecided, and
+    # says why (before, P over the tasks there was a verdict on the whole claim).
+    partial = check(runs_of(fast + slow))
+    assert partial.interval == Interval(1.0, 1.0, 1.0)
+    assert (partial.verdict, partial.reason) == (
+        "undecided",
+        "6 of the grid's runs not there (the statistic is over the runs there)",
+    )
 
 
 def test_parts_combine() -> None:

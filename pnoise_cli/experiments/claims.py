@@ -8,11 +8,12 @@ verdict is undecided or the claim was not run, why. ``reading`` says how a claim
 ("almost all", "learns", "slightly") are read as numbers: that choice is ours, not the thesis'.
 
 The verdicts, from the checks below:
-- ``holds`` / ``fails``: the statistic is on one side of the claim's threshold, and would stay
-  there whatever the grid's missing runs turn out to be (a share is bounded by counting them as
-  both outcomes), or its 95 % CI lies on one side;
-- ``undecided``: too few runs (missing runs could change it, fewer than MIN_RUNS on a side), or
-  a CI that spans the threshold;
+- ``holds`` / ``fails``: the statistic is on one side of the claim's threshold (or its 95 % CI
+  lies on one side), with every run of the grid there; a share of runs (solved k/n) and "no run
+  got a reward" are decided earlier when the runs not there cannot change them (a share is
+  bounded by counting them as both outcomes);
+- ``undecided``: some of the grid's runs not there (the statistic over the runs there is shown),
+  fewer than MIN_RUNS on a side, or a CI that spans the threshold;
 - ``not run``: no run of the claim's cells at this scale.
 
 Probability of improvement (``improves``) is Agarwal et al. (2021)'s P(X > Y) averaged over the
@@ -204,6 +205,9 @@ def grows(scope: Scope, key: str, value: Callable[[Outcome], float | None], what
             )
         verdict: Verdict = "holds" if interval.low > 0 else "fails" if interval.high <= 0 else "undecided"
         reason = "the 95 % CI spans 0" if verdict == "undecided" else ""
+        missing = missing_runs(runs, scope)
+        if missing and verdict != "undecided":
+            verdict, reason = "undecided", _incomplete(missing)
         return Finding(verdict, statistic, len(outcomes), interval, _ids(outcomes), reason)
 
     return check
@@ -262,9 +266,24 @@ def improvement(
     return measure
 
 
-def improves(x: Scope, y: Scope, value: Callable[[Outcome], float | None], what: str) -> Check:
-    """X beats Y: P(X > Y) holds when its CI's lower bound is above 0.5, fails when its upper
-    bound is at most 0.5, and is undecided when the CI spans 0.5 (see the module docstring)."""
+def missing_runs(runs: ExperimentRuns, *scopes: Scope) -> int:
+    """Runs of the grid in ``scopes`` that are not there (not run, not finished, other scales)."""
+    return sum(max(0, scope.expected(runs) - len(scope.runs(runs))) for scope in scopes)
+
+
+def _incomplete(missing: int) -> str:
+    return f"{missing} of the grid's runs not there (the statistic is over the runs there)"
+
+
+Decision = Callable[[Interval], tuple[Verdict, str]]
+
+
+def comparison(
+    x: Scope, y: Scope, value: Callable[[Outcome], float | None], what: str, decide: Decision
+) -> Check:
+    """A check on P(X > Y) (``improvement``) whose verdict ``decide`` reads off the CI. A verdict
+    made while some of the grid's runs of X or Y are not there is undecided: the runs to come
+    could move the CI across the threshold."""
     measure = improvement(x, y, value, what)
 
     def check(runs: ExperimentRuns) -> Finding:
@@ -273,46 +292,48 @@ def improves(x: Scope, y: Scope, value: Callable[[Outcome], float | None], what:
             return _not_run(f"{x.describe()} and {y.describe()}")
         if interval is None:
             return Finding("undecided", statistic, len(used), run_ids=_ids(used), reason=problem)
-        verdict: Verdict = "holds" if interval.low > 0.5 else "fails" if interval.high <= 0.5 else "undecided"
-        reason = "the 95 % CI spans 0.5" if verdict == "undecided" else ""
+        verdict, reason = decide(interval)
+        missing = missing_runs(runs, x, y)
+        if missing and verdict != "undecided":
+            verdict, reason = "undecided", _incomplete(missing)
         return Finding(verdict, statistic, len(used), interval, _ids(used), reason)
 
     return check
+
+
+def _beats(interval: Interval) -> tuple[Verdict, str]:
+    if interval.low > 0.5:
+        return "holds", ""
+    if interval.high <= 0.5:
+        return "fails", ""
+    return "undecided", "the 95 % CI spans 0.5"
+
+
+def _same(interval: Interval) -> tuple[Verdict, str]:
+    return ("holds" if interval.low <= 0.5 <= interval.high else "fails"), ""
+
+
+def _not_beaten(interval: Interval) -> tuple[Verdict, str]:
+    return ("fails" if interval.low > 0.5 else "holds"), ""
+
+
+def improves(x: Scope, y: Scope, value: Callable[[Outcome], float | None], what: str) -> Check:
+    """X beats Y: P(X > Y) holds when its CI's lower bound is above 0.5, fails when its upper
+    bound is at most 0.5, and is undecided when the CI spans 0.5 (see the module docstring)."""
+    return comparison(x, y, value, what, _beats)
 
 
 def no_difference(x: Scope, y: Scope, value: Callable[[Outcome], float | None], what: str) -> Check:
     """X and Y are not told apart: holds when the CI of P(X > Y) contains 0.5, fails when it
     excludes it. With few seeds this shows no difference was detected, not that there is none;
     the finding says n."""
-    measure = improvement(x, y, value, what)
-
-    def check(runs: ExperimentRuns) -> Finding:
-        interval, statistic, used, problem = measure(runs)
-        if not used:
-            return _not_run(f"{x.describe()} and {y.describe()}")
-        if interval is None:
-            return Finding("undecided", statistic, len(used), run_ids=_ids(used), reason=problem)
-        verdict: Verdict = "holds" if interval.low <= 0.5 <= interval.high else "fails"
-        return Finding(verdict, statistic, len(used), interval, _ids(used))
-
-    return check
+    return comparison(x, y, value, what, _same)
 
 
 def not_better(x: Scope, y: Scope, value: Callable[[Outcome], float | None], what: str) -> Check:
     """X does not significantly beat Y (Y is "competitive"): holds when the CI of P(X > Y) reaches
     0.5 or below, fails when its lower bound is above 0.5."""
-    measure = improvement(x, y, value, what)
-
-    def check(runs: ExperimentRuns) -> Finding:
-        interval, statistic, used, problem = measure(runs)
-        if not used:
-            return _not_run(f"{x.describe()} and {y.describe()}")
-        if interval is None:
-            return Finding("undecided", statistic, len(used), run_ids=_ids(used), reason=problem)
-        verdict: Verdict = "fails" if interval.low > 0.5 else "holds"
-        return Finding(verdict, statistic, len(used), interval, _ids(used))
-
-    return check
+    return comparison(x, y, value, what, _not_beaten)
 
 
 # -- learning at all ------------------------------------------------------------------------------
@@ -339,13 +360,18 @@ def median_above(
         assert middle is not None
         side = ">" if above else "<="
         statistic = f"median {what} of {scope.describe()} = {middle:.4g} (claim: {side} {threshold:g})"
-        if len(outcomes) < min_runs or 2 * len(outcomes) < scope.expected(runs):
+        if len(outcomes) < min_runs:
             return Finding(
                 "undecided",
                 statistic,
                 len(outcomes),
                 run_ids=_ids(outcomes),
-                reason="too few of the grid's runs",
+                reason=f"fewer than {min_runs} runs",
+            )
+        missing = missing_runs(runs, scope)
+        if missing:
+            return Finding(
+                "undecided", statistic, len(outcomes), run_ids=_ids(outcomes), reason=_incomplete(missing)
             )
         ok = middle > threshold if above else middle <= threshold
         return Finding("holds" if ok else "fails", statistic, len(outcomes), run_ids=_ids(outcomes))

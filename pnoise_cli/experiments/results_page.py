@@ -226,7 +226,8 @@ def experiments_with_bundles(results: Path, experiments: list[Experiment]) -> li
 
 
 def draw_figures(results: Path, experiment: Experiment) -> Path:
-    """`pnoise report`'s HTML and figures of the experiment's bundle, in figures/<id>/."""
+    """The experiment's figures (``Experiment.figures``) as `pnoise report` draws them from its
+    bundle, PNG, in figures/<id>/."""
     import shutil
     import tempfile
 
@@ -244,11 +245,21 @@ def draw_figures(results: Path, experiment: Experiment) -> Path:
     ):
         from pnoise_cli.export.import_bundle import import_bundle, read_bundle
 
+        staging = Path(folder) / "report"
         import_bundle(database, read_bundle(results / DATA / experiment.id))
         with database.session() as session:
             write_report(
-                session, database.data_dir, out, filters, by=["agent", "explorer"], reading=experiment.reading
+                session,
+                database.data_dir,
+                staging,
+                filters,
+                by=["agent", "explorer"],
+                reading=experiment.reading,
             )
+        for stem in experiment.figures:
+            drawn = staging / f"{stem}.png"
+            if drawn.is_file():
+                shutil.copyfile(drawn, out / drawn.name)
     return out
 
 

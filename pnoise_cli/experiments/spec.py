@@ -96,6 +96,10 @@ class Experiment:
     # Settings every cell gets on top of the registry's defaults (a sweep's --set); with them,
     # the plain sweep that makes the same runs has the same --set (``sweep_command``).
     overrides: Mapping[str, Any] = field(default_factory=dict)
+    # The figures of `pnoise report` that show what the thesis' figure shows, by file stem; the
+    # results page keeps these PNGs of the experiment's bundle (the rest of the report, one curve
+    # per env key and setting, is tens of MB for the chain's 97 lengths).
+    figures: tuple[str, ...] = ("learning_curves_eval",)
 
     def cells(self) -> Iterator[Cell]:
         for (agent, explorer), env in itertools.product(self.pairs, self.envs):

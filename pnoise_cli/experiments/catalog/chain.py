@@ -32,6 +32,7 @@ CHAIN = Experiment(
     reading=DEFAULT_READING,
     metric="solved (100 consecutive optimal evaluation rollouts) and episodes to solve",
     population=16,
+    figures=("chain_episodes_to_solve",),
     claims=(
         Claim(
             "chain-param-all",

@@ -61,6 +61,7 @@ def ddpg_experiment(
         reading=TRAIN,
         metric=RETURN,
         population=4,
+        figures=("learning_curves_train",),
         claims=tuple(claims),
         note=note,
     )
