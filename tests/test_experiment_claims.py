@@ -278,6 +278,9 @@ def test_parts_combine() -> None:
     assert combine([Finding("undecided", "a", reason="r"), Finding("fails", "b")]).verdict == "fails"
     assert combine([Finding("holds", "a"), Finding("not run", "b")]).verdict == "undecided"
     assert combine([Finding("not run", "a"), Finding("not run", "a")]) == Finding("not run", "a")
+    assert combine([Finding("not run", "a"), Finding("not run", "b")]).statistic == (
+        "no finished run of its cells at this scale"
+    )
     finding = all_of(fixed("holds"), fixed("undecided"))(runs_of([]))
     assert finding.verdict == "undecided"
     assert finding.statistic == "part holds; part undecided (undecided)"

@@ -433,7 +433,10 @@ def combine(findings: Sequence[Finding]) -> Finding:
         verdict = "undecided"
     ids = tuple(sorted({i for f in findings for i in f.run_ids}))
     if verdict == "not run":
-        return Finding("not run", "; ".join(dict.fromkeys(f.statistic for f in findings)))
+        words = list(dict.fromkeys(f.statistic for f in findings))
+        return Finding(
+            "not run", words[0] if len(words) == 1 else "no finished run of its cells at this scale"
+        )
     parts = "; ".join(_part_words(f) for f in findings)
     if len(findings) == 1:
         only = findings[0]

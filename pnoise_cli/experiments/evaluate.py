@@ -52,7 +52,8 @@ def evaluate(
             for claim in experiment.claims:
                 finding = claim.check(runs)
                 if finding.verdict == "not run" and finding.reason in ("", "not run at this scale"):
-                    finding = replace(finding, reason=f"not run: {experiment.command(scale or 1.0)}")
+                    at = runs.scale if runs.scale is not None else 1.0
+                    finding = replace(finding, reason=f"not run: {experiment.command(at)}")
                 results.append(ClaimResult(experiment, claim, runs.scale, finding, notes))
     return results
 
