@@ -11,7 +11,16 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from pnoise_cli.cli.app import DbOption, app, stdout, user_errors
-from pnoise_cli.cli.sweep import Backend, check_backend, check_seeds, checking_for, run_sweep
+from pnoise_cli.cli.sweep import (
+    AddressOption,
+    Backend,
+    OnOption,
+    RestartOption,
+    check_backend,
+    check_seeds,
+    checking_for,
+    run_sweep,
+)
 from pnoise_cli.errors import UsageError
 
 if TYPE_CHECKING:
@@ -42,33 +51,14 @@ def reproduce(
         ),
     ] = None,
     jobs: Annotated[int, typer.Option(help="Runs (or populations) in parallel (processes).")] = 1,
-    on: Annotated[
-        Backend,
-        typer.Option(
-            "--on", help="Where the cells run: local processes (--jobs), or tasks on a Ray cluster."
-        ),
-    ] = Backend.local,
-    address: Annotated[
-        str | None,
-        typer.Option(
-            help="With --on ray: the cluster's address, host:port (default: RAY_ADDRESS, else a local"
-            " Ray instance).",
-            show_default=False,
-        ),
-    ] = None,
+    on: OnOption = Backend.local,
+    address: AddressOption = None,
     db: DbOption = None,
     tag: Annotated[
         str | None,
         typer.Option(help="A label for every run (default: the experiment id).", show_default=False),
     ] = None,
-    restart: Annotated[
-        bool,
-        typer.Option(
-            "--restart",
-            help="Start interrupted or failed cells over as new runs (default: resume them from"
-            " their last resume checkpoint).",
-        ),
-    ] = False,
+    restart: RestartOption = False,
     dry_run: Annotated[
         bool,
         typer.Option(

@@ -35,6 +35,29 @@ class Backend(StrEnum):
     ray = "ray"
 
 
+# Options sweep shares with reproduce, which runs its grid through run_sweep.
+OnOption = Annotated[
+    Backend,
+    typer.Option("--on", help="Where the cells run: local processes (--jobs), or tasks on a Ray cluster."),
+]
+AddressOption = Annotated[
+    str | None,
+    typer.Option(
+        help="With --on ray: the cluster's address, host:port (default: RAY_ADDRESS, else a local"
+        " Ray instance).",
+        show_default=False,
+    ),
+]
+RestartOption = Annotated[
+    bool,
+    typer.Option(
+        "--restart",
+        help="Start interrupted or failed cells over as new runs (default: resume them from"
+        " their last resume checkpoint).",
+    ),
+]
+
+
 @app.command()
 @user_errors
 def sweep(
@@ -75,28 +98,9 @@ def sweep(
     dry_run: Annotated[
         bool, typer.Option(help="List the cells and what would be skipped; run nothing.")
     ] = False,
-    restart: Annotated[
-        bool,
-        typer.Option(
-            "--restart",
-            help="Start interrupted or failed cells over as new runs (default: resume them from"
-            " their last resume checkpoint).",
-        ),
-    ] = False,
-    on: Annotated[
-        Backend,
-        typer.Option(
-            "--on", help="Where the cells run: local processes (--jobs), or tasks on a Ray cluster."
-        ),
-    ] = Backend.local,
-    address: Annotated[
-        str | None,
-        typer.Option(
-            help="With --on ray: the cluster's address, host:port (default: RAY_ADDRESS, else a local"
-            " Ray instance).",
-            show_default=False,
-        ),
-    ] = None,
+    restart: RestartOption = False,
+    on: OnOption = Backend.local,
+    address: AddressOption = None,
 ) -> None:
     """Run a grid of agents x explorers x env kwargs x seeds; cells already finished are skipped,
     so running the same sweep again fills in only what is missing."""
