@@ -31,7 +31,8 @@ from pnoise_cli.experiments.claims import (
     never_rewarded,
     solves,
 )
-from pnoise_cli.experiments.runs import ExperimentRuns, Outcome, experiment_runs
+from pnoise_cli.experiments.runs import ExperimentRuns, Outcome
+from pnoise_cli.experiments.selection import experiment_runs
 from pnoise_cli.experiments.spec import Budget, EnvSpec, Experiment
 from pnoise_cli.report.compare import DEFAULT_READING
 from pnoise_cli.report.stats import Interval
@@ -216,7 +217,8 @@ def outcome(run_id: int, n: int, pair: tuple[str, str], solved: bool, episodes: 
 
 
 def runs_of(outcomes: list[Outcome], experiment: Experiment = TINY) -> ExperimentRuns:
-    return ExperimentRuns(experiment, 1.0, outcomes, [], session=None)  # type: ignore[arg-type]
+    cells = tuple(experiment.cells())
+    return ExperimentRuns(cells, experiment.seeds, 1.0, outcomes, [], session=None)  # type: ignore[arg-type]
 
 
 #: TINY with one length, n = 12: 3 runs per pair make its grid.

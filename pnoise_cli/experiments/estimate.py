@@ -27,7 +27,8 @@ from datetime import date
 from pathlib import Path
 from typing import Any
 
-from pnoise_cli.experiments.spec import Cell, Experiment
+from pnoise_cli.experiments.grid import Cell
+from pnoise_cli.experiments.spec import Experiment
 
 CACHE_DIR_ENV = "PNOISE_CACHE_DIR"
 #: What every estimate rests on and leaves out, said beside it.

@@ -15,7 +15,8 @@ from pathlib import Path
 from sqlalchemy.orm import Session
 
 from pnoise_cli.experiments.claims import Claim, Finding
-from pnoise_cli.experiments.runs import ExperimentRuns, experiment_runs
+from pnoise_cli.experiments.runs import ExperimentRuns
+from pnoise_cli.experiments.selection import experiment_runs
 from pnoise_cli.experiments.spec import Experiment
 
 

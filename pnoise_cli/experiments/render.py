@@ -16,7 +16,7 @@ from rich.text import Text
 
 from pnoise_cli.experiments.claims import Finding
 from pnoise_cli.experiments.evaluate import ClaimResult
-from pnoise_cli.experiments.spec import format_scale
+from pnoise_cli.experiments.grid import format_scale
 
 Format = Literal["table", "csv", "json", "markdown"]
 VERDICT_STYLE = {"holds": "green", "fails": "red", "undecided": "yellow", "not run": "dim"}

@@ -14,6 +14,7 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
 
+from pnoise_cli.experiments.grid import Cell
 from pnoise_cli.report.compare import Reading
 
 if TYPE_CHECKING:
@@ -60,16 +61,6 @@ class EnvSpec:
 
 
 Pair = tuple[str, str]  # (agent, explorer)
-
-
-@dataclass(frozen=True)
-class Cell:
-    """One cell of an experiment's grid, without its seed."""
-
-    agent: str
-    explorer: str
-    env_id: str
-    kwargs: Mapping[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -139,8 +130,3 @@ class Experiment:
         """The command that runs it."""
         scaled = "" if scale == 1.0 else f" --scale {scale:g}"
         return f"pnoise reproduce {self.id}{scaled}"
-
-
-def format_scale(scale: float) -> str:
-    """A scale as the tables print it: at most 3 significant digits (0.05, 1, 0.333)."""
-    return f"{scale:.3g}"
