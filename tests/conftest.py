@@ -53,6 +53,11 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(getattr(pytest.mark, service))
         if services:
             item.add_marker(pytest.mark.services)
+        # The README's test command runs on two pytest-xdist workers with --dist loadgroup. A
+        # module's tests stay on one worker, so a module fixture that trains runs trains them once;
+        # the tests that use the Ray head share one group, so two workers never queue sweeps on
+        # its 2 CPUs at once (a Ray test waits on its cells within a timeout).
+        item.add_marker(pytest.mark.xdist_group("ray" if "ray" in services else module))
 
 
 #: SIGINT and SIGTERM as pytest's process had them at start.

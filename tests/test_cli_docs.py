@@ -178,5 +178,5 @@ def test_the_readme_quick_start_is_what_ci_runs() -> None:
     assert "python -m pip install --quiet torch==2.13.0\n" in ci
     assert 'python -m pip install --quiet -e ".[test]"\n' in ci
     assert ci.index("torch==2.13.0") < ci.index('-e ".[test]"')
-    assert tests == ". .venv/bin/activate && python -m pytest"
-    assert "# The README's test command:\npython -m pytest\n" in ci
+    assert tests == ". .venv/bin/activate && python -m pytest -n 2 --dist loadgroup"
+    assert "# The README's test command:\npython -m pytest -n 2 --dist loadgroup\n" in ci
