@@ -135,6 +135,11 @@ def test_a_dry_run_stores_nothing_and_makes_no_database(tiny: Experiment, tmp_pa
     again = invoke("reproduce", tiny.id, "--db", str(db), "--dry-run", "--seeds", "2")
     assert again.exit_code == 0, again.output
     assert "sweep: 4 cells, 2 already finished, 2 to run" in again.stdout
+    # The estimate is of the 2 runs still to train (seed 1 of n = 4 and 5), not of the grid's 4.
+    assert (
+        "estimate on this machine for the 2 runs not finished: at most ~3 s (270 env steps, 1 job)"
+        in again.stdout
+    )
     assert {p.name: digest(p) for p in tmp_path.glob("runs.db*")} == before
 
 

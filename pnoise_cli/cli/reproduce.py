@@ -18,7 +18,10 @@ from pnoise_cli.errors import UsageError, unknown_name
 from pnoise_cli.sweep.checks import Backend, check_backend, check_counts, check_grid_size, check_seeds
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from pnoise_cli.config.run_config import RunConfig
+    from pnoise_cli.experiments.grid import Cell
     from pnoise_cli.experiments.spec import Experiment
 
 
@@ -174,17 +177,26 @@ def print_plan(
     if population != 1:
         chunks = populations(todo, population)  # refuses what cannot train as a population
         say(f"populations: {len(chunks)}, of up to {population} cells each (not counted in the estimate)")
-    say(f"estimate on this machine: {estimate_line(experiment, scale, seeds, jobs)}")
+    pending = {config.config_hash() for config in todo}
+
+    def runs_to_train(cell: Cell) -> int:
+        return sum(experiment.config(cell, seed, scale).config_hash() in pending for seed in range(seeds))
+
+    scope = "" if len(todo) == len(configs) else f" for the {len(todo)} runs not finished"
+    say(f"estimate on this machine{scope}: {estimate_line(experiment, scale, seeds, jobs, runs_to_train)}")
     say("the same runs as plain sweeps:")
     for command in sweep_commands(experiment, scale, seeds, tag, population):
         say(f"  {command}")
 
 
-def estimate_line(experiment: Experiment, scale: float, seeds: int, jobs: int) -> str:
-    """The grid's estimate from this host's cached rates, measuring the missing ones first."""
+def estimate_line(
+    experiment: Experiment, scale: float, seeds: int, jobs: int, runs_of: Callable[[Cell], int]
+) -> str:
+    """The estimate of ``runs_of`` each cell's runs, from this host's cached rates, measuring the
+    missing ones first."""
     from pnoise_cli.cli.experiments import current_rates
     from pnoise_cli.experiments.estimate import NOT_COUNTED, estimate
 
     rates, failed = current_rates([experiment])
-    found = estimate(experiment, rates, scale=scale, seeds=seeds, jobs=jobs, failed=failed)
+    found = estimate(experiment, rates, scale=scale, seeds=seeds, jobs=jobs, failed=failed, runs_of=runs_of)
     return f"{found.describe()}; {NOT_COUNTED}"

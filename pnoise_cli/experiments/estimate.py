@@ -21,7 +21,7 @@ import json
 import os
 import socket
 import tempfile
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from datetime import date
 from pathlib import Path
@@ -286,14 +286,20 @@ def estimate(
     jobs: int = 1,
     failed: Mapping[tuple[str, str], str] | None = None,
     here: str | None = None,
+    runs_of: Callable[[Cell], int] | None = None,
 ) -> Estimate:
-    """The grid's env steps and wall time: per cell, seeds x its steps / its rate; over ``jobs``."""
+    """The grid's env steps and wall time: per cell, seeds x its steps / its rate; over ``jobs``.
+    ``runs_of``: how many of a cell's runs to count instead of all its seeds (a dry run counts
+    those a database has not finished)."""
     here = host() if here is None else here
-    count = experiment.seeds if seeds is None else seeds
+    seeds_of = experiment.seeds if seeds is None else seeds
     total_steps, seconds = 0, 0.0
     used: dict[tuple[str, str], Rate] = {}
     missing: dict[tuple[str, str], str] = {}
     for cell in experiment.cells():
+        count = seeds_of if runs_of is None else runs_of(cell)
+        if count == 0:
+            continue
         steps = cell_steps(experiment, cell, scale)
         family = family_of(cell.env_id)
         if steps is None:
