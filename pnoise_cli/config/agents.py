@@ -44,7 +44,7 @@ class DQNConfig:
     # the TD target bootstraps through it (the gymnasium reading of `truncated`; Pardo et al.
     # 2018). True cuts the target there as the reference code's `done` did: on the chain that
     # aliases states across time and keeps the greedy policy from staying optimal for 100
-    # evaluations at large N (docs/results/chain.md).
+    # evaluations at large N (docs/results/causes/chain-param-all.md).
     truncation_is_terminal: bool = setting(
         False, "cut the TD target at a time limit instead of bootstrapping"
     )

@@ -48,16 +48,21 @@ then export the experiment's finished runs into a fresh folder and commit it:
 """
 
 BEFORE_BUNDLES = """\
-## Pages from before bundles
+## Other pages
 
-These were written from databases that no longer exist; what is kept of them is the CSVs in
-`data/` (per-run outcomes, per-block success rates) and the figures in `figures/`. Their numbers
-can be checked against those CSVs, not recomputed from runs. Each is replaced by a bundle as its
-experiment is run again.
+Hand-written, for what no bundle holds yet: each number there is marked with its source, a CSV
+in `data/` and the command that recomputes it, or an earlier measurement whose database is gone
+(not recomputable; the page names the command that reruns it). Each experiment's section goes
+when its bundle is committed and its page generated.
 
-- `chain.md`: the chain, full range N = 4..100 (`data/chain_full_range.csv`, 873 runs).
-- `continuous.md`: DDPG on the dense MuJoCo tasks, the sparse tasks and HalfCheetah.
-- `fetch.md`: FetchReach, FetchPush and FetchPickAndPlace with HER.
+- `continuous.md`: DDPG on the dense MuJoCo tasks, HalfCheetah and the sparse tasks, claim by
+  claim, and the measured causes behind DDPG's defaults (the output init, the critic's L2).
+- `fetch.md`: FetchReach, FetchPush and FetchPickAndPlace, claim by claim, and the causes behind
+  Fetch's defaults (the action penalty, sigma0 = 0.03).
+- `causes/`: why a claim fails or stays undecided, one file per claim, shown on its experiment's
+  page; the chain's read the grid of `data/chain_full_range.csv` (873 runs, 2026-12-23) where the
+  bundle does not have it yet.
+- `chain_eps_greedy_cause.md`: why eps-greedy solves chains with N > 20 here, measured.
 - `populations.md`: populations (`--population`), members bit for bit their single runs.
 - `atari.md`: the Atari targets of thesis Table 5.2 (not run on this machine).
 - `one_loop.md`: the one training loop against the two it replaced.

@@ -34,8 +34,9 @@ def populations(todo: Sequence[RunConfig], size: int, memory: float | None = Non
 
     Within a group the cells keep sweep order, explorer by explorer: cells of one explorer tend
     to run about as long (on the chain, parameter noise solves within a few hundred episodes
-    where eps-greedy runs to the cap from n = 31 on, docs/results/chain.md), so its populations
-    stay full longer; a population runs at the width of its members still running."""
+    where eps-greedy mostly runs to the cap from n = 31 on, docs/results/causes/chain-eps-none.md),
+    so its populations stay full longer; a population runs at the width of its members still
+    running."""
     if size < 1:
         raise UsageError(f"--population must be >= 1, got {size}")
     groups: dict[Any, list[RunConfig]] = defaultdict(list)

@@ -1,13 +1,14 @@
 """Why DQN with eps-greedy solves chains with N > 20 here (issue 29): network initialization,
 observation encoding and the reference DQN's other defaults, measured.
 
-The thesis (5.1.2) has eps-greedy solve no chain with N > 20; our full-range run solved 37 of 240.
-docs/results/chain.md suspects the thermometer code phi(s_n) = 1{x <= n}: a Q-network that
-prefers "right" in the states it has seen also prefers it in the longer codes it has not, and
-the untrained greedy policy is sometimes optimal. The thesis' code (openai/baselines' deepq,
-``models._mlp``) builds the MLP with tf.contrib.layers.fully_connected and layer_norm, whose
-defaults are Glorot-uniform weights, zero biases, LayerNorm gain 1 and shift 0; ours is
-PyTorch's default (kaiming-uniform a = sqrt(5) weights, uniform +-1/sqrt(fan_in) biases).
+The thesis (5.1.2) has eps-greedy solve no chain with N > 20; our full-range run solved 37 of
+240. The notes of that run (docs/results/chain.md, since removed) suspected the thermometer code
+phi(s_n) = 1{x <= n}: a Q-network that prefers "right" in the states it has seen also prefers it
+in the longer codes it has not, and the untrained greedy policy is sometimes optimal. The
+thesis' code (openai/baselines' deepq, ``models._mlp``) builds the MLP with
+tf.contrib.layers.fully_connected and layer_norm, whose defaults are Glorot-uniform weights,
+zero biases, LayerNorm gain 1 and shift 0; ours is PyTorch's default (kaiming-uniform a =
+sqrt(5) weights, uniform +-1/sqrt(fan_in) biases).
 Variants of a ``dqn`` chain run (``VARIANTS``), everything else the registry's chain defaults
 (thesis 5.1.1):
 
