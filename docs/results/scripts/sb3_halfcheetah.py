@@ -1,6 +1,6 @@
 """stable-baselines3's DDPG on HalfCheetah-v5 at pnoise's settings: the independent check of the
 HalfCheetah finding that DDPG without noise beats Gaussian noise's plateau near 2000
-(docs/results/continuous.md, "HalfCheetah at 300 000 steps" and "... at the thesis' 1M steps").
+(docs/results/continuous.md, "The stable-baselines3 cross-check, and the update schedule").
 
     python docs/results/scripts/sb3_halfcheetah.py --explore none|gaussian --seed S \
         --steps 300000 --out FILE.csv
