@@ -9,6 +9,7 @@ import torch
 from sqlalchemy import func, select
 
 from pnoise_cli.episodes.record_policy import RecordPolicy
+from pnoise_cli.training import ending
 from pnoise_cli.training.loop import Trainer, train
 from storage.models import Checkpoint, Episode, Recording, Run
 from storage.recording import iter_steps, read_summary
@@ -80,7 +81,7 @@ def test_evaluation_acts_with_the_unperturbed_greedy_policy(db) -> None:
     trainer.evaluate()
     assert seen and all(seen)
     assert trainer.explorer.sigma == before_sigma  # evaluation does not touch the explorer
-    trainer.close("finished", None)
+    ending.close(trainer, "finished", None)
 
 
 def test_stored_actions_are_the_perturbed_policys(db) -> None:

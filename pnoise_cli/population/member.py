@@ -14,6 +14,7 @@ from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.explorers.param_noise import VectorParamNoise
 from pnoise_cli.population.hook import attach
 from pnoise_cli.population.learners import check_member
+from pnoise_cli.training import ending
 from pnoise_cli.training.loop import LEARNED, Trainer, TrainResult
 from pnoise_cli.training.vector_env import Transition
 from storage.db import Database
@@ -98,7 +99,7 @@ class MemberTrainer(Trainer):
         self.save_resume_point(self.obs)
 
     def checkpoint(self) -> None:
-        self.host_sync()  # a policy checkpoint, and the final one (``Trainer.close``)
+        self.host_sync()  # a policy checkpoint, and the final one (``ending.close``)
         super().checkpoint()
 
     def save_resume_point(self, obs: Any) -> None:
@@ -110,4 +111,4 @@ class MemberTrainer(Trainer):
         super().save_resume_point(obs)
 
     def end(self, status: str, error: str | None, fault: BaseException | None = None) -> None:
-        self.result = self.result_of(self.close(status, error, fault))
+        self.result = ending.result_of(self, ending.close(self, status, error, fault))

@@ -57,6 +57,7 @@ from pnoise_cli.population.checks import (
 )
 from pnoise_cli.population.learners import learner_for
 from pnoise_cli.population.member import MemberTrainer
+from pnoise_cli.training import ending
 from pnoise_cli.training.loop import INTERRUPTED, TAKEN_OVER, TrainResult
 from pnoise_cli.training.run_record import run_error
 from pnoise_cli.training.stopping import DeferredStop
@@ -202,7 +203,7 @@ class Population:
         over (``RunTakenOver``), it alone stops and stores nothing more."""
         member.hook.drop_pending()
         if isinstance(exc, RunTakenOver):
-            member.abandon()
+            ending.abandon(member)
             member.result = TrainResult(
                 member.run_id, TAKEN_OVER, member.train_episodes, member.global_step, False, None, None
             )

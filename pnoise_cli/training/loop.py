@@ -31,12 +31,11 @@ the Fetch tasks use 16, thesis 5.4.1.1), as stable-baselines3 and cleanrl do:
   episodes, metrics (``StepMetrics``), heartbeat, checkpoints, and, however the run ends
   (``close``), what it has and how it ended, a write without room included (``StorageFull``).
   When checkpoints are due is ``CheckpointPacing``'s; what a resume checkpoint holds,
-  ``resume_state``'s.
+  ``resume_state``'s; what a run's end stores and reports, ``ending``'s.
 """
 
 from __future__ import annotations
 
-import contextlib
 import time
 from collections.abc import Generator
 from functools import partial
@@ -49,10 +48,9 @@ from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.episodes.record_policy import RecordPolicy
 from pnoise_cli.episodes.rollout import drive
 from pnoise_cli.explorers.vector import env_slice
-from pnoise_cli.registry import Seeds, build_agent, build_explorer, close_envs, solve_rule
+from pnoise_cli.registry import Seeds, build_agent, build_explorer, solve_rule
 from pnoise_cli.registry.solve import EpisodeOutcome, SolveRule, SolveTracker
-from pnoise_cli.registry.success import reports_success
-from pnoise_cli.training import evaluation_block, resume_state, vector_env
+from pnoise_cli.training import ending, evaluation_block, resume_state, vector_env
 from pnoise_cli.training.checkpoint_pacing import CheckpointPacing
 from pnoise_cli.training.metrics import StepMetrics
 from pnoise_cli.training.progress import TrainingProgress
@@ -293,17 +291,7 @@ class Trainer:
         self.run_record.save_checkpoint(self.agent, self.explorer, self.global_step, self.train_episodes)
 
     def heartbeat_if_due(self) -> None:
-        self.run_record.heartbeat_if_due(self.outcome)
-
-    def update_progress(self, progress: TrainingProgress) -> None:
-        progress.update(
-            episodes=self.train_episodes,
-            steps=self.global_step,
-            last_return=self.last_return,
-            eval_return=self.final_eval_return,
-            explorer=self.explorer_numbers(),
-            solved=self.solved,
-        )
+        self.run_record.heartbeat_if_due(partial(ending.outcome, self))
 
     # -- the run ------------------------------------------------------------------------------
 
@@ -322,7 +310,7 @@ class Trainer:
                     self.train_episodes != episodes_before
                     or self.vector_steps % PROGRESS_EVERY_VECTOR_STEPS == 0
                 ):
-                    self.update_progress(progress)
+                    progress.show(self)
                 self.heartbeat_if_due()
                 self.at_boundary(obs)
 
@@ -358,43 +346,6 @@ class Trainer:
         then goes on from there without resetting the envs."""
         self._resumed_obs = resume_state.restore(self, state)
 
-    def close(self, status: str, error: str | None, fault: BaseException | None = None) -> str:
-        """Store what the run has, whatever the way it ended: pending rows, the final checkpoint,
-        the 'last' recording, the outcome; returns the status stored.
-
-        ``fault``: the exception that ended the loop, if one did (``run`` re-raises it). Saving
-        the final checkpoint or recording can fail as well (a full disk): the run is then marked
-        failed with that error, which is raised. A fault that is a write without room raises
-        ``StorageFull`` (one line) instead, once the outcome is stored or could not be."""
-        try:
-            end = self.run_record.end(status, error, self.outcome, self.final_checkpoint)
-        finally:
-            close_envs(self.envs, self.eval_env)
-        return self.run_record.settle(end, fault)
-
-    def final_checkpoint(self) -> None:
-        """Whatever it learned, even before its first episode ended; once per step."""
-        if self.global_step and self.run_record.checkpointed_step != self.global_step:
-            self.checkpoint()
-
-    def abandon(self) -> None:
-        """Another process took the run over (fencing, ``RunTakenOver``): stop without storing
-        anything, not even the end (the run is the new owner's); the file the refused write was
-        to register is already removed (``RunStore._register``)."""
-        with contextlib.suppress(Exception):
-            close_envs(self.envs)
-        with contextlib.suppress(Exception):
-            close_envs(self.eval_env)
-
-    def outcome(self) -> dict[str, Any]:
-        return {
-            "total_steps": self.global_step,
-            "train_episodes": self.train_episodes,
-            "solved": self.solved,
-            "episodes_to_solve": self.episodes_to_solve,
-            "final_eval_return": self.final_eval_return,
-        }
-
     def start_clocks(self) -> None:
         """The heartbeat and steps/s count from now (``run``, and a population's start)."""
         self.metrics.start_clock()
@@ -412,33 +363,20 @@ class Trainer:
         try:
             with progress:
                 self.loop(progress)
-                self.update_progress(progress)
+                progress.show(self)
         except KeyboardInterrupt:
-            self.close("interrupted", INTERRUPTED)
+            ending.close(self, "interrupted", INTERRUPTED)
             raise
         except RunTakenOver:
-            self.abandon()
+            ending.abandon(self)
             raise
         except Exception as exc:
-            self.close("failed", run_error(exc, self.db), fault=exc)
+            ending.close(self, "failed", run_error(exc, self.db), fault=exc)
             raise
         except BaseException as exc:  # SystemExit and the like: the run did not get to its end
-            self.close("failed", f"{type(exc).__name__}: {exc}")
+            ending.close(self, "failed", f"{type(exc).__name__}: {exc}")
             raise
-        return self.result_of(self.close("finished", None))
-
-    def result_of(self, status: str) -> TrainResult:
-        """What the run reports once ``status`` is stored."""
-        return TrainResult(
-            run_id=self.run_id,
-            status=status,
-            train_episodes=self.train_episodes,
-            total_steps=self.global_step,
-            solved=self.solved,
-            episodes_to_solve=self.episodes_to_solve,
-            final_eval_return=self.final_eval_return,
-            final_eval_successes=self.final_eval_successes if reports_success(self.rule) else None,
-        )
+        return ending.result_of(self, ending.close(self, "finished", None))
 
 
 def train(config: RunConfig, db: Database, **kwargs: Any) -> TrainResult:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import sys
 import time
 from types import TracebackType
+from typing import Protocol
 
 from rich.console import Console
 from rich.markup import escape
@@ -19,6 +20,20 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.eta import LOG_SECONDS, REFRESH_SECONDS, EtaColumn, eta_text
 from pnoise_cli.registry import env_key
+
+
+class ShownRun(Protocol):
+    """What the progress shows of a run (``Trainer`` is one)."""
+
+    train_episodes: int
+    global_step: int
+    last_return: float
+    final_eval_return: float | None
+
+    @property
+    def solved(self) -> bool: ...
+
+    def explorer_numbers(self) -> dict[str, float]: ...
 
 
 class TrainingProgress:
@@ -90,6 +105,17 @@ class TrainingProgress:
         head, tail = self.line
         print("  ".join(part for part in (head, self.eta, tail) if part), file=sys.stderr, flush=True)
         self.last_line = time.perf_counter()
+
+    def show(self, run: ShownRun) -> None:
+        """``update`` with the run's counters, its last return, evaluation and explorer."""
+        self.update(
+            episodes=run.train_episodes,
+            steps=run.global_step,
+            last_return=run.last_return,
+            eval_return=run.final_eval_return,
+            explorer=run.explorer_numbers(),
+            solved=run.solved,
+        )
 
     def update(
         self,

@@ -31,7 +31,7 @@ from pnoise_cli.config.run_config import RunConfig, hash_as_stored
 from pnoise_cli.episodes.record_policy import RecordPolicy
 from pnoise_cli.errors import UsageError
 from pnoise_cli.registry import config_from_dict
-from pnoise_cli.training import provenance
+from pnoise_cli.training import ending, provenance
 from pnoise_cli.training.loop import Trainer
 from pnoise_cli.training.resume_state import RESUME_FORMAT
 from storage.db import Database
@@ -170,7 +170,7 @@ def reopen(db: Database, plan: ResumePlan, trainer: Trainer) -> None:
         heartbeat=run.heartbeat,
         epoch=run.epoch,
         step=plan.checkpoint.step,
-        progress=trainer.outcome(),
+        progress=ending.outcome(trainer),
         entry={
             "step": plan.checkpoint.step,
             "from_status": run.status,
