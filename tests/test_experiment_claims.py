@@ -254,10 +254,30 @@ def test_every_seed_solved_counts_only_cells_with_all_their_runs() -> None:
         outcome(3, 16, PARAM, True, 11),
     ]
     statistic = solves(Scope(PARAM), at_least=1.0)(runs_of(runs)).statistic
-    assert "every seed solved in 0/1 cells of 3 runs (1 cells with fewer runs there not counted)" in statistic
+    assert (
+        "every seed solved in 0/1 cells; the median over seeds solved in 1/1 cells of 3 runs"
+        " (1 cells with fewer runs there not counted)"
+    ) in statistic
     complete = [*runs[:2], outcome(2, 12, PARAM, True, 9)]
     statistic = solves(Scope(PARAM), at_least=1.0)(runs_of(complete)).statistic
-    assert statistic.endswith("every seed solved in 1/1 cells)"), statistic
+    assert statistic.endswith("every seed solved in 1/1 cells; the median over seeds solved in 1/1 cells)"), (
+        statistic
+    )
+
+
+def test_the_median_over_seeds_is_solved_where_more_than_half_of_them_solve() -> None:
+    """Fig. 5.2 plots the median of 3 seeds: n = 12 with 1 of 3 solved has no point (its median
+    is the cap), n = 16 with 2 of 3 solved has one."""
+    runs = [
+        outcome(0, 12, PARAM, True, 10),
+        outcome(1, 12, PARAM, False, None),
+        outcome(2, 12, PARAM, False, None),
+        outcome(3, 16, PARAM, True, 11),
+        outcome(4, 16, PARAM, True, 30),
+        outcome(5, 16, PARAM, False, None),
+    ]
+    statistic = solves(Scope(PARAM), at_least=1.0)(runs_of(runs)).statistic
+    assert "every seed solved in 0/2 cells; the median over seeds solved in 1/2 cells" in statistic
 
 
 def test_improvement_leaves_out_a_task_with_too_few_runs_and_says_so() -> None:

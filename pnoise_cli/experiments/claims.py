@@ -25,6 +25,7 @@ n next to it."""
 
 from __future__ import annotations
 
+import statistics
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -167,6 +168,20 @@ def solved(o: Outcome) -> bool:
     return o.solved
 
 
+def median_solved_in(cell: list[Outcome]) -> bool:
+    """The cell's median episodes to solve over its seeds, an unsolved run at its cap, is below
+    the cap: the cell has a point in a plot of medians over seeds (thesis Fig. 5.2 plots the
+    median of 3 seeds, so a length where 1 of 3 solves has none). Without a cap (a step budget):
+    more than half of its runs solved."""
+    caps = {o.cap for o in cell}
+    values = [o.episodes_or_cap for o in cell]
+    if len(caps) != 1 or None in caps or None in values:
+        return 2 * sum(o.solved for o in cell) > len(cell)
+    (cap,) = caps
+    assert cap is not None
+    return statistics.median(v for v in values if v is not None) < cap
+
+
 def solves(scope: Scope, at_least: float | None = None, at_most: float | None = None) -> Check:
     """The share of the scope's runs that solved, with how many were solved from the start (the
     first evaluation window already optimal: solved, but not by exploring)."""
@@ -179,7 +194,11 @@ def solves(scope: Scope, at_least: float | None = None, at_most: float | None = 
         full = max(runs_per_cell.values(), default=0)
         complete = [key for key, count in runs_per_cell.items() if count == full]
         all_solved = sum(all(o.solved for o in outcomes if o.env_key == key) for key in complete)
-        text = f"{from_start} solved from the start; every seed solved in {all_solved}/{len(complete)} cells"
+        median_solved = sum(median_solved_in([o for o in outcomes if o.env_key == key]) for key in complete)
+        text = (
+            f"{from_start} solved from the start; every seed solved in {all_solved}/{len(complete)} cells;"
+            f" the median over seeds solved in {median_solved}/{len(complete)} cells"
+        )
         partial = len(runs_per_cell) - len(complete)
         if partial:
             text += f" of {full} runs ({partial} cells with fewer runs there not counted)"

@@ -14,7 +14,8 @@ upside down, return and forward speed. ``blocks``: one row per noise-free evalua
 window of env steps, the first step of a block >= 0.7, >= 0.8 and = 1.0, and with ``--span`` the
 mean [min, max] of the blocks in that step range. ``chain``: chain_full_range.csv (one row per
 run of the chain's full grid, as ``chain_range.py`` writes it) read as the chain-5.2 claims read
-a grid: solved runs per method, eps-greedy's at N > 20 and per range of N, Bootstrapped DQN's at
+a grid: solved runs per method, eps-greedy's at N > 20 and per range of N, the lengths N > 20
+whose median over the seeds is solved (the points of Fig. 5.2), Bootstrapped DQN's at
 N >= 63 and the Spearman correlation of its episodes (unsolved at the cap) with N, and at how
 many lengths each of parameter noise and Bootstrapped DQN has the lower median episodes.
 """
@@ -79,6 +80,10 @@ def blocks(path: Path, window: int, span: tuple[int, int] | None) -> None:
         print(line)
 
 
+#: The chain's episode cap (thesis 5.1.1): an unsolved run's episodes in chain_full_range.csv.
+CAP = 2000
+
+
 def chain(path: Path) -> None:
     from scipy.stats import spearmanr
 
@@ -99,6 +104,11 @@ def chain(path: Path) -> None:
     rho = spearmanr(boot.n, boot.episodes).statistic
     print(f"bootstrapped-dqn: Spearman correlation of episodes (unsolved at the cap) with N = {rho:.2f}")
     medians = frame.groupby(["n", "method"]).episodes.median().unstack()
+    # Fig. 5.2 plots the median of the 3 seeds (an unsolved run at the 2000-episode cap): a length
+    # has a point only where that median is below the cap, i.e. 2 or 3 of its seeds solved.
+    for method in medians.columns:
+        plotted = medians.index[(medians.index > 20) & (medians[method] < CAP)].tolist()
+        print(f"{method} at N > 20: the median over seeds solved at {len(plotted)}/80 lengths: N = {plotted}")
     boot_lower = int((medians["bootstrapped-dqn"] < medians["param"]).sum())
     param_lower = int((medians["param"] < medians["bootstrapped-dqn"]).sum())
     print(
