@@ -10,7 +10,7 @@ and one run with a setting the experiment does not make."""
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -26,6 +26,7 @@ from pnoise_cli.experiments.claims import (
     Finding,
     Scope,
     all_of,
+    at_least_of,
     combine,
     fewer_episodes,
     never_rewarded,
@@ -352,3 +353,17 @@ def test_every_thesis_claim_is_listed_once() -> None:
         }
         listed -= {"id"}
         assert listed == set(ids) - {"atari-pong-learns"}
+
+
+def test_on_most_tasks_names_the_tasks_it_fails_on_as_well_as_those_it_holds_on() -> None:
+    """dense-no-noise-competitive over 4 tasks: one holds, one fails, two open; the statistic names
+    the failing one too (it was left out of both the statistic and the reason)."""
+
+    def verdict_of(verdict: str) -> Callable[[ExperimentRuns], Finding]:
+        return lambda runs: Finding(verdict, verdict, 3, run_ids=(1,))  # type: ignore[arg-type]
+
+    parts = [("A", verdict_of("holds")), ("B", verdict_of("fails")), ("C", verdict_of("undecided"))]
+    finding = at_least_of(2, [*parts, ("D", verdict_of("not run"))])(runs_of([]))
+    assert finding.verdict == "undecided"
+    assert finding.statistic == "holds on 1 of 4 (A); fails on 1 (B); claim: at least 2"
+    assert finding.reason == "undecided or not run on C, D"

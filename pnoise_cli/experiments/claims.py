@@ -416,8 +416,12 @@ def at_least_of(k: int, parts: Sequence[tuple[str, Check]]) -> Check:
             "holds" if len(holding) >= k else "fails" if len(holding) + len(open_) < k else "undecided"
         )
         ids = tuple(sorted({i for _, f in findings for i in f.run_ids}))
+        failing = [name for name, f in findings if f.verdict == "fails"]
         named = ", ".join(holding) or "none"
-        statistic = f"holds on {len(holding)} of {len(findings)} ({named}); claim: at least {k}"
+        statistic = f"holds on {len(holding)} of {len(findings)} ({named})"
+        if failing:  # named too: a task is never left out of the reading unsaid
+            statistic += f"; fails on {len(failing)} ({', '.join(failing)})"
+        statistic += f"; claim: at least {k}"
         reason = f"undecided or not run on {', '.join(open_)}" if verdict == "undecided" else ""
         return Finding(verdict, statistic, len(ids), run_ids=ids, reason=reason)
 
