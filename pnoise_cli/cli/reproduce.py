@@ -177,16 +177,28 @@ def print_plan(
     if population != 1:
         chunks = populations(todo, population)  # refuses what cannot train as a population
         say(f"populations: {len(chunks)}, of up to {population} cells each (not counted in the estimate)")
+    # ``configs`` is the grid cell by cell, ``seeds`` configs each (``Experiment.configs``): count
+    # each cell's unfinished runs from it rather than building every config again.
     pending = {config.config_hash() for config in todo}
+    left = [
+        sum(config.config_hash() in pending for config in configs[start : start + seeds])
+        for start in range(0, len(configs), seeds)
+    ]
+    left_of = {cell_key(cell): n for cell, n in zip(experiment.cells(), left, strict=True)}
 
     def runs_to_train(cell: Cell) -> int:
-        return sum(experiment.config(cell, seed, scale).config_hash() in pending for seed in range(seeds))
+        return left_of[cell_key(cell)]
 
     scope = "" if len(todo) == len(configs) else f" for the {len(todo)} runs not finished"
     say(f"estimate on this machine{scope}: {estimate_line(experiment, scale, seeds, jobs, runs_to_train)}")
     say("the same runs as plain sweeps:")
     for command in sweep_commands(experiment, scale, seeds, tag, population):
         say(f"  {command}")
+
+
+def cell_key(cell: Cell) -> tuple[str, str, str, tuple[tuple[str, object], ...]]:
+    """A cell as a dict key (its kwargs are a mapping)."""
+    return (cell.agent, cell.explorer, cell.env_id, tuple(sorted(cell.kwargs.items())))
 
 
 def estimate_line(

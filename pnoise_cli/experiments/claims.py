@@ -26,7 +26,7 @@ n next to it."""
 from __future__ import annotations
 
 import statistics
-from collections import Counter
+from collections import defaultdict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Literal
@@ -190,16 +190,18 @@ def solves(scope: Scope, at_least: float | None = None, at_most: float | None = 
         from_start = sum(o.solved and o.from_start for o in outcomes)
         # Only cells with all their runs there count: a cell with one of its three seeds finished
         # would otherwise read as "every seed solved" on that one.
-        runs_per_cell = Counter(o.env_key for o in outcomes)
-        full = max(runs_per_cell.values(), default=0)
-        complete = [key for key, count in runs_per_cell.items() if count == full]
-        all_solved = sum(all(o.solved for o in outcomes if o.env_key == key) for key in complete)
-        median_solved = sum(median_solved_in([o for o in outcomes if o.env_key == key]) for key in complete)
+        cells: dict[str, list[Outcome]] = defaultdict(list)
+        for o in outcomes:
+            cells[o.env_key].append(o)
+        full = max((len(cell) for cell in cells.values()), default=0)
+        complete = [cell for cell in cells.values() if len(cell) == full]
+        all_solved = sum(all(o.solved for o in cell) for cell in complete)
+        median_solved = sum(median_solved_in(cell) for cell in complete)
         text = (
             f"{from_start} solved from the start; every seed solved in {all_solved}/{len(complete)} cells;"
             f" the median over seeds solved in {median_solved}/{len(complete)} cells"
         )
-        partial = len(runs_per_cell) - len(complete)
+        partial = len(cells) - len(complete)
         if partial:
             text += f" of {full} runs ({partial} cells with fewer runs there not counted)"
         return text
