@@ -6,10 +6,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pyarrow.parquet as pq
+
 from pnoise_cli.experiments.results_page import (
     README_END,
     README_START,
     bundles_in,
+    cause_bundles_in,
     checked_claims,
     generate,
     readme_block,
@@ -37,3 +40,13 @@ def test_every_bundle_is_named_on_the_page() -> None:
     page = (RESULTS / "README.md").read_text()
     for folder in bundles_in(RESULTS):
         assert f"`data/{folder.name}/`" in page
+
+
+def test_the_bundle_table_counts_each_bundles_runs_and_lists_the_cause_bundles() -> None:
+    page = (RESULTS / "README.md").read_text()
+    for folder in [*bundles_in(RESULTS), *cause_bundles_in(RESULTS)]:
+        runs = len(pq.read_table(folder / "runs.parquet", columns=["id"]))
+        name = folder.relative_to(RESULTS).as_posix()
+        assert f"| `{name}/` |" in page
+        row = next(line for line in page.splitlines() if line.startswith(f"| `{name}/` |"))
+        assert row.split(" | ")[2] == str(runs), row

@@ -77,16 +77,32 @@ def bundles_in(results: Path) -> list[Path]:
     return sorted(folder for folder in data.iterdir() if (folder / MANIFEST).is_file())
 
 
-def _bundle_rows(bundles: list[Path]) -> list[str]:
-    rows = ["| bundle | runs | size |", "|---|---:|---:|"]
+def cause_bundles_in(results: Path) -> list[Path]:
+    """The bundles of the cause measurements (data/causes/<name>/, each holding a manifest): runs
+    of a changed setting that a cause page reads, never the claims."""
+    causes = results / DATA / CAUSES
+    if not causes.is_dir():
+        return []
+    return sorted(folder for folder in causes.iterdir() if (folder / MANIFEST).is_file())
+
+
+def bundle_runs(folder: Path) -> int:
+    """How many runs the bundle in ``folder`` holds: its manifest's count of them by status."""
+    manifest = json.loads((folder / MANIFEST).read_text())
+    return sum(int(n) for n in manifest["runs_by_status"].values())
+
+
+def _bundle_rows(results: Path) -> list[str]:
+    rows = ["| bundle | read by | runs | size |", "|---|---|---:|---:|"]
     total = 0
-    for folder in bundles:
-        manifest = json.loads((folder / MANIFEST).read_text())
+    for folder, reader in [(f, "its claims") for f in bundles_in(results)] + [
+        (f, f"`{CAUSES}/` pages") for f in cause_bundles_in(results)
+    ]:
         size = sum(f.stat().st_size for f in folder.rglob("*") if f.is_file())
         total += size
-        runs = manifest.get("files", {}).get("runs", {}).get("rows", "?")
-        rows.append(f"| `data/{folder.name}/` | {runs} | {size / 1e6:.2f} MB |")
-    rows.append(f"| all | | {total / 1e6:.2f} MB |")
+        name = folder.relative_to(results).as_posix()
+        rows.append(f"| `{name}/` | {reader} | {bundle_runs(folder)} | {size / 1e6:.2f} MB |")
+    rows.append(f"| all | | | {total / 1e6:.2f} MB |")
     return rows
 
 
@@ -159,7 +175,6 @@ def generate(results: Path, checked: tuple[list[Experiment], list[ClaimResult]] 
 
 
 def _page(results: Path, experiments: list[Experiment], checked: list[ClaimResult]) -> str:
-    bundles = bundles_in(results)
     parts = [
         INTRO,
         "## Verdicts per experiment\n",
@@ -169,7 +184,7 @@ def _page(results: Path, experiments: list[Experiment], checked: list[ClaimResul
         "## How the claims' words are read\n",
         "\n".join(_readings(experiments)) + "\n",
         "## Bundles\n",
-        "\n".join(_bundle_rows(bundles)) + "\n",
+        "\n".join(_bundle_rows(results)) + "\n",
         BEFORE_BUNDLES,
     ]
     return "\n".join(parts)

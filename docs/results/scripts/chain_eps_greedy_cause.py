@@ -22,7 +22,10 @@ Variants of a ``dqn`` chain run (``VARIANTS``), everything else the registry's c
   agent.truncation_is_terminal=true``: the time limit cuts the TD target, as deepq's ``done``),
   ``stepeps`` (eps annealed per step over 100 (N + 9) steps, deepq's LinearSchedule over
   timesteps, instead of per episode); and ``reference``: tf init, huber, double, clip and
-  timeterm together.
+  timeterm together;
+- deepq.learn's schedule defaults, where the thesis states other values: ``eps002`` (final eps
+  0.02 instead of 0.1) and ``deepqsched`` (final eps 0.02, the first gradient step after 1000
+  env steps instead of 5 episodes, the target copied every 500 steps instead of 100).
 
 ``train --explorer param`` runs a variant with parameter noise instead (tag cause-VARIANT-param),
 to check that the thesis' other rows still behave under it.
@@ -123,6 +126,17 @@ class Variant:
 
 HUBER = ("agent.loss", "huber")
 TIME_LIMIT_TERMINAL = ("agent.truncation_is_terminal", True)
+# deepq.learn's schedule defaults at 8822518 where the thesis (5.1.1) states its own: the final
+# eps (exploration_final_eps=0.02; thesis 0.1), the first gradient step (learning_starts=1000
+# steps; thesis: after 5 episodes) and the target copy (target_network_update_freq=500; thesis
+# 100). Whether the unreleased chain script kept them is not known.
+FINAL_EPS = ("explorer.eps_end", 0.02)
+DEEPQ_SCHEDULE = (
+    FINAL_EPS,
+    ("agent.learning_starts_episodes", 0),
+    ("agent.learning_starts_steps", 1000),
+    ("agent.target_update_interval", 500),
+)
 VARIANTS = {
     "torch": Variant(),
     "tf": Variant(init="tf"),
@@ -132,6 +146,8 @@ VARIANTS = {
     "clip": Variant(clip_norm=10.0),
     "timeterm": Variant(agent_overrides=(TIME_LIMIT_TERMINAL,)),
     "stepeps": Variant(step_eps=True),
+    "eps002": Variant(agent_overrides=(FINAL_EPS,)),
+    "deepqsched": Variant(agent_overrides=DEEPQ_SCHEDULE),
     # Everything of baselines' deepq at 8822518 that differs from our chain DQN, at once.
     "reference": Variant(
         init="tf", agent_overrides=(HUBER, TIME_LIMIT_TERMINAL), double_q=True, clip_norm=10.0
