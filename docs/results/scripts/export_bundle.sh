@@ -5,7 +5,8 @@
 #
 #   docs/results/scripts/export_bundle.sh chain-5.2 "--env Chain-v0" chain.db chain-0.05.db
 #
-# then commit docs/results/ and README.md. A bundle holds finished runs only: a run still going
+# then commit docs/results/ and README.md. SKIP_PAGES=1 leaves the pages alone (several bundles in a
+# row: regenerate once, after the last, with `pnoise claims --page docs/results --readme README.md`). A bundle holds finished runs only: a run still going
 # is exported once it has finished (the next session's sweep skips what the bundle has, after
 # `pnoise import docs/results/data/EXPERIMENT --db that.db`).
 set -euo pipefail
@@ -27,4 +28,6 @@ done
 rm -rf "$bundle"
 pnoise export "$bundle" "${filters[@]}" --status finished --db "$work/merged.db"
 du -sh "$bundle"
-pnoise claims --page docs/results --readme README.md
+if [ -z "${SKIP_PAGES:-}" ]; then
+    pnoise claims --page docs/results --readme README.md
+fi
