@@ -59,6 +59,11 @@ class ProtocolConfig:
     checkpoint_every_steps: int = setting(
         100_000, "env steps between resume checkpoints (0: only when stopped)", low=0
     )
+    # Not in the config hash either: a run shorter than checkpoint_every_steps (100 000 steps at
+    # scale 0.1) would otherwise lose all its work to a crash.
+    checkpoint_every_minutes: float = setting(
+        10.0, "minutes of training between resume checkpoints, whatever the steps (0: by steps only)", low=0
+    )
     metrics_every_steps: int = setting(1000, "env steps between stored losses and steps/s", low=1)
     # 1 is fastest for small networks and keeps runs reproducible.
     threads: int = setting(1, "torch CPU threads", low=1)
@@ -93,6 +98,10 @@ class ProtocolConfig:
                 "checkpoint_every_steps": (
                     self.checkpoint_every_steps >= 0,
                     "it must be >= 0 (0: resume checkpoints only when the run is stopped)",
+                ),
+                "checkpoint_every_minutes": (
+                    math.isfinite(self.checkpoint_every_minutes) and self.checkpoint_every_minutes >= 0,
+                    "it must be >= 0 (0: resume checkpoints by steps only)",
                 ),
             },
         )
@@ -194,7 +203,7 @@ def setting_hash_of(config: dict[str, Any]) -> str:
 SECTIONS = ("agent", "explorer", "protocol")
 #: (section, key) of settings left out of the config hash: where a run checkpoints to resume
 #: changes nothing it stores (a resumed run stores what the uninterrupted one would).
-RESULT_NEUTRAL = (("protocol", "checkpoint_every_steps"),)
+RESULT_NEUTRAL = (("protocol", "checkpoint_every_steps"), ("protocol", "checkpoint_every_minutes"))
 #: (section, key) -> value of settings added after runs were stored, with the value that does
 #: what those runs did: left out of the hash at that value, so the earlier runs keep their
 #: hashes (a sweep skips them, `pnoise resume` accepts them) and only a run that sets another

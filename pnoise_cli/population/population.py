@@ -27,9 +27,10 @@ the population to where it does the members' work batched:
 A member that is solved or out of budget is closed ``finished`` and the rest go on; one that
 raises is closed ``failed`` with its error, alone. Ctrl-C or SIGTERM (at a step boundary)
 closes every running member ``interrupted``. Each member takes the resume checkpoints a single
-run takes (every ``protocol.checkpoint_every_steps`` and when stopped), in the single run's
-format: its state is its single run's, so ``pnoise resume`` (or the next sweep) continues a
-stopped member as a single run, to the episodes the uninterrupted run stores.
+run takes (every ``protocol.checkpoint_every_steps``; every ``protocol.checkpoint_every_minutes``,
+on one clock for all the members, so all of them at one step boundary; and when stopped), in the
+single run's format: its state is its single run's, so ``pnoise resume`` (or the next sweep)
+continues a stopped member as a single run, to the episodes the uninterrupted run stores.
 
 With a ``device`` (``--device cuda``) the batched computation runs on copies of the
 members' rows there (``population/placement.py``): the learner brings the rows up to date where a
@@ -58,6 +59,7 @@ from pnoise_cli.population.checks import (
 from pnoise_cli.population.learners import learner_for
 from pnoise_cli.population.member import MemberTrainer
 from pnoise_cli.training import ending
+from pnoise_cli.training.checkpoint_pacing import ResumeClock
 from pnoise_cli.training.loop import INTERRUPTED, TAKEN_OVER, TrainResult
 from pnoise_cli.training.run_record import run_error
 from pnoise_cli.training.stopping import DeferredStop
@@ -89,8 +91,12 @@ class Population:
         #: learner compacts, those still running.
         self.active = list(self.members)
         self.learner = learner_for([m.agent for m in self.members], [m.policy for m in self.members], device)
+        # One time rule for all (``ResumeClock.share``): a round of the members' resume
+        # checkpoints at one step boundary, its cost counted all together.
+        self.resume_clock = ResumeClock.share([c.protocol.checkpoint_every_minutes for c in configs])
         for m in self.members:
             m.host_sync = self.sync_host
+            m.pacing.share_clock(self.resume_clock)
         self.stop = DeferredStop()
         self.on_heartbeat: Callable[[], None] | None = None
         self._beat = time.monotonic()
@@ -134,6 +140,7 @@ class Population:
         self.finish_steps(stepping)
         if any(m.episode_over for m in stepping):
             self.learner.episodes_started()  # their explorers perturbed at ``start_episode``
+        self.resume_clock.advance()  # before any member asks: one round for all of them
         still = [m for m in stepping if m.result is None and self.guard(m, m.end_step)]
         if self.learner.COMPACTS and still and len(still) < len(self.active):
             self.compact(still)

@@ -22,7 +22,8 @@ the Fetch tasks use 16, thesis 5.4.1.1), as stable-baselines3 and cleanrl do:
   evaluation returns) and stops there unless ``protocol.stop_when_solved`` is false.
 - The budget (``protocol.episodes``, ``protocol.steps``) is checked after every env step; an
   episode the budget cuts short is not stored.
-- Every ``protocol.checkpoint_every_steps`` env steps, and when Ctrl-C or SIGTERM stops it
+- Every ``protocol.checkpoint_every_steps`` env steps and ``protocol.checkpoint_every_minutes``
+  of wall time, and when Ctrl-C or SIGTERM stops it
   (``stopping.DeferredStop``), the run saves its whole state between two vector steps
   (``resume_state``: agent, explorer, every env and random generator, the counters, the running
   episodes, the solve tracker), from which ``pnoise resume`` continues it exactly
@@ -36,7 +37,6 @@ the Fetch tasks use 16, thesis 5.4.1.1), as stable-baselines3 and cleanrl do:
 
 from __future__ import annotations
 
-import time
 from collections.abc import Generator
 from functools import partial
 from typing import Any
@@ -50,7 +50,7 @@ from pnoise_cli.episodes.rollout import drive
 from pnoise_cli.explorers.vector import env_slice
 from pnoise_cli.registry import Seeds, build_agent, build_explorer, solve_rule
 from pnoise_cli.registry.solve import EpisodeOutcome, SolveRule, SolveTracker
-from pnoise_cli.training import ending, evaluation_block, resume_state, vector_env
+from pnoise_cli.training import checkpoint_pacing, ending, evaluation_block, resume_state, vector_env
 from pnoise_cli.training.checkpoint_pacing import CheckpointPacing
 from pnoise_cli.training.metrics import StepMetrics
 from pnoise_cli.training.progress import TrainingProgress
@@ -329,7 +329,7 @@ class Trainer:
         return self.pacing.resume_point_due(self.global_step) and self.budget_left()
 
     def save_resume_point(self, obs: Any) -> None:
-        started = time.monotonic()
+        started = checkpoint_pacing.now()
         state = resume_state.capture(self, obs)
         self.run_record.save_resume_point(state, self.global_step, self.train_episodes)
         self.pacing.resume_point_saved(self.global_step, started)
@@ -347,8 +347,10 @@ class Trainer:
         self._resumed_obs = resume_state.restore(self, state)
 
     def start_clocks(self) -> None:
-        """The heartbeat and steps/s count from now (``run``, and a population's start)."""
+        """The heartbeat, steps/s and the resume checkpoints' time rule count from now (``run``,
+        and a population's start)."""
         self.metrics.start_clock()
+        self.pacing.start()
         self.run_record.start_heartbeat()
 
     def run(self) -> TrainResult:
