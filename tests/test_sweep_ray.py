@@ -198,8 +198,8 @@ def test_a_killed_population_on_ray_is_retried_and_stores_what_a_local_populatio
 ) -> None:
     """`--population 4 --on ray`: one task trains the 4 cells as one population (each member's
     row records it). Its worker SIGKILLed past the members' first resume checkpoints, Ray runs
-    the task again: the retry takes over the 4 claims and resumes each member singly, under its
-    run id, from its checkpoint; every stored episode then equals those of the same population
+    the task again: the retry takes over the 4 claims and resumes the members as one population,
+    each under its run id, from its checkpoint; every stored episode then equals those of the same population
     sweep run locally, uninterrupted."""
     killed_run, killed_pid, out, err, ray_seconds = ray_sweep_killed_once(
         postgres_url, tmp_path, ray_address, POPULATION_GRID, members=4

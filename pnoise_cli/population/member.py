@@ -11,6 +11,7 @@ from gymnasium.vector import SyncVectorEnv
 from torch import nn
 
 from pnoise_cli.config.run_config import RunConfig
+from pnoise_cli.episodes.record_policy import RecordPolicy
 from pnoise_cli.explorers.param_noise import VectorParamNoise
 from pnoise_cli.population.hook import attach
 from pnoise_cli.population.learners import check_member
@@ -24,8 +25,20 @@ from storage.run_store import RunStore
 class MemberTrainer(Trainer):
     """One member: its ``Trainer`` as the single run builds it, stepped by the population."""
 
-    def __init__(self, config: RunConfig, db: Database, store: RunStore, position: int) -> None:
-        super().__init__(config, db, store=store, show_progress=False)
+    def __init__(
+        self,
+        config: RunConfig,
+        db: Database,
+        store: RunStore,
+        position: int,
+        record: RecordPolicy | None = None,
+        record_frames: bool = False,
+    ) -> None:
+        """``record``, ``record_frames``: a resumed member's, as its run was started with
+        (``population.resume``)."""
+        super().__init__(
+            config, db, store=store, show_progress=False, record=record, record_frames=record_frames
+        )
         self.position = position
         assert self.num_envs == 1, "a member runs one env"
         check_member(self.agent)
@@ -52,10 +65,26 @@ class MemberTrainer(Trainer):
             return self.explorer.perturbed_policies[0]
         return self.agent.policy
 
-    def begin(self) -> None:
+    def begin(self) -> bool:
+        """The member's start, as ``Trainer.loop``'s: a fresh one resets its env and begins its
+        first episode; a resumed one goes on from its restored observation and episode in
+        progress (and one stopped with no budget left ends finished here). False: it is done."""
+        if self._resumed_obs is not None:
+            self.obs, self._resumed_obs = np.asarray(self._resumed_obs), None
+            if not self.budget_left():
+                self.end("finished", None)
+                return False
+            return True
         obs, _ = self.envs.reset(seed=self.seeds.env)
         self.obs = obs
         self.start_episode(0)
+        return True
+
+    def restore_state(self, state: dict[str, Any]) -> None:
+        """``Trainer.restore_state``, then the population's hook back on the agent: a state a
+        single run saved holds its agent without one (``deferred`` None)."""
+        super().restore_state(state)
+        self.agent.deferred = self.hook
 
     def begin_step(self, action: Any) -> None:
         """The member's step (``Trainer.steps``, its single run's) with the population's
@@ -105,8 +134,8 @@ class MemberTrainer(Trainer):
     def save_resume_point(self, obs: Any) -> None:
         """A single run's resume checkpoint: the member's state is its single run's (its agent is
         the single run's, its population's hook left out: ``hook.MemberHook``), so ``pnoise
-        resume`` continues it as a single run, to the episodes the uninterrupted single run
-        stores."""
+        resume`` continues it as a single run, or the next sweep as a member again
+        (``population.resume``), to the episodes the uninterrupted single run stores."""
         self.host_sync()
         super().save_resume_point(obs)
 

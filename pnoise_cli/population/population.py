@@ -29,8 +29,9 @@ raises is closed ``failed`` with its error, alone. Ctrl-C or SIGTERM (at a step 
 closes every running member ``interrupted``. Each member takes the resume checkpoints a single
 run takes (every ``protocol.checkpoint_every_steps``; every ``protocol.checkpoint_every_minutes``,
 on one clock for all the members, so all of them at one step boundary; and when stopped), in the
-single run's format: its state is its single run's, so ``pnoise resume`` (or the next sweep)
-continues a stopped member as a single run, to the episodes the uninterrupted run stores.
+single run's format: its state is its single run's, so ``pnoise resume`` continues a stopped
+member as a single run, and the next sweep resumes it as a member of its population again
+(``create_member``, ``population/resume.py``), to the episodes the uninterrupted run stores.
 
 With a ``device`` (``--device cuda``) the batched computation runs on copies of the
 members' rows there (``population/placement.py``): the learner brings the rows up to date where a
@@ -84,11 +85,12 @@ class Population:
         self.members: list[MemberTrainer] = []
         first_run: int | None = None
         for i, config in enumerate(configs):
-            store = self.create_store(config, tag, population_record(configs, i, first_run, device))
-            first_run = first_run if first_run is not None else store.run_id
-            self.members.append(MemberTrainer(config, db, store, i))
+            member = self.create_member(config, i, tag, population_record(configs, i, first_run, device))
+            first_run = first_run if first_run is not None else member.run_id
+            self.members.append(member)
         #: The members in ``learner`` (each at its ``position``): all of them, then, where the
-        #: learner compacts, those still running.
+        #: learner compacts, those still running. Built once every member is in its state (a
+        #: resumed one restored): it batches views of their parameters, replays and optimizers.
         self.active = list(self.members)
         self.learner = learner_for([m.agent for m in self.members], [m.policy for m in self.members], device)
         # One time rule for all (``ResumeClock.share``): a round of the members' resume
@@ -105,8 +107,15 @@ class Population:
     def sync_host(self) -> None:
         self.learner.to_host()
 
+    def create_member(
+        self, config: RunConfig, position: int, tag: str | None, population: dict[str, Any]
+    ) -> MemberTrainer:
+        """A fresh member on a new row (``population``: what the row records of its population);
+        the sweep overrides it to resume a cell's stopped run as the member
+        (``population.resume``)."""
+        return MemberTrainer(config, self.db, self.create_store(config, tag, population), position)
+
     def create_store(self, config: RunConfig, tag: str | None, population: dict[str, Any]) -> RunStore:
-        """Overridden by the sweep to link each member's row to its cell's claim."""
         return create_member_store(self.db, config, tag=tag, population=population)
 
     def actions(self) -> list[Any]:

@@ -11,8 +11,8 @@ whose heartbeat may look alive for a while yet, and resumes that attempt's run f
 resume checkpoint; every other sweep still skips the cell.
 
 With ``--population K`` a task is one population (``population.run_population_cells``, as a
-local worker runs it): it claims its cells under one owner token, resumes singly those with a
-resumable run, trains the rest as one population and heartbeats every claim. It declares the
+local worker runs it): it claims its cells under one owner token, trains them as one population,
+those with a resumable run as members resumed on it, and heartbeats every claim. It declares the
 memory its members need (``population.population_memory``), so Ray places it on a node
 that has it, and the sweep refuses a population that no node of the cluster could hold.
 
@@ -250,8 +250,8 @@ def train_population_task(
 ) -> list[CellOutcome] | None:
     """The Ray task of one population: the local pool's population function, claiming every cell
     under ``owner`` (one token per population, the same for each retry: a retry takes over the
-    claims its dead attempt left and resumes each member's run singly from its last resume
-    checkpoint, as a local sweep resumes a stopped member). ``population``: its cells and the
+    claims its dead attempt left and resumes the members' runs together from their last resume
+    checkpoints, as a local sweep resumes a stopped population). ``population``: its cells and the
     device it trains on (None: the CPU)."""
     configs, device = population
     ready_worker()

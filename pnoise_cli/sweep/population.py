@@ -2,10 +2,13 @@
 per worker task (``population/population.py``), each cell still claimed, skipped, finished and
 reported on its own as ``worker`` does for one.
 
-A cell whose interrupted or failed run has a resume checkpoint is resumed on its own first, as
-without ``--population``: a population's members take single-run resume checkpoints
-(``population/population.py``), so a member stopped by a crash or a signal continues as a single
-run, to the episodes its uninterrupted run stores."""
+A cell whose interrupted or failed run has a resume checkpoint (a population killed hard, a
+stopped sweep, run again) is resumed as a member of the population, on its run's row, from that
+checkpoint (``population/resume.py``), beside the fresh cells: so a population of 12 killed at 58 %
+goes on as one population, not as 12 single runs one after the other (a population step of 12
+DDPG members costs ~4.5 single steps). Each member stores what its uninterrupted single run
+stores; one whose resume is refused starts over as a fresh member, and ``--restart`` starts every
+cell over."""
 
 from __future__ import annotations
 
@@ -19,11 +22,14 @@ import torch
 
 from pnoise_cli.config.run_config import RunConfig
 from pnoise_cli.errors import UsageError
-from pnoise_cli.population.checks import check_population, create_member_store, input_width, population_key
+from pnoise_cli.population.checks import check_population, input_width, population_key
+from pnoise_cli.population.member import MemberTrainer
 from pnoise_cli.population.population import Population
-from pnoise_cli.sweep.worker import CellOutcome, claim_or_say_why, resumed_cell, task_watch
+from pnoise_cli.population.resume import resumed_member
+from pnoise_cli.sweep.worker import CellOutcome, claim_or_say_why, task_watch
 from storage.claims import CellClaim, beat, claim_for_next_run, finish_claim, release_claim
 from storage.db import Database, open_database
+from storage.run_queries import find_resumable
 
 
 def populations(todo: Sequence[RunConfig], size: int, memory: float | None = None) -> list[list[RunConfig]]:
@@ -89,8 +95,9 @@ def run_population_cells(
 def train_claimed_population(
     configs: list[RunConfig], db: str | None, tag: str | None, restart: bool, device: str | None = None
 ) -> list[CellOutcome]:
-    """Claim each cell; resume on its own a cell with a resumable run (unless ``restart``); train
-    the rest as one population; finish or release each claim as its member ended."""
+    """Claim each cell; train the claimed ones as one population, a cell with a resumable run
+    (unless ``restart``) as a member resumed on that run; finish or release each claim as its
+    member ended."""
     outcomes: dict[int, CellOutcome] = {}
     with open_database(db) as database:
         claimed: list[tuple[int, CellClaim]] = []
@@ -100,52 +107,31 @@ def train_claimed_population(
                 claimed.append((i, claim))
             else:
                 outcomes[i] = CellOutcome(None, "skipped", note=claim.describe())
+        notes: dict[int, str] = {}  # position in the population -> the note for its cell's line
         try:
-            members, notes = resume_singly(database, configs, claimed, restart, outcomes)
-            cells = [configs[i] for i, _ in members]
-            results = train_members(database, cells, [c for _, c in members], tag, device)
+            cells = [configs[i] for i, _ in claimed]
+            resumable = {} if restart else resumable_runs(database, cells)
+            claims = [c for _, c in claimed]
+            results = train_members(database, cells, claims, tag, device, resumable, notes)
         except BaseException:
-            for i, claim in claimed:
-                if i not in outcomes:
-                    with suppress(Exception):
-                        release_claim(database, claim)
+            for _, claim in claimed:
+                with suppress(Exception):
+                    release_claim(database, claim)
             raise
-        for (i, claim), result in zip(members, results, strict=True):
+        for position, ((i, claim), result) in enumerate(zip(claimed, results, strict=True)):
             if result.status == "finished":
                 finish_claim(database, claim, result.run_id)
             else:
                 release_claim(database, claim)
             solved, to_solve = result.solved, result.episodes_to_solve
-            outcomes[i] = CellOutcome(result.run_id, result.status, solved, to_solve, notes.get(i))
+            outcomes[i] = CellOutcome(result.run_id, result.status, solved, to_solve, notes.get(position))
     return [outcomes[i] for i in range(len(configs))]
 
 
-def resume_singly(
-    database: Database,
-    configs: list[RunConfig],
-    claimed: list[tuple[int, CellClaim]],
-    restart: bool,
-    outcomes: dict[int, CellOutcome],
-) -> tuple[list[tuple[int, CellClaim]], dict[int, str]]:
-    """Resume, one by one, the claimed cells whose runs can be resumed (their outcomes go into
-    ``outcomes``); returns the cells left for the population and notes for their lines."""
-    members: list[tuple[int, CellClaim]] = []
-    notes: dict[int, str] = {}
-    for i, claim in claimed:
-        trainer, note = (None, None) if restart else resumed_cell(database, configs[i])
-        if trainer is None:
-            members.append((i, claim))
-            if note:
-                notes[i] = note
-            continue
-        with claim_for_next_run(claim):
-            result = trainer.run()
-        if result.status == "finished":
-            finish_claim(database, claim, result.run_id)
-        else:
-            release_claim(database, claim)
-        outcomes[i] = CellOutcome(result.run_id, result.status, result.solved, result.episodes_to_solve, note)
-    return members, notes
+def resumable_runs(database: Database, cells: list[RunConfig]) -> dict[int, int]:
+    """Position -> the id of that cell's interrupted or failed run with a resume checkpoint."""
+    found = {i: find_resumable(database, config.config_hash()) for i, config in enumerate(cells)}
+    return {i: run_id for i, run_id in found.items() if run_id is not None}
 
 
 def train_members(
@@ -154,17 +140,29 @@ def train_members(
     claims: list[CellClaim],
     tag: str | None,
     device: str | None = None,
+    resumable: dict[int, int] | None = None,
+    notes: dict[int, str] | None = None,
 ) -> list[Any]:
     """The population of ``configs`` (on ``device``; None: the CPU), each member's row linked to
-    its cell's claim, the claims heartbeating while it trains."""
+    its cell's claim, the claims heartbeating while it trains. ``resumable``: position -> the run
+    that member resumes on (``population.resume``; one that cannot be resumed starts over as a
+    fresh member), with its note in ``notes``."""
     if not configs:
         return []
-    by_hash = dict(zip((c.config_hash() for c in configs), claims, strict=True))
+    resuming: dict[int, int] = resumable or {}
+    said: dict[int, str] = notes if notes is not None else {}
 
     class ClaimedPopulation(Population):
-        def create_store(self, config: RunConfig, tag: str | None, population: dict[str, Any]) -> Any:
-            with claim_for_next_run(by_hash[config.config_hash()]):
-                return create_member_store(self.db, config, tag=tag, population=population)
+        def create_member(
+            self, config: RunConfig, position: int, tag: str | None, population: dict[str, Any]
+        ) -> MemberTrainer:
+            with claim_for_next_run(claims[position]):  # the row made or reopened links the claim
+                run_id = resuming.get(position)
+                if run_id is not None:
+                    member, said[position] = resumed_member(self.db, run_id, position, population)
+                    if member is not None:
+                        return member
+                return super().create_member(config, position, tag, population)
 
     population = ClaimedPopulation(
         configs, database, tag=tag, device=None if device is None else torch.device(device)

@@ -161,9 +161,10 @@ def resumed_trainer(db: Database, plan: ResumePlan, *, show_progress: bool) -> T
     return trainer
 
 
-def reopen(db: Database, plan: ResumePlan, trainer: Trainer) -> None:
+def reopen(db: Database, plan: ResumePlan, trainer: Trainer, extra: dict[str, Any] | None = None) -> None:
     """Mark the run running from the checkpoint (one transaction, see ``reopen_run``), then delete
-    the files of the rows removed and what dead writers left in the run's folder."""
+    the files of the rows removed and what dead writers left in the run's folder. ``extra``: more
+    to say in the run's ``resumes`` entry (the population a member resumed in)."""
     run = plan.run
     claim = ResumeClaim(
         status=run.status,
@@ -177,6 +178,7 @@ def reopen(db: Database, plan: ResumePlan, trainer: Trainer) -> None:
             "host": provenance.host(),
             "code_version": plan.code_version,
             "forced": plan.forced,
+            **(extra or {}),
         },
     )
     try:
