@@ -10,13 +10,12 @@ builds its learner once every member is restored (it batches views of their para
 
 from __future__ import annotations
 
-import contextlib
 from typing import Any
 
 from pnoise_cli.episodes.record_policy import RecordPolicy
 from pnoise_cli.errors import UsageError
 from pnoise_cli.population.member import MemberTrainer
-from pnoise_cli.training.resume import ResumePlan, plan_resume, reopen
+from pnoise_cli.training.resume import ResumePlan, plan_resume, reopen, restored
 from storage.db import Database
 from storage.run_store import RunStore
 
@@ -49,17 +48,7 @@ def restored_member(db: Database, plan: ResumePlan, position: int) -> MemberTrai
         record=RecordPolicy(**state["record"]),
         record_frames=bool(state["record_frames"]),
     )
-    try:
-        member.restore_state(state)
-    except Exception as exc:
-        with contextlib.suppress(Exception):
-            member.envs.close()
-            member.eval_env.close()
-        raise UsageError(
-            f"cannot restore run {plan.run.id} from {plan.checkpoint.path}: {type(exc).__name__}: {exc}"
-        ) from exc
-    state.clear()  # restored: a GB replay need not stay in memory twice
-    return member
+    return restored(member, plan)
 
 
 def population_entry(population: dict[str, Any]) -> dict[str, Any]:

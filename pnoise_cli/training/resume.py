@@ -19,7 +19,7 @@ import zipfile
 from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from pnoise_cli.checkpoint import (
     RESUME_PREFIX,
@@ -148,8 +148,18 @@ def resumed_trainer(db: Database, plan: ResumePlan, *, show_progress: bool) -> T
         # The epoch reopen_run gives the run: this store writes nothing before it succeeded.
         store=RunStore(db, plan.run.id, epoch=plan.run.epoch + 1),
     )
+    return restored(trainer, plan)
+
+
+T = TypeVar("T", bound=Trainer)
+
+
+def restored(trainer: T, plan: ResumePlan) -> T:
+    """``trainer``, freshly built from the run's stored config (a single run's, or a population
+    member's), put in the checkpoint's state; a state that does not fit is one line, and the
+    trainer's envs are closed."""
     try:
-        trainer.restore_state(state)
+        trainer.restore_state(plan.state)
     except Exception as exc:
         with contextlib.suppress(Exception):
             trainer.envs.close()
@@ -157,7 +167,7 @@ def resumed_trainer(db: Database, plan: ResumePlan, *, show_progress: bool) -> T
         raise UsageError(
             f"cannot restore run {plan.run.id} from {plan.checkpoint.path}: {type(exc).__name__}: {exc}"
         ) from exc
-    state.clear()  # restored: a GB replay need not stay in memory twice
+    plan.state.clear()  # restored: a GB replay need not stay in memory twice
     return trainer
 
 
