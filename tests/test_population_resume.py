@@ -51,8 +51,9 @@ def age_claims(db: Path) -> None:
             claim.heartbeat -= timedelta(hours=2)
 
 
-def episodes_by_hash(db: Path) -> dict[str, list[tuple[Any, ...]]]:
-    runs = query(db, "SELECT id, config_hash FROM runs")
+def episodes_by_hash(db: Path, where: str = "") -> dict[str, list[tuple[Any, ...]]]:
+    """Each run's training episodes by its config hash (``where``: an SQL condition on the runs)."""
+    runs = query(db, f"SELECT id, config_hash FROM runs {'WHERE ' + where if where else ''}")
     return {
         config_hash: query(
             db,
@@ -303,15 +304,7 @@ CHAIN_SWEEP = [
 
 def finished_episodes(db: Path) -> dict[str, list[tuple[Any, ...]]]:
     """``episodes_by_hash`` of the finished runs only (a cell started over has a failed run too)."""
-    runs = query(db, "SELECT id, config_hash FROM runs WHERE status = 'finished'")
-    return {
-        config_hash: query(
-            db,
-            f"SELECT {EPISODE_COLUMNS} FROM episodes WHERE run_id = {run_id} AND evaluation_id IS NULL"
-            ' ORDER BY phase, "index"',
-        )
-        for run_id, config_hash in runs
-    }
+    return episodes_by_hash(db, "status = 'finished'")
 
 
 def kill_a_population_sweep(db: Path, args: list[str], at_step: int) -> dict[int, int]:
