@@ -100,29 +100,9 @@ def kill_and_resume_a_population_sweep(killed: Path) -> dict[int, int]:
     """The DDPG sweep as one population of 2 in a child process group, SIGKILLed once both
     members are past their second resume checkpoint, then each member resumed as a single run.
     Returns each run's newest resume step at the kill."""
-    child = subprocess.Popen(
-        [sys.executable, "-m", "pnoise_cli", "sweep", *DDPG_SWEEP, "--population", "2", "--db", str(killed)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        cwd=ROOT,
-        start_new_session=True,  # the sweep and its worker processes: one group, killed as one
-    )
-    try:
-        # Both members past their second resume checkpoint (700 and 1400 env steps), then a kill
-        # of every process of the sweep at once, as a machine that dies.
-        both = "SELECT count(DISTINCT run_id) FROM checkpoints WHERE kind = 'resume' AND step >= 1400"
-        wait_for(lambda: query(killed, both)[0][0] == 2, 300, "no resume checkpoints", poll=0.02)
-        os.killpg(child.pid, signal.SIGKILL)
-        child.communicate(timeout=30)
-    finally:
-        if child.poll() is None:
-            os.killpg(child.pid, signal.SIGKILL)
-            child.communicate()
-    assert child.returncode == -signal.SIGKILL, "the sweep ended before the kill: give it a longer budget"
-    assert query(killed, "SELECT DISTINCT status FROM runs") == [("running",)]
-    steps = dict(
-        query(killed, "SELECT run_id, max(step) FROM checkpoints WHERE kind = 'resume' GROUP BY run_id")
-    )
+    # Both members past their second resume checkpoint (700 and 1400 env steps), then a kill of
+    # every process of the sweep at once, as a machine that dies.
+    steps = kill_a_population_sweep(killed, DDPG_SWEEP, 1400, size=2)
     made_by = query(killed, "SELECT DISTINCT code_version FROM runs")[0][0]
     forced = ["--force"] if made_by != code_version() else []
     age_claims(killed)
@@ -307,11 +287,12 @@ def finished_episodes(db: Path) -> dict[str, list[tuple[Any, ...]]]:
     return episodes_by_hash(db, "status = 'finished'")
 
 
-def kill_a_population_sweep(db: Path, args: list[str], at_step: int) -> dict[int, int]:
-    """``pnoise sweep args --population 3`` SIGKILLed, every process of it at once, once each of
-    its 3 members has a resume checkpoint at ``at_step`` or later; each run's newest resume step."""
+def kill_a_population_sweep(db: Path, args: list[str], at_step: int, size: int = 3) -> dict[int, int]:
+    """``pnoise sweep args --population size`` SIGKILLed, every process of it at once (one process
+    group), once each of its ``size`` members has a resume checkpoint at ``at_step`` or later; each
+    run's newest resume step."""
     child = subprocess.Popen(
-        [sys.executable, "-m", "pnoise_cli", "sweep", *args, "--population", "3", "--db", str(db)],
+        [sys.executable, "-m", "pnoise_cli", "sweep", *args, "--population", str(size), "--db", str(db)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         cwd=ROOT,
@@ -319,7 +300,7 @@ def kill_a_population_sweep(db: Path, args: list[str], at_step: int) -> dict[int
     )
     try:
         every = f"SELECT count(DISTINCT run_id) FROM checkpoints WHERE kind = 'resume' AND step >= {at_step}"
-        wait_for(lambda: query(db, every)[0][0] == 3, 300, "no resume checkpoints", poll=0.02)
+        wait_for(lambda: query(db, every)[0][0] == size, 300, "no resume checkpoints", poll=0.02)
         os.killpg(child.pid, signal.SIGKILL)
         child.communicate(timeout=30)
     finally:
