@@ -25,7 +25,10 @@ Variants of a ``dqn`` chain run (``VARIANTS``), everything else the registry's c
   timeterm together;
 - deepq.learn's schedule defaults, where the thesis states other values: ``eps002`` (final eps
   0.02 instead of 0.1) and ``deepqsched`` (final eps 0.02, the first gradient step after 1000
-  env steps instead of 5 episodes, the target copied every 500 steps instead of 100).
+  env steps instead of 5 episodes, the target copied every 500 steps instead of 100);
+  ``deepqhyper`` (gamma 1.0, a buffer of 50 000 and learning rate 5e-4, deepq.learn's defaults,
+  instead of the thesis' 0.999, 100 000 and 1e-3); and ``deepq``: every one of these at once
+  (reference, deepqsched and deepqhyper).
 
 ``train --explorer param`` runs a variant with parameter noise instead (tag cause-VARIANT-param),
 to check that the thesis' other rows still behave under it.
@@ -137,6 +140,13 @@ DEEPQ_SCHEDULE = (
     ("agent.learning_starts_steps", 1000),
     ("agent.target_update_interval", 500),
 )
+# deepq.learn's remaining defaults at 8822518 where the thesis (5.1.1) states other values:
+# gamma=1.0 (thesis 0.999), buffer_size=50000 (thesis 100 000), lr=5e-4 (thesis 1e-3).
+DEEPQ_HYPER = (
+    ("agent.gamma", 1.0),
+    ("agent.buffer_size", 50_000),
+    ("agent.learning_rate", 5e-4),
+)
 VARIANTS = {
     "torch": Variant(),
     "tf": Variant(init="tf"),
@@ -151,6 +161,15 @@ VARIANTS = {
     # Everything of baselines' deepq at 8822518 that differs from our chain DQN, at once.
     "reference": Variant(
         init="tf", agent_overrides=(HUBER, TIME_LIMIT_TERMINAL), double_q=True, clip_norm=10.0
+    ),
+    "deepqhyper": Variant(agent_overrides=DEEPQ_HYPER),
+    # A run with every default of deepq.learn and build_train at 8822518: reference, deepqsched
+    # and deepqhyper together (eps still annealed per episode; stepeps is the per-step one).
+    "deepq": Variant(
+        init="tf",
+        agent_overrides=(HUBER, TIME_LIMIT_TERMINAL, *DEEPQ_SCHEDULE, *DEEPQ_HYPER),
+        double_q=True,
+        clip_norm=10.0,
     ),
 }
 EXPLORERS = ("eps-greedy", "param")
