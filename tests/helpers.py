@@ -5,7 +5,10 @@ and resume tests)."""
 
 from __future__ import annotations
 
+import os
+import signal
 import sqlite3
+import subprocess
 import time
 from collections.abc import Callable, Mapping
 from itertools import count
@@ -91,3 +94,19 @@ def wait_for(condition: Callable[[], bool], timeout: float, what: str, poll: flo
             pass
         time.sleep(poll)
     raise AssertionError(f"{what} within {timeout} s")
+
+
+def sigkill_group_once(
+    child: subprocess.Popen, condition: Callable[[], bool], timeout: float, what: str
+) -> None:
+    """SIGKILL ``child``'s whole process group (started with ``start_new_session``) once
+    ``condition`` holds (``wait_for``), and reap it; the group is killed on any failure too, so
+    no sweep outlives its test."""
+    try:
+        wait_for(condition, timeout, what, poll=0.02)
+        os.killpg(child.pid, signal.SIGKILL)
+        child.communicate(timeout=30)
+    finally:
+        if child.poll() is None:
+            os.killpg(child.pid, signal.SIGKILL)
+            child.communicate()

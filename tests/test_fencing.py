@@ -33,7 +33,7 @@ from storage.owner import Liveness, liveness, this_process
 from storage.reap import cutoff_before, stale_runs
 from storage.run_store import RunStore, RunTakenOver
 from tests.helpers import read_only_query as query
-from tests.helpers import wait_for
+from tests.helpers import sigkill_group_once, wait_for
 from tests.test_resume_kill import ROOT, Beside, episodes, pnoise
 from tests.test_storage import episode, run_fields
 
@@ -238,14 +238,7 @@ def kill_sweep_while_it_trains(db: Path) -> None:
     """SIGKILL a sweep and its worker (one process group) once its cell's run has a resume
     checkpoint: its claim stays active, heartbeating no more, its worker PID gone."""
     child = sweep_child(db)
-    try:
-        wait_for(lambda: query(db, RESUME_ROWS)[0][0] >= 1, 180, "no resume checkpoint", poll=0.02)
-        os.killpg(child.pid, signal.SIGKILL)
-        child.communicate(timeout=30)
-    finally:
-        if child.poll() is None:
-            os.killpg(child.pid, signal.SIGKILL)
-            child.communicate()
+    sigkill_group_once(child, lambda: query(db, RESUME_ROWS)[0][0] >= 1, 180, "no resume checkpoint")
     # The worker is the group's other process; wait until it is gone too.
     wait_for(lambda: not _group_alive(child.pid), 30, "the worker gone")
     assert query(db, "SELECT state FROM claims") == [("active",)]

@@ -26,7 +26,7 @@ from pnoise_cli.training.provenance import code_version
 from pnoise_cli.training.resume import start_resumed
 from storage.db import open_database
 from tests.helpers import read_only_query as query
-from tests.helpers import wait_for
+from tests.helpers import sigkill_group_once
 from tests.test_resume_kill import EPISODE_COLUMNS, OUTCOME_COLUMNS, Beside, age_heartbeat, pnoise
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -298,15 +298,8 @@ def kill_a_population_sweep(db: Path, args: list[str], at_step: int, size: int =
         cwd=ROOT,
         start_new_session=True,
     )
-    try:
-        every = f"SELECT count(DISTINCT run_id) FROM checkpoints WHERE kind = 'resume' AND step >= {at_step}"
-        wait_for(lambda: query(db, every)[0][0] == size, 300, "no resume checkpoints", poll=0.02)
-        os.killpg(child.pid, signal.SIGKILL)
-        child.communicate(timeout=30)
-    finally:
-        if child.poll() is None:
-            os.killpg(child.pid, signal.SIGKILL)
-            child.communicate()
+    every = f"SELECT count(DISTINCT run_id) FROM checkpoints WHERE kind = 'resume' AND step >= {at_step}"
+    sigkill_group_once(child, lambda: query(db, every)[0][0] == size, 300, "no resume checkpoints")
     assert child.returncode == -signal.SIGKILL, "the sweep ended before the kill: give it a longer budget"
     assert query(db, "SELECT DISTINCT status FROM runs") == [("running",)]
     return dict(query(db, "SELECT run_id, max(step) FROM checkpoints WHERE kind = 'resume' GROUP BY run_id"))
