@@ -53,8 +53,17 @@ STEPS = Experiment(
 )
 
 
-def rate(agent: str, family: str, env_id: str, steps_per_second: float, where: str | None = None) -> Rate:
-    return Rate(agent, family, env_id, "none", where or host(), steps_per_second, "2026-01-01", 100)
+def rate(
+    agent: str,
+    family: str,
+    env_id: str,
+    steps_per_second: float,
+    where: str | None = None,
+    population: int = 1,
+) -> Rate:
+    return Rate(
+        agent, family, env_id, "none", where or host(), steps_per_second, "2026-01-01", 100, population
+    )
 
 
 def invoke(*args: str):
@@ -126,7 +135,14 @@ def test_the_cache_keeps_one_rate_per_agent_family_and_host(cache: Path) -> None
 
 def test_experiments_lists_every_experiment_with_whole_values_off_a_terminal(cache: Path) -> None:
     groups = rate_groups(EXPERIMENTS.values())
-    save_rates([rate(agent, family, cell.env_id, 100.0) for (agent, family), (_, cell) in groups.items()])
+    # The chain's and MuJoCo's rates are of populations, of the size reproduce trains them in.
+    assert ("dqn", "chain", 16) in groups and ("ddpg", "dense", 4) in groups and ("her", "fetch", 1) in groups
+    save_rates(
+        [
+            rate(agent, family, cell.env_id, 100.0, population=k)
+            for (agent, family, k), (_, cell) in groups.items()
+        ]
+    )
     result = invoke("experiments")
     assert result.exit_code == 0, result.output
     assert "measuring" not in result.stderr  # every rate was cached
@@ -144,7 +160,9 @@ def test_experiments_lists_every_experiment_with_whole_values_off_a_terminal(cac
     assert list(rows) == list(EXPERIMENTS)
     chain = EXPERIMENTS["chain-5.2"]
     assert rows["chain-5.2"][2:6] == [chain.title, str(len(chain.claims)), "873", "2,000 episodes"]
-    assert rows["chain-5.2"][6].startswith("at most ~")
+    assert rows["chain-5.2"][6].startswith("at most ~") and rows["chain-5.2"][6].endswith(
+        ", populations of 16)"
+    )
     assert rows["atari-5.2"][2].endswith("(needs a GPU)")
     assert any(line.startswith("estimates: estimated from a short measured training rate") for line in lines)
 
@@ -154,8 +172,65 @@ def test_experiments_lists_every_experiment_with_whole_values_off_a_terminal(cac
     steps = sum(3 * 2000 * (n + 9) for n in range(4, 101)) * 3
     assert record["estimate"]["env_steps"] == steps
     assert record["estimate"]["seconds"] == pytest.approx(steps / 100.0 / 4)
+    assert [(r["agent"], r["population"]) for r in document["rates"]] == [
+        ("dqn", 16),
+        ("bootstrapped-dqn", 16),
+    ]
     markdown = invoke("experiments", "chain-5.2", "--format", "markdown").stdout
     assert markdown.splitlines()[0].startswith("| id | figure | title |")
+
+
+def test_in_populations_a_cell_counts_at_its_population_rate_and_one_that_cannot_at_its_own() -> None:
+    single, together = (
+        rate("ddpg", "dense", "HalfCheetah-v5", 100.0),
+        rate("ddpg", "dense", "HalfCheetah-v5", 300.0),
+    )
+    together = Rate(**{**together.__dict__, "population": 4})
+    # 4 cells x 3 seeds x 1000 steps: at the population's 300 steps/s of all its members.
+    found = estimate(STEPS, [single, together], population=4, jobs=2)
+    assert found.seconds == pytest.approx(12_000 / 300.0 / 2) and found.population == 4
+    assert found.describe() == "~20 s (12k env steps, 2 jobs, populations of 4)"
+    assert estimate(STEPS, [single, together], population=1).seconds == pytest.approx(12_000 / 100.0)
+    assert estimate(STEPS, [single, together]).seconds == pytest.approx(12_000 / 100.0)  # STEPS' own: 1
+    # Without the population's rate there is no estimate, and it says which is missing.
+    missing = estimate(STEPS, [single], population=4)
+    assert missing.seconds is None
+    assert "no rate for ddpg on dense as a population of 4 (not measured)" in missing.describe()
+    # HER on Fetch cannot train as a population: at --population 4 its cells count as single runs.
+    fetch = EXPERIMENTS["fetch-reach-5.17"]
+    rates = [rate("ddpg", "fetch", "FetchReach-v4", 50.0), rate("her", "fetch", "FetchReach-v4", 50.0)]
+    found = estimate(fetch, rates, population=4)
+    assert found.seconds == pytest.approx(12 * 500_000 / 50.0) and found.population == 1
+
+
+def test_a_cached_rate_from_before_populations_is_a_single_runs_rate(cache: Path) -> None:
+    rates_path().parent.mkdir(parents=True)
+    old = rate("dqn", "chain", "Chain-v0", 10.0).__dict__
+    del old["population"]
+    rates_path().write_text(json.dumps({"rates": [old]}))
+    (loaded,) = load_rates()
+    assert loaded.population == 1
+    save_rates([rate("dqn", "chain", "Chain-v0", 40.0, population=2)])  # another key: both kept
+    assert sorted((r.population, r.steps_per_second) for r in load_rates()) == [(1, 10.0), (2, 40.0)]
+
+
+def test_a_population_rate_is_measured_by_training_one_and_sums_its_members(
+    monkeypatch: pytest.MonkeyPatch, cache: Path
+) -> None:
+    monkeypatch.setitem(EXPERIMENTS, CHAIN.id, CHAIN)
+    result = invoke("experiments", CHAIN.id, "--population", "2", "--format", "json")
+    assert result.exit_code == 0, result.output
+    assert result.stderr.startswith("measuring the training rate of dqn on chain as a population of 2")
+    (measured,) = load_rates()
+    assert (measured.agent, measured.population) == ("dqn", 2)
+    assert measured.steps == 2 * 450  # both members' steps after learning has started
+    record = json.loads(result.stdout)["experiments"][0]
+    assert record["estimate"]["seconds"] == pytest.approx(1080 / measured.steps_per_second)
+    assert record["estimate"]["text"].endswith(", populations of 2)")
+    again = invoke("experiments", CHAIN.id, "--population", "2")
+    assert again.exit_code == 0 and "measuring" not in again.stderr
+    bad = invoke("experiments", CHAIN.id, "--population", "0")
+    assert bad.exit_code == 2 and bad.stderr.strip() == "error: --population must be >= 1, got 0"
 
 
 def test_without_a_cached_rate_it_measures_one_by_training_and_caches_it(

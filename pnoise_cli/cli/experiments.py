@@ -21,7 +21,7 @@ from pnoise_cli.errors import UsageError, unknown_name
 if TYPE_CHECKING:
     from rich.table import Table
 
-    from pnoise_cli.experiments.estimate import Estimate, Rate
+    from pnoise_cli.experiments.estimate import Estimate, GroupKey, Rate
     from pnoise_cli.experiments.spec import Experiment
 
 COLUMNS = ("id", "figure", "title", "claims", "runs", "budget (scale 1)", "estimate (this machine)")
@@ -37,7 +37,15 @@ def experiments(
     format_: Annotated[
         OutputFormat, choice_option(OutputFormat, "--format", help="table, csv, json or markdown.")
     ] = OutputFormat.table,
-    jobs: Annotated[int, typer.Option(help="Estimate for J runs in parallel.")] = 1,
+    jobs: Annotated[int, typer.Option(help="Estimate for J runs (or populations) in parallel.")] = 1,
+    population: Annotated[
+        int | None,
+        typer.Option(
+            help="Estimate for populations of K cells (default: each experiment's, as pnoise reproduce"
+            " trains it; 1: single runs).",
+            show_default=False,
+        ),
+    ] = None,
     measure: Annotated[
         bool,
         typer.Option(
@@ -47,15 +55,18 @@ def experiments(
 ) -> None:
     """The thesis' experiments: figure, claims, grid size (runs at the experiment's seeds), budget
     at scale 1, and an estimate of the time on this machine from a short measured training rate
-    (cached; measured on first use, again with --measure)."""
-    from pnoise_cli.experiments.estimate import estimate
+    (of single runs, and of populations of the size pnoise reproduce trains; cached; measured on
+    first use, again with --measure)."""
+    from pnoise_cli.experiments.estimate import estimate, rate_key
 
     if jobs < 1:
         raise UsageError(f"--jobs must be >= 1, got {jobs}")
+    if population is not None and population < 1:
+        raise UsageError(f"--population must be >= 1, got {population}")
     chosen = chosen_experiments(experiment_ids or [])
-    rates, failed = current_rates(chosen, again=measure)
-    estimates = [estimate(e, rates, jobs=jobs, failed=failed) for e in chosen]
-    used = list({(r.agent, r.family): r for found in estimates for r in found.rates}.values())
+    rates, failed = current_rates(chosen, again=measure, population=population)
+    estimates = [estimate(e, rates, jobs=jobs, failed=failed, population=population) for e in chosen]
+    used = list({rate_key(r): r for found in estimates for r in found.rates}.values())
     if format_ is OutputFormat.json:
         print(render_json(chosen, estimates, used, jobs))
     elif format_ is OutputFormat.csv:
@@ -78,27 +89,36 @@ def chosen_experiments(ids: Sequence[str]) -> list[Experiment]:
 
 
 def current_rates(
-    chosen: Sequence[Experiment], again: bool = False
-) -> tuple[list[Rate], dict[tuple[str, str], str]]:
+    chosen: Sequence[Experiment], again: bool = False, population: int | None = None
+) -> tuple[list[Rate], dict[GroupKey, str]]:
     """This host's cached rates, with those ``chosen`` needs and lacks (every one, ``again``)
-    measured first and cached; the groups whose measuring failed, with why."""
+    measured first and cached, at ``population`` (None: each experiment's own size); the groups
+    whose measuring failed, with why."""
     from pnoise_cli.experiments import estimate as est
 
     rates = est.load_rates()
-    todo = est.rate_groups(chosen) if again else est.missing_groups(chosen, rates)
+    todo = (
+        est.rate_groups(chosen, population)
+        if again
+        else est.missing_groups(chosen, rates, population=population)
+    )
     if not todo:
         return rates, {}
-    names = ", ".join(f"{agent} on {family}" for agent, family in todo)
+    names = ", ".join(
+        f"{agent} on {family}" + (f" as a population of {size}" if size > 1 else "")
+        for agent, family, size in todo
+    )
     print_note(
         f"measuring the training rate of {names}: a short run each (a few seconds),"
         f" cached in {est.rates_path()}"
     )
     measured, failed = est.measure_all(todo)
-    for (agent, family), why in failed.items():
-        print_note(f"could not measure {agent} on {family}: {why}")
+    for (agent, family, size), why in failed.items():
+        together = f" as a population of {size}" if size > 1 else ""
+        print_note(f"could not measure {agent} on {family}{together}: {why}")
     est.save_rates(measured)
-    fresh = {(r.agent, r.family, r.host) for r in measured}
-    return [r for r in rates if (r.agent, r.family, r.host) not in fresh] + measured, failed
+    fresh = {est.rate_key(r) for r in measured}
+    return [r for r in rates if est.rate_key(r) not in fresh] + measured, failed
 
 
 def row_cells(experiment: Experiment, found: Estimate) -> list[str]:

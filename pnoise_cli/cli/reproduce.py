@@ -176,7 +176,7 @@ def print_plan(
     stdout.print(sweep_line(configs, todo, busy), highlight=False, soft_wrap=True)
     if population != 1:
         chunks = populations(todo, population)  # refuses what cannot train as a population
-        say(f"populations: {len(chunks)}, of up to {population} cells each (not counted in the estimate)")
+        say(f"populations: {len(chunks)}, of up to {population} cells each")
     # ``configs`` is the grid cell by cell, ``seeds`` configs each (``Experiment.configs``): count
     # each cell's unfinished runs from it rather than building every config again.
     pending = {config.config_hash() for config in todo}
@@ -190,7 +190,8 @@ def print_plan(
         return left_of[cell_key(cell)]
 
     scope = "" if len(todo) == len(configs) else f" for the {len(todo)} runs not finished"
-    say(f"estimate on this machine{scope}: {estimate_line(experiment, scale, seeds, jobs, runs_to_train)}")
+    found = estimate_line(experiment, scale, seeds, jobs, runs_to_train, population)
+    say(f"estimate on this machine{scope}: {found}")
     say("the same runs as plain sweeps:")
     for command in sweep_commands(experiment, scale, seeds, tag, population):
         say(f"  {command}")
@@ -202,13 +203,27 @@ def cell_key(cell: Cell) -> tuple[str, str, str, tuple[tuple[str, object], ...]]
 
 
 def estimate_line(
-    experiment: Experiment, scale: float, seeds: int, jobs: int, runs_of: Callable[[Cell], int]
+    experiment: Experiment,
+    scale: float,
+    seeds: int,
+    jobs: int,
+    runs_of: Callable[[Cell], int],
+    population: int,
 ) -> str:
-    """The estimate of ``runs_of`` each cell's runs, from this host's cached rates, measuring the
-    missing ones first."""
+    """The estimate of ``runs_of`` each cell's runs in populations of ``population``, from this
+    host's cached rates, measuring the missing ones first."""
     from pnoise_cli.cli.experiments import current_rates
     from pnoise_cli.experiments.estimate import NOT_COUNTED, estimate
 
-    rates, failed = current_rates([experiment])
-    found = estimate(experiment, rates, scale=scale, seeds=seeds, jobs=jobs, failed=failed, runs_of=runs_of)
+    rates, failed = current_rates([experiment], population=population)
+    found = estimate(
+        experiment,
+        rates,
+        scale=scale,
+        seeds=seeds,
+        jobs=jobs,
+        failed=failed,
+        runs_of=runs_of,
+        population=population,
+    )
     return f"{found.describe()}; {NOT_COUNTED}"
