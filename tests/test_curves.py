@@ -326,14 +326,23 @@ def test_report_pool_option_says_it_pools(database: Database, tmp_path: Path) ->
 
 
 def chain_row(
-    n: int, cap: int, *, setting_hash: str | None, solved: int = 3, from_start: int = 0, **fields: Any
+    n: int,
+    cap: int,
+    *,
+    setting_hash: str | None,
+    solved: int = 3,
+    from_start: int = 0,
+    runs: int = 3,
+    explorer: str = "param",
+    **fields: Any,
 ) -> CompareRow:
-    """A compare row of dqn / param on the chain of length ``n`` (3 runs, ``solved`` of them)."""
+    """A compare row of dqn / ``explorer`` on the chain of length ``n`` (``runs`` runs, ``solved``
+    of them)."""
     return CompareRow(
         env_family="chain", env_id="Chain-v0", env_kwargs={"n": n}, env_key=f"Chain-v0(n={n})",
-        agent="dqn", explorer="param", runs=3, final_return=summarize([1.0]), solved_runs=solved,
-        median_episodes_to_solve=min(cap, 100 + 10 * n), unsolved_at_cap=3 - solved, cap=cap,
-        median_solved_train_episodes=None, group=(("agent", "dqn"), ("explorer", "param")),
+        agent="dqn", explorer=explorer, runs=runs, final_return=summarize([1.0]), solved_runs=solved,
+        median_episodes_to_solve=min(cap, 100 + 10 * n), unsolved_at_cap=runs - solved, cap=cap,
+        median_solved_train_episodes=None, group=(("agent", "dqn"), ("explorer", explorer)),
         solved_from_start=from_start, setting_hash=setting_hash, **fields,
     )  # fmt: skip
 
@@ -344,24 +353,61 @@ def markers(ax: Any, marker: str) -> list[Any]:
 
 def test_the_chain_figure_marks_seeds_solved_from_the_start() -> None:
     """A seed solved at its first evaluation window (the initial network already optimal) is
-    "solved at 100" in the median; the figure marks the cell with its own marker and count."""
-    rows = [chain_row(10, 2000, setting_hash="a", from_start=2), chain_row(20, 2000, setting_hash="b")]
+    "solved at 100" in the median; the figure marks the cell with one triangle per such seed,
+    stacked (a written count per length ran into its neighbours' on 97 lengths), and writes the
+    count only beside a cell of more than STACKED_SEEDS."""
+    many = chain_row(30, 2000, setting_hash="c", from_start=7, runs=10)
+    rows = [chain_row(10, 2000, setting_hash="a", from_start=2), chain_row(20, 2000, setting_hash="b"), many]
     fig = figures.chain_figure(rows)
     assert fig is not None
     (ax,) = fig.axes
-    (marker,) = markers(ax, "v")
-    assert list(marker.get_xdata()) == [10] and marker.get_color() == figures.FROM_START_COLOUR
-    assert [t.get_text() for t in ax.texts] == ["2/3"]
-    assert len(markers(ax, "o")) == 2  # both medians still drawn
+    two, seven = markers(ax, "v")
+    assert list(two.get_xdata()) == [10, 10] and two.get_color() == figures.FROM_START_COLOUR
+    assert len(set(two.get_ydata())) == 2  # stacked, not drawn over each other
+    assert list(seven.get_xdata()) == [30] * figures.STACKED_SEEDS
+    assert [t.get_text() for t in ax.texts] == ["7/10"]
+    assert len(markers(ax, "o")) == 3  # every median still drawn
     legend = [t.get_text() for t in fig.legends[0].get_texts()]
-    assert "seeds solved at their first evaluation window (count beside)" in legend
+    assert figures.FROM_START_LABEL in legend
     figures.plt.close(fig)
     plain = figures.chain_figure([chain_row(10, 2000, setting_hash="a")])
     assert plain is not None and not markers(plain.axes[0], "v")
-    assert "seeds solved at their first evaluation window (count beside)" not in [
-        t.get_text() for t in plain.legends[0].get_texts()
-    ]
+    assert figures.FROM_START_LABEL not in [t.get_text() for t in plain.legends[0].get_texts()]
     figures.plt.close(plain)
+
+
+def test_chain_panels_go_setting_by_setting_under_titles_that_fit() -> None:
+    """Two groups at two settings: the panels are the first setting's groups, then the second's
+    (a row of the figure per setting, as an experiment's two --scale runs), each titled with its
+    group over its settings, wrapped at TITLE_CHARS so it does not run into the next panel."""
+    settings = {"a": (100, 5), "b": (2000, 100)}
+    configs = {
+        f"{h}{n}": {
+            "env": {"id": "Chain-v0", "kwargs": {"n": n}},
+            "protocol": {"episodes": e, "solve_window": w},
+        }
+        for h, (e, w) in settings.items()
+        for n in (10, 20)
+    }
+    rows = [
+        chain_row(n, settings[h][0], setting_hash=f"{h}{n}", explorer=explorer)
+        for explorer in ("eps-greedy", "param")
+        for h in ("b", "a")
+        for n in (10, 20)
+    ]  # fmt: skip
+    panels = list(figures.chain_panels(rows, configs))
+    assert panels == [
+        "dqn / eps-greedy (protocol.episodes=2000, protocol.solve_window=100)",
+        "dqn / param (protocol.episodes=2000, protocol.solve_window=100)",
+        "dqn / eps-greedy (protocol.episodes=100, protocol.solve_window=5)",
+        "dqn / param (protocol.episodes=100, protocol.solve_window=5)",
+    ]
+    fig = figures.chain_figure(rows, configs)
+    assert fig is not None
+    titles = [ax.get_title() for ax in fig.axes]
+    assert titles[0] == "dqn / eps-greedy\n(protocol.episodes=2000,\nprotocol.solve_window=100)"
+    assert all(len(line) <= figures.TITLE_CHARS for title in titles for line in title.split("\n"))
+    figures.plt.close(fig)
 
 
 def test_the_chain_figure_draws_settings_apart_each_under_its_own_cap() -> None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import io
 import math
+import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -74,6 +75,19 @@ CARRIED_LABEL = "of them solved and carried forward (dotted)"
 GROUP_LABEL = "runs of the curve, some without a value here (dashed)"
 #: The config key a chain figure's x axis is: never a reason to draw a chain's cells apart.
 CHAIN_LENGTH_KEY = "env.kwargs.n"
+#: Characters of a panel title's line at axes.titlesize 9 on a PANEL_SIZE panel: a longer title
+#: (a group and its differing settings) is wrapped, so it does not run into its neighbours'.
+TITLE_CHARS = 40
+#: Seeds solved from the start are drawn as one triangle each, stacked at the panel's foot, up to
+#: this many; a cell with more gets its count written beside them instead.
+STACKED_SEEDS = 5
+#: Axes fraction between two stacked triangles (a triangle of markersize 4 on a 1.85-inch axes).
+STACK_STEP = 0.035
+#: Inches a panel title's line takes at axes.titlesize 9.
+TITLE_LINE_HEIGHT = 0.16
+FROM_START_LABEL = (
+    f"seeds solved at their first evaluation window (one each; over {STACKED_SEEDS}: count beside)"
+)
 
 
 def colours(labels: Sequence[str]) -> dict[str, Any]:
@@ -84,18 +98,21 @@ def colours(labels: Sequence[str]) -> dict[str, Any]:
 
 
 def _layout(
-    count: int, columns: int, legend_labels: Sequence[str], cell_height: float
+    count: int, columns: int, legend_labels: Sequence[str], cell_height: float, title_lines: int = 1
 ) -> tuple[Figure, GridSpec, int]:
     """A figure for ``count`` cells of ``cell_height`` inches of axes, ``columns`` per row, with
     room for a suptitle on top and a legend of ``legend_labels`` below; its grid and columns.
     Margins are fixed in inches rather than found by tight_layout, which measures every tick label
-    and took most of a report's time."""
+    and took most of a report's time. Panel titles of ``title_lines`` lines get that much more room
+    above each row."""
     cols = min(columns, count)
     rows = math.ceil(count / cols)
     width = PANEL_SIZE[0] * cols
     legend_rows = _legend_layout(legend_labels, width)[1]
-    top, bottom = 0.8, 0.5 + (0.22 * legend_rows + 0.3 if legend_rows else 0.0)
-    height = (cell_height + 0.85) * rows + top + bottom - 0.5
+    title = TITLE_LINE_HEIGHT * (title_lines - 1)
+    top, bottom = 0.8 + title, 0.5 + (0.22 * legend_rows + 0.3 if legend_rows else 0.0)
+    gap = 0.85 + title
+    height = (cell_height + gap) * rows + top + bottom - 0.5
     fig = plt.figure(figsize=(width, height))
     grid = fig.add_gridspec(
         rows,
@@ -105,16 +122,16 @@ def _layout(
         top=1 - top / height,
         bottom=bottom / height,
         wspace=0.85 / (PANEL_SIZE[0] - 0.85),
-        hspace=0.85 / cell_height,
+        hspace=gap / cell_height,
     )
     return fig, grid, cols
 
 
 def _grid(
-    count: int, columns: int = MAX_COLUMNS, legend_labels: Sequence[str] = ()
+    count: int, columns: int = MAX_COLUMNS, legend_labels: Sequence[str] = (), title_lines: int = 1
 ) -> tuple[Figure, list[Any]]:
     """A figure of ``count`` panels (see _layout)."""
-    fig, grid, cols = _layout(count, columns, legend_labels, PANEL_SIZE[1] - 0.85)
+    fig, grid, cols = _layout(count, columns, legend_labels, PANEL_SIZE[1] - 0.85, title_lines)
     return fig, [fig.add_subplot(grid[k // cols, k % cols]) for k in range(count)]
 
 
@@ -335,11 +352,28 @@ def chain_panels(
     for row in chain:
         label = group_label(row.group_values) if row.group else f"{row.agent} / {row.explorer}"
         groups.setdefault(label, []).append(row)
-    panels: dict[str, list[CompareRow]] = {}
+    keyed: dict[tuple[str, str], list[CompareRow]] = {}
     for label, cells in groups.items():
         for row, text in zip(cells, _chain_settings(cells, configs), strict=True):
-            panels.setdefault(f"{label} ({text})" if text else label, []).append(row)
-    return panels
+            keyed.setdefault((text, label), []).append(row)
+    # Setting by setting, each its groups in order: with as many groups as columns, a row of the
+    # figure is one setting (e.g. one --scale of an experiment), as the thesis' figure is one.
+    texts = list(dict.fromkeys(text for text, _ in keyed))
+    labels = list(groups)
+    order = sorted(keyed, key=lambda key: (texts.index(key[0]), labels.index(key[1])))
+    return {(f"{label} ({text})" if text else label): keyed[(text, label)] for text, label in order}
+
+
+def panel_title(label: str, note: str = "") -> str:
+    """A chain panel's title: its group on the first line, its differing settings (the
+    parenthesis chain_panels adds) and ``note`` wrapped under it at TITLE_CHARS."""
+    group, paren, settings = label.partition(" (")
+    lines = [group]
+    if paren:
+        lines += textwrap.wrap("(" + settings, TITLE_CHARS, break_on_hyphens=False)
+    if note:
+        lines += textwrap.wrap(note, TITLE_CHARS)
+    return "\n".join(lines)
 
 
 def _chain_settings(
@@ -366,9 +400,7 @@ def _chain_handles(rows: Sequence[CompareRow], caps: bool) -> dict[str, Any]:
         ),
     }
     if any(row.solved_from_start for row in rows):
-        handles["seeds solved at their first evaluation window (count beside)"] = Line2D(
-            [], [], marker="v", linestyle="none", color=FROM_START_COLOUR
-        )
+        handles[FROM_START_LABEL] = Line2D([], [], marker="v", linestyle="none", color=FROM_START_COLOUR)
     if caps:
         handles["episode cap"] = Line2D([], [], color="grey", linestyle=":")
     return handles
@@ -392,13 +424,18 @@ def _chain_cell(ax: Any, cell: CompareRow) -> None:
         )
     if cell.solved_from_start:
         # At the panel's foot, below any median a cell can have (a median is at least the solve
-        # window), with the count to its right, so it crowds neither the medians nor the caps.
+        # window): one triangle per seed, stacked, so neighbouring lengths' counts do not run
+        # into each other as written counts did (97 lengths on one panel); more than
+        # STACKED_SEEDS seeds get their count written beside a stack of that many.
         foot = blended_transform_factory(ax.transData, ax.transAxes)
-        ax.plot(n, 0.02, marker="v", linestyle="none", markersize=6, color=FROM_START_COLOUR, transform=foot,
-                clip_on=False)  # fmt: skip
-        ax.annotate(f"{cell.solved_from_start}/{cell.runs}", (n, 0.02), xycoords=foot, xytext=(5, 0),
-                    textcoords="offset points", ha="left", va="center", fontsize=7,
-                    color=FROM_START_COLOUR)  # fmt: skip
+        stacked = min(cell.solved_from_start, STACKED_SEEDS)
+        heights = [0.02 + STACK_STEP * i for i in range(stacked)]
+        ax.plot([n] * stacked, heights, marker="v", linestyle="none", markersize=4, color=FROM_START_COLOUR,
+                transform=foot, clip_on=False)  # fmt: skip
+        if cell.solved_from_start > STACKED_SEEDS:
+            ax.annotate(f"{cell.solved_from_start}/{cell.runs}", (n, heights[-1]), xycoords=foot,
+                        xytext=(4, 0), textcoords="offset points", ha="left", va="center", fontsize=7,
+                        color=FROM_START_COLOUR)  # fmt: skip
 
 
 def _pooled_note(cells: Sequence[CompareRow]) -> str:
@@ -425,17 +462,19 @@ def chain_figure(
         return None
     chain = [row for cells in panels.values() for row in cells]
     handles = _chain_handles(chain, any(r.cap is not None for r in chain))
+    titles = [panel_title(label, _pooled_note(cells)) for label, cells in panels.items()]
     with plt.rc_context(STYLE):
-        fig, axes = _grid(len(panels), legend_labels=list(handles))
-        for ax, (label, cells) in zip(axes, panels.items(), strict=True):
+        fig, axes = _grid(
+            len(panels), legend_labels=list(handles), title_lines=max(t.count("\n") + 1 for t in titles)
+        )
+        for ax, title, cells in zip(axes, titles, panels.values(), strict=True):
             cells = sorted(cells, key=lambda r: r.env_kwargs["n"])
             for cell in cells:
                 _chain_cell(ax, cell)
             caps = sorted({c.cap for c in cells if c.cap is not None})
             for cap in caps:
                 ax.axhline(cap, color="grey", linestyle=":", linewidth=1)
-            note = _pooled_note(cells)
-            ax.set_title(f"{label}\n{note}" if note else label)
+            ax.set_title(title)
             lengths = sorted({c.env_kwargs["n"] for c in cells})
             if len(lengths) <= 8:
                 ax.set_xticks(lengths)  # the lengths run, not fractions of one (a single N: 9.6 .. 10.4)
