@@ -63,8 +63,8 @@ longer state k+1..N (pooled over N and seeds).
 
 ``summary`` prints, per variant and N, ``pnoise compare --format json``'s solved k/n and
 solved_from_start; each variant's solved runs pooled over N with a Clopper-Pearson 95 %
-interval and Fisher's exact test against the torch eps-greedy runs (those in the databases, else
-``--baseline``); then per run: solved, episodes to solve, solved from the start (its first
+interval and Fisher's exact test against the torch eps-greedy runs at the same N (those in the
+databases, else ``--baseline``); then per run: solved, episodes to solve, solved from the start (its first
 100 evaluations optimal), the first training episode (0-based) that reached s_N and its eps,
 and what the greedy policy was at the evaluation just before it: the furthest state reached
 so far (k) and whether it preferred right in every state 2..k and in every unseen state
@@ -520,21 +520,43 @@ def parse_count(text: str) -> tuple[int, int]:
     return int(solved), int(runs)
 
 
-def solved_test(counts: dict[tuple[str, str], list[int]], baseline: tuple[int, int]) -> None:
+#: (variant, explorer) -> N -> [solved, runs].
+Counts = dict[tuple[str, str], dict[int, list[int]]]
+
+
+def solved_test(counts: Counts, baseline: tuple[int, int] | None) -> None:
     """Each variant's solved runs, pooled over its N, with a Clopper-Pearson 95 % interval and
-    Fisher's exact test (two-sided) against the eps-greedy torch baseline at the same N."""
+    Fisher's exact test (two-sided) against the eps-greedy torch runs at the same N (pooled over
+    the variant's N; ``baseline`` where the databases have no torch run at one of them)."""
     from scipy.stats import binomtest, fisher_exact  # type: ignore[import-untyped]
 
-    base_solved, base_runs = baseline
-    print(f"\nSolved, pooled over N, against the torch eps-greedy baseline ({base_solved}/{base_runs}):\n")
-    print("| variant | solved | 95 % CI (Clopper-Pearson) | Fisher exact p (two-sided) vs baseline |")
-    print("|---|---:|---|---:|")
-    for (variant, explorer), (solved, runs) in sorted(counts.items(), key=lambda c: order(*c[0])):
+    torch_at = counts.get(("torch", "eps-greedy"), {})
+    print("\nSolved, pooled over N, against the torch eps-greedy runs at the same N:\n")
+    print(
+        "| variant | N | solved | 95 % CI (Clopper-Pearson) | torch at the same N"
+        " | Fisher exact p (two-sided) |"
+    )
+    print("|---|---|---:|---|---:|---:|")
+    for (variant, explorer), per_n in sorted(counts.items(), key=lambda c: order(*c[0])):
+        solved, runs = (sum(c[i] for c in per_n.values()) for i in (0, 1))
         low, high = binomtest(solved, runs).proportion_ci(0.95, method="exact")
-        table = [[solved, runs - solved], [base_solved, base_runs - base_solved]]
-        p = fisher_exact(table).pvalue if explorer == "eps-greedy" else float("nan")
+        if all(n in torch_at for n in per_n):
+            base: tuple[int, int] | None = (
+                sum(torch_at[n][0] for n in per_n),
+                sum(torch_at[n][1] for n in per_n),
+            )
+        else:
+            base = baseline
+        p = float("nan")
+        if base is not None and explorer == "eps-greedy":
+            p = fisher_exact([[solved, runs - solved], [base[0], base[1] - base[0]]]).pvalue
         shown = "-" if math.isnan(p) else f"{p:.2f}"
-        print(f"| {label(variant, explorer)} | {solved}/{runs} | [{low:.2f}, {high:.2f}] | {shown} |")
+        lengths = ", ".join(str(n) for n in sorted(per_n))
+        base_text = "-" if base is None else f"{base[0]}/{base[1]}"
+        print(
+            f"| {label(variant, explorer)} | {lengths} | {solved}/{runs} | [{low:.2f}, {high:.2f}] |"
+            f" {base_text} | {shown} |"
+        )
 
 
 #: A finished run of the cause databases: (database, (id, tag, env_kwargs, seed, solved,
@@ -555,21 +577,21 @@ def finished_runs(db_paths: list[str]) -> list[Run]:
     return runs
 
 
-def compare_table(runs: list[Run]) -> dict[tuple[str, str], list[int]]:
-    """Prints ``pnoise compare``'s solved counts per variant and N; returns (variant, explorer)
-    -> [solved, runs] pooled over N."""
+def compare_table(runs: list[Run]) -> Counts:
+    """Prints ``pnoise compare``'s solved counts per variant and N; returns them (Counts)."""
     cells = sorted({(db, tag, int(json.loads(kw)["n"])) for db, (_, tag, kw, *_) in runs})
     print("pnoise compare --db DB --tag TAG --env 'Chain-v0(n=N)' --format json")
     print("(TAG: cause-VARIANT for eps-greedy, cause-VARIANT-param for parameter noise):\n")
     print("| variant | N | solved | solved from start | median episodes to solve (unsolved at cap) |")
     print("|---|---:|---:|---:|---:|")
-    counts: dict[tuple[str, str], list[int]] = defaultdict(lambda: [0, 0])
+    counts: Counts = defaultdict(dict)
     for db_path, tag, n in sorted(cells, key=lambda c: (order(*parse_tag(c[1])), c[2])):
         row = compare_json(db_path, tag, n)
         if row is None:
             continue
-        counts[parse_tag(tag)][0] += row["solved_runs"]
-        counts[parse_tag(tag)][1] += row["runs"]
+        cell = counts[parse_tag(tag)].setdefault(n, [0, 0])
+        cell[0] += row["solved_runs"]
+        cell[1] += row["runs"]
         median = row["episodes_to_solve_median"]
         at_cap = f" ({row['unsolved_at_cap']} at cap)" if row["unsolved_at_cap"] else ""
         print(
@@ -670,11 +692,8 @@ def generalization_table(pooled: dict[tuple[str, int], list[int]]) -> None:
 def summary(db_paths: list[str], baseline_text: str | None) -> None:
     runs = finished_runs(db_paths)
     counts = compare_table(runs)
-    torch_runs = counts.get(("torch", "eps-greedy"))
-    if torch_runs is not None:
-        solved_test(counts, (torch_runs[0], torch_runs[1]))
-    elif baseline_text is not None:
-        solved_test(counts, parse_count(baseline_text))
+    if ("torch", "eps-greedy") in counts or baseline_text is not None:
+        solved_test(counts, None if baseline_text is None else parse_count(baseline_text))
     generalization_table(run_table(runs))
 
 
