@@ -1,13 +1,15 @@
 """One row per chain length: solved seeds and median episodes to solve per method.
 
-    python docs/results/scripts/chain_range.py SOURCE [SOURCE ...] [--tag TAG] [--seeds K]
-        [--csv OUT.csv] [--figure OUT.png] [--same-as REFERENCE.csv]
+    python docs/results/scripts/chain_range.py SOURCE [SOURCE ...] [--tag TAG] [--cap EPISODES]
+        [--seeds K] [--csv OUT.csv] [--figure OUT.png] [--same-as REFERENCE.csv]
 
 A SOURCE is an SQLite database (its finished chain runs: ``runs.solved``,
 ``runs.episodes_to_solve``, ``runs.train_episodes``) or a CSV this script wrote with ``--csv``
-(one row per run). Databases do not outlive the machine they ran on; the CSV, committed, does,
-so a grid that takes more than one session is read from the CSVs of all of them. A run that is
-in more than one source (same method, N and seed) is counted once.
+(one row per run); ``--cap`` keeps a database's runs of that episode cap only (a bundle of
+chain-5.2 holds scale 1's 2000 and scale 0.05's 100). Databases do not outlive the machine they
+ran on; the CSV, committed, does, so a grid that takes more than one session is read from the
+CSVs of all of them. A run that is in more than one source (same method, N and seed) is counted
+once.
 
 Prints a markdown table: for each N, each method's solved count and the median episodes to
 solve, an unsolved run counting at the episodes it ran (its cap). With ``--seeds K`` only the
@@ -48,17 +50,29 @@ class ChainRun:
     ended: str
 
 
-def from_database(path: str, tag: str | None) -> list[ChainRun]:
+def from_database(path: str, tag: str | None, cap: int | None = None) -> list[ChainRun]:
     con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
     query = (
         "SELECT agent, explorer, env_kwargs, seed, solved, episodes_to_solve, train_episodes,"
-        " total_steps, started, ended FROM runs WHERE env_id = 'Chain-v0' AND status = 'finished'"
+        " total_steps, started, ended, config FROM runs WHERE env_id = 'Chain-v0' AND status = 'finished'"
         + (" AND tag = ?" if tag else "")
     )
     runs = []
-    for agent, explorer, kwargs, seed, solved, to_solve, episodes, steps, started, ended in con.execute(
-        query, (tag,) if tag else ()
-    ):
+    for (
+        agent,
+        explorer,
+        kwargs,
+        seed,
+        solved,
+        to_solve,
+        episodes,
+        steps,
+        started,
+        ended,
+        config,
+    ) in con.execute(query, (tag,) if tag else ()):
+        if cap is not None and json.loads(config)["protocol"]["episodes"] != cap:
+            continue
         runs.append(
             ChainRun(
                 n=int(json.loads(kwargs)["n"]),
@@ -92,11 +106,11 @@ def from_csv(path: str) -> list[ChainRun]:
         ]
 
 
-def read(sources: list[str], tag: str | None) -> list[ChainRun]:
+def read(sources: list[str], tag: str | None, cap: int | None = None) -> list[ChainRun]:
     """Every source's runs, each (method, N, seed) once (the first source that has it)."""
     seen: dict[tuple[str, int, int], ChainRun] = {}
     for source in sources:
-        for run in from_csv(source) if source.endswith(".csv") else from_database(source, tag):
+        for run in from_csv(source) if source.endswith(".csv") else from_database(source, tag, cap):
             seen.setdefault((run.method, run.n, run.seed), run)
     return sorted(seen.values(), key=lambda r: (r.n, r.method, r.seed))
 
@@ -182,12 +196,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("sources", nargs="+", help="SQLite databases and CSVs of this script")
     parser.add_argument("--tag", default=None, help="databases: only runs with this tag")
+    parser.add_argument("--cap", type=int, default=None, help="databases: only runs of this episode cap")
     parser.add_argument("--seeds", type=int, default=None, help="list only lengths with K runs per method")
     parser.add_argument("--csv", default=None, help="write the merged runs, one row each")
     parser.add_argument("--figure", default=None, help="draw the median episodes to solve per N")
     parser.add_argument("--same-as", default=None, help="check every run's outcome against this CSV")
     args = parser.parse_args()
-    runs = read(args.sources, args.tag)
+    runs = read(args.sources, args.tag, args.cap)
     if args.same_as:
         raise SystemExit(1 if same_outcomes(runs, from_csv(args.same_as)) else 0)
     if args.csv:
