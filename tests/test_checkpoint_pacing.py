@@ -142,7 +142,8 @@ def test_a_shared_clock_makes_members_due_in_one_round_and_caps_the_rounds_cost(
 
 def test_checkpoint_every_minutes_is_not_in_the_config_hash() -> None:
     """Neither its default nor another value changes a config's hash: the hash of a run stored
-    before the setting existed (frozen) and that of every committed result bundle's runs stay."""
+    before the setting existed (frozen) and that of every committed result bundle's runs stay,
+    runs stored before it (without the key) and after (with it) alike."""
     for minutes in (10.0, 0.0, 3):
         config = resolve_config(
             "dqn", "param", "Chain-v0", {"n": 10}, 3, {"protocol.checkpoint_every_minutes": minutes}
@@ -151,14 +152,17 @@ def test_checkpoint_every_minutes_is_not_in_the_config_hash() -> None:
         assert config.config_hash() == hash_config(OLD_DQN) == OLD_DQN_HASH
     bundles = sorted((ROOT / "docs" / "results" / "data").rglob("runs.parquet"))
     assert bundles
+    kinds: set[bool] = set()  # runs stored without the key (before it) and with it
     for bundle in bundles:
-        for row in pq.read_table(bundle, columns=["config", "config_hash"]).slice(0, 20).to_pylist():
+        rows = pq.read_table(bundle, columns=["config", "config_hash"]).to_pylist()
+        for row in [r for r in rows if "checkpoint_every_minutes" in r["config"]][:20] + rows[:20]:
             stored = json.loads(row["config"])
-            assert "checkpoint_every_minutes" not in stored["protocol"]
+            kinds.add("checkpoint_every_minutes" in stored["protocol"])
             config = config_from_dict(stored)
             assert hash_as_stored(config, stored) == row["config_hash"], bundle
             config.protocol.checkpoint_every_minutes = 1.5
             assert hash_as_stored(config, stored) == row["config_hash"], bundle
+    assert kinds == {False, True}
 
 
 def test_a_negative_or_infinite_minutes_value_is_refused_in_one_line() -> None:
