@@ -16,7 +16,7 @@ import pytest
 from sqlalchemy import insert
 from sqlalchemy.orm import Session
 
-from pnoise_cli.report import figures
+from pnoise_cli.report import chain_figure, figures
 from pnoise_cli.report.compare.model import CompareFilters, CompareRow
 from pnoise_cli.report.curve_runs import selected_runs
 from pnoise_cli.report.curves import Band, Panel, binned_panels, loss_panels, success_panels
@@ -358,21 +358,21 @@ def test_the_chain_figure_marks_seeds_solved_from_the_start() -> None:
     count only beside a cell of more than STACKED_SEEDS."""
     many = chain_row(30, 2000, setting_hash="c", from_start=7, runs=10)
     rows = [chain_row(10, 2000, setting_hash="a", from_start=2), chain_row(20, 2000, setting_hash="b"), many]
-    fig = figures.chain_figure(rows)
+    fig = chain_figure.chain_figure(rows)
     assert fig is not None
     (ax,) = fig.axes
     two, seven = markers(ax, "v")
     assert list(two.get_xdata()) == [10, 10] and two.get_color() == figures.FROM_START_COLOUR
     assert len(set(two.get_ydata())) == 2  # stacked, not drawn over each other
-    assert list(seven.get_xdata()) == [30] * figures.STACKED_SEEDS
+    assert list(seven.get_xdata()) == [30] * chain_figure.STACKED_SEEDS
     assert [t.get_text() for t in ax.texts] == ["7/10"]
     assert len(markers(ax, "o")) == 3  # every median still drawn
     legend = [t.get_text() for t in fig.legends[0].get_texts()]
-    assert figures.FROM_START_LABEL in legend
+    assert chain_figure.FROM_START_LABEL in legend
     figures.plt.close(fig)
-    plain = figures.chain_figure([chain_row(10, 2000, setting_hash="a")])
+    plain = chain_figure.chain_figure([chain_row(10, 2000, setting_hash="a")])
     assert plain is not None and not markers(plain.axes[0], "v")
-    assert figures.FROM_START_LABEL not in [t.get_text() for t in plain.legends[0].get_texts()]
+    assert chain_figure.FROM_START_LABEL not in [t.get_text() for t in plain.legends[0].get_texts()]
     figures.plt.close(plain)
 
 
@@ -395,18 +395,18 @@ def test_chain_panels_go_setting_by_setting_under_titles_that_fit() -> None:
         for h in ("b", "a")
         for n in (10, 20)
     ]  # fmt: skip
-    panels = list(figures.chain_panels(rows, configs))
+    panels = list(chain_figure.chain_panels(rows, configs))
     assert panels == [
         "dqn / eps-greedy (protocol.episodes=2000, protocol.solve_window=100)",
         "dqn / param (protocol.episodes=2000, protocol.solve_window=100)",
         "dqn / eps-greedy (protocol.episodes=100, protocol.solve_window=5)",
         "dqn / param (protocol.episodes=100, protocol.solve_window=5)",
     ]
-    fig = figures.chain_figure(rows, configs)
+    fig = chain_figure.chain_figure(rows, configs)
     assert fig is not None
     titles = [ax.get_title() for ax in fig.axes]
     assert titles[0] == "dqn / eps-greedy\n(protocol.episodes=2000,\nprotocol.solve_window=100)"
-    assert all(len(line) <= figures.TITLE_CHARS for title in titles for line in title.split("\n"))
+    assert all(len(line) <= chain_figure.TITLE_CHARS for title in titles for line in title.split("\n"))
     figures.plt.close(fig)
 
 
@@ -423,26 +423,26 @@ def test_the_chain_figure_draws_settings_apart_each_under_its_own_cap() -> None:
         chain_row(10, 2000, setting_hash="b", setting=(("protocol.episodes", 2000),)),
         chain_row(20, 2000, setting_hash="c"),
     ]
-    panels = figures.chain_panels(rows, configs)
+    panels = chain_figure.chain_panels(rows, configs)
     assert {label: [r.env_kwargs["n"] for r in cells] for label, cells in panels.items()} == {
         "dqn / param (protocol.episodes=5)": [10],
         "dqn / param (protocol.episodes=2000)": [10, 20],
     }
-    fig = figures.chain_figure(rows, configs)
+    fig = chain_figure.chain_figure(rows, configs)
     assert fig is not None
     for ax, cap in zip(fig.axes, (5, 2000), strict=True):
         caps = [line for line in ax.get_lines() if line.get_linestyle() == ":"]
         assert [np.asarray(line.get_ydata())[0] for line in caps] == [cap]
     figures.plt.close(fig)
     # Without the configs, each row's own differing keys (within its env) decide.
-    assert list(figures.chain_panels(rows)) == [
+    assert list(chain_figure.chain_panels(rows)) == [
         "dqn / param (protocol.episodes=5)", "dqn / param (protocol.episodes=2000)", "dqn / param"
     ]  # fmt: skip
 
 
 def test_a_pooled_chain_panel_says_so() -> None:
     rows = [chain_row(10, 2000, setting_hash=None, settings_pooled=2), chain_row(20, 2000, setting_hash="c")]
-    fig = figures.chain_figure(rows)
+    fig = chain_figure.chain_figure(rows)
     assert fig is not None
     assert fig.axes[0].get_title() == "dqn / param\npooled: 2 settings at N=10"
     figures.plt.close(fig)

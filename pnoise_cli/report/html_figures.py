@@ -13,7 +13,7 @@ from urllib.parse import quote
 
 from sqlalchemy.orm import Session
 
-from pnoise_cli.report import figures
+from pnoise_cli.report import chain_figure, figures
 from pnoise_cli.report.aggregate_format import by_header
 from pnoise_cli.report.compare.model import (
     CompareFilters,
@@ -162,7 +162,7 @@ def figure_files(
 def _chain_figure(session: Session, rows: Sequence[Any]) -> tuple[str, str, str, Any]:
     """The chain figure and its caption; the configs of its rows' settings tell its panels apart."""
     hashes = [r.setting_hash for r in rows if r.env_id == "Chain-v0" and r.setting_hash is not None]
-    fig = figures.chain_figure(rows, configs_of(session, hashes) if hashes else {})
+    fig = chain_figure.chain_figure(rows, configs_of(session, hashes) if hashes else {})
     return (
         "chain_episodes_to_solve",
         "Chain: episodes to solve",
